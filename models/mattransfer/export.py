@@ -1,0 +1,344 @@
+"""Exporter CLI: build modules -> load weights -> trace loss-and-gradient graphs -> export ONNX
+-> deduplicate weights into one file -> write the manifest -> verify against PyTorch.
+
+    python -m mattransfer.export --config configs/tiny.json --out bundles/tiny
+        [--generator CKPT] [--vgg CKPT] [--skip-verify] [--time-steps]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from onnx import numpy_helper
+from torch.fx.experimental.proxy_tensor import make_fx
+
+from .generator import Generator, GeneratorConfig, load_rosinality
+from .graphs import GraphBuilder, GraphSpec, style_slot_shapes
+from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, STYLE_SLOT_WEIGHTS, STYLE_SLOTS
+from .render import LIGHT_PRESETS
+from .vgg import VGG19, VGGConfig
+
+FORMAT_VERSION = 1
+OPSET = 18
+WEIGHTS_FILE = "weights.bin"
+LATENT_FILE = "latent_init.bin"
+# Initializers smaller than this stay inside the graph files.
+EXTERNAL_THRESHOLD = 1024
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# -- modules and weights --------------------------------------------------------------------
+def build_modules(config: dict, generator_ckpt: str | None, vgg_ckpt: str | None
+                  ) -> tuple[Generator, VGG19, dict]:
+    seed = int(config["seed"])
+    torch.manual_seed(seed)
+    gcfg = GeneratorConfig(**config["generator"])
+    provenance: dict = {}
+    if generator_ckpt:
+        ckpt = torch.load(generator_ckpt, map_location="cpu", weights_only=False)
+        if isinstance(ckpt, dict) and "config" in ckpt:
+            gcfg = GeneratorConfig(**ckpt["config"])
+        g = Generator(gcfg)
+        meta = load_rosinality(g, generator_ckpt)
+        provenance["generator"] = {"source": "checkpoint", "file": Path(generator_ckpt).name,
+                                   "sha256": sha256_file(generator_ckpt),
+                                   "training": meta.get("training") if isinstance(meta, dict) else None}
+    else:
+        g = Generator(gcfg)  # parameters drawn from torch.manual_seed(seed) above
+        provenance["generator"] = {"source": "random init", "seed": seed,
+                                   "note": "untrained: not a material prior"}
+    vcfg = VGGConfig(**{**config["vgg"], "widths": tuple(config["vgg"]["widths"])})
+    if vgg_ckpt:
+        state = torch.load(vgg_ckpt, map_location="cpu", weights_only=False)
+        state = state.get("state_dict", state) if isinstance(state, dict) else state
+        kind = "torchvision" if any(k.startswith("features.") for k in state) else "gatys"
+        vcfg = VGGConfig(widths=(64, 128, 256, 512, 512), normalisation=kind, blocks=vcfg.blocks)
+        vgg = VGG19(vcfg)
+        vgg.load_torchvision(state) if kind == "torchvision" else vgg.load_gatys(state)
+        provenance["vgg"] = {"source": "checkpoint", "format": kind, "file": Path(vgg_ckpt).name,
+                             "sha256": sha256_file(vgg_ckpt)}
+    else:
+        vgg = VGG19(vcfg)
+        vgg.random_init(seed + 1)
+        provenance["vgg"] = {"source": "random init", "seed": seed + 1, "format": vcfg.normalisation,
+                             "note": "untrained: random-feature VGG"}
+    g.eval()
+    vgg.eval()
+    for p in list(g.parameters()) + list(vgg.parameters()):
+        p.requires_grad_(False)
+    return g, vgg, provenance
+
+
+# -- example inputs -------------------------------------------------------------------------
+def example_inputs(spec: GraphSpec, g: Generator, defaults: dict, seed: int = 0) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    w_mean = g.mean_latent(1000)
+    light = LIGHT_PRESETS["point"]
+    light_values = {"light_pos": light["position"], "camera_pos": light["camera"], "light_power": light["power"],
+                    "plane_size": light["size"], "light_kind": light["kind"]}
+    scalars = {"style_weight": 1.0, "content_weight": 1.0, "vgg_weight": 1e-3, "render_weight": 1.0,
+               "reference_weight": 0.1, "smooth_weight": 0.1}
+    out = []
+    for t in spec.inputs:
+        n = t.name
+        if n == "w_plus":
+            x = w_mean.unsqueeze(1).repeat(1, t.shape[1], 1) + 0.1 * torch.randn(t.shape, generator=gen)
+        elif n.startswith("noise_"):
+            x = torch.randn(t.shape, generator=gen)
+        elif n in ("maps", "target_maps", "reference_maps"):
+            x = torch.tanh(torch.randn(t.shape, generator=gen)) * 0.6
+        elif n in light_values:
+            x = torch.tensor(light_values[n], dtype=torch.float32)
+        elif n in scalars:
+            x = torch.tensor([scalars[n]])
+        elif n == "style_layer_weights":
+            x = torch.tensor(STYLE_SLOT_WEIGHTS)
+        elif n == "map_weights":
+            x = torch.tensor([1.0, 5.0, 1.0, 1.0])
+        elif n.startswith("dirs_"):
+            d = torch.randn(t.shape, generator=gen)
+            x = d / d.norm(dim=0, keepdim=True)
+        elif n.startswith("mat_idx_"):
+            x = torch.randint(0, t.shape[1], t.shape, generator=gen, dtype=torch.int64)
+        elif n.startswith("tgt_proj_"):
+            x = torch.sort(torch.randn(t.shape, generator=gen).abs() * 3, dim=-1).values
+        elif n.startswith("rule_weight_"):
+            x = torch.ones(t.shape)
+            if t.shape[0] > 1:
+                x[-1] = 0.0
+        else:  # constant features: positive like ReLU outputs
+            x = torch.randn(t.shape, generator=gen).abs()
+        assert list(x.shape) == t.shape, (n, x.shape, t.shape)
+        out.append(x.to(torch.int64 if t.dtype == "int64" else torch.float32))
+    return out
+
+
+# -- tracing and export ---------------------------------------------------------------------
+def export_graph(spec: GraphSpec, examples: list[torch.Tensor], path: Path) -> None:
+    from torch._decomp import core_aten_decompositions
+
+    traced = make_fx(spec.fn, decomposition_table=core_aten_decompositions())(*examples)
+    torch.onnx.export(traced, tuple(examples), str(path), dynamo=True, opset_version=OPSET,
+                      input_names=[t.name for t in spec.inputs], output_names=[t.name for t in spec.outputs],
+                      external_data=False, verbose=False, optimize=True)
+
+
+def share_weights(graph_dir: Path, names: list[str], out_dir: Path) -> dict:
+    """Move every large initializer of every graph into one `weights.bin`, each distinct tensor
+    stored once (graphs that use the same weights point at the same bytes)."""
+    offsets: dict[str, tuple[int, int]] = {}
+    stats = {"tensors": 0, "shared_refs": 0}
+    with open(out_dir / WEIGHTS_FILE, "wb") as blob:
+        for name in names:
+            model = onnx.load(str(graph_dir / f"{name}.onnx"), load_external_data=True)
+            used = {i for node in model.graph.node for i in node.input} | {o.name for o in model.graph.output}
+            keep = [t for t in model.graph.initializer if t.name in used]
+            del model.graph.initializer[:]
+            model.graph.initializer.extend(keep)
+            for t in model.graph.initializer:
+                raw = numpy_helper.to_array(t).tobytes()
+                if len(raw) < EXTERNAL_THRESHOLD:
+                    continue
+                key = hashlib.sha256(raw).hexdigest() + str(t.data_type)
+                if key not in offsets:
+                    pos = blob.tell()
+                    pad = (-pos) % 64  # aligned for mmap
+                    blob.write(b"\0" * pad)
+                    offsets[key] = (pos + pad, len(raw))
+                    blob.write(raw)
+                    stats["tensors"] += 1
+                else:
+                    stats["shared_refs"] += 1
+                off, length = offsets[key]
+                t.ClearField("raw_data")
+                for f in ("float_data", "int64_data", "int32_data", "double_data"):
+                    t.ClearField(f)
+                t.data_location = onnx.TensorProto.EXTERNAL
+                del t.external_data[:]
+                for k, v in (("location", WEIGHTS_FILE), ("offset", str(off)), ("length", str(length))):
+                    e = t.external_data.add()
+                    e.key, e.value = k, v
+            onnx.save(model, str(out_dir / f"{name}.onnx"))
+    return stats
+
+
+def check_ops(path: Path) -> list[str]:
+    model = onnx.load(str(path), load_external_data=False)
+    domains = {n.domain for n in model.graph.node}
+    bad = [d for d in domains if d not in ("", "ai.onnx")]
+    if bad:
+        raise RuntimeError(f"{path.name} uses non-standard op domains {bad}")
+    return sorted({n.op_type for n in model.graph.node})
+
+
+# -- verification ---------------------------------------------------------------------------
+def verify(out_dir: Path, spec: GraphSpec, examples: list[torch.Tensor], rtol: float) -> float:
+    import onnxruntime as ort
+
+    sess = ort.InferenceSession(str(out_dir / f"{spec.name}.onnx"), providers=["CPUExecutionProvider"])
+    feeds = {t.name: x.numpy() for t, x in zip(spec.inputs, examples)}
+    got = sess.run([t.name for t in spec.outputs], feeds)
+    with torch.no_grad():
+        want = [w.detach().numpy() for w in spec.fn(*examples)]
+    worst = 0.0
+    for t, a, b in zip(spec.outputs, got, want):
+        scale = max(float(np.abs(b).max()), 1e-6)
+        err = float(np.abs(a - b).max()) / scale
+        worst = max(worst, err)
+        if err > rtol:
+            raise AssertionError(f"{spec.name}.{t.name}: ORT vs PyTorch max error {err:.2e} of max |x| (> {rtol})")
+    return worst
+
+
+def time_step(out_dir: Path, spec: GraphSpec, examples: list[torch.Tensor], runs: int = 5) -> float:
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 2
+    sess = ort.InferenceSession(str(out_dir / f"{spec.name}.onnx"), opts, providers=["CPUExecutionProvider"])
+    feeds = {t.name: x.numpy() for t, x in zip(spec.inputs, examples)}
+    sess.run(None, feeds)
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        sess.run(None, feeds)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+# -- manifest -------------------------------------------------------------------------------
+def manifest(config: dict, g: Generator, vgg: VGG19, builder: GraphBuilder, graphs: list[GraphSpec],
+             provenance: dict, out_dir: Path, notes: dict) -> dict:
+    gcfg = g.cfg
+    defaults = json.loads(json.dumps(config["defaults"]))
+    defaults["refine"]["resolution"] = builder.refine_res
+    defaults["max_rules"] = max(builder.rule_variants)
+    defaults["light_presets"] = {
+        k: {"kind": "point" if v["kind"][0] == 0 else "dir", "position": v["position"], "camera": v["camera"],
+            "power": v["power"], "size": v["size"][0]} for k, v in LIGHT_PRESETS.items()}
+    return {
+        "format_version": FORMAT_VERSION,
+        "name": config["name"],
+        "description": config.get("description", ""),
+        "resolution": gcfg.resolution,
+        "refine_resolution": builder.refine_res,
+        "opset": OPSET,
+        "maps": {
+            "shape": [1, 9, gcfg.resolution, gcfg.resolution], "dtype": "float32", "value_range": [-1.0, 1.0],
+            "channels": {"albedo": [0, 3], "normal": [3, 5], "roughness": [5, 6], "specular": [6, 9]},
+            "encoding": "file value v in [0,1] is stored as 2v-1; albedo sRGB-encoded; normal x,y of (n+1)/2 files, "
+                        "OpenGL (+Y up), z = sqrt(1-x^2-y^2); roughness = mean of the file's channels; "
+                        "roughness and specular linear",
+            "defaults_when_missing": {"roughness": 0.5, "specular": 0.04, "normal": [0.5, 0.5, 1.0]},
+        },
+        "images": {"layout": "[1, 3, H, W] float32 sRGB in [0,1]"},
+        "latent": {
+            "w_plus": {"name": "w_plus", "shape": [1, gcfg.n_latent, gcfg.style_dim]},
+            "noise": [{"name": f"noise_{i:02d}", "shape": list(s)} for i, s in enumerate(g.noise_shapes)],
+            "init": {"file": LATENT_FILE, "dtype": "float32", "layout": "w_plus row-major (mean W repeated)",
+                     "noise": "standard normal, drawn by the caller from the job seed",
+                     "mean_w_samples": 5000},
+        },
+        "generator": gcfg.to_dict(),
+        "vgg": {**vgg.cfg.to_dict(), "pooling": "max", "padding": "zeros (GAN graphs, target features), "
+                "circular (per-pixel graphs and their content targets)"},
+        "style_slots": [{**s, "default_weight": STYLE_SLOT_WEIGHTS[s["index"]]} for s in style_slot_shapes(vgg, gcfg.resolution)],
+        "refine_style_slots": [{**s, "default_weight": STYLE_SLOT_WEIGHTS[s["index"]]} for s in style_slot_shapes(vgg, builder.refine_res)],
+        "style_scales": "rendering downsampled by 2x2 average pooling; slot losses weighted and summed per scale, scales averaged",
+        "content_layer": CONTENT_LAYER,
+        "projection_layers": {"layers": PROJECTION_LAYERS, "scales": list(PROJECTION_SCALES)},
+        "sampling": {
+            "directions": "per step and slot: C_k unit vectors of dimension C_k (columns of dirs_k), standard normal normalised",
+            "resampling": "per rule and slot: material and target region positions (after nearest resize and erosion) resampled "
+                          "uniformly with replacement to n_k = h_k*w_k samples; arange when a region is the whole map",
+            "erosion": "5x5 at 512 px, scaled with the resolution of each layer's map",
+        },
+        "defaults": defaults,
+        "graphs": {s.name: s.manifest() for s in graphs},
+        "weights": {"file": WEIGHTS_FILE, "bytes": (out_dir / WEIGHTS_FILE).stat().st_size,
+                    "sha256": sha256_file(out_dir / WEIGHTS_FILE), "provenance": provenance},
+        "notes": notes,
+    }
+
+
+def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None, vgg_ckpt: str | None = None,
+                  verify_graphs: bool = True, time_steps: bool = False, only: list[str] | None = None,
+                  log=print) -> dict:
+    g, vgg, provenance = build_modules(config, generator_ckpt, vgg_ckpt)
+    builder = GraphBuilder(g, vgg, int(config["refine_resolution"]), list(config["rule_variants"]))
+    graphs = builder.all()
+    if only:
+        graphs = [s for s in graphs if s.name in only]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for old in out_dir.glob("*.onnx"):
+        old.unlink()
+    notes: dict = {"exporter": "mattransfer.export", "torch": torch.__version__, "onnx": onnx.__version__}
+    examples = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmpd = Path(tmp)
+        for spec in graphs:
+            t0 = time.perf_counter()
+            examples[spec.name] = example_inputs(spec, g, config["defaults"])
+            export_graph(spec, examples[spec.name], tmpd / f"{spec.name}.onnx")
+            log(f"exported {spec.name} in {time.perf_counter() - t0:.1f}s")
+        stats = share_weights(tmpd, [s.name for s in graphs], out_dir)
+    notes["weights_stored"] = stats
+    ops = set()
+    for spec in graphs:
+        ops.update(check_ops(out_dir / f"{spec.name}.onnx"))
+    notes["ops"] = sorted(ops)
+    w_init = g.mean_latent(5000).unsqueeze(1).repeat(1, g.n_latent, 1)
+    (out_dir / LATENT_FILE).write_bytes(w_init.numpy().astype("<f4").tobytes())
+    if verify_graphs:
+        worst = {}
+        for spec in graphs:
+            worst[spec.name] = verify(out_dir, spec, examples[spec.name], rtol=5e-3)
+        log(f"verified {len(graphs)} graphs against PyTorch; worst relative error {max(worst.values()):.2e}")
+    if time_steps:
+        for name in ("transfer_wasserstein_r1", "projection", "refine_wasserstein_r1"):
+            spec = next((s for s in graphs if s.name == name), None)
+            if spec is not None:
+                notes[f"step_seconds_{name}"] = round(time_step(out_dir, spec, examples[name]), 3)
+        notes["timing_machine"] = "onnxruntime CPU, 2 intra-op threads, median of 5 runs, on the exporting machine"
+    m = manifest(config, g, vgg, builder, graphs, provenance, out_dir, notes)
+    (out_dir / "manifest.json").write_text(json.dumps(m, indent=2) + "\n")
+    size = sum(p.stat().st_size for p in out_dir.iterdir())
+    log(f"bundle {out_dir}: {len(graphs)} graphs, {size / 1e6:.1f} MB")
+    return m
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.export", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", required=True, help="bundle config JSON (configs/*.json)")
+    ap.add_argument("--out", required=True, help="output bundle directory")
+    ap.add_argument("--generator", help="rosinality-format StyleGAN2 checkpoint with g_ema (default: random init)")
+    ap.add_argument("--vgg", help="torchvision vgg19 state dict or Gatys vgg_conv.pth (default: random init)")
+    ap.add_argument("--skip-verify", action="store_true", help="do not compare ORT with PyTorch")
+    ap.add_argument("--time-steps", action="store_true", help="measure step times and record them in the notes")
+    ap.add_argument("--only", nargs="*", help="export only these graphs (debugging)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    config = json.loads(Path(args.config).read_text())
+    export_bundle(config, Path(args.out), args.generator, args.vgg, not args.skip_verify, args.time_steps, args.only)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

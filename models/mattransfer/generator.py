@@ -1,0 +1,248 @@
+"""Tileable StyleGAN2 generator (rosinality key layout, MaterialGAN-tileable topology).
+
+The research topology: a 4x4 constant, then one block per doubling of resolution, each with an
+upsampling styled conv, a styled conv and a to-RGB skip; no 4x4 conv. At 512 px that is 14 convs,
+7 skips, 15 W+ rows and 14 noise maps (two per resolution 8..512). Circular padding before every
+3x3 conv and circular bilinear upsampling (no blur) make the output tile exactly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from . import ops
+
+
+@dataclass
+class GeneratorConfig:
+    resolution: int = 512
+    style_dim: int = 512
+    n_mlp: int = 8
+    channel_base: int = 32768
+    channel_max: int = 512
+    out_channels: int = 9
+    lr_mlp: float = 0.01
+
+    def channels(self, res: int) -> int:
+        return min(self.channel_max, self.channel_base // res)
+
+    @property
+    def n_blocks(self) -> int:
+        n = int(math.log2(self.resolution)) - 2
+        if 2 ** (n + 2) != self.resolution or n < 1:
+            raise ValueError(f"resolution must be a power of two >= 8, got {self.resolution}")
+        return n
+
+    @property
+    def n_latent(self) -> int:
+        return 2 * self.n_blocks + 1
+
+    def noise_shapes(self) -> list[tuple[int, int, int, int]]:
+        return [(1, 1, 8 * 2 ** (i // 2), 8 * 2 ** (i // 2)) for i in range(2 * self.n_blocks)]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class PixelNorm(nn.Module):
+    def forward(self, x: Tensor) -> Tensor:
+        return x * torch.rsqrt(x.pow(2).mean(dim=1, keepdim=True) + 1e-8)
+
+
+def fused_lrelu(x: Tensor, bias: Tensor) -> Tensor:
+    shape = (1, -1) + (1,) * (x.dim() - 2)
+    return F.leaky_relu(x + bias.view(shape), 0.2) * math.sqrt(2.0)
+
+
+class EqualLinear(nn.Module):
+    """Linear layer with equalised learning rate (weights scaled at run time)."""
+
+    def __init__(self, in_dim: int, out_dim: int, bias_init: float = 0.0, lr_mul: float = 1.0,
+                 activation: bool = False) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(out_dim, in_dim) / lr_mul)
+        self.bias = nn.Parameter(torch.full((out_dim,), float(bias_init)))
+        self.scale = lr_mul / math.sqrt(in_dim)
+        self.lr_mul = lr_mul
+        self.activation = activation
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = x @ (self.weight * self.scale).t()
+        if self.activation:
+            return fused_lrelu(y, self.bias * self.lr_mul)
+        return y + self.bias * self.lr_mul
+
+
+class Blur(nn.Module):
+    """Holds rosinality's blur kernel buffer so checkpoints load by key; the tileable
+    generator skips the blur (circular bilinear upsampling instead)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        k = torch.tensor([1.0, 3.0, 3.0, 1.0])
+        k = k[None, :] * k[:, None]
+        self.register_buffer("kernel", k / k.sum() * 4)
+
+
+class ModulatedConv2d(nn.Module):
+    def __init__(self, in_ch: int, out_ch: int, kernel: int, style_dim: int,
+                 demodulate: bool = True, upsample: bool = False) -> None:
+        super().__init__()
+        self.kernel = kernel
+        self.upsample = upsample
+        self.demodulate = demodulate
+        self.scale = 1.0 / math.sqrt(in_ch * kernel * kernel)
+        self.weight = nn.Parameter(torch.randn(1, out_ch, in_ch, kernel, kernel))
+        self.modulation = EqualLinear(style_dim, in_ch, bias_init=1.0)
+        if upsample:
+            self.blur = Blur()
+
+    def forward(self, x: Tensor, style: Tensor) -> Tensor:
+        b, c, h, w = x.shape
+        s = self.modulation(style).view(b, 1, c, 1, 1)
+        weight = self.scale * self.weight * s
+        if self.demodulate:
+            weight = weight * torch.rsqrt(weight.pow(2).sum(dim=(2, 3, 4), keepdim=True) + 1e-8)
+        if self.upsample:
+            x = ops.upsample2x_circular(x)
+        x = ops.circular_pad(x, self.kernel // 2)
+        if b == 1:
+            # Batch 1 (the optimisation path) uses the exportable conv.
+            return ops.conv2d(x, weight[0])
+        out_ch = weight.shape[1]
+        y = F.conv2d(x.reshape(1, b * c, *x.shape[2:]),
+                     weight.reshape(b * out_ch, c, self.kernel, self.kernel), groups=b)
+        return y.view(b, out_ch, *y.shape[2:])
+
+
+class NoiseInjection(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(1))
+
+    def forward(self, x: Tensor, noise: Tensor) -> Tensor:
+        return x + self.weight * noise
+
+
+class FusedLeakyReLU(nn.Module):
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.bias = nn.Parameter(torch.zeros(channels))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return fused_lrelu(x, self.bias)
+
+
+class StyledConv(nn.Module):
+    def __init__(self, in_ch: int, out_ch: int, style_dim: int, upsample: bool = False) -> None:
+        super().__init__()
+        self.conv = ModulatedConv2d(in_ch, out_ch, 3, style_dim, upsample=upsample)
+        self.noise = NoiseInjection()
+        self.activate = FusedLeakyReLU(out_ch)
+
+    def forward(self, x: Tensor, style: Tensor, noise: Tensor) -> Tensor:
+        return self.activate(self.noise(self.conv(x, style), noise))
+
+
+class Upsample(nn.Module):
+    """Key-compatible holder of rosinality's skip upsampling kernel; upsampling is circular bilinear."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        k = torch.tensor([1.0, 3.0, 3.0, 1.0])
+        k = k[None, :] * k[:, None]
+        self.register_buffer("kernel", k / k.sum() * 4)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return ops.upsample2x_circular(x)
+
+
+class ToRGB(nn.Module):
+    def __init__(self, in_ch: int, out_ch: int, style_dim: int) -> None:
+        super().__init__()
+        self.upsample = Upsample()  # every rosinality to_rgbs entry has one; the first skip is None
+        self.conv = ModulatedConv2d(in_ch, out_ch, 1, style_dim, demodulate=False)
+        self.bias = nn.Parameter(torch.zeros(1, out_ch, 1, 1))
+
+    def forward(self, x: Tensor, style: Tensor, skip: Tensor | None) -> Tensor:
+        y = self.conv(x, style) + self.bias
+        if skip is not None:
+            y = y + self.upsample(skip)
+        return y
+
+
+class ConstantInput(nn.Module):
+    def __init__(self, channels: int, size: int = 4) -> None:
+        super().__init__()
+        self.input = nn.Parameter(torch.randn(1, channels, size, size))
+
+    def forward(self, batch: int) -> Tensor:
+        return self.input.repeat(batch, 1, 1, 1)
+
+
+class Generator(nn.Module):
+    def __init__(self, cfg: GeneratorConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.style_dim = cfg.style_dim
+        self.n_latent = cfg.n_latent
+        self.noise_shapes = cfg.noise_shapes()
+        layers: list[nn.Module] = [PixelNorm()]
+        for _ in range(cfg.n_mlp):
+            layers.append(EqualLinear(cfg.style_dim, cfg.style_dim, lr_mul=cfg.lr_mlp, activation=True))
+        self.style = nn.Sequential(*layers)
+        self.input = ConstantInput(cfg.channels(4))
+        self.convs = nn.ModuleList()
+        self.to_rgbs = nn.ModuleList()
+        self.noises = nn.Module()
+        in_ch = cfg.channels(4)
+        for j in range(cfg.n_blocks):
+            res = 8 * 2 ** j
+            out_ch = cfg.channels(res)
+            self.convs.append(StyledConv(in_ch, out_ch, cfg.style_dim, upsample=True))
+            self.convs.append(StyledConv(out_ch, out_ch, cfg.style_dim))
+            self.to_rgbs.append(ToRGB(out_ch, cfg.out_channels, cfg.style_dim))
+            in_ch = out_ch
+        for i, shape in enumerate(self.noise_shapes):
+            self.noises.register_buffer(f"noise_{i}", torch.randn(*shape))
+
+    def mapping(self, z: Tensor) -> Tensor:
+        return self.style(z)
+
+    @torch.no_grad()
+    def mean_latent(self, n: int = 5000, seed: int = 0) -> Tensor:
+        g = torch.Generator().manual_seed(seed)
+        z = torch.randn(n, self.style_dim, generator=g).to(self.input.input.dtype)
+        return self.mapping(z).mean(dim=0, keepdim=True)
+
+    def synthesize(self, w_plus: Tensor, noises: list[Tensor] | None = None) -> Tensor:
+        b = w_plus.shape[0]
+        if noises is None:
+            noises = [torch.randn(b, *s[1:], device=w_plus.device) for s in self.noise_shapes]
+        x = self.input(b)
+        skip: Tensor | None = None
+        for j in range(self.cfg.n_blocks):
+            x = self.convs[2 * j](x, w_plus[:, 2 * j], noises[2 * j])
+            x = self.convs[2 * j + 1](x, w_plus[:, 2 * j + 1], noises[2 * j + 1])
+            skip = self.to_rgbs[j](x, w_plus[:, 2 * j + 2], skip)
+        assert skip is not None
+        return torch.tanh(skip)
+
+    def forward(self, z: Tensor, noises: list[Tensor] | None = None) -> Tensor:
+        w = self.mapping(z)
+        return self.synthesize(w.unsqueeze(1).repeat(1, self.n_latent, 1), noises)
+
+
+def load_rosinality(g: Generator, path: str) -> dict:
+    """Load a rosinality-format checkpoint (`g_ema`) by key; fails on any key mismatch."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    state = ckpt["g_ema"] if isinstance(ckpt, dict) and "g_ema" in ckpt else ckpt
+    missing, unexpected = g.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise KeyError(f"checkpoint {path} does not match the generator: missing {missing[:8]}, "
+                       f"unexpected {unexpected[:8]}")
+    return ckpt if isinstance(ckpt, dict) else {}

@@ -1,0 +1,113 @@
+"""Exportable building blocks: convolution with an ONNX-friendly backward, circular padding,
+circular 2x upsampling and 2x2 max pooling.
+
+`torch.onnx` has no lowering for `aten.convolution_backward` nor for circular `F.pad`, so the
+gradient graphs are built from these: the conv's backward is written with forward convolutions
+only, and circular padding is a concatenation of slices.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+class _Conv2d(torch.autograd.Function):
+    """conv2d (stride 1, no padding, no groups) whose backward uses only forward convs."""
+
+    @staticmethod
+    def forward(x: Tensor, w: Tensor) -> Tensor:
+        return F.conv2d(x, w)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        x, w = inputs
+        ctx.save_for_backward(x, w)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        x, w = ctx.saved_tensors
+        kh, kw = w.shape[-2:]
+        gx = gw = None
+        if ctx.needs_input_grad[0]:
+            # Full correlation of the output gradient with the flipped, transposed kernel.
+            wt = w.flip(-1, -2).transpose(0, 1)
+            gx = _Conv2d.apply(zero_pad(g, kh - 1, kw - 1), wt)
+        if ctx.needs_input_grad[1]:
+            # Treat input channels as the batch and the output gradient as the kernel:
+            # gw[o, i] = sum_b,h,w x[b, i, h+dy, w+dx] * g[b, o, h, w].
+            gw = _Conv2d.apply(x.transpose(0, 1), g.transpose(0, 1)).transpose(0, 1)
+        return gx, gw
+
+
+def conv2d(x: Tensor, w: Tensor, b: Tensor | None = None) -> Tensor:
+    """Valid 3x3 (or any kxk) convolution; the caller pads."""
+    y = _Conv2d.apply(x, w)
+    if b is not None:
+        y = y + b.view(1, -1, 1, 1)
+    return y
+
+
+def zero_pad(x: Tensor, ph: int, pw: int) -> Tensor:
+    if ph == 0 and pw == 0:
+        return x
+    return F.pad(x, (pw, pw, ph, ph))
+
+
+def circular_pad(x: Tensor, p: int) -> Tensor:
+    """Wrap-around padding of the last two dims, as a cat of slices (exportable)."""
+    if p == 0:
+        return x
+    x = torch.cat([x[..., -p:, :], x, x[..., :p, :]], dim=-2)
+    return torch.cat([x[..., :, -p:], x, x[..., :, :p]], dim=-1)
+
+
+def pad(x: Tensor, p: int, mode: str) -> Tensor:
+    if mode == "circular":
+        return circular_pad(x, p)
+    if mode == "zeros":
+        return zero_pad(x, p, p)
+    raise ValueError(f"unknown padding mode {mode!r}")
+
+
+def roll1(x: Tensor, shift: int, dim: int) -> Tensor:
+    """torch.roll by +-1 as a cat of slices (exportable, differentiable)."""
+    n = x.shape[dim]
+    if shift == 1:
+        return torch.cat([x.narrow(dim, n - 1, 1), x.narrow(dim, 0, n - 1)], dim=dim)
+    if shift == -1:
+        return torch.cat([x.narrow(dim, 1, n - 1), x.narrow(dim, 0, 1)], dim=dim)
+    raise ValueError("roll1 takes shift +-1")
+
+
+def upsample2x_circular(x: Tensor) -> Tensor:
+    """Bilinear 2x upsampling (align_corners=False) with wrap-around neighbours.
+
+    Equal to wrapping one row and column, resizing bilinearly and cropping, but written as a
+    fixed stencil so it exports to plain ops and tiles exactly.
+    """
+    for dim in (-2, -1):
+        prev, nxt = roll1(x, 1, dim), roll1(x, -1, dim)
+        even = 0.25 * prev + 0.75 * x
+        odd = 0.75 * x + 0.25 * nxt
+        x = _interleave(even, odd, dim)
+    return x
+
+
+def _interleave(a: Tensor, b: Tensor, dim: int) -> Tensor:
+    dim = dim % a.dim()
+    stacked = torch.stack([a, b], dim=dim + 1)
+    shape = list(a.shape)
+    shape[dim] *= 2
+    return stacked.reshape(shape)
+
+
+def maxpool2x2(x: Tensor) -> Tensor:
+    """2x2 max pooling as reshape + amax (its gradient lowers to standard ops)."""
+    n, c, h, w = x.shape
+    return x.reshape(n, c, h // 2, 2, w // 2, 2).amax(dim=(3, 5))
+
+
+def avgpool2x2(x: Tensor) -> Tensor:
+    n, c, h, w = x.shape
+    return x.reshape(n, c, h // 2, 2, w // 2, 2).mean(dim=(3, 5))

@@ -1,0 +1,487 @@
+"""StyleGAN2 training of the tileable material generator on procedural SVBRDFs.
+
+    python -m mattransfer.train --config configs/train_cpu64.json            # start or resume
+    python -m mattransfer.train --config configs/train_cpu64.json --max-minutes 60
+    python -m mattransfer.train export --run runs/cpu64 --out checkpoints/cpu64.pt
+
+Recipe (StyleGAN2, rosinality's implementation): non-saturating logistic loss, lazy R1 on reals
+(every `d_reg_every` D steps), lazy path-length regularisation (every `g_reg_every` G steps), EMA
+of G, style mixing. The generator's output is tiled 2x2 and randomly cropped, and so are the data
+(procedural materials drawn on the fly), so D sees seams wherever they would be.
+
+A run lives in runs/<name>/: checkpoint.pt (everything needed for an exact resume: G, D, G_ema,
+both optimizers, counters, RNG states, the data stream), log.jsonl, samples/*.png and
+snapshots/g_ema_<images>.pt (EMA generator only, for the quality report). Restarting the same
+command continues the run from checkpoint.pt; the next step is bit-identical to an uninterrupted
+run (same device, same thread count).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime as dt
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .discriminator import Discriminator, DiscriminatorConfig
+from .generator import Generator, GeneratorConfig
+from .procedural import DATASET_VERSION, ProceduralStream
+
+MODELS = Path(__file__).resolve().parents[1]
+FORMAT_VERSION = 1
+
+
+@dataclass
+class TrainConfig:
+    name: str = "run"
+    generator: dict = field(default_factory=dict)  # GeneratorConfig fields
+    discriminator: dict = field(default_factory=dict)  # DiscriminatorConfig fields but resolution
+    crop: int | None = None  # crop of the 2x2 tiling seen by D; default: the generator resolution
+    batch: int = 8
+    lr: float = 0.002
+    betas: tuple[float, float] = (0.0, 0.99)
+    r1_gamma: float | None = None  # default 10 * (crop / 256)^2 (10 at 256 px, as the paper)
+    d_reg_every: int = 16
+    g_reg_every: int = 4
+    path_weight: float = 2.0
+    path_batch_shrink: int = 2
+    path_decay: float = 0.01
+    style_mixing: float = 0.9
+    ema_kimg: float = 10.0  # EMA half-life in thousands of images
+    ema_rampup: float | None = 0.05  # half-life at most this fraction of the images seen
+    seed: int = 0
+    families: list[str] | None = None
+    supersample: int = 2
+    bf16: bool = False  # autocast the forward passes to bfloat16
+    device: str = "auto"  # auto | cpu | cuda
+    threads: int = 1
+    checkpoint_every_minutes: float = 5.0
+    checkpoint_every_steps: int = 0  # 0: time-based only
+    snapshot_every_images: int = 20000
+    sample_every_steps: int = 500
+    log_every_steps: int = 20
+    max_images: int | None = None
+    run_dir: str | None = None  # default runs/<name>
+
+    @staticmethod
+    def load(path: str | Path) -> "TrainConfig":
+        raw = json.loads(Path(path).read_text())
+        raw.pop("description", None)
+        if "betas" in raw:
+            raw["betas"] = tuple(raw["betas"])
+        return TrainConfig(**raw)
+
+    @property
+    def gcfg(self) -> GeneratorConfig:
+        return GeneratorConfig(**self.generator)
+
+    @property
+    def crop_size(self) -> int:
+        return self.crop or self.gcfg.resolution
+
+    @property
+    def dcfg(self) -> DiscriminatorConfig:
+        return DiscriminatorConfig(resolution=self.crop_size, in_channels=self.gcfg.out_channels,
+                                   **self.discriminator)
+
+    @property
+    def gamma(self) -> float:
+        return self.r1_gamma if self.r1_gamma is not None else 10.0 * (self.crop_size / 256.0) ** 2
+
+    def path(self) -> Path:
+        return Path(self.run_dir) if self.run_dir else MODELS / "runs" / self.name
+
+
+# ---------------------------------------------------------------------------------------------
+# pieces of the recipe
+
+
+def tiled_crop(x: Tensor, crop: int) -> Tensor:
+    """Random crop (one offset per sample) of the 2x2 tiling of x [B, C, R, R] (crop <= R):
+    equal to wrapping the image, so seams land anywhere in the crop. Differentiable."""
+    b, _, h, w = x.shape
+    oy = torch.randint(0, h, (b,), device=x.device)
+    ox = torch.randint(0, w, (b,), device=x.device)
+    ar = torch.arange(crop, device=x.device)
+    iy = (oy[:, None] + ar[None]) % h
+    ix = (ox[:, None] + ar[None]) % w
+    bi = torch.arange(b, device=x.device)[:, None, None]
+    return x.permute(0, 2, 3, 1)[bi, iy[:, :, None], ix[:, None, :]].permute(0, 3, 1, 2)
+
+
+def make_wplus(g: Generator, batch: int, mixing: float, device: torch.device) -> Tensor:
+    """W+ for a batch: one z per sample, or (with probability `mixing`) two z with a random
+    crossover layer (style mixing regularisation)."""
+    n = g.n_latent
+    if mixing > 0 and torch.rand(()).item() < mixing:
+        z = torch.randn(2, batch, g.style_dim, device=device)
+        w1, w2 = g.mapping(z[0]), g.mapping(z[1])
+        cross = int(torch.randint(1, n, ()).item())
+        return torch.cat([w1[:, None].expand(-1, cross, -1), w2[:, None].expand(-1, n - cross, -1)], dim=1)
+    w = g.mapping(torch.randn(batch, g.style_dim, device=device))
+    return w[:, None].expand(-1, n, -1)
+
+
+def requires_grad(m: nn.Module, flag: bool) -> None:
+    for p in m.parameters():
+        p.requires_grad_(flag)
+
+
+@torch.no_grad()
+def ema_update(g_ema: nn.Module, g: nn.Module, beta: float) -> None:
+    for pe, p in zip(g_ema.parameters(), g.parameters()):
+        pe.lerp_(p.detach(), 1.0 - beta)
+    for be, b in zip(g_ema.buffers(), g.buffers()):
+        be.copy_(b)
+
+
+class Trainer:
+    """All state of one run; `step()` is one D + one G iteration (with lazy regularisation)."""
+
+    def __init__(self, cfg: TrainConfig, device: torch.device | None = None) -> None:
+        self.cfg = cfg
+        if device is None:
+            want = cfg.device
+            device = torch.device("cuda" if (want in ("auto", "cuda") and torch.cuda.is_available()) else "cpu")
+            if want == "cuda" and device.type != "cuda":
+                raise RuntimeError("config asks for CUDA but torch.cuda.is_available() is False")
+        self.device = device
+        torch.manual_seed(cfg.seed)
+        self.g = Generator(cfg.gcfg).to(device)
+        self.d = Discriminator(cfg.dcfg).to(device)
+        self.g_ema = copy.deepcopy(self.g).eval()
+        requires_grad(self.g_ema, False)
+        g_ratio = cfg.g_reg_every / (cfg.g_reg_every + 1)
+        d_ratio = cfg.d_reg_every / (cfg.d_reg_every + 1)
+        self.g_opt = torch.optim.Adam(self.g.parameters(), lr=cfg.lr * g_ratio,
+                                      betas=(cfg.betas[0] ** g_ratio, cfg.betas[1] ** g_ratio))
+        self.d_opt = torch.optim.Adam(self.d.parameters(), lr=cfg.lr * d_ratio,
+                                      betas=(cfg.betas[0] ** d_ratio, cfg.betas[1] ** d_ratio))
+        self.data = ProceduralStream(cfg.seed + 1, cfg.gcfg.resolution, cfg.families, cfg.supersample)
+        self.step_count = 0
+        self.images = 0
+        self.mean_path_length = torch.zeros((), device=device)
+        self.started = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+        self.last: dict[str, float] = {}
+
+    # -- one iteration --------------------------------------------------------------------
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
+
+    def real_batch(self) -> Tensor:
+        return torch.from_numpy(self.data.next(self.cfg.batch)).to(self.device)
+
+    def step(self) -> dict[str, float]:
+        cfg, g, d = self.cfg, self.g, self.d
+        b, crop = cfg.batch, cfg.crop_size
+        real = self.real_batch()
+        logs: dict[str, float] = {}
+
+        # Discriminator.
+        requires_grad(g, False)
+        requires_grad(d, True)
+        with self._autocast():
+            with torch.no_grad():
+                fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device))
+            fake_pred = d(tiled_crop(fake.float(), crop))
+            real_pred = d(tiled_crop(real, crop))
+            d_loss = F.softplus(fake_pred.float()).mean() + F.softplus(-real_pred.float()).mean()
+        d.zero_grad(set_to_none=True)
+        d_loss.backward()
+        self.d_opt.step()
+        logs.update(d_loss=d_loss.item(), real_score=real_pred.float().mean().item(),
+                    fake_score=fake_pred.float().mean().item())
+
+        if cfg.d_reg_every > 0 and self.step_count % cfg.d_reg_every == 0:
+            real_c = tiled_crop(real, crop).detach().requires_grad_(True)
+            with self._autocast():
+                pred = d(real_c)
+            (grad,) = torch.autograd.grad(pred.float().sum(), real_c, create_graph=True)
+            r1 = grad.float().pow(2).reshape(b, -1).sum(1).mean()
+            d.zero_grad(set_to_none=True)
+            (cfg.gamma / 2 * r1 * cfg.d_reg_every + 0 * pred[0, 0].float()).backward()
+            self.d_opt.step()
+            logs["r1"] = r1.item()
+
+        # Generator.
+        requires_grad(g, True)
+        requires_grad(d, False)
+        with self._autocast():
+            fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device))
+            g_loss = F.softplus(-d(tiled_crop(fake.float(), crop)).float()).mean()
+        g.zero_grad(set_to_none=True)
+        g_loss.backward()
+        self.g_opt.step()
+        logs["g_loss"] = g_loss.item()
+
+        if cfg.g_reg_every > 0 and cfg.path_weight > 0 and self.step_count % cfg.g_reg_every == 0:
+            pb = max(1, b // cfg.path_batch_shrink)
+            with self._autocast():
+                w_plus = make_wplus(g, pb, cfg.style_mixing, self.device)
+                img = g.synthesize(w_plus).float()
+            noise = torch.randn_like(img) / math.sqrt(img.shape[2] * img.shape[3])
+            (grad,) = torch.autograd.grad((img * noise).sum(), w_plus, create_graph=True)
+            lengths = torch.sqrt(grad.float().pow(2).sum(2).mean(1))
+            mean_pl = self.mean_path_length + cfg.path_decay * (lengths.mean() - self.mean_path_length)
+            penalty = (lengths - mean_pl).pow(2).mean()
+            g.zero_grad(set_to_none=True)
+            (cfg.path_weight * cfg.g_reg_every * penalty + 0 * img[0, 0, 0, 0]).backward()
+            self.g_opt.step()
+            self.mean_path_length = mean_pl.detach()
+            logs.update(path_penalty=penalty.item(), path_length=lengths.mean().item())
+
+        ema_nimg = cfg.ema_kimg * 1000.0
+        if cfg.ema_rampup is not None:
+            ema_nimg = min(ema_nimg, (self.images + b) * cfg.ema_rampup)
+        ema_update(self.g_ema, g, 0.5 ** (b / max(ema_nimg, 1e-8)))
+
+        self.step_count += 1
+        self.images += b
+        self.last = logs
+        return logs
+
+    # -- state ----------------------------------------------------------------------------
+    def training_meta(self) -> dict[str, Any]:
+        return {
+            "dataset": DATASET_VERSION,
+            "families": self.data.families,
+            "images_seen": self.images,
+            "steps": self.step_count,
+            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+            "started": self.started,
+            "run": self.cfg.name,
+            "batch": self.cfg.batch,
+            "crop": self.cfg.crop_size,
+            "r1_gamma": self.cfg.gamma,
+            "bf16": self.cfg.bf16,
+            "device": self.device.type,
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        rng = {"torch": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state_all()
+        return {
+            "format": FORMAT_VERSION,
+            "g": self.g.state_dict(),
+            "d": self.d.state_dict(),
+            "g_ema": self.g_ema.state_dict(),
+            "g_optim": self.g_opt.state_dict(),
+            "d_optim": self.d_opt.state_dict(),
+            "config": self.cfg.gcfg.to_dict(),
+            "discriminator_config": self.cfg.dcfg.to_dict(),
+            "train_config": asdict(self.cfg),
+            "training": self.training_meta(),
+            "state": {"step": self.step_count, "images": self.images,
+                      "mean_path_length": self.mean_path_length.cpu(), "rng": rng,
+                      "data": self.data.state(), "started": self.started},
+        }
+
+    def load_state_dict(self, ck: dict[str, Any]) -> None:
+        self.g.load_state_dict(ck["g"])
+        self.d.load_state_dict(ck["d"])
+        self.g_ema.load_state_dict(ck["g_ema"])
+        self.g_opt.load_state_dict(ck["g_optim"])
+        self.d_opt.load_state_dict(ck["d_optim"])
+        st = ck["state"]
+        self.step_count = int(st["step"])
+        self.images = int(st["images"])
+        self.mean_path_length = st["mean_path_length"].to(self.device)
+        self.data.load_state(st["data"])
+        self.started = st.get("started", self.started)
+        torch.set_rng_state(st["rng"]["torch"])
+        if self.device.type == "cuda" and "cuda" in st["rng"]:
+            torch.cuda.set_rng_state_all(st["rng"]["cuda"])
+
+    def generator_checkpoint(self) -> dict[str, Any]:
+        """The exporter's format: rosinality key `g_ema`, `config`, `training`."""
+        return {"g_ema": {k: v.detach().cpu() for k, v in self.g_ema.state_dict().items()},
+                "config": self.cfg.gcfg.to_dict(), "training": self.training_meta()}
+
+
+def atomic_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------------
+# samples
+
+
+@torch.no_grad()
+def sample_maps(g: Generator, n: int, seed: int, device: torch.device, truncation: float = 1.0) -> Tensor:
+    """n maps from fixed latents and noises (a local generator: the training RNG is untouched)."""
+    gen = torch.Generator().manual_seed(seed)
+    z = torch.randn(n, g.style_dim, generator=gen).to(device)
+    noises = [torch.randn(n, *s[1:], generator=gen).to(device) for s in g.noise_shapes]
+    w = g.mapping(z)
+    if truncation < 1.0:
+        w = g.mean_latent(2000, seed=seed) + truncation * (w - g.mean_latent(2000, seed=seed))
+    return g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float().cpu()
+
+
+def write_sample_sheet(g: Generator, path: Path, device: torch.device, n: int = 8, seed: int = 1234,
+                       title: str | None = None) -> None:
+    from .procedural.preview import material_row, sheet, COLUMNS
+
+    maps = sample_maps(g, n, seed, device).numpy()
+    rows = [(str(i) if title is None or i else title, material_row(m)) for i, m in enumerate(maps)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sheet(rows, str(path), header=COLUMNS, label_width=40)
+
+
+# ---------------------------------------------------------------------------------------------
+# the run loop
+
+
+class Run:
+    def __init__(self, cfg: TrainConfig, device: torch.device | None = None) -> None:
+        self.cfg = cfg
+        self.dir = cfg.path()
+        self.trainer = Trainer(cfg, device)
+        self.ckpt_path = self.dir / "checkpoint.pt"
+        self.log_path = self.dir / "log.jsonl"
+        self.stop = False
+
+    def resume_if_possible(self) -> bool:
+        if not self.ckpt_path.exists():
+            return False
+        ck = torch.load(self.ckpt_path, map_location=self.trainer.device, weights_only=False)
+        saved = ck["train_config"]
+        for key in ("generator", "discriminator", "batch", "crop", "seed", "supersample", "families"):
+            if saved.get(key) != asdict(self.cfg).get(key):
+                raise SystemExit(f"{self.ckpt_path}: config key {key!r} differs from the checkpoint "
+                                 f"({saved.get(key)!r} vs {asdict(self.cfg).get(key)!r}); use another run dir")
+        self.trainer.load_state_dict(ck)
+        return True
+
+    def save(self) -> None:
+        t = self.trainer
+        atomic_save(t.state_dict(), self.ckpt_path)
+
+    def snapshot(self) -> None:
+        t = self.trainer
+        atomic_save(t.generator_checkpoint(), self.dir / "snapshots" / f"g_ema_{t.images:09d}.pt")
+
+    def log(self, rec: dict[str, Any]) -> None:
+        with open(self.log_path, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+
+    def run(self, max_minutes: float | None = None, max_images: int | None = None) -> None:
+        cfg, t = self.cfg, self.trainer
+        self.dir.mkdir(parents=True, exist_ok=True)
+        resumed = self.resume_if_possible()
+        (self.dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+        n_g = sum(p.numel() for p in t.g.parameters())
+        n_d = sum(p.numel() for p in t.d.parameters())
+        print(f"[train] run {self.dir} {'resumed at' if resumed else 'new,'} step {t.step_count}, "
+              f"{t.images} images; G {n_g / 1e6:.2f}M params, D {n_d / 1e6:.2f}M, device {t.device}, "
+              f"threads {torch.get_num_threads()}, bf16 {cfg.bf16}, r1 gamma {cfg.gamma:.3g}", flush=True)
+        self.log({"event": "resume" if resumed else "start", "step": t.step_count, "images": t.images,
+                  "g_params": n_g, "d_params": n_d, "time": time.time()})
+        if not resumed:
+            self.snapshot()  # images 0: the random-init generator, for the report
+            write_sample_sheet(t.g_ema, self.dir / "samples" / f"step_{0:07d}.png", t.device)
+        max_images = max_images if max_images is not None else cfg.max_images
+        start = time.time()
+        last_ckpt = time.time()
+        interval_t, interval_imgs = time.time(), 0
+        next_snapshot = (t.images // cfg.snapshot_every_images + 1) * cfg.snapshot_every_images
+        acc: dict[str, list[float]] = {}
+        while not self.stop:
+            if max_images is not None and t.images >= max_images:
+                break
+            if max_minutes is not None and time.time() - start > max_minutes * 60:
+                break
+            logs = t.step()
+            interval_imgs += cfg.batch
+            for k, v in logs.items():
+                acc.setdefault(k, []).append(v)
+            if not all(math.isfinite(v) for v in logs.values()):
+                self.log({"event": "non-finite", "step": t.step_count, **logs})
+                raise FloatingPointError(f"non-finite loss at step {t.step_count}: {logs}")
+            if t.step_count % cfg.log_every_steps == 0:
+                now = time.time()
+                rec = {"step": t.step_count, "images": t.images, "time": now,
+                       "images_per_s": interval_imgs / max(now - interval_t, 1e-9),
+                       **{k: float(np.mean(v)) for k, v in acc.items()}}
+                self.log(rec)
+                print("[train] " + " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                                            for k, v in rec.items() if k != "time"), flush=True)
+                acc = {}
+                interval_t, interval_imgs = now, 0
+            if cfg.sample_every_steps and t.step_count % cfg.sample_every_steps == 0:
+                write_sample_sheet(t.g_ema, self.dir / "samples" / f"step_{t.step_count:07d}.png", t.device)
+            if t.images >= next_snapshot:
+                self.snapshot()
+                next_snapshot += cfg.snapshot_every_images
+            due_steps = cfg.checkpoint_every_steps and t.step_count % cfg.checkpoint_every_steps == 0
+            if due_steps or time.time() - last_ckpt > cfg.checkpoint_every_minutes * 60:
+                self.save()
+                last_ckpt = time.time()
+        self.save()
+        self.snapshot()
+        write_sample_sheet(t.g_ema, self.dir / "samples" / f"step_{t.step_count:07d}.png", t.device)
+        self.log({"event": "stop", "step": t.step_count, "images": t.images, "time": time.time()})
+        print(f"[train] stopped at step {t.step_count}, {t.images} images; checkpoint {self.ckpt_path}",
+              flush=True)
+
+
+def export_generator(run_dir: Path, out: Path) -> dict[str, Any]:
+    """Write the small committed checkpoint (g_ema, config, training) from a run's checkpoint."""
+    ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
+    small = {"g_ema": ck["g_ema"], "config": ck["config"], "training": ck["training"]}
+    atomic_save(small, out)
+    return small["training"]
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "export":
+        ap = argparse.ArgumentParser(prog="python -m mattransfer.train export")
+        ap.add_argument("--run", required=True, help="run directory holding checkpoint.pt")
+        ap.add_argument("--out", required=True)
+        a = ap.parse_args(argv[1:])
+        meta = export_generator(Path(a.run), Path(a.out))
+        print(f"wrote {a.out}: {json.dumps(meta)}")
+        return
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.train")
+    ap.add_argument("--config", required=True)
+    ap.add_argument("--run-dir", help="override runs/<name>")
+    ap.add_argument("--max-minutes", type=float)
+    ap.add_argument("--max-images", type=int)
+    ap.add_argument("--threads", type=int, help="torch threads (default: the config's)")
+    ap.add_argument("--bf16", choices=["on", "off"], help="override the config's bf16 autocast")
+    a = ap.parse_args(argv)
+    cfg = TrainConfig.load(a.config)
+    if a.run_dir:
+        cfg.run_dir = a.run_dir
+    if a.bf16:
+        cfg.bf16 = a.bf16 == "on"
+    torch.set_num_threads(a.threads or cfg.threads)
+    run = Run(cfg)
+
+    def _stop(signum, frame):  # finish the step, checkpoint, exit
+        run.stop = True
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    run.run(a.max_minutes, a.max_images)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""Committed bundles: manifest contract, ONNX graphs in onnxruntime against the PyTorch
+reference, and re-export reproducing the committed files."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from onnx import numpy_helper
+
+from conftest import MODELS, TINY_BUNDLE
+from mattransfer.export import example_inputs, export_bundle
+
+BUNDLES = [p for p in (MODELS / "bundles").iterdir() if (p / "manifest.json").exists()] if (MODELS / "bundles").exists() else []
+needs_tiny = pytest.mark.skipif(not (TINY_BUNDLE / "manifest.json").exists(), reason="tiny bundle not exported")
+
+
+@pytest.mark.parametrize("bundle", BUNDLES, ids=lambda p: p.name)
+def test_manifest_contract(bundle: Path):
+    m = json.loads((bundle / "manifest.json").read_text())
+    assert m["format_version"] == 1 and m["opset"] >= 17
+    for key in ("resolution", "maps", "latent", "style_slots", "defaults", "graphs", "weights"):
+        assert key in m
+    prov = m["weights"]["provenance"]
+    assert prov["generator"]["source"] in ("random init", "checkpoint", "training run")
+    seen = set()
+    for name, g in m["graphs"].items():
+        model = onnx.load(str(bundle / g["file"]), load_external_data=False)
+        assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}, name
+        assert [i.name for i in model.graph.input] == [t["name"] for t in g["inputs"]], name
+        assert [o.name for o in model.graph.output] == [t["name"] for t in g["outputs"]], name
+        for t in model.graph.initializer:
+            if t.data_location == onnx.TensorProto.EXTERNAL:
+                d = {e.key: e.value for e in t.external_data}
+                assert d["location"] == "weights.bin"
+                seen.add((int(d["offset"]), int(d["length"])))
+    # Every stored tensor is referenced and stored once: the file is the sum of distinct tensors.
+    stored = sum(length for _, length in seen)
+    size = (bundle / "weights.bin").stat().st_size
+    assert stored <= size < stored + 64 * len(seen) + 64
+    latent = np.fromfile(bundle / "latent_init.bin", dtype="<f4")
+    assert latent.size == int(np.prod(m["latent"]["w_plus"]["shape"]))
+
+
+def run_ort(bundle: Path, name: str, spec, xs):
+    sess = ort.InferenceSession(str(bundle / f"{name}.onnx"), providers=["CPUExecutionProvider"])
+    return sess.run([t.name for t in spec.outputs], {t.name: x.numpy() for t, x in zip(spec.inputs, xs)})
+
+
+@needs_tiny
+@pytest.mark.parametrize("name", ["generator", "render_32", "style_features_64", "content_features_circular_64",
+                                  "projection_features", "projection", "transfer_wasserstein_r4",
+                                  "transfer_cramer_r1", "pixel_wasserstein_r1", "refine_cramer_r4"])
+def test_onnx_matches_pytorch(tiny_builder, tiny_builder64, name):
+    """ORT (fp32) against the PyTorch reference in float64 on the same inputs. Forward graphs
+    agree to 1e-4 of the output's scale. Gradients: fp32 ReLU-mask and sort-order flips move
+    them by ~1e-3 relative (measured up to 2e-3), so 1e-2 of the gradient's scale is required
+    and the correlation with the float64 gradient must exceed 0.999."""
+    spec32 = next(s for s in tiny_builder.all() if s.name == name)
+    spec64 = next(s for s in tiny_builder64.all() if s.name == name)
+    xs = example_inputs(spec32, tiny_builder.G, {})
+    got = run_ort(TINY_BUNDLE, name, spec32, xs)
+    want = [w.detach().numpy() for w in spec64.fn(*[x.double() if x.is_floating_point() else x for x in xs])]
+    for t, a, b in zip(spec32.outputs, got, want):
+        scale = max(float(np.abs(b).max()), 1e-12)
+        err = float(np.abs(a - b).max()) / scale
+        if t.name.startswith("grad_"):
+            corr = float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+            assert err < 1e-2 and corr > 0.999, f"{name}.{t.name}: err {err:.2e}, corr {corr:.6f}"
+        else:
+            assert err < 1e-4, f"{name}.{t.name}: err {err:.2e}"
+
+
+def initializers(path: Path) -> list[tuple[str, bytes]]:
+    model = onnx.load(str(path), load_external_data=True)
+    return [(t.name, numpy_helper.to_array(t).tobytes()) for t in model.graph.initializer]
+
+
+@needs_tiny
+def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
+    """Re-export a representative subset (the full export takes minutes) and compare graphs,
+    weights, latent and the manifest's graph contracts with the committed tiny bundle."""
+    names = ["generator", "render_32", "content_features_32", "transfer_wasserstein_r1"]
+    m = export_bundle(tiny_config, tmp_path, verify_graphs=False, only=names, log=lambda *_: None)
+    committed = json.loads((TINY_BUNDLE / "manifest.json").read_text())
+    assert (tmp_path / "latent_init.bin").read_bytes() == (TINY_BUNDLE / "latent_init.bin").read_bytes()
+    assert m["weights"]["provenance"] == committed["weights"]["provenance"]
+    for key in ("maps", "latent", "generator", "vgg", "style_slots", "defaults"):
+        assert m[key] == committed[key], key
+    for name in names:
+        assert m["graphs"][name] == committed["graphs"][name], name
+        a = onnx.load(str(tmp_path / f"{name}.onnx"), load_external_data=False)
+        b = onnx.load(str(TINY_BUNDLE / f"{name}.onnx"), load_external_data=False)
+        assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node], name
+        assert initializers(tmp_path / f"{name}.onnx") == initializers(TINY_BUNDLE / f"{name}.onnx"), name

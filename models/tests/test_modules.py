@@ -1,0 +1,127 @@
+"""Reference modules: generator tiling, exportable ops, renderer conventions, losses."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from mattransfer import losses, ops
+from mattransfer.generator import Generator, GeneratorConfig
+from mattransfer.render import Light, render
+
+
+def neighbour_stats(img: torch.Tensor) -> tuple[float, float]:
+    """Mean |difference| across the wrap-around seams of a 2x2 tiling vs between interior neighbours."""
+    tiled = torch.cat([torch.cat([img, img], -1)] * 2, -2)
+    h = img.shape[-1]
+    dx = (tiled[..., :, 1:] - tiled[..., :, :-1]).abs()
+    seam = torch.cat([dx[..., :, h - 1], (tiled[..., h, :] - tiled[..., h - 1, :]).abs()], -1).mean()
+    interior = dx[..., :, : h - 1].mean()
+    return float(seam), float(interior)
+
+
+def column_differences(img: torch.Tensor) -> torch.Tensor:
+    """Mean |difference| between each pair of neighbouring columns of a 2x2 tiling; the pair
+    (last column, first column) is the wrap-around seam, at index w - 1."""
+    tiled = torch.cat([img, img], -1)
+    return (tiled[..., :, 1:] - tiled[..., :, :-1]).abs().mean(dim=(0, 1, 2))[: img.shape[-1]]
+
+
+def test_generator_output_tiles():
+    """In a 2x2 tiling the wrap-around neighbour pairs look like interior pairs. Upsampling gives
+    neighbour pairs a phase (period 2**blocks), so the seam is compared with interior pairs of
+    the same phase."""
+    torch.manual_seed(0)
+    cfg = GeneratorConfig(resolution=64, style_dim=64, channel_base=2048, channel_max=64)
+    g = Generator(cfg)
+    period = 2 ** cfg.n_blocks
+    seams, interiors = [], []
+    for seed in range(8):
+        torch.manual_seed(seed)
+        maps = g(torch.randn(1, 64))
+        for img in (maps, maps.transpose(-1, -2)):  # columns, then rows
+            d = column_differences(img)
+            seams.append(float(d[-1]))
+            interiors.append(float(d[period - 1 : -1 : period].mean()))
+    ratio = sum(seams) / sum(interiors)
+    assert 0.75 < ratio < 1.33, ratio
+
+
+def test_zero_padding_would_break_tiling():
+    """The statistic above does detect seams: a non-periodic image fails it."""
+    x = torch.linspace(0, 1, 64)
+    img = (x[None, :] + x[:, None]).expand(1, 3, 64, 64)
+    seam, interior = neighbour_stats(img)
+    assert seam / interior > 10
+
+
+def test_exportable_conv_matches_native():
+    x, w = torch.randn(2, 3, 9, 9, dtype=torch.float64, requires_grad=True), torch.randn(4, 3, 3, 3, dtype=torch.float64, requires_grad=True)
+    gy = torch.randn(2, 4, 7, 7, dtype=torch.float64)
+    a = torch.autograd.grad((ops.conv2d(x, w) * gy).sum(), (x, w))
+    b = torch.autograd.grad((F.conv2d(x, w) * gy).sum(), (x, w))
+    for u, v in zip(a, b):
+        assert torch.allclose(u, v, atol=1e-12)
+
+
+def test_circular_ops_match_torch():
+    x = torch.randn(1, 2, 6, 6)
+    assert torch.equal(ops.circular_pad(x, 1), F.pad(x, (1, 1, 1, 1), mode="circular"))
+    up = ops.upsample2x_circular(x)
+    ref = F.interpolate(F.pad(x, (1, 1, 1, 1), mode="circular"), scale_factor=2, mode="bilinear", align_corners=False)[..., 2:-2, 2:-2]
+    assert torch.allclose(up, ref, atol=1e-6)
+    assert torch.equal(ops.maxpool2x2(x), F.max_pool2d(x, 2))
+
+
+def test_render_conventions():
+    res = 16
+    maps = torch.zeros(1, 9, res, res)
+    maps[:, 0:3] = 0.0  # albedo 0.5
+    maps[:, 5] = 0.0  # roughness 0.5
+    maps[:, 6:9] = -0.92  # specular 0.04
+    img = render(maps, Light.preset("point"))
+    assert img.shape == (1, 3, res, res) and 0 < img.min() and img.max() <= 1
+    # Flat material under a centred point light: symmetric, brightest in the centre.
+    assert torch.allclose(img, img.flip(-1), atol=1e-5) and torch.allclose(img, img.flip(-2), atol=1e-5)
+    assert img[0, 0, res // 2, res // 2] > img[0, 0, 0, 0]
+    d = render(maps, Light.preset("dir"))
+    assert torch.allclose(d, d.flip(-1), atol=1e-5)
+    # Normal tilted towards +x (OpenGL x right): the right side faces the light less than the left... check via sign.
+    tilt = maps.clone()
+    tilt[:, 3] = 0.3
+    t = render(tilt, Light.preset("point"))
+    assert t[0, 0, res // 2, 0] > t[0, 0, res // 2, -1]
+
+
+def test_sliced_wasserstein_zero_for_same_distribution():
+    feat = torch.randn(1, 4, 8, 8)
+    idx = torch.arange(64).view(1, 64)
+    dirs = F.normalize(torch.randn(4, 4), dim=0)
+    tgt = torch.sort(losses.project(losses.gather_rules(feat, idx), dirs), -1).values
+    assert float(losses.sliced_wasserstein(feat, idx, tgt, dirs, torch.ones(1))) < 1e-6
+    # A permutation of positions changes nothing (it is a distribution loss).
+    perm = torch.randperm(64).view(1, 64)
+    assert float(losses.sliced_wasserstein(feat, perm, tgt, dirs, torch.ones(1))) < 1e-6
+    assert float(losses.sliced_cramer(feat, idx, tgt, dirs, torch.ones(1))) < 1e-3
+    shifted = tgt + 1.0
+    assert abs(float(losses.sliced_wasserstein(feat, idx, shifted, dirs, torch.ones(1))) - 1.0) < 1e-5
+
+
+def test_rule_weights_skip_empty_rules():
+    feat = torch.randn(1, 4, 4, 4)
+    idx = torch.zeros(2, 16, dtype=torch.int64)
+    tgt = torch.zeros(2, 4, 16)
+    dirs = torch.eye(4)
+    w = torch.tensor([1.0, 0.0])
+    a = losses.sliced_wasserstein(feat, idx, tgt, dirs, w)
+    tgt2 = tgt.clone()
+    tgt2[1] = 100.0
+    assert torch.equal(a, losses.sliced_wasserstein(feat, idx, tgt2, dirs, w))
+    assert float(losses.sliced_wasserstein(feat, idx, tgt, dirs, torch.zeros(2))) == 0.0
+
+
+def test_mean_latent_is_deterministic():
+    g = Generator(GeneratorConfig(resolution=8, style_dim=16, channel_base=256, channel_max=16))
+    assert torch.equal(g.mean_latent(100, seed=1), g.mean_latent(100, seed=1))
+    assert math.isfinite(float(g.mean_latent(100).sum()))

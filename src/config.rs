@@ -1,0 +1,2 @@
+//! Command line and environment configuration.
+pub fn main() -> std::process::ExitCode { std::process::ExitCode::SUCCESS }

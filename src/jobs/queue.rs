@@ -1,0 +1,141 @@
+//! The bounded queue of job ids waiting for a worker; workers block on it from their own threads.
+
+use std::collections::VecDeque;
+use std::sync::{Condvar, Mutex, MutexGuard};
+
+struct Inner {
+    items: VecDeque<String>,
+    /// Slots promised to submissions that are still writing their inputs.
+    reserved: usize,
+    closed: bool,
+}
+
+/// FIFO of queued job ids. `capacity` bounds new submissions only: jobs recovered at startup are
+/// always accepted, because losing them would be worse than a long queue.
+pub struct JobQueue {
+    inner: Mutex<Inner>,
+    ready: Condvar,
+    capacity: usize,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the queue is full ({capacity} jobs waiting)")]
+pub struct QueueFull {
+    pub capacity: usize,
+}
+
+/// A place in the queue held while a submission stores its inputs; released if dropped unused,
+/// so a failed submission never leaks capacity.
+pub struct Slot<'a> {
+    queue: &'a JobQueue,
+    used: bool,
+}
+
+impl Slot<'_> {
+    pub fn push(mut self, id: String) {
+        self.used = true;
+        let mut g = self.queue.lock();
+        g.reserved -= 1;
+        g.items.push_back(id);
+        drop(g);
+        self.queue.ready.notify_one();
+    }
+}
+
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        if !self.used {
+            self.queue.lock().reserved -= 1;
+        }
+    }
+}
+
+impl JobQueue {
+    pub fn new(capacity: usize) -> JobQueue {
+        JobQueue { inner: Mutex::new(Inner { items: VecDeque::new(), reserved: 0, closed: false }), ready: Condvar::new(), capacity }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Hold a place for a new job, or say the queue is full.
+    pub fn reserve(&self) -> Result<Slot<'_>, QueueFull> {
+        let mut g = self.lock();
+        if g.items.len() + g.reserved >= self.capacity {
+            return Err(QueueFull { capacity: self.capacity });
+        }
+        g.reserved += 1;
+        Ok(Slot { queue: self, used: false })
+    }
+
+    /// Enqueue without the capacity check (recovery after a restart).
+    pub fn push_unbounded(&self, id: String) {
+        self.lock().items.push_back(id);
+        self.ready.notify_one();
+    }
+
+    /// Take a queued job out (it was canceled), freeing its place.
+    pub fn remove(&self, id: &str) -> bool {
+        let mut g = self.lock();
+        let before = g.items.len();
+        g.items.retain(|x| x != id);
+        before != g.items.len()
+    }
+
+    /// Block until a job is available; `None` once the queue is closed.
+    pub fn pop(&self) -> Option<String> {
+        let mut g = self.lock();
+        loop {
+            if g.closed {
+                return None;
+            }
+            if let Some(id) = g.items.pop_front() {
+                return Some(id);
+            }
+            g = self.ready.wait(g).unwrap_or_else(|p| p.into_inner());
+        }
+    }
+
+    /// Wake every waiting worker and make `pop` return `None` from now on. Waiting ids stay in
+    /// the database as queued and are recovered by the next start.
+    pub fn close(&self) {
+        self.lock().closed = true;
+        self.ready.notify_all();
+    }
+
+    pub fn len(&self) -> usize {
+        self.lock().items.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Position (0 = next) of a waiting job.
+    pub fn position(&self, id: &str) -> Option<usize> {
+        self.lock().items.iter().position(|x| x == id)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn capacity_counts_reservations_and_dropped_slots_are_released() {
+        let q = JobQueue::new(2);
+        let a = q.reserve().unwrap();
+        let _b = q.reserve().unwrap();
+        assert!(q.reserve().is_err());
+        drop(a);
+        q.reserve().unwrap().push("x".into());
+        assert!(q.reserve().is_err());
+        q.push_unbounded("recovered".into());
+        assert_eq!(q.len(), 2);
+        assert!(q.remove("x"));
+        assert_eq!(q.pop().as_deref(), Some("recovered"));
+        q.close();
+        assert_eq!(q.pop(), None);
+    }
+}

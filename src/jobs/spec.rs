@@ -1,0 +1,761 @@
+//! The job spec a user submits, the bundle defaults, and their resolution into a complete, validated `ResolvedSpec`.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::material::{MapFormat, NormalConvention};
+
+/// Largest iteration count accepted for any stage: far beyond any useful run, small enough that a
+/// typo cannot occupy a worker for weeks.
+pub const MAX_ITERATIONS: u32 = 100_000;
+
+// ---------------------------------------------------------------------------------------------
+// What the user sends. Every field is optional; unknown fields are errors so typos are caught.
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    pub projection: Option<StageSpec>,
+    pub transfer: Option<StageSpec>,
+    pub loss: Option<LossKind>,
+    pub prior: Option<PriorKind>,
+    /// Present (even `{}`) = per-pixel refinement on; absent or null = off.
+    pub refine: Option<StageSpec>,
+    /// A preset name or an object; parsed by hand for field-precise errors.
+    pub light: Option<Value>,
+    pub weights: Option<WeightsSpec>,
+    pub rules: Option<Vec<Rule>>,
+    /// The research `config.json` form: material label -> [target index, target label].
+    pub labels: Option<BTreeMap<String, (u32, u8)>>,
+    pub num_targets: Option<u32>,
+    pub seed: Option<u64>,
+    pub normals: Option<NormalsSpec>,
+    pub outputs: Option<OutputsSpec>,
+    pub preview_every: Option<u32>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSpec {
+    pub iterations: Option<u32>,
+    pub lr: Option<f32>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WeightsSpec {
+    pub style: Option<f32>,
+    pub content: Option<f32>,
+    pub style_layers: Option<Vec<f32>>,
+    pub normal_smoothness: Option<f32>,
+    pub reference: Option<f32>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NormalsSpec {
+    pub input: Option<NormalConvention>,
+    pub output: Option<NormalConvention>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputsSpec {
+    pub formats: Option<Vec<MapFormat>>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LightSpec {
+    kind: Option<LightKind>,
+    position: Option<[f32; 3]>,
+    camera: Option<[f32; 3]>,
+    power: Option<Power>,
+    size: Option<f32>,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(untagged)]
+enum Power {
+    Gray(f32),
+    Rgb([f32; 3]),
+}
+
+// ---------------------------------------------------------------------------------------------
+// Shared value types (user spec, defaults and resolved spec).
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LossKind {
+    Wasserstein,
+    Cramer,
+}
+
+impl LossKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LossKind::Wasserstein => "wasserstein",
+            LossKind::Cramer => "cramer",
+        }
+    }
+}
+
+/// What is optimised: the generator's latent (`gan`, output stays on the learned manifold and
+/// tileable) or the map pixels directly (`pixel`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PriorKind {
+    Gan,
+    Pixel,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LightKind {
+    /// Point light at `position`.
+    Point,
+    /// Directional light coming from direction `position`.
+    Dir,
+}
+
+impl LightKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LightKind::Point => "point",
+            LightKind::Dir => "dir",
+        }
+    }
+}
+
+/// "Material pixels labelled `material_label` take the look of the pixels of target `target`
+/// labelled `target_label`."
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Rule {
+    pub material_label: u8,
+    pub target: u32,
+    pub target_label: u8,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Light {
+    pub kind: LightKind,
+    pub position: [f32; 3],
+    pub camera: [f32; 3],
+    pub power: [f32; 3],
+    pub size: f32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Weights {
+    pub style: f32,
+    pub content: f32,
+    /// One weight per style slot of the bundle (manifest `style_slots`).
+    pub style_layers: Vec<f32>,
+    pub normal_smoothness: f32,
+    pub reference: f32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Stage {
+    pub iterations: u32,
+    pub lr: f32,
+}
+
+// ---------------------------------------------------------------------------------------------
+// Bundle defaults: the manifest's `defaults` object.
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProjectionParams {
+    pub iterations: u32,
+    pub lr: f32,
+    pub normal_weight_start: f32,
+    pub normal_weight_end: f32,
+    pub early_stop_loss: f32,
+    pub vgg_weight: f32,
+    pub render_weight: f32,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransferParams {
+    pub iterations: u32,
+    pub lr: f32,
+    pub betas: [f32; 2],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RefineParams {
+    pub iterations: u32,
+    pub lr: f32,
+    /// Output resolution of the refinement (the bundle's refine graphs are built for it).
+    pub resolution: u32,
+}
+
+/// The manifest's `defaults`. Unknown keys are ignored so newer bundles still load.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Defaults {
+    pub projection: ProjectionParams,
+    pub transfer: TransferParams,
+    pub pixel: Stage,
+    pub refine: RefineParams,
+    pub weights: Weights,
+    /// Name of the default light preset.
+    pub light: String,
+    pub loss: LossKind,
+    pub prior: PriorKind,
+    pub preview_every: u32,
+    pub max_rules: u32,
+    pub light_presets: BTreeMap<String, Light>,
+}
+
+impl Defaults {
+    /// Read `defaults` from a bundle manifest and check it is usable.
+    pub fn from_manifest(manifest: &Value) -> anyhow::Result<Defaults> {
+        let v = manifest
+            .get("defaults")
+            .ok_or_else(|| anyhow::anyhow!("the bundle manifest has no `defaults` object"))?;
+        let d: Defaults = serde_path_to_error::deserialize(v)
+            .map_err(|e| anyhow::anyhow!("manifest `defaults.{}`: {}", e.path(), e.inner()))?;
+        if !d.light_presets.contains_key(&d.light) {
+            anyhow::bail!("manifest `defaults.light` names the preset `{}`, which `light_presets` lacks", d.light);
+        }
+        if d.max_rules == 0 {
+            anyhow::bail!("manifest `defaults.max_rules` is 0");
+        }
+        Ok(d)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The complete spec a job runs with; stored with the job so a resumed job runs identically.
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResolvedSpec {
+    pub projection: ProjectionParams,
+    /// The appearance stage. With `prior: pixel` its defaults come from the bundle's `pixel`
+    /// defaults (a user-given `transfer` still applies).
+    pub transfer: TransferParams,
+    pub refine: Option<RefineParams>,
+    pub loss: LossKind,
+    pub prior: PriorKind,
+    pub light: Light,
+    pub weights: Weights,
+    /// Empty = one rule covering the whole material, taking the look of all of target 0.
+    pub rules: Vec<Rule>,
+    pub num_targets: u32,
+    pub seed: u64,
+    pub normals: Normals,
+    pub formats: Vec<MapFormat>,
+    /// Write a preview every N iterations (0 = never).
+    pub preview_every: u32,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Normals {
+    pub input: NormalConvention,
+    pub output: NormalConvention,
+}
+
+impl ResolvedSpec {
+    /// Iterations of every stage that will run, for progress totals and ETAs.
+    pub fn total_iterations(&self) -> u64 {
+        let projection = if self.prior == PriorKind::Gan { self.projection.iterations } else { 0 };
+        projection as u64 + self.transfer.iterations as u64 + self.refine.map_or(0, |r| r.iterations as u64)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// What the uploads offer, as far as the spec is concerned.
+
+/// The uploaded inputs that rules refer to: how many targets, and the labels in each mask.
+#[derive(Debug, Clone, Default)]
+pub struct InputSummary {
+    pub num_targets: u32,
+    /// Labels present in `material_mask`, when one was uploaded.
+    pub material_labels: Option<BTreeSet<u8>>,
+    /// Labels present in `target_mask<i>`, by target index, for the masks uploaded.
+    pub target_labels: BTreeMap<u32, BTreeSet<u8>>,
+}
+
+/// What kind of problem a spec has; decides the API error code.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SpecErrorKind {
+    /// Not valid JSON, wrong type, or a value out of range.
+    Invalid,
+    /// A key the spec does not know.
+    UnknownField,
+    /// An upload the spec needs is missing (e.g. a mask for a rule).
+    MissingInput,
+}
+
+/// A spec problem, naming the field (`spec.transfer.lr`, `material_mask`, ...).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("`{field}`: {message}")]
+pub struct SpecError {
+    pub kind: SpecErrorKind,
+    pub field: String,
+    pub message: String,
+}
+
+impl SpecError {
+    fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
+        SpecError { kind: SpecErrorKind::Invalid, field: field.into(), message: message.into() }
+    }
+}
+
+/// Parse the spec JSON (empty = all defaults), naming the offending path on error.
+pub fn parse(json: &[u8]) -> Result<JobSpec, SpecError> {
+    if json.iter().all(|b| b.is_ascii_whitespace()) {
+        return Ok(JobSpec::default());
+    }
+    let de = &mut serde_json::Deserializer::from_slice(json);
+    let spec: JobSpec = serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        let field = if path == "." || path.is_empty() { "spec".to_string() } else { format!("spec.{path}") };
+        let inner = e.into_inner();
+        let message = strip_position(&inner.to_string());
+        let kind = if message.starts_with("unknown field") { SpecErrorKind::UnknownField } else { SpecErrorKind::Invalid };
+        SpecError { kind, field, message }
+    })?;
+    Ok(spec)
+}
+
+/// serde_json appends "at line 1 column 17"; the field path says more, so drop it.
+fn strip_position(msg: &str) -> String {
+    match msg.rfind(" at line ") {
+        Some(i) => msg[..i].to_string(),
+        None => msg.to_string(),
+    }
+}
+
+/// Fill every value of `spec` from `defaults`, check ranges, and check the rules against the
+/// uploaded masks. `random_seed` is used when the spec has no seed.
+pub fn resolve(
+    spec: &JobSpec,
+    defaults: &Defaults,
+    inputs: &InputSummary,
+    random_seed: impl FnOnce() -> u64,
+) -> Result<ResolvedSpec, SpecError> {
+    let prior = spec.prior.unwrap_or(defaults.prior);
+
+    let proj = spec.projection.clone().unwrap_or_default();
+    let projection = ProjectionParams {
+        iterations: iterations("spec.projection.iterations", proj.iterations, defaults.projection.iterations)?,
+        lr: lr("spec.projection.lr", proj.lr, defaults.projection.lr)?,
+        ..defaults.projection.clone()
+    };
+
+    let stage_defaults = match prior {
+        PriorKind::Gan => Stage { iterations: defaults.transfer.iterations, lr: defaults.transfer.lr },
+        PriorKind::Pixel => defaults.pixel,
+    };
+    let tr = spec.transfer.clone().unwrap_or_default();
+    let transfer = TransferParams {
+        iterations: iterations("spec.transfer.iterations", tr.iterations, stage_defaults.iterations)?,
+        lr: lr("spec.transfer.lr", tr.lr, stage_defaults.lr)?,
+        betas: defaults.transfer.betas,
+    };
+
+    let refine = match &spec.refine {
+        None => None,
+        Some(r) => Some(RefineParams {
+            iterations: iterations("spec.refine.iterations", r.iterations, defaults.refine.iterations)?,
+            lr: lr("spec.refine.lr", r.lr, defaults.refine.lr)?,
+            resolution: defaults.refine.resolution,
+        }),
+    };
+
+    let light = resolve_light(spec.light.as_ref(), defaults)?;
+    let weights = resolve_weights(spec.weights.as_ref(), &defaults.weights)?;
+
+    let preview_every = spec.preview_every.unwrap_or(defaults.preview_every);
+    if preview_every > MAX_ITERATIONS {
+        return Err(SpecError::invalid("spec.preview_every", format!("must be between 0 and {MAX_ITERATIONS}")));
+    }
+
+    let formats = match spec.outputs.as_ref().and_then(|o| o.formats.clone()) {
+        None => vec![MapFormat::Png8],
+        Some(list) if list.is_empty() => {
+            return Err(SpecError::invalid("spec.outputs.formats", "must name at least one of `png8`, `png16`, `exr`"))
+        }
+        Some(list) => {
+            // Keep the user's order but drop repeats: each format is written once.
+            let mut seen = Vec::new();
+            for f in list {
+                if !seen.contains(&f) {
+                    seen.push(f);
+                }
+            }
+            seen
+        }
+    };
+
+    let normals = Normals {
+        input: spec.normals.as_ref().and_then(|n| n.input).unwrap_or_default(),
+        output: spec.normals.as_ref().and_then(|n| n.output).unwrap_or_default(),
+    };
+
+    let (rules, num_targets) = resolve_rules(spec, defaults, inputs)?;
+
+    Ok(ResolvedSpec {
+        projection,
+        transfer,
+        refine,
+        loss: spec.loss.unwrap_or(defaults.loss),
+        prior,
+        light,
+        weights,
+        rules,
+        num_targets,
+        seed: spec.seed.unwrap_or_else(random_seed),
+        normals,
+        formats,
+        preview_every,
+    })
+}
+
+fn iterations(field: &str, given: Option<u32>, default: u32) -> Result<u32, SpecError> {
+    let v = given.unwrap_or(default);
+    if v > MAX_ITERATIONS {
+        return Err(SpecError::invalid(field, format!("{v} is out of range; use 0 to {MAX_ITERATIONS}")));
+    }
+    Ok(v)
+}
+
+fn lr(field: &str, given: Option<f32>, default: f32) -> Result<f32, SpecError> {
+    let v = given.unwrap_or(default);
+    if !(v.is_finite() && v > 0.0 && v <= 1.0) {
+        return Err(SpecError::invalid(field, format!("{v} is out of range; a learning rate must be > 0 and <= 1")));
+    }
+    Ok(v)
+}
+
+fn weight(field: &str, v: f32) -> Result<f32, SpecError> {
+    if !(v.is_finite() && v >= 0.0) {
+        return Err(SpecError::invalid(field, format!("{v} is out of range; weights must be finite and >= 0")));
+    }
+    Ok(v)
+}
+
+fn resolve_weights(spec: Option<&WeightsSpec>, d: &Weights) -> Result<Weights, SpecError> {
+    let s = spec.cloned().unwrap_or_default();
+    let style_layers = match s.style_layers {
+        None => d.style_layers.clone(),
+        Some(list) => {
+            if list.len() != d.style_layers.len() {
+                return Err(SpecError::invalid(
+                    "spec.weights.style_layers",
+                    format!("needs {} numbers, one per style slot of the bundle; got {}", d.style_layers.len(), list.len()),
+                ));
+            }
+            for (i, &w) in list.iter().enumerate() {
+                weight(&format!("spec.weights.style_layers[{i}]"), w)?;
+            }
+            list
+        }
+    };
+    Ok(Weights {
+        style: weight("spec.weights.style", s.style.unwrap_or(d.style))?,
+        content: weight("spec.weights.content", s.content.unwrap_or(d.content))?,
+        style_layers,
+        normal_smoothness: weight("spec.weights.normal_smoothness", s.normal_smoothness.unwrap_or(d.normal_smoothness))?,
+        reference: weight("spec.weights.reference", s.reference.unwrap_or(d.reference))?,
+    })
+}
+
+fn preset<'a>(defaults: &'a Defaults, name: &str, field: &str) -> Result<&'a Light, SpecError> {
+    defaults.light_presets.get(name).ok_or_else(|| {
+        let names: Vec<&str> = defaults.light_presets.keys().map(String::as_str).collect();
+        SpecError::invalid(field, format!("unknown light preset `{name}`; use one of {}", names.join(", ")))
+    })
+}
+
+fn resolve_light(spec: Option<&Value>, defaults: &Defaults) -> Result<Light, SpecError> {
+    let light = match spec {
+        None | Some(Value::Null) => preset(defaults, &defaults.light, "spec.light")?.clone(),
+        Some(Value::String(name)) => preset(defaults, name, "spec.light")?.clone(),
+        Some(obj @ Value::Object(_)) => {
+            let s: LightSpec = serde_path_to_error::deserialize(obj).map_err(|e| {
+                let path = e.path().to_string();
+                let field = if path == "." { "spec.light".to_string() } else { format!("spec.light.{path}") };
+                let inner = strip_position(&e.into_inner().to_string());
+                let kind = if inner.starts_with("unknown field") { SpecErrorKind::UnknownField } else { SpecErrorKind::Invalid };
+                let message = if inner.contains("untagged enum Power") {
+                    "must be a number or an array of three numbers [r, g, b]".to_string()
+                } else {
+                    inner
+                };
+                SpecError { kind, field, message }
+            })?;
+            // Missing fields come from the preset of the same kind, so `{"kind": "dir", "power": 2}`
+            // is a dimmer standard directional light.
+            let kind = s.kind.unwrap_or(preset(defaults, &defaults.light, "spec.light")?.kind);
+            let base = preset(defaults, kind.as_str(), "spec.light.kind")?;
+            Light {
+                kind,
+                position: s.position.unwrap_or(base.position),
+                camera: s.camera.unwrap_or(base.camera),
+                power: match s.power {
+                    None => base.power,
+                    Some(Power::Gray(p)) => [p; 3],
+                    Some(Power::Rgb(p)) => p,
+                },
+                size: s.size.unwrap_or(base.size),
+            }
+        }
+        Some(_) => {
+            return Err(SpecError::invalid(
+                "spec.light",
+                "must be a preset name (`point`, `dir`) or an object {kind, position, camera, power, size}",
+            ))
+        }
+    };
+    for (name, v) in [("position", light.position), ("camera", light.camera)] {
+        if v.iter().any(|c| !c.is_finite()) {
+            return Err(SpecError::invalid(format!("spec.light.{name}"), "must be three finite numbers"));
+        }
+    }
+    if light.kind == LightKind::Dir && light.position.iter().all(|&c| c == 0.0) {
+        return Err(SpecError::invalid("spec.light.position", "a directional light needs a non-zero direction"));
+    }
+    if light.power.iter().any(|p| !(p.is_finite() && *p >= 0.0)) {
+        return Err(SpecError::invalid("spec.light.power", "must be finite and >= 0"));
+    }
+    if !(light.size.is_finite() && light.size > 0.0) {
+        return Err(SpecError::invalid("spec.light.size", format!("{} is out of range; the plane size must be > 0", light.size)));
+    }
+    Ok(light)
+}
+
+fn labels_list(set: &BTreeSet<u8>) -> String {
+    set.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(", ")
+}
+
+/// Rules from `rules` or the research `labels` form, checked against targets and masks.
+fn resolve_rules(spec: &JobSpec, defaults: &Defaults, inputs: &InputSummary) -> Result<(Vec<Rule>, u32), SpecError> {
+    if spec.rules.is_some() && spec.labels.is_some() {
+        return Err(SpecError::invalid("spec.labels", "give either `rules` or `labels` (the config.json form), not both"));
+    }
+    if let Some(n) = spec.num_targets {
+        if n != inputs.num_targets {
+            return Err(SpecError::invalid(
+                "spec.num_targets",
+                format!("says {n} target(s) but {} target image(s) were uploaded", inputs.num_targets),
+            ));
+        }
+    }
+    // (field prefix for messages, rule)
+    let mut rules: Vec<(String, Rule)> = Vec::new();
+    if let Some(list) = &spec.rules {
+        for (i, r) in list.iter().enumerate() {
+            rules.push((format!("spec.rules[{i}]"), *r));
+        }
+    }
+    if let Some(labels) = &spec.labels {
+        for (key, &(target, target_label)) in labels {
+            let material_label: u8 = key.trim().parse().map_err(|_| {
+                SpecError::invalid(format!("spec.labels.{key}"), "keys must be material label values 0 to 255")
+            })?;
+            rules.push((format!("spec.labels.{key}"), Rule { material_label, target, target_label }));
+        }
+    }
+
+    let has_masks = inputs.material_labels.is_some() || !inputs.target_labels.is_empty();
+    if rules.is_empty() {
+        if has_masks {
+            let field = if inputs.material_labels.is_some() {
+                "material_mask".to_string()
+            } else {
+                format!("target_mask{}", inputs.target_labels.keys().next().copied().unwrap_or(0))
+            };
+            return Err(SpecError::invalid(
+                field,
+                "a label mask was uploaded but the spec has no rules; add `rules` (or `labels`) or leave the masks out",
+            ));
+        }
+        if inputs.num_targets > 1 {
+            return Err(SpecError::invalid(
+                "spec.rules",
+                format!("{} targets were uploaded; with more than one target, rules must say which target goes where", inputs.num_targets),
+            ));
+        }
+        return Ok((Vec::new(), inputs.num_targets));
+    }
+
+    if rules.len() > defaults.max_rules as usize {
+        let field = if spec.rules.is_some() { "spec.rules" } else { "spec.labels" };
+        return Err(SpecError::invalid(
+            field,
+            format!("{} rules given; this bundle supports at most {}", rules.len(), defaults.max_rules),
+        ));
+    }
+    let material_labels = inputs.material_labels.as_ref().ok_or_else(|| SpecError {
+        kind: SpecErrorKind::MissingInput,
+        field: "material_mask".into(),
+        message: "the spec has rules, so a material_mask (label map of the material) must be uploaded".into(),
+    })?;
+    let mut used_material_labels = BTreeSet::new();
+    for (prefix, r) in &rules {
+        if r.target >= inputs.num_targets {
+            return Err(SpecError::invalid(
+                format!("{prefix}.target"),
+                format!("names target {} but only {} target(s) were uploaded (indices start at 0)", r.target, inputs.num_targets),
+            ));
+        }
+        if !used_material_labels.insert(r.material_label) {
+            return Err(SpecError::invalid(
+                format!("{prefix}.material_label"),
+                format!("material label {} appears in more than one rule", r.material_label),
+            ));
+        }
+        if !material_labels.contains(&r.material_label) {
+            return Err(SpecError::invalid(
+                format!("{prefix}.material_label"),
+                format!(
+                    "label {} does not occur in material_mask (labels present: {})",
+                    r.material_label,
+                    labels_list(material_labels)
+                ),
+            ));
+        }
+        let target_labels = inputs.target_labels.get(&r.target).ok_or_else(|| SpecError {
+            kind: SpecErrorKind::MissingInput,
+            field: format!("target_mask{}", r.target),
+            message: format!("a rule uses target {}, so target_mask{} must be uploaded", r.target, r.target),
+        })?;
+        if !target_labels.contains(&r.target_label) {
+            return Err(SpecError::invalid(
+                format!("{prefix}.target_label"),
+                format!(
+                    "label {} does not occur in target_mask{} (labels present: {})",
+                    r.target_label,
+                    r.target,
+                    labels_list(target_labels)
+                ),
+            ));
+        }
+    }
+    Ok((rules.into_iter().map(|(_, r)| r).collect(), inputs.num_targets))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn defaults() -> Defaults {
+        let manifest = serde_json::json!({"defaults": {
+            "projection": {"iterations": 1000, "lr": 0.08, "normal_weight_start": 10.0, "normal_weight_end": 1.0, "early_stop_loss": 0.02, "vgg_weight": 0.001, "render_weight": 1.0},
+            "transfer": {"iterations": 500, "lr": 0.02, "betas": [0.9, 0.999]},
+            "pixel": {"iterations": 500, "lr": 0.01}, "refine": {"iterations": 100, "lr": 0.005, "resolution": 256},
+            "weights": {"style": 1.0, "content": 1.0, "style_layers": [5,5,5,0.5,5,5,5,5], "normal_smoothness": 0.1, "reference": 0.1},
+            "light": "point", "loss": "wasserstein", "prior": "gan", "preview_every": 50, "max_rules": 4,
+            "light_presets": {"point": {"kind":"point","position":[0,0,25],"camera":[0,0,25],"power":[3300,3300,3300],"size":30},
+                              "dir": {"kind":"dir","position":[0,0,1],"camera":[0,0,2],"power":[3.14159,3.14159,3.14159],"size":1}}}});
+        Defaults::from_manifest(&manifest).unwrap()
+    }
+
+    fn one_target() -> InputSummary {
+        InputSummary { num_targets: 1, ..Default::default() }
+    }
+
+    fn resolve_json(json: &str, inputs: &InputSummary) -> Result<ResolvedSpec, SpecError> {
+        resolve(&parse(json.as_bytes())?, &defaults(), inputs, || 7)
+    }
+
+    #[test]
+    fn empty_spec_takes_every_default() {
+        let r = resolve_json("", &one_target()).unwrap();
+        assert_eq!(r.projection.iterations, 1000);
+        assert_eq!(r.transfer.iterations, 500);
+        assert_eq!(r.transfer.betas, [0.9, 0.999]);
+        assert_eq!(r.refine, None);
+        assert_eq!(r.light.kind, LightKind::Point);
+        assert_eq!(r.light.size, 30.0);
+        assert_eq!(r.seed, 7);
+        assert_eq!(r.formats, vec![MapFormat::Png8]);
+        assert!(r.rules.is_empty());
+        assert_eq!(r.total_iterations(), 1500);
+    }
+
+    #[test]
+    fn user_values_override_and_refine_is_enabled_by_presence() {
+        let r = resolve_json(
+            r#"{"transfer": {"lr": 0.004}, "refine": {}, "light": {"kind": "dir", "power": 2}, "seed": 3,
+                "prior": "pixel", "outputs": {"formats": ["exr", "png16", "exr"]}, "normals": {"input": "directx"}}"#,
+            &one_target(),
+        )
+        .unwrap();
+        assert_eq!(r.transfer.lr, 0.004);
+        assert_eq!(r.transfer.iterations, 500, "pixel prior takes its iterations from defaults.pixel");
+        assert_eq!(r.refine.unwrap().resolution, 256);
+        assert_eq!(r.light.power, [2.0; 3]);
+        assert_eq!(r.light.camera, [0.0, 0.0, 2.0]);
+        assert_eq!(r.formats, vec![MapFormat::Exr, MapFormat::Png16]);
+        assert_eq!(r.normals.input, NormalConvention::DirectX);
+        assert_eq!(r.normals.output, NormalConvention::OpenGl);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let cases = [
+            (r#"{"transfer": {"lr": 2}}"#, "spec.transfer.lr"),
+            (r#"{"transfer": {"lr": 0}}"#, "spec.transfer.lr"),
+            (r#"{"projection": {"iterations": 100001}}"#, "spec.projection.iterations"),
+            (r#"{"projection": {"iterations": -1}}"#, "spec.projection.iterations"),
+            (r#"{"weights": {"style_layers": [1, 2]}}"#, "spec.weights.style_layers"),
+            (r#"{"weights": {"content": -1}}"#, "spec.weights.content"),
+            (r#"{"light": {"size": 0}}"#, "spec.light.size"),
+            (r#"{"light": {"power": "x"}}"#, "spec.light.power"),
+            (r#"{"light": "spot"}"#, "spec.light"),
+            (r#"{"loss": "l2"}"#, "spec.loss"),
+            (r#"{"outputs": {"formats": ["tiff"]}}"#, "spec.outputs.formats[0]"),
+            (r#"{"num_targets": 2}"#, "spec.num_targets"),
+            (r#"{"rules": [{"material_label": 0, "target": 0, "target_label": 0}]}"#, "material_mask"),
+            (r#"[1]"#, "spec"),
+        ];
+        for (json, field) in cases {
+            let e = resolve_json(json, &one_target()).unwrap_err();
+            assert_eq!(e.field, field, "{json}: {e}");
+        }
+        let e = resolve_json(r#"{"transfer": {"lr": 0.1, "steps": 3}}"#, &one_target()).unwrap_err();
+        assert_eq!((e.kind, e.field.as_str()), (SpecErrorKind::UnknownField, "spec.transfer"));
+    }
+
+    #[test]
+    fn rules_are_checked_against_masks() {
+        let inputs = InputSummary {
+            num_targets: 2,
+            material_labels: Some([0, 255].into()),
+            target_labels: [(0, [0].into()), (1, [0, 128].into())].into(),
+        };
+        let ok = resolve_json(r#"{"labels": {"0": [0, 0], "255": [1, 128]}, "num_targets": 2}"#, &inputs).unwrap();
+        assert_eq!(ok.rules.len(), 2);
+        assert_eq!(ok.rules[1], Rule { material_label: 255, target: 1, target_label: 128 });
+
+        let e = resolve_json(r#"{"labels": {"0": [0, 9]}}"#, &inputs).unwrap_err();
+        assert_eq!(e.field, "spec.labels.0.target_label");
+        let e = resolve_json(r#"{"rules": [{"material_label": 7, "target": 0, "target_label": 0}]}"#, &inputs).unwrap_err();
+        assert_eq!(e.field, "spec.rules[0].material_label");
+        let e = resolve_json(r#"{"rules": [{"material_label": 0, "target": 2, "target_label": 0}]}"#, &inputs).unwrap_err();
+        assert_eq!(e.field, "spec.rules[0].target");
+        let e = resolve_json("{}", &inputs).unwrap_err();
+        assert_eq!(e.field, "material_mask");
+        let five: Vec<String> =
+            (0..5).map(|i| format!(r#"{{"material_label": {i}, "target": 0, "target_label": 0}}"#)).collect();
+        let e = resolve_json(&format!(r#"{{"rules": [{}]}}"#, five.join(",")), &inputs).unwrap_err();
+        assert_eq!(e.field, "spec.rules");
+
+        let no_target_mask = InputSummary { target_labels: BTreeMap::new(), ..inputs.clone() };
+        let e = resolve_json(r#"{"labels": {"0": [1, 0]}}"#, &no_target_mask).unwrap_err();
+        assert_eq!((e.kind, e.field.as_str()), (SpecErrorKind::MissingInput, "target_mask1"));
+    }
+
+    #[test]
+    fn resolved_spec_round_trips() {
+        let r = resolve_json(r#"{"refine": {"iterations": 5}}"#, &one_target()).unwrap();
+        let back: ResolvedSpec = serde_json::from_value(serde_json::to_value(&r).unwrap()).unwrap();
+        assert_eq!(back, r);
+    }
+}

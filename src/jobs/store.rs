@@ -1,0 +1,462 @@
+//! SQLite persistence of jobs and their events (WAL), with state changes checked and atomic.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::{Mutex, MutexGuard};
+
+use anyhow::Context;
+use rusqlite::{params, Connection, OptionalExtension, Row};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use tokio::sync::watch;
+
+use super::runner::{Progress, ResultFile};
+use super::spec::ResolvedSpec;
+use super::state::{IllegalTransition, JobState, Phase};
+
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS jobs (
+    seq           INTEGER PRIMARY KEY AUTOINCREMENT,
+    id            TEXT NOT NULL UNIQUE,
+    state         TEXT NOT NULL,
+    phase         TEXT NOT NULL,
+    iteration     INTEGER NOT NULL DEFAULT 0,
+    total         INTEGER NOT NULL DEFAULT 0,
+    losses        TEXT NOT NULL DEFAULT '{}',
+    eta_secs      REAL,
+    spec          TEXT NOT NULL,
+    error_code    TEXT,
+    error_message TEXT,
+    files         TEXT NOT NULL DEFAULT '[]',
+    summary       TEXT,
+    attempts      INTEGER NOT NULL DEFAULT 0,
+    created_ms    INTEGER NOT NULL,
+    started_ms    INTEGER,
+    finished_ms   INTEGER,
+    updated_ms    INTEGER NOT NULL
+);
+CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs(state, seq);
+-- AUTOINCREMENT: event ids are never reused, even after deletes, so a client's Last-Event-ID
+-- can never point at someone else's event.
+CREATE TABLE IF NOT EXISTS events (
+    id         INTEGER PRIMARY KEY AUTOINCREMENT,
+    job_id     TEXT NOT NULL,
+    kind       TEXT NOT NULL,
+    data       TEXT NOT NULL,
+    created_ms INTEGER NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_by_job ON events(job_id, id);
+";
+
+/// Why a job failed, as shown to the client.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct JobError {
+    pub code: String,
+    pub message: String,
+}
+
+/// One job as stored.
+#[derive(Debug, Clone)]
+pub struct JobRecord {
+    pub seq: i64,
+    pub id: String,
+    pub state: JobState,
+    pub phase: Phase,
+    pub iteration: u32,
+    pub total: u32,
+    pub losses: BTreeMap<String, f32>,
+    pub eta_secs: Option<f64>,
+    pub spec: ResolvedSpec,
+    pub error: Option<JobError>,
+    pub files: Vec<ResultFile>,
+    pub summary: Option<Value>,
+    /// How many times a worker started the job (more than 1 after a resume).
+    pub attempts: u32,
+    pub created_ms: i64,
+    pub started_ms: Option<i64>,
+    pub finished_ms: Option<i64>,
+    pub updated_ms: i64,
+}
+
+/// The kinds of event a job emits, in the order a client sees them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EventKind {
+    /// The job changed state.
+    State,
+    /// Iteration progress (throttled).
+    Progress,
+    /// A preview image was written.
+    Preview,
+    /// The job reached a terminal state; the last event of a job.
+    End,
+}
+
+impl EventKind {
+    pub const ALL: [EventKind; 4] = [EventKind::State, EventKind::Progress, EventKind::Preview, EventKind::End];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EventKind::State => "state",
+            EventKind::Progress => "progress",
+            EventKind::Preview => "preview",
+            EventKind::End => "end",
+        }
+    }
+
+    fn parse(s: &str) -> EventKind {
+        EventKind::ALL.into_iter().find(|k| k.as_str() == s).unwrap_or(EventKind::State)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct EventRecord {
+    pub id: i64,
+    pub job_id: String,
+    pub kind: EventKind,
+    /// The client-facing event body (`id`, `job_id`, `kind`, `at` and the kind's fields).
+    pub data: Value,
+}
+
+/// What else changes together with a state change.
+#[derive(Debug, Default)]
+pub struct TransitionUpdate {
+    pub phase: Option<Phase>,
+    pub error: Option<JobError>,
+    pub files: Option<Vec<ResultFile>>,
+    pub summary: Option<Value>,
+    /// A human-readable reason recorded in the state event (e.g. "resumed after restart").
+    pub reason: Option<String>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("no job with id `{0}`")]
+    NotFound(String),
+    #[error(transparent)]
+    Illegal(#[from] IllegalTransition),
+    #[error("database: {0:#}")]
+    Db(#[from] anyhow::Error),
+}
+
+impl From<rusqlite::Error> for StoreError {
+    fn from(e: rusqlite::Error) -> Self {
+        StoreError::Db(e.into())
+    }
+}
+
+pub fn now_ms() -> i64 {
+    (time::OffsetDateTime::now_utc().unix_timestamp_nanos() / 1_000_000) as i64
+}
+
+/// RFC 3339 text of a millisecond timestamp, as every timestamp appears in the API.
+pub fn rfc3339(ms: i64) -> String {
+    let t = time::OffsetDateTime::from_unix_timestamp_nanos(ms as i128 * 1_000_000)
+        .unwrap_or(time::OffsetDateTime::UNIX_EPOCH);
+    t.format(&time::format_description::well_known::Rfc3339).unwrap_or_default()
+}
+
+/// The job database. Queries are short and indexed, so one connection behind a mutex is plenty;
+/// event appends notify `subscribe()`rs after their transaction committed.
+pub struct Store {
+    conn: Mutex<Connection>,
+    last_event: watch::Sender<i64>,
+}
+
+impl Store {
+    pub fn open(path: &Path) -> anyhow::Result<Store> {
+        let conn = Connection::open(path).with_context(|| format!("opening the job database {}", path.display()))?;
+        // WAL: readers never wait for the writer, and a kill -9 loses at most the transaction in
+        // flight. NORMAL sync is durable against process crashes (power loss may drop the last
+        // commits, which only costs a re-run of some iterations).
+        conn.pragma_update(None, "journal_mode", "WAL")?;
+        conn.pragma_update(None, "synchronous", "NORMAL")?;
+        conn.busy_timeout(std::time::Duration::from_secs(5))?;
+        conn.execute_batch(SCHEMA).context("creating the job tables")?;
+        let last: i64 = conn.query_row("SELECT COALESCE(MAX(id), 0) FROM events", [], |r| r.get(0))?;
+        Ok(Store { conn: Mutex::new(conn), last_event: watch::channel(last).0 })
+    }
+
+    fn conn(&self) -> MutexGuard<'_, Connection> {
+        // A panic while holding the lock cannot leave SQLite inconsistent (transactions roll
+        // back), so a poisoned lock is still usable.
+        self.conn.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Receives the id of the latest event whenever one is appended (for SSE streams).
+    pub fn subscribe(&self) -> watch::Receiver<i64> {
+        self.last_event.subscribe()
+    }
+
+    fn notify(&self, id: Option<i64>) {
+        if let Some(id) = id {
+            self.last_event.send_if_modified(|v| {
+                if id > *v {
+                    *v = id;
+                    true
+                } else {
+                    false
+                }
+            });
+        }
+    }
+
+    /// Insert a new queued job and its first event.
+    pub fn insert(&self, id: &str, spec: &ResolvedSpec) -> Result<JobRecord, StoreError> {
+        let now = now_ms();
+        let spec_json = serde_json::to_string(spec).map_err(anyhow::Error::from)?;
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        tx.execute(
+            "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?5)",
+            params![id, JobState::Queued.as_str(), Phase::Queued.as_str(), spec_json, now],
+        )?;
+        let ev = append(&tx, id, EventKind::State, json!({"state": "queued", "phase": "queued"}), now)?;
+        tx.commit()?;
+        drop(conn);
+        self.notify(Some(ev));
+        self.get(id)?.ok_or_else(|| StoreError::NotFound(id.into()))
+    }
+
+    pub fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        let conn = self.conn();
+        let rec = conn
+            .query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], from_row)
+            .optional()?;
+        rec.transpose().map_err(StoreError::Db)
+    }
+
+    /// Jobs newest first, optionally of one state, strictly older than `before_seq`.
+    pub fn list(&self, state: Option<JobState>, before_seq: Option<i64>, limit: u32) -> Result<Vec<JobRecord>, StoreError> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(&format!(
+            "SELECT {COLUMNS} FROM jobs WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR seq < ?2) \
+             ORDER BY seq DESC LIMIT ?3"
+        ))?;
+        let rows = stmt.query_map(params![state.map(|s| s.as_str()), before_seq, limit], from_row)?;
+        let mut out = Vec::new();
+        for r in rows {
+            out.push(r??);
+        }
+        Ok(out)
+    }
+
+    /// Change a job's state through `JobState::transition`, atomically with its side fields and
+    /// its events (`state`, plus `end` when the new state is terminal).
+    pub fn transition(&self, id: &str, to: JobState, update: TransitionUpdate) -> Result<JobRecord, StoreError> {
+        let now = now_ms();
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        let current: Option<String> =
+            tx.query_row("SELECT state FROM jobs WHERE id = ?1", [id], |r| r.get(0)).optional()?;
+        let current = current.ok_or_else(|| StoreError::NotFound(id.into()))?;
+        let from = JobState::parse(&current).ok_or_else(|| anyhow::anyhow!("unknown state `{current}` in the database"))?;
+        from.transition(to)?;
+
+        let phase = update.phase.unwrap_or(match to {
+            JobState::Queued => Phase::Queued,
+            JobState::Succeeded => Phase::Done,
+            _ => {
+                let p: String = tx.query_row("SELECT phase FROM jobs WHERE id = ?1", [id], |r| r.get(0))?;
+                Phase::parse(&p).unwrap_or(Phase::Queued)
+            }
+        });
+        tx.execute(
+            "UPDATE jobs SET state = ?2, phase = ?3, updated_ms = ?4,
+                 started_ms = CASE WHEN ?2 = 'running' THEN ?4 ELSE started_ms END,
+                 attempts = attempts + CASE WHEN ?2 = 'running' THEN 1 ELSE 0 END,
+                 finished_ms = CASE WHEN ?5 THEN ?4 ELSE finished_ms END,
+                 eta_secs = CASE WHEN ?5 THEN NULL ELSE eta_secs END
+             WHERE id = ?1",
+            params![id, to.as_str(), phase.as_str(), now, to.is_terminal()],
+        )?;
+        if let Some(e) = &update.error {
+            tx.execute("UPDATE jobs SET error_code = ?2, error_message = ?3 WHERE id = ?1", params![id, e.code, e.message])?;
+        }
+        if let Some(files) = &update.files {
+            let files = serde_json::to_string(files).map_err(anyhow::Error::from)?;
+            tx.execute("UPDATE jobs SET files = ?2 WHERE id = ?1", params![id, files])?;
+        }
+        if let Some(summary) = &update.summary {
+            tx.execute("UPDATE jobs SET summary = ?2 WHERE id = ?1", params![id, summary.to_string()])?;
+        }
+        let mut data = json!({"state": to.as_str(), "phase": phase.as_str()});
+        if let Some(reason) = &update.reason {
+            data["reason"] = json!(reason);
+        }
+        let mut last = append(&tx, id, EventKind::State, data, now)?;
+        if to.is_terminal() {
+            let mut end = json!({"state": to.as_str()});
+            if let Some(e) = &update.error {
+                end["error"] = json!(e);
+            }
+            last = append(&tx, id, EventKind::End, end, now)?;
+        }
+        tx.commit()?;
+        drop(conn);
+        self.notify(Some(last));
+        self.get(id)?.ok_or_else(|| StoreError::NotFound(id.into()))
+    }
+
+    /// Record progress of a running job; with `event`, also append a progress event. Returns
+    /// false (and writes nothing) when the job is no longer running, e.g. just canceled.
+    pub fn progress(&self, id: &str, p: &Progress, eta_secs: Option<f64>, event: bool) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let losses = serde_json::to_string(&finite_losses(&p.losses)).map_err(anyhow::Error::from)?;
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        let n = tx.execute(
+            "UPDATE jobs SET phase = ?2, iteration = ?3, total = ?4, losses = ?5, eta_secs = ?6, updated_ms = ?7
+             WHERE id = ?1 AND state = 'running'",
+            params![id, p.phase.as_str(), p.iteration, p.total, losses, eta_secs, now],
+        )?;
+        let mut ev = None;
+        if n == 1 && event {
+            let data = json!({"phase": p.phase, "iteration": p.iteration, "total": p.total,
+                              "losses": finite_losses(&p.losses), "eta_seconds": eta_secs});
+            ev = Some(append(&tx, id, EventKind::Progress, data, now)?);
+        }
+        tx.commit()?;
+        drop(conn);
+        self.notify(ev);
+        Ok(n == 1)
+    }
+
+    /// Append an event with no state change (previews), only while the job runs.
+    pub fn event_if_running(&self, id: &str, kind: EventKind, data: Value) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        let running: Option<i64> =
+            tx.query_row("SELECT 1 FROM jobs WHERE id = ?1 AND state = 'running'", [id], |r| r.get(0)).optional()?;
+        let ev = match running {
+            Some(_) => Some(append(&tx, id, kind, data, now)?),
+            None => None,
+        };
+        tx.commit()?;
+        drop(conn);
+        self.notify(ev);
+        Ok(ev.is_some())
+    }
+
+    /// Events of a job with id greater than `after`, oldest first.
+    pub fn events_after(&self, job_id: &str, after: i64, limit: u32) -> Result<Vec<EventRecord>, StoreError> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(
+            "SELECT id, job_id, kind, data, created_ms FROM events WHERE job_id = ?1 AND id > ?2 ORDER BY id LIMIT ?3",
+        )?;
+        let rows = stmt.query_map(params![job_id, after, limit], |r| {
+            let id: i64 = r.get(0)?;
+            let job_id: String = r.get(1)?;
+            let kind: String = r.get(2)?;
+            let data: String = r.get(3)?;
+            let created: i64 = r.get(4)?;
+            Ok((id, job_id, kind, data, created))
+        })?;
+        let mut out = Vec::new();
+        for row in rows {
+            let (id, job_id, kind, data, created) = row?;
+            let kind = EventKind::parse(&kind);
+            let mut body = json!({"id": id, "job_id": job_id, "kind": kind.as_str(), "at": rfc3339(created)});
+            if let (Some(obj), Ok(Value::Object(fields))) = (body.as_object_mut(), serde_json::from_str::<Value>(&data)) {
+                obj.extend(fields);
+            }
+            out.push(EventRecord { id, job_id, kind, data: body });
+        }
+        Ok(out)
+    }
+
+    /// Ids of jobs that were queued or running when the server stopped, oldest first. Running
+    /// ones are put back to queued here (they resume from their checkpoint).
+    pub fn recover(&self) -> Result<Vec<String>, StoreError> {
+        let running: Vec<String> = {
+            let conn = self.conn();
+            let mut stmt = conn.prepare("SELECT id FROM jobs WHERE state = 'running' ORDER BY seq")?;
+            let ids = stmt.query_map([], |r| r.get(0))?.collect::<Result<Vec<String>, _>>()?;
+            ids
+        };
+        for id in &running {
+            self.transition(
+                id,
+                JobState::Queued,
+                TransitionUpdate { reason: Some("the server restarted; the job resumes from its checkpoint".into()), ..Default::default() },
+            )?;
+        }
+        let conn = self.conn();
+        let mut stmt = conn.prepare("SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq")?;
+        let ids = stmt.query_map([], |r| r.get(0))?.collect::<Result<Vec<String>, _>>()?;
+        Ok(ids)
+    }
+
+    /// Terminal jobs that finished before `before_ms`.
+    pub fn expired(&self, before_ms: i64) -> Result<Vec<String>, StoreError> {
+        let conn = self.conn();
+        let mut stmt = conn.prepare(
+            "SELECT id FROM jobs WHERE state IN ('succeeded', 'failed', 'canceled') AND finished_ms < ?1 ORDER BY seq",
+        )?;
+        let ids = stmt.query_map([before_ms], |r| r.get(0))?.collect::<Result<Vec<String>, _>>()?;
+        Ok(ids)
+    }
+
+    /// Remove a job and its events. The caller removes its files.
+    pub fn delete(&self, id: &str) -> Result<bool, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        tx.execute("DELETE FROM events WHERE job_id = ?1", [id])?;
+        let n = tx.execute("DELETE FROM jobs WHERE id = ?1", [id])?;
+        tx.commit()?;
+        Ok(n == 1)
+    }
+}
+
+/// JSON has no NaN or infinity: such loss values are dropped rather than breaking the body.
+fn finite_losses(l: &BTreeMap<String, f32>) -> BTreeMap<String, f32> {
+    l.iter().filter(|(_, v)| v.is_finite()).map(|(k, v)| (k.clone(), *v)).collect()
+}
+
+fn append(tx: &rusqlite::Transaction<'_>, job_id: &str, kind: EventKind, data: Value, now: i64) -> rusqlite::Result<i64> {
+    tx.execute(
+        "INSERT INTO events (job_id, kind, data, created_ms) VALUES (?1, ?2, ?3, ?4)",
+        params![job_id, kind.as_str(), data.to_string(), now],
+    )?;
+    Ok(tx.last_insert_rowid())
+}
+
+const COLUMNS: &str = "seq, id, state, phase, iteration, total, losses, eta_secs, spec, error_code, error_message, \
+                       files, summary, attempts, created_ms, started_ms, finished_ms, updated_ms";
+
+/// Row -> record; the outer error is SQLite's, the inner one a column we cannot interpret.
+fn from_row(r: &Row<'_>) -> rusqlite::Result<anyhow::Result<JobRecord>> {
+    let id: String = r.get(1)?;
+    let state: String = r.get(2)?;
+    let phase: String = r.get(3)?;
+    let losses: String = r.get(6)?;
+    let spec: String = r.get(8)?;
+    let error_code: Option<String> = r.get(9)?;
+    let error_message: Option<String> = r.get(10)?;
+    let files: String = r.get(11)?;
+    let summary: Option<String> = r.get(12)?;
+    let (seq, iteration, total, eta_secs, attempts) = (r.get(0)?, r.get(4)?, r.get(5)?, r.get(7)?, r.get(13)?);
+    let (created_ms, started_ms, finished_ms, updated_ms) = (r.get(14)?, r.get(15)?, r.get(16)?, r.get(17)?);
+    Ok((|| {
+        Ok(JobRecord {
+            seq,
+            state: JobState::parse(&state).with_context(|| format!("job {id}: unknown state `{state}`"))?,
+            phase: Phase::parse(&phase).with_context(|| format!("job {id}: unknown phase `{phase}`"))?,
+            iteration,
+            total,
+            losses: serde_json::from_str(&losses).with_context(|| format!("job {id}: losses"))?,
+            eta_secs,
+            spec: serde_json::from_str(&spec).with_context(|| format!("job {id}: spec"))?,
+            error: error_code.map(|code| JobError { code, message: error_message.unwrap_or_default() }),
+            files: serde_json::from_str(&files).with_context(|| format!("job {id}: files"))?,
+            summary: summary.and_then(|s| serde_json::from_str(&s).ok()),
+            attempts,
+            created_ms,
+            started_ms,
+            finished_ms,
+            updated_ms,
+            id,
+        })
+    })())
+}

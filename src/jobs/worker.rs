@@ -1,0 +1,271 @@
+//! Worker threads: each builds one runner, takes jobs off the queue, runs them and records the outcome.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use serde_json::json;
+use tokio_util::sync::CancellationToken;
+
+use super::runner::{JobContext, JobControl, JobRunner, Progress, RunOutcome, RunnerFactory};
+use super::service::Shared;
+use super::spec::{PriorKind, ResolvedSpec};
+use super::state::{JobState, Phase};
+use super::store::{EventKind, JobError, TransitionUpdate};
+
+/// At most this many progress writes (and events) per second per job.
+const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
+
+/// What a worker is doing, published on the service's health watch channel.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "status", rename_all = "lowercase")]
+pub enum WorkerStatus {
+    /// Building its runner (loading graphs, creating sessions).
+    Starting,
+    /// Waiting for a job.
+    Idle,
+    /// Running a job.
+    Busy { job_id: String },
+    /// Its runner could not be built; the worker takes no jobs.
+    Failed { error: String },
+    /// Shut down.
+    Stopped,
+}
+
+impl WorkerStatus {
+    /// Whether the worker's runner was built and works.
+    pub fn is_ready(&self) -> bool {
+        matches!(self, WorkerStatus::Idle | WorkerStatus::Busy { .. })
+    }
+}
+
+pub(crate) fn spawn(index: usize, shared: Arc<Shared>, factory: RunnerFactory) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new().name(format!("worker-{index}")).spawn(move || worker_main(index, &shared, &factory))
+}
+
+fn set_status(shared: &Shared, index: usize, status: WorkerStatus) {
+    shared.health.send_modify(|all| {
+        if let Some(slot) = all.get_mut(index) {
+            *slot = status;
+        }
+    });
+}
+
+fn build(index: usize, shared: &Shared, factory: &RunnerFactory) -> Option<Box<dyn JobRunner>> {
+    set_status(shared, index, WorkerStatus::Starting);
+    match catch_unwind(AssertUnwindSafe(|| factory())) {
+        Ok(Ok(r)) => {
+            set_status(shared, index, WorkerStatus::Idle);
+            Some(r)
+        }
+        Ok(Err(e)) => {
+            tracing::error!(worker = index, "the job runner could not be built: {e:#}");
+            set_status(shared, index, WorkerStatus::Failed { error: format!("{e:#}") });
+            None
+        }
+        Err(_) => {
+            tracing::error!(worker = index, "building the job runner panicked");
+            set_status(shared, index, WorkerStatus::Failed { error: "building the job runner panicked".into() });
+            None
+        }
+    }
+}
+
+fn worker_main(index: usize, shared: &Shared, factory: &RunnerFactory) {
+    let Some(mut runner) = build(index, shared, factory) else { return };
+    while let Some(id) = shared.queue.pop() {
+        set_status(shared, index, WorkerStatus::Busy { job_id: id.clone() });
+        let span = tracing::info_span!("job", id = %id, worker = index);
+        let healthy = span.in_scope(|| run_job(shared, runner.as_mut(), &id));
+        if !healthy {
+            // A runner that panicked may hold broken state: build a fresh one so the next job
+            // is not affected.
+            match build(index, shared, factory) {
+                Some(r) => runner = r,
+                None => return,
+            }
+        }
+        set_status(shared, index, WorkerStatus::Idle);
+    }
+    set_status(shared, index, WorkerStatus::Stopped);
+}
+
+/// Run one job to an outcome. Returns false when the runner panicked.
+fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
+    let job = match shared.store.get(id) {
+        Ok(Some(j)) => j,
+        Ok(None) => return true, // deleted while waiting
+        Err(e) => {
+            tracing::error!("cannot load the job: {e}");
+            return true;
+        }
+    };
+    if job.state != JobState::Queued {
+        return true; // canceled while waiting
+    }
+    let token = shared.token(id);
+    if let Err(e) = shared.store.transition(id, JobState::Running, TransitionUpdate::default()) {
+        tracing::info!("not started: {e}");
+        return true;
+    }
+    tracing::info!(attempt = job.attempts + 1, "job started");
+    let ctx = JobContext {
+        id: id.to_string(),
+        spec: job.spec.clone(),
+        input_dir: shared.layout.inputs(id),
+        output_dir: shared.layout.outputs(id),
+        checkpoint_path: shared.layout.checkpoint(id),
+    };
+    if let Err(e) = std::fs::create_dir_all(&ctx.output_dir) {
+        fail(shared, id, "storage_error", format!("cannot create the output directory: {e}"));
+        return true;
+    }
+    let ctl = Control::new(shared, id, token.clone(), &job.spec);
+    let started = Instant::now();
+    let outcome = catch_unwind(AssertUnwindSafe(|| runner.run(&ctx, &ctl)));
+    let elapsed = started.elapsed().as_secs_f64();
+    let mut healthy = true;
+    match outcome {
+        Ok(Ok(RunOutcome::Completed { files, summary })) => {
+            let update = TransitionUpdate { files: Some(files), summary: Some(summary), ..Default::default() };
+            match shared.store.transition(id, JobState::Succeeded, update) {
+                Ok(_) => tracing::info!(seconds = elapsed, "job succeeded"),
+                // Canceled at the last moment: the cancel won, the outputs stay unlisted.
+                Err(e) => tracing::info!("finished but not recorded as succeeded: {e}"),
+            }
+        }
+        Ok(Ok(RunOutcome::Canceled)) => stopped(shared, id, &token),
+        Ok(Err(e)) => {
+            if token.is_cancelled() || shared.shutdown.is_cancelled() {
+                // The error is most likely the interruption itself.
+                stopped(shared, id, &token);
+            } else {
+                tracing::warn!("job failed: {e:#}");
+                fail(shared, id, "engine_error", format!("{e:#}"));
+            }
+        }
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".into());
+            tracing::error!("the runner panicked: {what}");
+            fail(shared, id, "internal_error", format!("the engine crashed on this job ({what})"));
+            healthy = false;
+        }
+    }
+    shared.forget_token(id);
+    healthy
+}
+
+/// The runner stopped early: a user cancel (already recorded), or a shutdown (back to queued,
+/// to resume from the checkpoint at the next start).
+fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
+    if token.is_cancelled() {
+        tracing::info!("job canceled");
+        return;
+    }
+    if shared.shutdown.is_cancelled() {
+        let reason = Some("the server is shutting down; the job resumes from its checkpoint at the next start".into());
+        if let Err(e) = shared.store.transition(id, JobState::Queued, TransitionUpdate { reason, ..Default::default() }) {
+            tracing::warn!("could not re-queue the interrupted job: {e}");
+        } else {
+            tracing::info!("job interrupted by shutdown, re-queued");
+        }
+        return;
+    }
+    // The runner gave up by itself without being asked: record that as a cancel.
+    let reason = Some("the engine stopped the job".into());
+    let _ = shared.store.transition(id, JobState::Canceled, TransitionUpdate { reason, ..Default::default() });
+}
+
+fn fail(shared: &Shared, id: &str, code: &str, message: String) {
+    let update = TransitionUpdate { error: Some(JobError { code: code.into(), message }), ..Default::default() };
+    if let Err(e) = shared.store.transition(id, JobState::Failed, update) {
+        tracing::info!("failure not recorded: {e}");
+    }
+}
+
+/// The `JobControl` handed to the runner: cancellation, throttled progress with an ETA, previews.
+struct Control<'a> {
+    shared: &'a Shared,
+    id: &'a str,
+    token: CancellationToken,
+    /// Iterations of each phase planned by the spec, to estimate the phases still to come.
+    plan: Vec<(Phase, u32)>,
+    clock: Mutex<Clock>,
+}
+
+struct Clock {
+    last_write: Option<Instant>,
+    phase: Option<Phase>,
+    /// When the current phase was first seen, and at which iteration (a resumed job starts
+    /// mid-phase), for the iteration rate.
+    phase_start: (Instant, u32),
+    seconds_per_iteration: Option<f64>,
+}
+
+impl<'a> Control<'a> {
+    fn new(shared: &'a Shared, id: &'a str, token: CancellationToken, spec: &ResolvedSpec) -> Self {
+        let mut plan = Vec::new();
+        if spec.prior == PriorKind::Gan {
+            plan.push((Phase::Projection, spec.projection.iterations));
+        }
+        plan.push((Phase::Transfer, spec.transfer.iterations));
+        if let Some(r) = spec.refine {
+            plan.push((Phase::Refine, r.iterations));
+        }
+        let clock = Clock { last_write: None, phase: None, phase_start: (Instant::now(), 0), seconds_per_iteration: None };
+        Control { shared, id, token, plan, clock: Mutex::new(clock) }
+    }
+
+    fn eta(&self, clock: &Clock, p: &Progress) -> Option<f64> {
+        let rate = clock.seconds_per_iteration?;
+        let later: u32 = match self.plan.iter().position(|(ph, _)| *ph == p.phase) {
+            Some(i) => self.plan[i + 1..].iter().map(|(_, n)| n).sum(),
+            None => 0,
+        };
+        let remaining = p.total.saturating_sub(p.iteration) as f64 + later as f64;
+        Some((rate * remaining * 10.0).round() / 10.0)
+    }
+}
+
+impl JobControl for Control<'_> {
+    fn is_canceled(&self) -> bool {
+        self.token.is_cancelled() || self.shared.shutdown.is_cancelled()
+    }
+
+    fn progress(&self, p: &Progress) {
+        let now = Instant::now();
+        let mut c = self.clock.lock().unwrap_or_else(|e| e.into_inner());
+        let phase_changed = c.phase != Some(p.phase);
+        if phase_changed {
+            c.phase = Some(p.phase);
+            c.phase_start = (now, p.iteration);
+            c.seconds_per_iteration = None;
+        } else if p.iteration > c.phase_start.1 {
+            let secs = now.duration_since(c.phase_start.0).as_secs_f64();
+            c.seconds_per_iteration = Some(secs / (p.iteration - c.phase_start.1) as f64);
+        }
+        // Phase boundaries are always reported; in between, at most one write per interval.
+        let due = c.last_write.is_none_or(|t| now.duration_since(t) >= PROGRESS_INTERVAL);
+        if !(phase_changed || p.iteration >= p.total || due) {
+            return;
+        }
+        c.last_write = Some(now);
+        let eta = self.eta(&c, p);
+        drop(c);
+        if let Err(e) = self.shared.store.progress(self.id, p, eta, true) {
+            tracing::warn!("progress not recorded: {e}");
+        }
+    }
+
+    fn preview_ready(&self, file: &str) {
+        let data = json!({"file": file, "url": format!("/jobs/{}/files/{}", self.id, file)});
+        if let Err(e) = self.shared.store.event_if_running(self.id, EventKind::Preview, data) {
+            tracing::warn!("preview event not recorded: {e}");
+        }
+    }
+}

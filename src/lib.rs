@@ -1,0 +1,9 @@
+//! material-transfer: make existing PBR material maps take on the look of photos by optimising
+//! the latent code of a tileable generator inside ONNX Runtime.
+
+pub mod api;
+pub mod config;
+pub mod engine;
+pub mod jobs;
+pub mod material;
+pub mod runtime;

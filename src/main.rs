@@ -1,0 +1,3 @@
+fn main() -> std::process::ExitCode {
+    material_transfer::config::main()
+}

@@ -1,0 +1,297 @@
+//! Encoding of maps tensors and images to PNG (8/16-bit) and OpenEXR files, plus 2x2 tiling and the seam metric.
+
+use std::io::Cursor;
+use std::str::FromStr;
+
+use image::{ImageBuffer, ImageFormat, Luma, Rgb};
+use ndarray::Array4;
+use serde::{Deserialize, Serialize};
+
+use super::convert::{decode_gamma, normal_z, NormalConvention};
+use super::error::MaterialError;
+
+/// File format of the output maps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MapFormat {
+    /// 8-bit PNG ("albedo.png"): what most tools expect.
+    #[default]
+    Png8,
+    /// 16-bit PNG ("albedo_16.png"): no banding in smooth normals and roughness.
+    Png16,
+    /// 32-bit float OpenEXR ("albedo.exr"), linear values (albedo linearised, normals raw).
+    Exr,
+}
+
+impl MapFormat {
+    /// "png8", "png16" or "exr", as in the API and serde.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MapFormat::Png8 => "png8",
+            MapFormat::Png16 => "png16",
+            MapFormat::Exr => "exr",
+        }
+    }
+
+    /// The output file name of `map` ("albedo", "normal", ...) in this format. The 16-bit PNG
+    /// carries a suffix so both PNG flavours can sit side by side in one folder or archive.
+    pub fn file_name(self, map: &str) -> String {
+        match self {
+            MapFormat::Png8 => format!("{map}.png"),
+            MapFormat::Png16 => format!("{map}_16.png"),
+            MapFormat::Exr => format!("{map}.exr"),
+        }
+    }
+
+    /// MIME type of the files.
+    pub fn content_type(self) -> &'static str {
+        match self {
+            MapFormat::Png8 | MapFormat::Png16 => "image/png",
+            MapFormat::Exr => "image/x-exr",
+        }
+    }
+}
+
+impl FromStr for MapFormat {
+    type Err = String;
+    /// Case-insensitive "png8" / "png16" / "exr".
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "png8" => Ok(MapFormat::Png8),
+            "png16" => Ok(MapFormat::Png16),
+            "exr" => Ok(MapFormat::Exr),
+            other => Err(format!("unknown map format `{other}`; use `png8`, `png16` or `exr`")),
+        }
+    }
+}
+
+impl std::fmt::Display for MapFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// The maps in output order, with their file base names.
+pub const MAP_NAMES: [&str; 4] = ["albedo", "normal", "roughness", "specular"];
+
+/// Row-major planes of one map in file values, with the number of planes (1 or 3).
+struct MapPlanes {
+    name: &'static str,
+    planes: Vec<Vec<f32>>,
+}
+
+/// The four maps of a maps tensor as file-value planes for `format`.
+///
+/// PNG: albedo sRGB, normal (n+1)/2, roughness and specular as stored, all in [0, 1].
+/// EXR: albedo linear (`albedo^2.2`, what the renderer uses), normal raw components in [-1, 1],
+/// roughness and specular linear as they are.
+fn map_planes(maps: &Array4<f32>, convention: NormalConvention, format: MapFormat) -> Vec<MapPlanes> {
+    let (_, _, h, w) = maps.dim();
+    let n = h * w;
+    let std = maps.as_standard_layout();
+    let src = std.as_slice().expect("standard layout is contiguous");
+    let ch = |c: usize| &src[c * n..(c + 1) * n];
+    let file = |v: f32| ((v + 1.0) * 0.5).clamp(0.0, 1.0);
+    let exr = format == MapFormat::Exr;
+
+    let albedo: Vec<Vec<f32>> = (0..3)
+        .map(|c| ch(c).iter().map(|&v| if exr { decode_gamma(file(v)) } else { file(v) }).collect())
+        .collect();
+
+    let sy = match convention {
+        NormalConvention::OpenGl => 1.0,
+        NormalConvention::DirectX => -1.0,
+    };
+    let (mut nx, mut ny, mut nz) = (vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]);
+    for i in 0..n {
+        let (mut x, mut y) = (ch(3)[i], ch(4)[i]);
+        if !x.is_finite() || !y.is_finite() {
+            (x, y) = (0.0, 0.0);
+        }
+        // The generator may step slightly outside the unit disk: project back so z exists.
+        let len2 = x * x + y * y;
+        if len2 > 1.0 {
+            let len = len2.sqrt();
+            x /= len;
+            y /= len;
+        }
+        let z = normal_z(x, y);
+        let y = sy * y;
+        if exr {
+            (nx[i], ny[i], nz[i]) = (x, y, z);
+        } else {
+            (nx[i], ny[i], nz[i]) = ((x + 1.0) * 0.5, (y + 1.0) * 0.5, (z + 1.0) * 0.5);
+        }
+    }
+
+    let roughness: Vec<f32> = ch(5).iter().map(|&v| file(v)).collect();
+    let specular: Vec<Vec<f32>> = (6..9).map(|c| ch(c).iter().map(|&v| file(v)).collect()).collect();
+
+    vec![
+        MapPlanes { name: "albedo", planes: albedo },
+        MapPlanes { name: "normal", planes: vec![nx, ny, nz] },
+        MapPlanes { name: "roughness", planes: vec![roughness] },
+        MapPlanes { name: "specular", planes: specular },
+    ]
+}
+
+fn check_shape(t: &Array4<f32>, channels: usize, what: &str) -> Result<(usize, usize), MaterialError> {
+    let (n, c, h, w) = t.dim();
+    if n != 1 || c != channels || h == 0 || w == 0 {
+        return Err(MaterialError::encode(
+            what,
+            format!("expected a tensor of shape [1, {channels}, H, W], got [{n}, {c}, {h}, {w}]"),
+        ));
+    }
+    if h > u32::MAX as usize || w > u32::MAX as usize {
+        return Err(MaterialError::encode(what, "the image is too large"));
+    }
+    Ok((h, w))
+}
+
+/// Encode the four maps of a maps tensor `[1, 9, H, W]` as files, in the order albedo, normal,
+/// roughness, specular: `(file name, bytes)`, names from `MapFormat::file_name`.
+///
+/// The normal is written as RGB with z reconstructed, in the requested `convention` (DirectX:
+/// green inverted); roughness is a single gray channel (EXR channel "Y"), the others RGB.
+pub fn encode_maps(
+    maps: &Array4<f32>,
+    convention: NormalConvention,
+    format: MapFormat,
+) -> Result<Vec<(String, Vec<u8>)>, MaterialError> {
+    let (h, w) = check_shape(maps, 9, "the material maps")?;
+    map_planes(maps, convention, format)
+        .into_iter()
+        .map(|m| {
+            let bytes = match format {
+                MapFormat::Png8 => write_png(&m.planes, w, h, false, m.name)?,
+                MapFormat::Png16 => write_png(&m.planes, w, h, true, m.name)?,
+                MapFormat::Exr => write_exr(&m.planes, w, h, m.name)?,
+            };
+            Ok((format.file_name(m.name), bytes))
+        })
+        .collect()
+}
+
+/// Interleave 1 or 3 planes of [0, 1] values and write a PNG (8- or 16-bit).
+fn write_png(planes: &[Vec<f32>], w: usize, h: usize, sixteen: bool, what: &str) -> Result<Vec<u8>, MaterialError> {
+    let n = w * h;
+    let c = planes.len();
+    let mut out = Cursor::new(Vec::new());
+    let err = |e: image::ImageError| MaterialError::encode(what, e);
+    let (w32, h32) = (w as u32, h as u32);
+    if sixteen {
+        let mut raw = Vec::with_capacity(n * c);
+        for i in 0..n {
+            for p in planes {
+                raw.push((p[i].clamp(0.0, 1.0) * 65535.0).round() as u16);
+            }
+        }
+        match c {
+            1 => ImageBuffer::<Luma<u16>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            3 => ImageBuffer::<Rgb<u16>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            _ => None,
+        }
+    } else {
+        let mut raw = Vec::with_capacity(n * c);
+        for i in 0..n {
+            for p in planes {
+                raw.push((p[i].clamp(0.0, 1.0) * 255.0).round() as u8);
+            }
+        }
+        match c {
+            1 => ImageBuffer::<Luma<u8>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            3 => ImageBuffer::<Rgb<u8>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            _ => None,
+        }
+    }
+    .ok_or_else(|| MaterialError::encode(what, "internal error: bad plane count"))?
+    .map_err(err)?;
+    Ok(out.into_inner())
+}
+
+/// Write 1 (channel "Y") or 3 (channels "R", "G", "B") planes as a 32-bit float, ZIP-compressed
+/// (lossless) OpenEXR.
+fn write_exr(planes: &[Vec<f32>], w: usize, h: usize, what: &str) -> Result<Vec<u8>, MaterialError> {
+    use exr::prelude::*;
+    let names: &[&str] = match planes.len() {
+        1 => &["Y"],
+        3 => &["R", "G", "B"],
+        _ => return Err(MaterialError::encode(what, "internal error: bad plane count")),
+    };
+    let list: SmallVec<[AnyChannel<FlatSamples>; 4]> = names
+        .iter()
+        .zip(planes)
+        .map(|(name, p)| AnyChannel::new(*name, FlatSamples::F32(p.clone())))
+        .collect();
+    let layer = Layer::new((w, h), LayerAttributes::default(), Encoding::SMALL_LOSSLESS, AnyChannels::sort(list));
+    let mut out = Cursor::new(Vec::new());
+    Image::from_layer(layer)
+        .write()
+        .non_parallel()
+        .to_buffered(&mut out)
+        .map_err(|e| MaterialError::encode(what, e))?;
+    Ok(out.into_inner())
+}
+
+/// An image tensor `[1, 3, H, W]` in [0, 1] as an 8-bit RGB PNG (values clamped and rounded).
+pub fn try_encode_rgb_png8(img: &Array4<f32>) -> Result<Vec<u8>, MaterialError> {
+    let (h, w) = check_shape(img, 3, "the image")?;
+    let std = img.as_standard_layout();
+    let src = std.as_slice().expect("standard layout is contiguous");
+    let planes: Vec<Vec<f32>> = src.chunks_exact(h * w).map(|p| p.to_vec()).collect();
+    write_png(&planes, w, h, false, "the image")
+}
+
+/// An image tensor `[1, 3, H, W]` in [0, 1] as an 8-bit RGB PNG (values clamped and rounded).
+///
+/// # Panics
+/// When the tensor is not `[1, 3, H, W]` with H, W > 0 (a programming error; encoding into memory
+/// cannot otherwise fail). Use `try_encode_rgb_png8` to get an error instead.
+pub fn encode_rgb_png8(img: &Array4<f32>) -> Vec<u8> {
+    try_encode_rgb_png8(img).unwrap_or_else(|e| panic!("encode_rgb_png8: {e}"))
+}
+
+/// Repeat `[N, C, H, W]` 2x2 into `[N, C, 2H, 2W]`: the usual way to look at seams.
+pub fn tile2x2(img: &Array4<f32>) -> Array4<f32> {
+    let (n, c, h, w) = img.dim();
+    Array4::from_shape_fn((n, c, 2 * h, 2 * w), |(b, ch, y, x)| img[[b, ch, y % h, x % w]])
+}
+
+/// How visible the wrap-around seam of an image is: the mean absolute difference across the seam
+/// (last column vs first column, last row vs first row) divided by the mean absolute difference
+/// between neighbouring interior columns and rows, over all channels.
+///
+/// About 1 for a tileable image (crossing the seam is like crossing any other pixel boundary),
+/// clearly above 1 when there is a seam. Images smaller than 2x2 give 1.
+pub fn seam_ratio(img: &Array4<f32>) -> f32 {
+    let (n, c, h, w) = img.dim();
+    if h < 2 || w < 2 {
+        return 1.0;
+    }
+    let (mut seam, mut seam_n, mut inner, mut inner_n) = (0.0f64, 0u64, 0.0f64, 0u64);
+    for b in 0..n {
+        for ch in 0..c {
+            let p = img.slice(ndarray::s![b, ch, .., ..]);
+            for y in 0..h {
+                for x in 0..w - 1 {
+                    inner += (p[[y, x + 1]] - p[[y, x]]).abs() as f64;
+                }
+                seam += (p[[y, 0]] - p[[y, w - 1]]).abs() as f64;
+                inner_n += (w - 1) as u64;
+                seam_n += 1;
+            }
+            for x in 0..w {
+                for y in 0..h - 1 {
+                    inner += (p[[y + 1, x]] - p[[y, x]]).abs() as f64;
+                }
+                seam += (p[[0, x]] - p[[h - 1, x]]).abs() as f64;
+                inner_n += (h - 1) as u64;
+                seam_n += 1;
+            }
+        }
+    }
+    // The epsilon makes a constant image (no differences anywhere) count as seamless.
+    const EPS: f64 = 1e-6;
+    ((seam / seam_n.max(1) as f64 + EPS) / (inner / inner_n.max(1) as f64 + EPS)) as f32
+}

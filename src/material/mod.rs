@@ -1,0 +1,19 @@
+//! Material maps and photos: decoding, conversion to and from the model's tensors, encoding, label maps, tiling and seam metrics.
+
+pub mod convert;
+pub mod decode;
+pub mod encode;
+pub mod error;
+pub mod labels;
+
+#[cfg(test)]
+mod tests;
+
+pub use convert::{
+    image_tensor, maps_tensor, renormalize_normals, resize_maps, upsample2x_circular, validate_inputs, Edge, MapInputs,
+    NormalConvention,
+};
+pub use decode::{decode, DecodeLimits, RawImage};
+pub use encode::{encode_maps, encode_rgb_png8, seam_ratio, tile2x2, try_encode_rgb_png8, MapFormat};
+pub use error::MaterialError;
+pub use labels::{erosion_kernel, LabelMap};

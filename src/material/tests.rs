@@ -1,0 +1,1 @@
+//! Cross-module tests of the material layer: round trips through files, real samples.
