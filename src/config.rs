@@ -1,2 +1,157 @@
-//! Command line and environment configuration.
-pub fn main() -> std::process::ExitCode { std::process::ExitCode::SUCCESS }
+//! Command line and environment configuration (`serve` and `run`), and the dispatch to them.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::material::DecodeLimits;
+
+#[derive(Debug, Parser)]
+#[command(name = "material-transfer", version, about = "Make PBR material maps take on the look of photos")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP service.
+    Serve(ServeArgs),
+    /// Run one job locally, with a progress bar, and write its outputs to a folder.
+    Run(RunArgs),
+}
+
+/// Options shared by `serve` and `run`.
+#[derive(Debug, Clone, Args)]
+pub struct EngineArgs {
+    /// Model bundle directory (holds manifest.json).
+    #[arg(long, env = "MT_BUNDLE", default_value = "models/bundles/default")]
+    pub bundle: PathBuf,
+    /// ONNX Runtime intra-op threads per worker (0 = the CPU cores shared among workers).
+    #[arg(long, env = "MT_INTRA_THREADS", default_value_t = 0)]
+    pub intra_threads: usize,
+    /// Largest width x height accepted for any uploaded image (decompression-bomb guard).
+    #[arg(long, env = "MT_MAX_IMAGE_PIXELS", default_value_t = 64 * 1024 * 1024)]
+    pub max_image_pixels: u64,
+    /// Largest width or height accepted for any uploaded image.
+    #[arg(long, env = "MT_MAX_IMAGE_DIMENSION", default_value_t = 16384)]
+    pub max_image_dimension: u32,
+    /// Write a preview every N iterations unless a job's spec says otherwise (default: the bundle's).
+    #[arg(long, env = "MT_PREVIEW_EVERY")]
+    pub preview_every: Option<u32>,
+}
+
+impl EngineArgs {
+    pub fn decode_limits(&self) -> DecodeLimits {
+        DecodeLimits { max_pixels: self.max_image_pixels, max_dimension: self.max_image_dimension }
+    }
+
+    /// Intra-op threads for one of `workers` workers.
+    pub fn threads_per_worker(&self, workers: usize) -> usize {
+        if self.intra_threads > 0 {
+            return self.intra_threads;
+        }
+        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        (cores / workers.max(1)).max(1)
+    }
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// Where jobs, their inputs, outputs and checkpoints are kept.
+    #[arg(long, env = "MT_DATA_DIR", default_value = "data")]
+    pub data_dir: PathBuf,
+    /// Address to listen on; port 0 picks a free port (the chosen one is printed).
+    #[arg(long, env = "MT_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+    /// Worker threads, each running one job at a time with its own ONNX Runtime sessions.
+    #[arg(long, env = "MT_WORKERS", default_value_t = 1)]
+    pub workers: usize,
+    /// Jobs that may wait for a worker; further submissions get 429 with Retry-After.
+    #[arg(long, env = "MT_QUEUE_CAPACITY", default_value_t = 16)]
+    pub queue_capacity: usize,
+    /// Largest `POST /jobs` body, all uploads together (axum's 2 MB default is far too small).
+    #[arg(long, env = "MT_MAX_UPLOAD_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_upload_bytes: u64,
+    /// Finished jobs are deleted this many seconds after they finished (0 = keep forever).
+    #[arg(long, env = "MT_JOB_TTL_SECS", default_value_t = 7 * 24 * 3600)]
+    pub job_ttl_secs: u64,
+    /// How often expired jobs are looked for.
+    #[arg(long, env = "MT_SWEEP_INTERVAL_SECS", default_value_t = 300)]
+    pub sweep_interval_secs: u64,
+    /// Retry-After sent with 429 when the queue is full.
+    #[arg(long, env = "MT_RETRY_AFTER_SECS", default_value_t = 30)]
+    pub retry_after_secs: u64,
+    /// On SIGTERM/ctrl-c, how long running jobs get to checkpoint and stop.
+    #[arg(long, env = "MT_SHUTDOWN_GRACE_SECS", default_value_t = 30)]
+    pub shutdown_grace_secs: u64,
+    /// Keep-alive comment interval of event streams.
+    #[arg(long, env = "MT_SSE_KEEP_ALIVE_SECS", default_value_t = 15)]
+    pub sse_keep_alive_secs: u64,
+}
+
+impl ServeArgs {
+    pub fn job_ttl(&self) -> Option<Duration> {
+        (self.job_ttl_secs > 0).then(|| Duration::from_secs(self.job_ttl_secs))
+    }
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub engine: EngineArgs,
+    /// Folder with the material: albedo, normal, roughness, specular (any supported extension),
+    /// and optionally target*.{jpg,png}, mat_mask.png, target_mask*.png and config.json (the
+    /// research layout works as it is).
+    #[arg(long)]
+    pub material: PathBuf,
+    /// Target photo(s), in order (target0, target1, ...). Default: the folder's target* files.
+    #[arg(long, num_args = 1..)]
+    pub target: Vec<PathBuf>,
+    /// Job spec JSON (the same as the `spec` part of POST /jobs).
+    #[arg(long)]
+    pub spec: Option<PathBuf>,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn init_tracing(default_filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter));
+    // Logs go to stderr: stdout carries only the `listening on` line (serve) or the results (run).
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+/// Entry point of the binary.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(args) => {
+            init_tracing("info,tower_http=warn");
+            let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+                Ok(rt) => rt,
+                Err(e) => {
+                    eprintln!("error: cannot start the async runtime: {e}");
+                    return ExitCode::FAILURE;
+                }
+            };
+            match rt.block_on(crate::api::serve::serve(args)) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::Run(args) => {
+            init_tracing("warn");
+            crate::jobs::local::run(args)
+        }
+    }
+}

@@ -147,6 +147,7 @@ def share_weights(graph_dir: Path, names: list[str], out_dir: Path) -> dict:
     with open(out_dir / WEIGHTS_FILE, "wb") as blob:
         for name in names:
             model = onnx.load(str(graph_dir / f"{name}.onnx"), load_external_data=True)
+            strip_debug_info(model)
             used = {i for node in model.graph.node for i in node.input} | {o.name for o in model.graph.output}
             keep = [t for t in model.graph.initializer if t.name in used]
             del model.graph.initializer[:]
@@ -176,6 +177,16 @@ def share_weights(graph_dir: Path, names: list[str], out_dir: Path) -> dict:
                     e.key, e.value = k, v
             onnx.save(model, str(out_dir / f"{name}.onnx"))
     return stats
+
+
+def strip_debug_info(model: onnx.ModelProto) -> None:
+    """Drop the exporter's per-node stack traces and names scopes (most of a graph file's
+    bytes) and intermediate value infos; the graph itself is unchanged."""
+    for node in model.graph.node:
+        del node.metadata_props[:]
+        node.doc_string = ""
+    del model.graph.value_info[:]
+    del model.metadata_props[:]
 
 
 def check_ops(path: Path) -> list[str]:

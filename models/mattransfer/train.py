@@ -175,6 +175,7 @@ class Trainer:
         self.mean_path_length = torch.zeros((), device=device)
         self.started = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
         self.last: dict[str, float] = {}
+        self.initialised_from: dict[str, Any] | None = None
 
     # -- one iteration --------------------------------------------------------------------
     def _autocast(self):
@@ -267,6 +268,7 @@ class Trainer:
             "r1_gamma": self.cfg.gamma,
             "bf16": self.cfg.bf16,
             "device": self.device.type,
+            **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -286,7 +288,8 @@ class Trainer:
             "training": self.training_meta(),
             "state": {"step": self.step_count, "images": self.images,
                       "mean_path_length": self.mean_path_length.cpu(), "rng": rng,
-                      "data": self.data.state(), "started": self.started},
+                      "data": self.data.state(), "started": self.started,
+                      "initialised_from": self.initialised_from},
         }
 
     def load_state_dict(self, ck: dict[str, Any]) -> None:
@@ -301,9 +304,24 @@ class Trainer:
         self.mean_path_length = st["mean_path_length"].to(self.device)
         self.data.load_state(st["data"])
         self.started = st.get("started", self.started)
+        self.initialised_from = st.get("initialised_from")
         torch.set_rng_state(st["rng"]["torch"])
         if self.device.type == "cuda" and "cuda" in st["rng"]:
             torch.cuda.set_rng_state_all(st["rng"]["cuda"])
+
+    def init_generator_from(self, path: str | Path) -> None:
+        """Start a new run from a trained EMA generator (a committed checkpoint): G and G_ema get its
+        weights, the image and step counters continue from its metadata; D and the optimizers are
+        fresh."""
+        ck = torch.load(path, map_location=self.device, weights_only=False)
+        if ck["config"] != self.cfg.gcfg.to_dict():
+            raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {self.cfg.gcfg.to_dict()}")
+        self.g.load_state_dict(ck["g_ema"])
+        self.g_ema.load_state_dict(ck["g_ema"])
+        meta = ck.get("training", {})
+        self.images = int(meta.get("images_seen", 0))
+        self.step_count = int(meta.get("steps", 0))
+        self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""
@@ -381,10 +399,14 @@ class Run:
         with open(self.log_path, "a") as f:
             f.write(json.dumps(rec) + "\n")
 
-    def run(self, max_minutes: float | None = None, max_images: int | None = None) -> None:
+    def run(self, max_minutes: float | None = None, max_images: int | None = None,
+            init_generator: str | None = None) -> None:
         cfg, t = self.cfg, self.trainer
         self.dir.mkdir(parents=True, exist_ok=True)
         resumed = self.resume_if_possible()
+        if init_generator and not resumed:
+            t.init_generator_from(init_generator)
+            print(f"[train] G and G_ema initialised from {init_generator} ({t.images} images)", flush=True)
         (self.dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
         n_g = sum(p.numel() for p in t.g.parameters())
         n_d = sum(p.numel() for p in t.d.parameters())
@@ -394,7 +416,7 @@ class Run:
         self.log({"event": "resume" if resumed else "start", "step": t.step_count, "images": t.images,
                   "g_params": n_g, "d_params": n_d, "time": time.time()})
         if not resumed:
-            self.snapshot()  # images 0: the random-init generator, for the report
+            self.snapshot()  # at 0 images: the random-init generator, for the report
             write_sample_sheet(t.g_ema, self.dir / "samples" / f"step_{0:07d}.png", t.device)
         max_images = max_images if max_images is not None else cfg.max_images
         start = time.time()
@@ -466,6 +488,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--max-images", type=int)
     ap.add_argument("--threads", type=int, help="torch threads (default: the config's)")
     ap.add_argument("--bf16", choices=["on", "off"], help="override the config's bf16 autocast")
+    ap.add_argument("--init-generator", help="new run only: start G and G_ema from this g_ema checkpoint "
+                    "(e.g. checkpoints/cpu64.pt when runs/ was lost)")
     a = ap.parse_args(argv)
     cfg = TrainConfig.load(a.config)
     if a.run_dir:
@@ -480,7 +504,7 @@ def main(argv: list[str] | None = None) -> None:
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    run.run(a.max_minutes, a.max_images)
+    run.run(a.max_minutes, a.max_images, a.init_generator)
 
 
 if __name__ == "__main__":

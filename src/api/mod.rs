@@ -1,1 +1,111 @@
-//! api
+//! The HTTP layer: the axum router over the job service, and nothing else.
+
+pub mod error;
+mod events;
+mod files;
+mod jobs;
+pub mod resource;
+pub mod serve;
+mod system;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::DefaultBodyLimit;
+use axum::http::{Method, Uri};
+use axum::routing::{get, post};
+
+use axum::Router;
+
+pub use error::{ApiError, ErrorBody, ERROR_CODES};
+
+use crate::jobs::{Defaults, JobService};
+use crate::material::DecodeLimits;
+
+/// Limits applied to submissions.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Largest request body of `POST /jobs`, all parts together.
+    pub max_upload_bytes: u64,
+    /// Declared image dimensions accepted per upload.
+    pub decode: DecodeLimits,
+}
+
+/// What the handlers share.
+#[derive(Clone)]
+pub struct AppState {
+    inner: Arc<Inner>,
+}
+
+#[derive(Clone)]
+struct Inner {
+    service: Arc<JobService>,
+    defaults: Defaults,
+    manifest: serde_json::Value,
+    limits: Limits,
+    keep_alive: Duration,
+}
+
+impl AppState {
+    /// `manifest` is the bundle manifest (for `/models`); `defaults` its resolved `defaults`
+    /// (possibly adjusted by server flags).
+    pub fn new(service: Arc<JobService>, manifest: serde_json::Value, defaults: Defaults, limits: Limits) -> AppState {
+        AppState { inner: Arc::new(Inner { service, defaults, manifest, limits, keep_alive: Duration::from_secs(15) }) }
+    }
+
+    /// How often an idle event stream sends a keep-alive comment.
+    pub fn with_keep_alive(self, every: Duration) -> AppState {
+        let mut inner = (*self.inner).clone();
+        inner.keep_alive = every;
+        AppState { inner: Arc::new(inner) }
+    }
+
+    pub(crate) fn service(&self) -> &Arc<JobService> {
+        &self.inner.service
+    }
+}
+
+/// Every (method, path) the router serves, in OpenAPI path syntax. The contract test checks
+/// this list, the router and `proto/openapi.yaml` against each other.
+pub const ROUTES: &[(&str, &str)] = &[
+    ("POST", "/jobs"),
+    ("GET", "/jobs"),
+    ("GET", "/jobs/{id}"),
+    ("DELETE", "/jobs/{id}"),
+    ("POST", "/jobs/{id}/cancel"),
+    ("GET", "/jobs/{id}/events"),
+    ("GET", "/jobs/{id}/result"),
+    ("GET", "/jobs/{id}/result.zip"),
+    ("GET", "/jobs/{id}/files/{name}"),
+    ("GET", "/health"),
+    ("GET", "/ready"),
+    ("GET", "/models"),
+];
+
+pub fn router(state: AppState) -> Router {
+    // Uploads of maps and photos are far beyond axum's 2 MB default; the limit is a server flag.
+    let upload_limit = usize::try_from(state.inner.limits.max_upload_bytes).unwrap_or(usize::MAX);
+    Router::new()
+        .route("/jobs", get(jobs::list).post(jobs::submit).layer(DefaultBodyLimit::max(upload_limit)))
+        .route("/jobs/{id}", get(jobs::get_job).delete(jobs::delete_job))
+        .route("/jobs/{id}/cancel", post(jobs::cancel))
+        .route("/jobs/{id}/events", get(events::stream))
+        .route("/jobs/{id}/result", get(files::result))
+        .route("/jobs/{id}/result.zip", get(files::result_zip))
+        .route("/jobs/{id}/files/{*name}", get(files::file))
+        .route("/health", get(system::health))
+        .route("/ready", get(system::ready))
+        .route("/models", get(system::models))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+async fn not_found(method: Method, uri: Uri) -> ApiError {
+    ApiError::RouteNotFound(format!("{method} {}", uri.path()))
+}
+
+async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
+    ApiError::MethodNotAllowed { method: method.to_string(), path: uri.path().to_string() }
+}

@@ -1,1 +1,24 @@
-//! engine
+//! One job's optimisation inside ONNX Runtime: projection, transfer, per-pixel refinement,
+//! Adam, sampling from the job seed, checkpoints and outputs.
+
+pub mod adam;
+pub mod checkpoint;
+pub mod inputs;
+pub mod job;
+pub mod outputs;
+pub mod sampling;
+pub mod style;
+pub mod variables;
+
+use std::sync::Arc;
+
+pub use job::EngineRunner;
+
+use crate::jobs::runner::{JobRunner, RunnerFactory};
+use crate::runtime::Bundle;
+
+/// What each worker thread calls once to get its own runner (its own ORT sessions).
+pub fn runner_factory(bundle: Arc<Bundle>, intra_threads: usize) -> anyhow::Result<RunnerFactory> {
+    crate::runtime::ort_env::init()?;
+    Ok(Arc::new(move || Ok(Box::new(EngineRunner::new(bundle.clone(), intra_threads)?) as Box<dyn JobRunner>)))
+}

@@ -499,7 +499,7 @@ pub fn renormalize_normals(maps: &mut Array4<f32>) {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::material::encode::seam_ratio;
 
@@ -512,12 +512,13 @@ mod tests {
         a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
     }
 
-    /// sin waves with whole periods across the image: perfectly tileable.
+    /// sin waves with whole periods across the image, sampled at pixel centres: tileable and
+    /// band-limited, so any resolution samples the same continuous signal.
     fn periodic(w: usize, h: usize) -> Vec<f32> {
         let tau = std::f32::consts::TAU;
         (0..w * h)
             .map(|i| {
-                let (x, y) = ((i % w) as f32 / w as f32, (i / w) as f32 / h as f32);
+                let (x, y) = (((i % w) as f32 + 0.5) / w as f32, ((i / w) as f32 + 0.5) / h as f32);
                 0.5 + 0.25 * (tau * x).sin() + 0.2 * (tau * 2.0 * y + 1.0).cos()
             })
             .collect()
@@ -576,13 +577,33 @@ mod tests {
         }
     }
 
+    /// A tileable texture: many whole-period waves with scattered phases (a single low wave
+    /// would make the seam metric depend on where its phase crosses the border).
+    pub(crate) fn tileable_texture(w: usize, h: usize) -> Vec<f32> {
+        let tau = std::f32::consts::TAU;
+        let mut v = vec![0.5f32; w * h];
+        for k in 1..=12usize {
+            let (fx, fy) = ((k * 5) % 7 + 1, (k * 3) % 5);
+            let phase = k as f32 * 2.399;
+            let amp = 0.2 / k as f32 + 0.02;
+            for (i, o) in v.iter_mut().enumerate() {
+                let (x, y) = ((i % w) as f32 / w as f32, (i / w) as f32 / h as f32);
+                *o += amp * (tau * (fx as f32 * x + fy as f32 * y) + phase).sin();
+            }
+        }
+        v
+    }
+
     #[test]
-    fn wrap_keeps_tileability_clamp_does_not_matter_for_photos() {
-        let src = periodic(96, 96);
-        let out = resize_plane(&src, 96, 96, 40, 40, Edge::Wrap);
-        let t = Array4::from_shape_vec((1, 1, 40, 40), out).unwrap();
-        let r = seam_ratio(&t);
-        assert!((0.7..1.3).contains(&r), "seam ratio {r}");
+    fn wrap_keeps_tileability() {
+        let src = tileable_texture(96, 96);
+        let before = seam_ratio(&Array4::from_shape_vec((1, 1, 96, 96), src.clone()).unwrap());
+        assert!((0.8..1.25).contains(&before), "test texture is tileable: {before}");
+        for m in [40usize, 150] {
+            let wrap = Array4::from_shape_vec((1, 1, m, m), resize_plane(&src, 96, 96, m, m, Edge::Wrap)).unwrap();
+            let r = seam_ratio(&wrap);
+            assert!((0.8..1.25).contains(&r), "{m}: seam ratio {r}");
+        }
     }
 
     #[test]
@@ -715,7 +736,8 @@ mod tests {
         let u = upsample2x_circular(&p);
         let expect = periodic(64, 64);
         assert!(max_abs_diff(u.as_slice().unwrap(), &expect) < 0.01);
-        let r = seam_ratio(&u);
+        let t = Array4::from_shape_vec((1, 1, 48, 48), tileable_texture(48, 48)).unwrap();
+        let r = seam_ratio(&upsample2x_circular(&t));
         assert!((0.7..1.3).contains(&r), "{r}");
         // Wrap-around: output pixel 0 blends input pixel 0 with the last one.
         let mut s = Array4::<f32>::zeros((1, 1, 1, 4));

@@ -295,3 +295,186 @@ pub fn seam_ratio(img: &Array4<f32>) -> f32 {
     const EPS: f64 = 1e-6;
     ((seam / seam_n.max(1) as f64 + EPS) / (inner / inner_n.max(1) as f64 + EPS)) as f32
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::material::convert::{maps_tensor, MapInputs};
+    use crate::material::decode::{decode, DecodeLimits, RawImage};
+
+    /// A smooth maps tensor covering the value range, normals well inside the unit disk.
+    fn sample_maps(r: usize) -> Array4<f32> {
+        Array4::from_shape_fn((1, 9, r, r), |(_, c, y, x)| {
+            let (u, v) = (x as f32 / r as f32, y as f32 / r as f32);
+            let t = ((c as f32 + 1.0) * 1.7 * u + 2.3 * v + c as f32).sin();
+            match c {
+                3 => 0.6 * t,
+                4 => 0.6 * (3.1 * u - 1.3 * v + 0.4).cos(),
+                _ => 0.95 * t,
+            }
+        })
+    }
+
+    fn decode_all(files: &[(String, Vec<u8>)]) -> Vec<RawImage> {
+        files.iter().map(|(n, b)| decode(b, n, &DecodeLimits::default()).unwrap()).collect()
+    }
+
+    fn reread(files: &[(String, Vec<u8>)], r: usize, conv: NormalConvention) -> Array4<f32> {
+        let imgs = decode_all(files);
+        let inputs = MapInputs { albedo: Some(&imgs[0]), normal: Some(&imgs[1]), roughness: Some(&imgs[2]), specular: Some(&imgs[3]) };
+        maps_tensor(&inputs, r, conv)
+    }
+
+    fn max_err(a: &Array4<f32>, b: &Array4<f32>) -> f32 {
+        a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn file_names_and_layout() {
+        let m = sample_maps(8);
+        for (fmt, names) in [
+            (MapFormat::Png8, ["albedo.png", "normal.png", "roughness.png", "specular.png"]),
+            (MapFormat::Png16, ["albedo_16.png", "normal_16.png", "roughness_16.png", "specular_16.png"]),
+            (MapFormat::Exr, ["albedo.exr", "normal.exr", "roughness.exr", "specular.exr"]),
+        ] {
+            let files = encode_maps(&m, NormalConvention::OpenGl, fmt).unwrap();
+            let got: Vec<&str> = files.iter().map(|f| f.0.as_str()).collect();
+            assert_eq!(got, names);
+            let imgs = decode_all(&files);
+            let channels: Vec<u8> = imgs.iter().map(|i| i.channels).collect();
+            assert_eq!(channels, [3, 3, 1, 3], "{fmt:?}: roughness gray, others RGB");
+            let depth: Vec<u8> = imgs.iter().map(|i| i.bit_depth).collect();
+            let want = match fmt {
+                MapFormat::Png8 => 8,
+                MapFormat::Png16 => 16,
+                MapFormat::Exr => 32,
+            };
+            assert!(depth.iter().all(|&d| d == want), "{fmt:?}: {depth:?}");
+        }
+    }
+
+    #[test]
+    fn round_trips_for_each_format() {
+        let r = 16;
+        let m = sample_maps(r);
+        for (fmt, tol) in [(MapFormat::Png8, 0.012f32), (MapFormat::Png16, 1e-4), (MapFormat::Exr, 2e-5)] {
+            for conv in [NormalConvention::OpenGl, NormalConvention::DirectX] {
+                let files = encode_maps(&m, conv, fmt).unwrap();
+                let back = reread(&files, r, conv);
+                let e = max_err(&m, &back);
+                assert!(e < tol, "{fmt:?} {conv:?}: max error {e}");
+            }
+        }
+        // 16-bit really keeps more than 8 bits: its error is far below 8-bit quantisation.
+        let e16 = max_err(&m, &reread(&encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png16).unwrap(), r, NormalConvention::OpenGl));
+        let e8 = max_err(&m, &reread(&encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png8).unwrap(), r, NormalConvention::OpenGl));
+        assert!(e16 < 1.0 / 1000.0 && e8 > 10.0 * e16, "e16 {e16}, e8 {e8}");
+    }
+
+    #[test]
+    fn file_values_per_format() {
+        let mut m = Array4::<f32>::zeros((1, 9, 1, 1));
+        m[[0, 4, 0, 0]] = 0.6; // normal y up
+        let files = encode_maps(&m, NormalConvention::OpenGl, MapFormat::Exr).unwrap();
+        let imgs = decode_all(&files);
+        assert!((imgs[0].data[0] - 0.5f32.powf(2.2)).abs() < 1e-6, "EXR albedo is linear");
+        assert!((imgs[1].data[1] - 0.6).abs() < 1e-6 && (imgs[1].data[2] - 0.8).abs() < 1e-6, "EXR normal raw, z rebuilt");
+        assert_eq!(imgs[2].data[0], 0.5, "EXR roughness as is");
+        let gl = decode_all(&encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png16).unwrap());
+        let dx = decode_all(&encode_maps(&m, NormalConvention::DirectX, MapFormat::Png16).unwrap());
+        assert!((gl[1].data[1] - 0.8).abs() < 1e-4, "(n+1)/2");
+        assert!((dx[1].data[1] - 0.2).abs() < 1e-4, "DirectX inverts green");
+        assert!((gl[1].data[2] - 0.9).abs() < 1e-4);
+        // Out-of-disk normals from the generator are projected back.
+        m[[0, 3, 0, 0]] = 0.9;
+        m[[0, 4, 0, 0]] = 0.9;
+        let e = decode_all(&encode_maps(&m, NormalConvention::OpenGl, MapFormat::Exr).unwrap());
+        let n = &e[1].data;
+        assert!(((n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt() - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        let bad = Array4::<f32>::zeros((1, 3, 4, 4));
+        assert_eq!(encode_maps(&bad, NormalConvention::OpenGl, MapFormat::Png8).unwrap_err().code(), "encode_failed");
+        assert!(try_encode_rgb_png8(&Array4::<f32>::zeros((1, 9, 4, 4))).is_err());
+        assert!(try_encode_rgb_png8(&Array4::<f32>::zeros((1, 3, 0, 4))).is_err());
+    }
+
+    #[test]
+    fn rgb_png8_round_trip() {
+        let img = Array4::from_shape_fn((1, 3, 5, 9), |(_, c, y, x)| ((c * 40 + y * 9 + x) % 256) as f32 / 255.0);
+        let mut with_out_of_range = img.clone();
+        with_out_of_range[[0, 0, 0, 0]] = 1.7;
+        with_out_of_range[[0, 1, 0, 0]] = -0.2;
+        let png = encode_rgb_png8(&with_out_of_range);
+        let back = decode(&png, "preview", &DecodeLimits::default()).unwrap();
+        assert_eq!((back.width, back.height, back.channels), (9, 5, 3));
+        assert_eq!(back.get(0, 0, 0), 1.0);
+        assert_eq!(back.get(0, 0, 1), 0.0);
+        for y in 0..5u32 {
+            for x in 1..9u32 {
+                for c in 0..3u8 {
+                    assert!((back.get(x, y, c) - img[[0, c as usize, y as usize, x as usize]]).abs() < 1e-6);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tiling() {
+        let img = Array4::from_shape_fn((1, 2, 3, 4), |(_, c, y, x)| (c * 100 + y * 10 + x) as f32);
+        let t = tile2x2(&img);
+        assert_eq!(t.dim(), (1, 2, 6, 8));
+        assert_eq!(t[[0, 1, 4, 6]], img[[0, 1, 1, 2]]);
+        assert_eq!(t[[0, 0, 2, 7]], img[[0, 0, 2, 3]]);
+    }
+
+    #[test]
+    fn seam_ratio_tells_tileable_from_not() {
+        let n = 64;
+        let tex = crate::material::convert::tests::tileable_texture(n, n);
+        let tileable = Array4::from_shape_vec((1, 1, n, n), tex).unwrap();
+        let r = seam_ratio(&tileable);
+        assert!((0.8..1.25).contains(&r), "tileable: {r}");
+        // The 2x2 tiling of a tileable image is as seamless, and its inner seams are invisible.
+        let rt = seam_ratio(&tile2x2(&tileable));
+        assert!((0.8..1.25).contains(&rt), "tiled: {rt}");
+        // A ramp jumps at the seam.
+        let ramp = Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
+        assert!(seam_ratio(&ramp) > 10.0);
+        // A constant image has no seam.
+        assert!((seam_ratio(&Array4::from_elem((1, 3, 8, 8), 0.4)) - 1.0).abs() < 1e-6);
+        assert_eq!(seam_ratio(&Array4::from_elem((1, 1, 1, 8), 0.4)), 1.0);
+    }
+
+    #[test]
+    fn seam_ratio_of_real_photos() {
+        // Crops of real photos (CC0, scikit-image) are not tileable.
+        for (name, bytes) in [
+            ("gravel", &include_bytes!("../../tests/fixtures/material/gravel_128.png")[..]),
+            ("brick", &include_bytes!("../../tests/fixtures/material/brick_128.png")[..]),
+        ] {
+            let img = decode(bytes, name, &DecodeLimits::default()).unwrap();
+            let t = crate::material::convert::image_tensor(&img, 128);
+            let r = seam_ratio(&t);
+            assert!(r > 1.3, "{name}: {r}");
+            // Mirrored 2x2, the image becomes tileable: the seam joins identical pixels.
+            let m = Array4::from_shape_fn((1, 3, 256, 256), |(_, c, y, x)| {
+                let (yy, xx) = (if y < 128 { y } else { 255 - y }, if x < 128 { x } else { 255 - x });
+                t[[0, c, yy, xx]]
+            });
+            assert!(seam_ratio(&m) < 1.0, "{name} mirrored: {}", seam_ratio(&m));
+        }
+    }
+
+    #[test]
+    fn format_names() {
+        assert_eq!(serde_json::to_string(&MapFormat::Png16).unwrap(), "\"png16\"");
+        assert_eq!(serde_json::from_str::<MapFormat>("\"exr\"").unwrap(), MapFormat::Exr);
+        assert_eq!(serde_json::from_str::<MapFormat>("\"png8\"").unwrap(), MapFormat::Png8);
+        assert_eq!("PNG16".parse::<MapFormat>().unwrap(), MapFormat::Png16);
+        assert!("tiff".parse::<MapFormat>().is_err());
+        assert_eq!(MapFormat::Exr.content_type(), "image/x-exr");
+    }
+}

@@ -31,15 +31,17 @@ def cmd_bench(args: argparse.Namespace) -> None:
     for res in args.res:
         rng = np.random.default_rng(0)
         sample_batch(rng, 4, res)  # warm-up
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         sample_batch(rng, args.n, res)
-        dt = time.perf_counter() - t
-        print(f"{res:4d} px: {args.n / dt:6.1f} materials/s (batch of {args.n}, all families, supersample 2)")
+        dt, dc = time.perf_counter() - t, time.process_time() - c
+        # CPU time is what a shared machine does not distort; wall time is what training sees.
+        print(f"{res:4d} px: {args.n / dc:6.1f} materials per CPU-second ({args.n / dt:6.1f}/s wall; "
+              f"batch of {args.n}, all families, supersample 2, one thread)")
         for fam in FAMILIES:
-            t = time.perf_counter()
+            c = time.process_time()
             for _ in range(args.per):
                 sample(fam, res, rng)
-            print(f"    {fam:10s} {(time.perf_counter() - t) / args.per * 1000:7.1f} ms")
+            print(f"    {fam:10s} {(time.process_time() - c) / args.per * 1000:7.1f} CPU-ms")
 
 
 def main() -> None:

@@ -597,7 +597,9 @@ def _strands(rng: np.random.Generator, res: int, g: int, per_cell: int, length: 
     best_t = np.zeros(u.shape, F32)
     best_id = np.zeros(u.shape, np.int64)
     cover = np.zeros(u.shape, F32)
-    reach = int(np.ceil(length * g)) + 0
+    reach = int(np.ceil(length * g))
+    bend_k = curve / np.sqrt(dir_x * dir_x + dir_y * dir_y)
+    inv_l2 = 1.0 / (dir_x * dir_x + dir_y * dir_y)
     for oy in range(-reach, reach + 1):
         for ox in range(-reach, reach + 1):
             cidx = ((cv + oy) % g) * g + ((cu + ox) % g)
@@ -608,17 +610,13 @@ def _strands(rng: np.random.Generator, res: int, g: int, per_cell: int, length: 
                 dy = v - root_y[sid]
                 dy -= np.round(dy)
                 ddx, ddy = dir_x[sid], dir_y[sid]
-                l2 = ddx * ddx + ddy * ddy
-                t = np.clip((dx * ddx + dy * ddy) / l2, 0.0, 1.0)
-                # bend: offset perpendicular, growing with t^2
-                px = dx - t * ddx + (ddy / np.sqrt(l2)) * curve[sid] * t * t
-                py = dy - t * ddy - (ddx / np.sqrt(l2)) * curve[sid] * t * t
-                d = np.sqrt(px * px + py * py)
-                wdt = width * (1.0 - 0.85 * t)
-                c = np.clip(1.0 - d / wdt, 0.0, 1.0)
-                z = np.where(c > 0, depth[sid] + 0.0, -1.0)
-                take = z > best
-                best = np.where(take, z, best)
+                t = np.clip((dx * ddx + dy * ddy) * inv_l2[sid], 0.0, 1.0)
+                bend = bend_k[sid] * t * t  # offset perpendicular, growing with t^2
+                px = dx - t * ddx + ddy * bend
+                py = dy - t * ddy - ddx * bend
+                c = np.clip(1.0 - np.sqrt(px * px + py * py) / (width * (1.0 - 0.85 * t)), 0.0, 1.0)
+                take = (c > 0) & (depth[sid] > best)
+                best = np.where(take, depth[sid], best)
                 best_t = np.where(take, t, best_t)
                 best_id = np.where(take, sid, best_id)
                 cover = np.where(take, c, cover)
@@ -669,16 +667,16 @@ def marble(rng: np.random.Generator, res: int) -> Fields:
     turb = spectral_noise(rng, res, beta=_u(rng, 2.6, 3.4), fmin=1, fmax=24)
     turb2 = spectral_noise(rng, res, beta=2.0, fmin=4, fmax=48)
     kx, ky = int(rng.integers(1, 3)), int(rng.integers(-2, 3))
-    phase = (kx * u + ky * v) + turb * _u(rng, 0.2, 0.6) + turb2 * _u(rng, 0.01, 0.04)
+    phase = (kx * u + ky * v) + turb * _u(rng, 0.08, 0.25) + turb2 * _u(rng, 0.005, 0.02)
     dist = contour_distance(np.sin(np.pi * phase * int(rng.integers(1, 3))))
     presence = smoothstep(-1.0, 0.5, spectral_noise(rng, res, beta=2.5, fmin=1))
     soft = np.exp(-((dist / _u(rng, 0.01, 0.05)) ** 2)) * presence  # broad cloudy bands
-    crisp = smoothstep(_u(rng, 0.002, 0.006), 0.0, dist) * presence  # sharp veins
-    web_f = spectral_noise(rng, res, beta=3.0, fmin=1, fmax=16, aniso=_u(rng, 2, 5),
+    crisp = smoothstep(_u(rng, 0.003, 0.009), 0.0, dist) * presence  # sharp veins
+    web_f = spectral_noise(rng, res, beta=3.5, fmin=1, fmax=8, aniso=_u(rng, 4, 10),
                            angle=float(np.arctan2(-ky, kx)) + np.pi / 2) + 0.1 * turb2
     web = smoothstep(_u(rng, 0.001, 0.003), 0.0, contour_distance(web_f))  # secondary cracks
     web = web * smoothstep(0.0, 1.5, spectral_noise(rng, res, beta=2.5, fmin=1))
-    vein = np.clip(soft * _u(rng, 0.2, 0.6) + crisp * _u(rng, 0.6, 1.0) + web * _u(rng, 0.2, 0.7), 0, 1)
+    vein = np.clip(soft * _u(rng, 0.2, 0.6) + crisp * _u(rng, 0.7, 1.0) + web * _u(rng, 0.1, 0.5), 0, 1)
     base_hsv, vein_hsv = _pick(rng, MARBLE)
     b = hsv_to_rgb(*(np.asarray(base_hsv, F32) + rng.normal(0, [0.01, 0.03, 0.03]).astype(F32)).clip(0, 1))
     vc = hsv_to_rgb(*(np.asarray(vein_hsv, F32) + rng.normal(0, [0.01, 0.03, 0.03]).astype(F32)).clip(0, 1))

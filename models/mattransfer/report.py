@@ -1,0 +1,318 @@
+"""Quality report of a trained material prior, with no pretrained network involved.
+
+    python -m mattransfer.report --run runs/cpu64                      # every snapshot of the run
+    python -m mattransfer.report --run runs/cpu64 --checkpoint checkpoints/cpu64.pt
+
+Measures, for generated maps against procedural maps (the training distribution):
+  * sliced Wasserstein distance (SWD) of 7x7 patches of a Laplacian pyramid (Karras et al. 2018,
+    ProGAN), per level and averaged, over all 9 channels and per map group, for the trained EMA
+    generator, for the random-init generator (the run's 0-image snapshot) and, as the floor,
+    between two independent procedural sets;
+  * the same SWD over the run's saved snapshots (images seen on the x axis);
+  * tileability of generated samples: wrap-around vs interior neighbour differences.
+Writes report.json, report.md, swd_curve.png and the sample sheets to --out (default <run>/report).
+
+Not measured here: projection and transfer quality on ../shared/samples (map/render L1 after
+projection, gan vs pixel transfer). They run through the ONNX engine of the service; see
+README/TRAINING.md for the state.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image, ImageDraw
+
+from .generator import Generator, GeneratorConfig
+from .procedural import DATASET_VERSION, ProceduralStream
+
+MODELS = Path(__file__).resolve().parents[1]
+GROUPS = {"all": slice(0, 9), "albedo": slice(0, 3), "normal": slice(3, 5), "roughness": slice(5, 6),
+          "specular": slice(6, 9)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Laplacian-pyramid sliced Wasserstein distance
+
+
+def _gauss_kernel(channels: int) -> torch.Tensor:
+    k = torch.tensor([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+    k2 = k[:, None] * k[None, :]
+    return k2.expand(channels, 1, 5, 5).contiguous()
+
+
+def _blur_wrap(x: torch.Tensor) -> torch.Tensor:
+    return F.conv2d(F.pad(x, (2, 2, 2, 2), mode="circular"), _gauss_kernel(x.shape[1]).to(x.dtype), groups=x.shape[1])
+
+
+def laplacian_pyramid(x: torch.Tensor, min_res: int = 16) -> list[torch.Tensor]:
+    """Levels (finest first) of a Laplacian pyramid with wrap-around borders (the maps tile);
+    the last level is the low-pass residual at min_res."""
+    levels = []
+    while x.shape[-1] > min_res:
+        down = _blur_wrap(x)[..., ::2, ::2]
+        up = torch.zeros_like(x)
+        up[..., ::2, ::2] = down * 4
+        levels.append(x - _blur_wrap(up))
+        x = down
+    levels.append(x)
+    return levels
+
+
+def patch_descriptors(level: torch.Tensor, per_image: int, gen: torch.Generator, size: int = 7
+                      ) -> torch.Tensor:
+    """Random size x size patches (wrap-around) of [N, C, H, W] -> [N * per_image, C * size^2]."""
+    n, c, h, w = level.shape
+    oy = torch.randint(0, h, (n, per_image), generator=gen)
+    ox = torch.randint(0, w, (n, per_image), generator=gen)
+    ar = torch.arange(size)
+    iy = (oy[..., None] + ar) % h  # [n, p, s]
+    ix = (ox[..., None] + ar) % w
+    bi = torch.arange(n)[:, None, None, None]
+    x = level.permute(0, 2, 3, 1)  # n h w c
+    patches = x[bi, iy[:, :, :, None], ix[:, :, None, :]]  # n p s s c
+    return patches.reshape(n * per_image, -1)
+
+
+def sliced_wasserstein(a: torch.Tensor, b: torch.Tensor, gen: torch.Generator, dirs: int = 128,
+                       repeats: int = 4) -> float:
+    """Mean over random unit directions of the W1 distance between the 1-D projections."""
+    n = min(a.shape[0], b.shape[0])
+    a, b = a[:n], b[:n]
+    dists = []
+    for _ in range(repeats):
+        d = torch.randn(a.shape[1], dirs, generator=gen, dtype=a.dtype)
+        d = d / d.norm(dim=0, keepdim=True)
+        pa = torch.sort(a @ d, dim=0).values
+        pb = torch.sort(b @ d, dim=0).values
+        dists.append((pa - pb).abs().mean().item())
+    return float(np.mean(dists))
+
+
+def swd_report(fake: torch.Tensor, real: torch.Tensor, seed: int = 0, per_image: int = 64
+               ) -> dict[str, Any]:
+    """SWD x 1e3 per pyramid level and averaged, for all channels and per map group.
+
+    Descriptors of both sets are normalised per channel with the statistics of the *real* set
+    (so a shift of the mean colour counts, unlike ProGAN's per-set normalisation)."""
+    out: dict[str, Any] = {}
+    for name, sl in GROUPS.items():
+        gen = torch.Generator().manual_seed(seed)
+        lf = laplacian_pyramid(fake[:, sl].double())
+        lr = laplacian_pyramid(real[:, sl].double())
+        per_level = []
+        for a, b in zip(lf, lr):
+            da = patch_descriptors(a, per_image, gen)
+            db = patch_descriptors(b, per_image, gen)
+            c = a.shape[1]
+            db_ = db.view(db.shape[0], -1, c)
+            mu = db_.mean(dim=(0, 1))
+            sd = db_.std(dim=(0, 1)) + 1e-8
+            da = ((da.view(da.shape[0], -1, c) - mu) / sd).reshape(da.shape[0], -1)
+            db = ((db_ - mu) / sd).reshape(db.shape[0], -1)
+            per_level.append(1e3 * sliced_wasserstein(da, db, gen))
+        out[name] = {"levels": per_level, "mean": float(np.mean(per_level))}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# tileability
+
+
+def seam_stats(maps: torch.Tensor) -> dict[str, float]:
+    """Wrap-around vs interior neighbour differences of [N, 9, R, R] maps.
+
+    ratio: mean |difference| across the wrap-around pairs / mean across interior pairs (about 1
+    for a seamless tile, >> 1 with a seam); z: the wrap pairs' z-score among all pairs, per image
+    and axis (max reported)."""
+    x = maps.double()
+    ratios, zs = [], []
+    for dim in (2, 3):
+        d = (torch.roll(x, -1, dims=dim) - x).abs()
+        per = d.mean(dim=(1, 5 - dim))  # [N, pairs]
+        interior, seam = per[:, :-1], per[:, -1]
+        ratios.append((seam / interior.mean(dim=1)).mean().item())
+        zs.append(((seam - interior.mean(1)) / (interior.std(1) + 1e-9)).max().item())
+    return {"seam_ratio": float(np.mean(ratios)), "max_seam_z": float(np.max(zs))}
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def load_generator(path: Path) -> tuple[Generator, dict[str, Any]]:
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    g = Generator(GeneratorConfig(**ck["config"]))
+    g.load_state_dict(ck["g_ema"])
+    return g.eval(), ck.get("training", {})
+
+
+@torch.no_grad()
+def generate(g: Generator, n: int, seed: int, batch: int = 32) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    for i in range(0, n, batch):
+        b = min(batch, n - i)
+        z = torch.randn(b, g.style_dim, generator=gen)
+        noises = [torch.randn(b, *s[1:], generator=gen) for s in g.noise_shapes]
+        w = g.mapping(z)
+        out.append(g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float())
+    return torch.cat(out)
+
+
+def procedural(n: int, res: int, seed: int, families=None) -> torch.Tensor:
+    return torch.from_numpy(ProceduralStream(seed, res, families).next(n))
+
+
+def _curve_png(points: list[tuple[int, float]], floor: float, path: Path) -> None:
+    w, h, m = 640, 320, 50
+    im = Image.new("RGB", (w, h), (255, 255, 255))
+    dr = ImageDraw.Draw(im)
+    if not points:
+        im.save(path)
+        return
+    xs = [p[0] for p in points]
+    ys = [p[1] for p in points] + [floor]
+    x0, x1 = min(xs), max(max(xs), 1)
+    y1 = max(ys) * 1.05
+    sx = lambda x: m + (x - x0) / max(x1 - x0, 1) * (w - 2 * m)  # noqa: E731
+    sy = lambda y: h - m - y / y1 * (h - 2 * m)  # noqa: E731
+    dr.line([(m, h - m), (w - m, h - m)], fill=(0, 0, 0))
+    dr.line([(m, m), (m, h - m)], fill=(0, 0, 0))
+    dr.line([(m, sy(floor)), (w - m, sy(floor))], fill=(0, 150, 0))
+    dr.text((w - m - 150, sy(floor) - 12), "procedural vs procedural", fill=(0, 150, 0))
+    dr.line([(sx(x), sy(y)) for x, y in points], fill=(200, 0, 0), width=2)
+    for x, y in points:
+        dr.ellipse([sx(x) - 3, sy(y) - 3, sx(x) + 3, sy(y) + 3], fill=(200, 0, 0))
+    dr.text((m, 10), "SWD x1e3 (Laplacian patches, all maps) vs images seen", fill=(0, 0, 0))
+    dr.text((m - 40, m - 5), f"{y1:.0f}", fill=(0, 0, 0))
+    dr.text((m - 10, h - m + 5), f"{x0}", fill=(0, 0, 0))
+    dr.text((w - m - 40, h - m + 5), f"{x1}", fill=(0, 0, 0))
+    im.save(path)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.report")
+    ap.add_argument("--run", help="run directory with snapshots/ (default runs/cpu64)",
+                    default=str(MODELS / "runs" / "cpu64"))
+    ap.add_argument("--checkpoint", help="trained generator (default: the run's newest snapshot)")
+    ap.add_argument("--random-init", help="random-init generator (default: the run's 0-image snapshot)")
+    ap.add_argument("--n", type=int, default=256, help="maps per set")
+    ap.add_argument("--curve-n", type=int, default=128, help="maps per snapshot on the curve")
+    ap.add_argument("--max-curve-points", type=int, default=12)
+    ap.add_argument("--out", help="output folder (default: <run>/report)")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    out = Path(a.out) if a.out else Path(a.run) / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    snaps = sorted(Path(a.run, "snapshots").glob("g_ema_*.pt"))
+    images_of = lambda p: int(re.findall(r"(\d+)", p.stem)[-1])  # noqa: E731
+    trained_path = Path(a.checkpoint) if a.checkpoint else (snaps[-1] if snaps else None)
+    init_path = Path(a.random_init) if a.random_init else (snaps[0] if snaps and images_of(snaps[0]) == 0 else None)
+    if trained_path is None:
+        raise SystemExit("no generator: pass --checkpoint or a --run with snapshots/")
+    g, meta = load_generator(trained_path)
+    res = g.cfg.resolution
+    families = meta.get("families")
+    print(f"[report] trained {trained_path} ({meta.get('images_seen')} images), {res} px, n={a.n}")
+
+    real = procedural(a.n, res, seed=10_001, families=families)
+    real2 = procedural(a.n, res, seed=10_002, families=families)
+    results: dict[str, Any] = {"dataset": DATASET_VERSION, "resolution": res, "n": a.n,
+                               "trained": {"path": str(trained_path), "training": meta}}
+    fake = generate(g, a.n, seed=1)
+    results["trained"]["swd"] = swd_report(fake, real)
+    results["trained"]["tiling"] = seam_stats(fake)
+    results["floor"] = {"swd": swd_report(real2, real), "tiling": seam_stats(real2)}
+    if init_path is not None:
+        g0, meta0 = load_generator(init_path)
+        fake0 = generate(g0, a.n, seed=1)
+        results["random_init"] = {"path": str(init_path), "swd": swd_report(fake0, real),
+                                  "tiling": seam_stats(fake0)}
+    else:
+        g0 = Generator(g.cfg).eval()
+        fake0 = generate(g0, a.n, seed=1)
+        results["random_init"] = {"path": "fresh Generator(config), torch default seed",
+                                  "swd": swd_report(fake0, real), "tiling": seam_stats(fake0)}
+
+    # Curve over the run's snapshots (evenly thinned).
+    curve = []
+    if snaps:
+        pick = snaps if len(snaps) <= a.max_curve_points else [
+            snaps[int(round(i))] for i in np.linspace(0, len(snaps) - 1, a.max_curve_points)]
+        real_c = real[: a.curve_n]
+        for p in pick:
+            gs, _ = load_generator(p)
+            s = swd_report(generate(gs, a.curve_n, seed=1), real_c)
+            curve.append({"images": images_of(p), "swd_all": s["all"]["mean"],
+                          **{f"swd_{k}": v["mean"] for k, v in s.items() if k != "all"}})
+            print(f"[report] snapshot {p.name}: SWD {s['all']['mean']:.1f}")
+        floor_c = swd_report(real2[: a.curve_n], real_c)["all"]["mean"]
+        _curve_png([(c["images"], c["swd_all"]) for c in curve], floor_c, out / "swd_curve.png")
+        results["curve"] = {"n": a.curve_n, "floor": floor_c, "points": curve}
+
+    # Sheets: trained, random init, procedural.
+    from .procedural.preview import COLUMNS, material_row, sheet
+    for name, maps in (("trained", fake), ("random_init", fake0), ("procedural", real)):
+        rows = [(str(i), material_row(m)) for i, m in enumerate(maps[:8].numpy())]
+        sheet(rows, str(out / f"samples_{name}.png"), header=COLUMNS, label_width=30)
+    (out / "report.json").write_text(json.dumps(results, indent=2))
+    (out / "report.md").write_text(markdown(results))
+    print((out / "report.md").read_text())
+
+
+def markdown(r: dict[str, Any]) -> str:
+    t = r["trained"]
+    meta = t.get("training", {})
+    lines = [
+        "# Material prior: quality report",
+        "",
+        f"Generated by `python -m mattransfer.report`. Dataset {r['dataset']}, {r['resolution']} px, "
+        f"{r['n']} maps per set. Trained generator: `{Path(t['path']).name}`, "
+        f"{meta.get('images_seen', '?')} images, {meta.get('steps', '?')} steps, {meta.get('date', '?')}.",
+        "",
+        "## Sliced Wasserstein distance to procedural maps (x1e3, lower is better)",
+        "",
+        "Laplacian pyramid with wrap-around borders, 7x7 patches, 64 per map and level, descriptors",
+        "normalised with the procedural set's channel statistics, 4 x 128 random directions.",
+        "",
+        "| generator | all maps | albedo | normal | roughness | specular | levels (all maps, fine to coarse) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, key in (("trained (EMA)", "trained"), ("random init", "random_init"),
+                       ("procedural vs procedural (floor)", "floor")):
+        s = r[key]["swd"]
+        lv = ", ".join(f"{x:.0f}" for x in s["all"]["levels"])
+        lines.append(f"| {label} | {s['all']['mean']:.1f} | {s['albedo']['mean']:.1f} | "
+                     f"{s['normal']['mean']:.1f} | {s['roughness']['mean']:.1f} | "
+                     f"{s['specular']['mean']:.1f} | {lv} |")
+    lines += ["", "## Tileability of samples", "",
+              "seam ratio: mean |difference| of the wrap-around neighbour pairs over that of interior pairs",
+              "(1 = seamless); max z: the largest z-score of a wrap pair among all pairs of an image.", "",
+              "| generator | seam ratio | max z |", "|---|---|---|"]
+    for label, key in (("trained (EMA)", "trained"), ("random init", "random_init"), ("procedural", "floor")):
+        tl = r[key]["tiling"]
+        lines.append(f"| {label} | {tl['seam_ratio']:.3f} | {tl['max_seam_z']:.2f} |")
+    if r.get("curve"):
+        lines += ["", "## Over training (EMA snapshots)", "",
+                  f"{r['curve']['n']} maps per point; floor {r['curve']['floor']:.1f}. Plot: `swd_curve.png`.", "",
+                  "| images seen | SWD all | albedo | normal | roughness | specular |", "|---|---|---|---|---|---|"]
+        for c in r["curve"]["points"]:
+            lines.append(f"| {c['images']} | {c['swd_all']:.1f} | {c['swd_albedo']:.1f} | {c['swd_normal']:.1f} | "
+                         f"{c['swd_roughness']:.1f} | {c['swd_specular']:.1f} |")
+    lines += ["", "## Not in this report", "",
+              "Projection quality (map and render L1 after projection on `../shared/samples`) and transfer",
+              "comparisons (`gan` vs `pixel` prior) need the ONNX engine of the service, which was not ready",
+              "when this script was written; they are left out.", "",
+              "Sheets: `samples_trained.png`, `samples_random_init.png`, `samples_procedural.png`.", ""]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""The trainer: one step runs with finite losses, checkpoints resume bit-identically, and the
+exported checkpoint loads into the bundle's generator."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from mattransfer.discriminator import Discriminator, DiscriminatorConfig
+from mattransfer.generator import Generator, GeneratorConfig, load_rosinality
+from mattransfer.train import Run, TrainConfig, Trainer, export_generator, tiled_crop
+
+MODELS = Path(__file__).resolve().parents[1]
+
+
+def tiny_config(tmp_path: Path, **kw) -> TrainConfig:
+    base = dict(name="tiny", generator=dict(resolution=16, style_dim=32, n_mlp=2, channel_base=256,
+                                            channel_max=32),
+                discriminator=dict(channel_base=256, channel_max=32), batch=4, d_reg_every=2,
+                g_reg_every=2, sample_every_steps=0, snapshot_every_images=10 ** 9, log_every_steps=1,
+                supersample=1, run_dir=str(tmp_path / "run"))
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def params_equal(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_one_step_finite(tmp_path, bf16):
+    t = Trainer(tiny_config(tmp_path, bf16=bf16))
+    before = [p.detach().clone() for p in t.g.parameters()]
+    logs = t.step()  # step 0 runs both regularisers too
+    assert {"d_loss", "g_loss", "r1", "path_penalty"} <= set(logs)
+    assert all(torch.isfinite(torch.tensor(v)) for v in logs.values())
+    assert any(not torch.equal(a, b) for a, b in zip(before, t.g.parameters()))
+    assert t.images == 4 and t.step_count == 1
+
+
+def test_checkpoint_resume_is_bit_identical(tmp_path):
+    cfg = tiny_config(tmp_path)
+    # Uninterrupted: 5 steps.
+    a = Run(cfg)
+    a.dir.mkdir(parents=True)
+    for _ in range(3):
+        a.trainer.step()
+    a.save()
+    logs_a = [a.trainer.step() for _ in range(2)]  # includes a regularisation step
+    # Restarted from the file in a fresh process-like state (different global RNG state).
+    torch.manual_seed(12345)
+    b = Run(cfg)
+    assert b.resume_if_possible()
+    assert b.trainer.step_count == 3 and b.trainer.images == 12
+    logs_b = [b.trainer.step() for _ in range(2)]
+    assert logs_a == logs_b
+    for m in ("g", "d", "g_ema"):
+        assert params_equal(getattr(a.trainer, m), getattr(b.trainer, m)), m
+    assert torch.equal(a.trainer.mean_path_length, b.trainer.mean_path_length)
+
+
+def test_run_cli_writes_logs_samples_and_exports(tmp_path):
+    cfg = tiny_config(tmp_path, sample_every_steps=2, snapshot_every_images=8)
+    Run(cfg).run(max_images=12)
+    run_dir = Path(cfg.run_dir)
+    lines = [json.loads(x) for x in (run_dir / "log.jsonl").read_text().splitlines()]
+    assert lines[0]["event"] == "start" and lines[-1]["event"] == "stop"
+    assert any("d_loss" in x for x in lines)
+    assert list((run_dir / "samples").glob("step_*.png"))
+    snaps = sorted((run_dir / "snapshots").glob("g_ema_*.pt"))
+    assert snaps[0].name == "g_ema_000000000.pt" and len(snaps) >= 2
+    # Continuing the same run picks up where it stopped.
+    Run(cfg).run(max_images=20)
+    lines = [json.loads(x) for x in (run_dir / "log.jsonl").read_text().splitlines()]
+    assert [x for x in lines if x.get("event") == "resume"][0]["images"] == 12
+    # Export: rosinality format the exporter reads (g_ema + config + training metadata).
+    out = tmp_path / "g.pt"
+    meta = export_generator(run_dir, out)
+    assert meta["images_seen"] == 20 and meta["dataset"].startswith("procedural-")
+    ck = torch.load(out, weights_only=False)
+    g = Generator(GeneratorConfig(**ck["config"]))
+    load_rosinality(g, str(out))
+    with torch.no_grad():
+        y = g(torch.randn(2, g.style_dim))
+    assert y.shape == (2, 9, 16, 16) and y.abs().max() <= 1
+
+
+def test_tiled_crop_wraps_and_is_differentiable():
+    x = torch.arange(2 * 1 * 8 * 8, dtype=torch.float32).reshape(2, 1, 8, 8).requires_grad_(True)
+    y = tiled_crop(x, 8)
+    for i in range(2):  # a full-size crop of the 2x2 tiling is a circular shift
+        assert any(torch.equal(y[i], torch.roll(x[i], (dy, dx), (1, 2)))
+                   for dy in range(8) for dx in range(8))
+    y.sum().backward()
+    assert torch.equal(x.grad, torch.ones_like(x))
+    assert tiled_crop(x, 4).shape == (2, 1, 4, 4)
+
+
+def test_discriminator_shapes():
+    d = Discriminator(DiscriminatorConfig(resolution=32, channel_base=256, channel_max=32))
+    assert d(torch.randn(5, 9, 32, 32)).shape == (5, 1)
+
+
+@pytest.mark.parametrize("name", ["train_cpu64.json", "train_gpu128.json"])
+def test_shipped_configs_parse(name):
+    cfg = TrainConfig.load(MODELS / "configs" / name)
+    assert cfg.gcfg.resolution in (64, 128) and cfg.crop_size <= cfg.gcfg.resolution
+    Discriminator(cfg.dcfg)  # builds
+
+
+def test_new_run_from_committed_generator(tmp_path):
+    cfg = tiny_config(tmp_path)
+    Run(cfg).run(max_images=8)
+    ckpt = tmp_path / "g.pt"
+    export_generator(Path(cfg.run_dir), ckpt)
+    cfg2 = tiny_config(tmp_path, run_dir=str(tmp_path / "run2"))
+    r = Run(cfg2)
+    r.run(max_images=12, init_generator=str(ckpt))
+    meta = torch.load(Path(cfg2.run_dir) / "checkpoint.pt", weights_only=False)["training"]
+    assert meta["images_seen"] == 12 and meta["initialised_from"]["images_seen"] == 8

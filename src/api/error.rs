@@ -1,0 +1,265 @@
+//! The one error type of the HTTP API: each variant has a stable `code`, an HTTP status and a message naming the field.
+
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde::Serialize;
+
+use crate::jobs::intake::IntakeError;
+use crate::jobs::spec::SpecErrorKind;
+use crate::jobs::{JobState, ServiceError};
+use crate::material::MaterialError;
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ApiError {
+    #[error("`{field}`: {message}")]
+    InvalidSpec { field: String, message: String },
+    #[error("`{field}`: {message}")]
+    UnknownField { field: String, message: String },
+    #[error("`{field}`: {message}")]
+    MissingField { field: String, message: String },
+    #[error("`{field}`: uploaded more than once (`target` and `target0` are the same field, as are `target_mask` and `target_mask0`)")]
+    DuplicateField { field: String },
+    #[error("the multipart body could not be read: {0}")]
+    InvalidMultipart(String),
+    #[error("{0}")]
+    UnsupportedMediaType(String),
+    #[error("{message}")]
+    UnknownFormat { field: String, message: String },
+    #[error("{message}")]
+    InvalidImage { field: String, message: String },
+    #[error("{message}")]
+    UnsupportedImage { field: String, message: String },
+    #[error("{message}")]
+    ImageTooLarge { field: String, message: String },
+    #[error("the request body is larger than the limit of {limit} bytes (server flag --max-upload-bytes)")]
+    PayloadTooLarge { limit: u64 },
+    #[error("`{field}`: {message}")]
+    InvalidQuery { field: String, message: String },
+    #[error("the job queue is full ({capacity} jobs waiting); retry after {retry_after_secs} s")]
+    QueueFull { capacity: usize, retry_after_secs: u64 },
+    #[error("no job with id `{0}`")]
+    JobNotFound(String),
+    #[error("job `{id}` has no file `{name}`")]
+    FileNotFound { id: String, name: String },
+    #[error("no route for {0}")]
+    RouteNotFound(String),
+    #[error("{method} is not allowed on {path}")]
+    MethodNotAllowed { method: String, path: String },
+    #[error("the job is {0}; it has not finished yet")]
+    JobNotFinished(JobState),
+    #[error("{0}")]
+    Conflict(String),
+    #[error("the server is shutting down; retry later")]
+    ShuttingDown,
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+/// Every `code` the API can answer with. `proto/openapi.yaml` lists the same set; a test
+/// keeps them equal. Never rename one: clients switch on them.
+pub const ERROR_CODES: &[&str] = &[
+    "invalid_spec",
+    "unknown_field",
+    "missing_field",
+    "duplicate_field",
+    "invalid_multipart",
+    "unsupported_media_type",
+    "unknown_format",
+    "invalid_image",
+    "unsupported_image",
+    "image_too_large",
+    "payload_too_large",
+    "invalid_query",
+    "queue_full",
+    "job_not_found",
+    "file_not_found",
+    "route_not_found",
+    "method_not_allowed",
+    "job_not_finished",
+    "conflict",
+    "shutting_down",
+    "internal_error",
+];
+
+/// The body of every error response.
+#[derive(Debug, Clone, Serialize)]
+pub struct ErrorBody {
+    pub code: &'static str,
+    pub message: String,
+    /// The request field at fault, when there is one (`spec.transfer.lr`, `target1`, ...).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+}
+
+impl ApiError {
+    pub fn code(&self) -> &'static str {
+        match self {
+            ApiError::InvalidSpec { .. } => "invalid_spec",
+            ApiError::UnknownField { .. } => "unknown_field",
+            ApiError::MissingField { .. } => "missing_field",
+            ApiError::DuplicateField { .. } => "duplicate_field",
+            ApiError::InvalidMultipart(_) => "invalid_multipart",
+            ApiError::UnsupportedMediaType(_) => "unsupported_media_type",
+            ApiError::UnknownFormat { .. } => "unknown_format",
+            ApiError::InvalidImage { .. } => "invalid_image",
+            ApiError::UnsupportedImage { .. } => "unsupported_image",
+            ApiError::ImageTooLarge { .. } => "image_too_large",
+            ApiError::PayloadTooLarge { .. } => "payload_too_large",
+            ApiError::InvalidQuery { .. } => "invalid_query",
+            ApiError::QueueFull { .. } => "queue_full",
+            ApiError::JobNotFound(_) => "job_not_found",
+            ApiError::FileNotFound { .. } => "file_not_found",
+            ApiError::RouteNotFound(_) => "route_not_found",
+            ApiError::MethodNotAllowed { .. } => "method_not_allowed",
+            ApiError::JobNotFinished(_) => "job_not_finished",
+            ApiError::Conflict(_) => "conflict",
+            ApiError::ShuttingDown => "shutting_down",
+            ApiError::Internal(_) => "internal_error",
+        }
+    }
+
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::InvalidSpec { .. }
+            | ApiError::UnknownField { .. }
+            | ApiError::MissingField { .. }
+            | ApiError::DuplicateField { .. }
+            | ApiError::InvalidImage { .. }
+            | ApiError::UnsupportedImage { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::InvalidMultipart(_) | ApiError::InvalidQuery { .. } => StatusCode::BAD_REQUEST,
+            ApiError::UnsupportedMediaType(_) | ApiError::UnknownFormat { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::ImageTooLarge { .. } | ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::JobNotFound(_) | ApiError::FileNotFound { .. } | ApiError::RouteNotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::MethodNotAllowed { .. } => StatusCode::METHOD_NOT_ALLOWED,
+            ApiError::JobNotFinished(_) | ApiError::Conflict(_) => StatusCode::CONFLICT,
+            ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            ApiError::InvalidSpec { field, .. }
+            | ApiError::UnknownField { field, .. }
+            | ApiError::MissingField { field, .. }
+            | ApiError::DuplicateField { field }
+            | ApiError::UnknownFormat { field, .. }
+            | ApiError::InvalidImage { field, .. }
+            | ApiError::UnsupportedImage { field, .. }
+            | ApiError::ImageTooLarge { field, .. }
+            | ApiError::InvalidQuery { field, .. } => Some(field),
+            _ => None,
+        }
+    }
+
+    pub fn body(&self) -> ErrorBody {
+        ErrorBody { code: self.code(), message: self.to_string(), field: self.field().map(str::to_string) }
+    }
+
+    /// One value of every variant, for the contract test and the snapshots.
+    pub fn examples() -> Vec<ApiError> {
+        let f = |s: &str| s.to_string();
+        vec![
+            ApiError::InvalidSpec { field: f("spec.transfer.lr"), message: f("2 is out of range; a learning rate must be > 0 and <= 1") },
+            ApiError::UnknownField { field: f("texture"), message: f("unknown upload field") },
+            ApiError::MissingField { field: f("target"), message: f("at least one target photo is required") },
+            ApiError::DuplicateField { field: f("target0") },
+            ApiError::InvalidMultipart(f("incomplete field data")),
+            ApiError::UnsupportedMediaType(f("POST /jobs takes multipart/form-data")),
+            ApiError::UnknownFormat { field: f("albedo"), message: f("`albedo`: the file is not a PNG, JPEG, BMP or OpenEXR image") },
+            ApiError::InvalidImage { field: f("normal"), message: f("`normal`: the image could not be read") },
+            ApiError::UnsupportedImage { field: f("normal"), message: f("`normal`: the normal map is grayscale") },
+            ApiError::ImageTooLarge { field: f("target0"), message: f("`target0`: the image is 100000x100000 pixels") },
+            ApiError::PayloadTooLarge { limit: 1024 },
+            ApiError::InvalidQuery { field: f("state"), message: f("unknown state `done`") },
+            ApiError::QueueFull { capacity: 8, retry_after_secs: 30 },
+            ApiError::JobNotFound(f("4b0c1f4e-0000-4000-8000-000000000000")),
+            ApiError::FileNotFound { id: f("4b0c1f4e-0000-4000-8000-000000000000"), name: f("albedo.png") },
+            ApiError::RouteNotFound(f("GET /nope")),
+            ApiError::MethodNotAllowed { method: f("PUT"), path: f("/jobs") },
+            ApiError::JobNotFinished(JobState::Running),
+            ApiError::Conflict(f("the job is already succeeded")),
+            ApiError::ShuttingDown,
+            ApiError::Internal(f("database is locked")),
+        ]
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        if self.status().is_server_error() {
+            tracing::error!(code = self.code(), "{self}");
+        }
+        let mut resp = (self.status(), axum::Json(self.body())).into_response();
+        let retry = match &self {
+            ApiError::QueueFull { retry_after_secs, .. } => Some(*retry_after_secs),
+            ApiError::ShuttingDown => Some(5),
+            _ => None,
+        };
+        if let Some(secs) = retry {
+            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(secs));
+        }
+        resp
+    }
+}
+
+impl From<MaterialError> for ApiError {
+    fn from(e: MaterialError) -> Self {
+        let field = e.field().unwrap_or("").to_string();
+        let message = e.to_string();
+        match e {
+            MaterialError::UnknownFormat { .. } => ApiError::UnknownFormat { field, message },
+            MaterialError::Corrupt { .. } => ApiError::InvalidImage { field, message },
+            MaterialError::TooLarge { .. } => ApiError::ImageTooLarge { field, message },
+            MaterialError::Unsupported { .. } => ApiError::UnsupportedImage { field, message },
+            MaterialError::Encode { .. } => ApiError::Internal(message),
+        }
+    }
+}
+
+impl From<IntakeError> for ApiError {
+    fn from(e: IntakeError) -> Self {
+        match e {
+            IntakeError::Spec(s) => match s.kind {
+                SpecErrorKind::Invalid => ApiError::InvalidSpec { field: s.field, message: s.message },
+                SpecErrorKind::UnknownField => ApiError::UnknownField { field: s.field, message: s.message },
+                SpecErrorKind::MissingInput => ApiError::MissingField { field: s.field, message: s.message },
+            },
+            IntakeError::Image(m) => m.into(),
+            IntakeError::UnknownField { field, message } => ApiError::UnknownField { field, message },
+            IntakeError::DuplicateField { field } => ApiError::DuplicateField { field },
+            IntakeError::MissingField { field, message } => ApiError::MissingField { field, message },
+        }
+    }
+}
+
+impl From<ServiceError> for ApiError {
+    fn from(e: ServiceError) -> Self {
+        match e {
+            ServiceError::NotFound(id) => ApiError::JobNotFound(id),
+            ServiceError::QueueFull { capacity, retry_after_secs } => ApiError::QueueFull { capacity, retry_after_secs },
+            ServiceError::NotFinished(s) => ApiError::JobNotFinished(s),
+            ServiceError::AlreadyFinished(s) => ApiError::Conflict(format!("the job is already {s}")),
+            ServiceError::ShuttingDown => ApiError::ShuttingDown,
+            ServiceError::Storage(e) => ApiError::Internal(format!("{e:#}")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_code_has_an_example_and_the_table_is_complete() {
+        let mut from_examples: Vec<&str> = ApiError::examples().iter().map(|e| e.code()).collect();
+        from_examples.sort();
+        let mut table = ERROR_CODES.to_vec();
+        table.sort();
+        assert_eq!(from_examples, table);
+        for e in ApiError::examples() {
+            assert!(e.status().is_client_error() || e.status().is_server_error(), "{e:?}");
+        }
+    }
+}

@@ -1,0 +1,161 @@
+//! Results as resources: the result links, single output files with their content type, and a ZIP of everything.
+
+use std::io::Write;
+use std::path::{Component, Path as FsPath, PathBuf};
+
+use axum::body::Body;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderValue};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use tokio_util::io::ReaderStream;
+
+use super::resource::{ResultFileView, ResultResource};
+use super::{ApiError, AppState};
+use crate::jobs::{JobRecord, JobState};
+
+fn load(app: &AppState, id: &str) -> Result<JobRecord, ApiError> {
+    app.service().store().get(id).map_err(|e| ApiError::Internal(e.to_string()))?.ok_or_else(|| ApiError::JobNotFound(id.into()))
+}
+
+/// Results exist only for succeeded jobs; say why otherwise.
+fn require_succeeded(job: &JobRecord) -> Result<(), ApiError> {
+    match job.state {
+        JobState::Succeeded => Ok(()),
+        JobState::Queued | JobState::Running => Err(ApiError::JobNotFinished(job.state)),
+        other => Err(ApiError::Conflict(format!("the job is {other}; it has no result (previews stay under /jobs/{}/files/)", job.id))),
+    }
+}
+
+pub(super) async fn result(State(app): State<AppState>, Path(id): Path<String>) -> Result<Json<ResultResource>, ApiError> {
+    let job = load(&app, &id)?;
+    require_succeeded(&job)?;
+    let out = app.service().layout().outputs(&id);
+    let files = job
+        .files
+        .iter()
+        .map(|f| ResultFileView {
+            name: f.name.clone(),
+            media_type: f.media_type.clone(),
+            kind: f.kind.clone(),
+            url: format!("/jobs/{id}/files/{}", f.name),
+            bytes: std::fs::metadata(out.join(&f.name)).ok().map(|m| m.len()),
+        })
+        .collect();
+    Ok(Json(ResultResource { job_id: id.clone(), files, zip: format!("/jobs/{id}/result.zip"), summary: job.summary }))
+}
+
+/// A relative path with plain components only: no `..`, no root, no drive, no backslashes.
+fn safe_relative(name: &str) -> Option<PathBuf> {
+    if name.is_empty() || name.contains('\\') || name.contains('\0') {
+        return None;
+    }
+    let p = PathBuf::from(name);
+    p.components().all(|c| matches!(c, Component::Normal(_))).then_some(p)
+}
+
+pub fn media_type_for(name: &str) -> &'static str {
+    let ext = name.rsplit_once('.').map(|(_, e)| e.to_ascii_lowercase()).unwrap_or_default();
+    match ext.as_str() {
+        "png" => "image/png",
+        "jpg" | "jpeg" => "image/jpeg",
+        "exr" => "image/x-exr",
+        "json" => "application/json",
+        "txt" | "log" => "text/plain; charset=utf-8",
+        "zip" => "application/zip",
+        _ => "application/octet-stream",
+    }
+}
+
+async fn send_file(path: &FsPath, media_type: &str, download_name: Option<&str>) -> Result<Response, std::io::Error> {
+    let file = tokio::fs::File::open(path).await?;
+    let len = file.metadata().await?.len();
+    let mut resp = Body::from_stream(ReaderStream::new(file)).into_response();
+    let h = resp.headers_mut();
+    h.insert(header::CONTENT_TYPE, HeaderValue::from_str(media_type).unwrap_or(HeaderValue::from_static("application/octet-stream")));
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(len));
+    if let Some(name) = download_name {
+        if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
+            h.insert(header::CONTENT_DISPOSITION, v);
+        }
+    }
+    Ok(resp)
+}
+
+/// Any file under the job's outputs: the listed results, and previews while the job runs.
+pub(super) async fn file(State(app): State<AppState>, Path((id, name)): Path<(String, String)>) -> Result<Response, ApiError> {
+    let job = load(&app, &id)?;
+    let not_found = || ApiError::FileNotFound { id: id.clone(), name: name.clone() };
+    let rel = safe_relative(&name).ok_or_else(not_found)?;
+    let path = app.service().layout().outputs(&id).join(rel);
+    if !tokio::fs::metadata(&path).await.map(|m| m.is_file()).unwrap_or(false) {
+        return Err(not_found());
+    }
+    let media_type = job.files.iter().find(|f| f.name == name).map(|f| f.media_type.clone());
+    let media_type = media_type.unwrap_or_else(|| media_type_for(&name).to_string());
+    send_file(&path, &media_type, None).await.map_err(|_| not_found())
+}
+
+pub(super) async fn result_zip(State(app): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let job = load(&app, &id)?;
+    require_succeeded(&job)?;
+    let layout = app.service().layout().clone();
+    let zip_path = layout.result_zip(&id);
+    if !zip_path.is_file() {
+        let (outputs, target) = (layout.outputs(&id), zip_path.clone());
+        tokio::task::spawn_blocking(move || write_zip(&outputs, &target))
+            .await
+            .map_err(|e| ApiError::Internal(format!("zip task: {e}")))?
+            .map_err(|e| ApiError::Internal(format!("writing the zip: {e:#}")))?;
+    }
+    send_file(&zip_path, "application/zip", Some(&format!("{id}.zip"))).await.map_err(|e| ApiError::Internal(format!("reading the zip: {e}")))
+}
+
+/// Zip every file under `dir` (relative names, sorted) into `target`, via a temporary file and a
+/// rename so a concurrent request never serves half an archive.
+fn write_zip(dir: &FsPath, target: &FsPath) -> anyhow::Result<()> {
+    let mut files = Vec::new();
+    collect_files(dir, dir, &mut files)?;
+    files.sort();
+    let tmp = target.with_extension(format!("zip.tmp{}", std::process::id()));
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(&tmp)?);
+    for rel in &files {
+        // PNG and EXR are compressed already; deflating them again only costs time.
+        let stored = matches!(media_type_for(rel), "image/png" | "image/jpeg" | "image/x-exr");
+        let method = if stored { zip::CompressionMethod::Stored } else { zip::CompressionMethod::Deflated };
+        let opts = zip::write::SimpleFileOptions::default().compression_method(method).large_file(true);
+        zip.start_file(rel.as_str(), opts)?;
+        let mut f = std::fs::File::open(dir.join(rel))?;
+        std::io::copy(&mut f, &mut zip)?;
+    }
+    zip.finish()?.flush()?;
+    std::fs::rename(&tmp, target)?;
+    Ok(())
+}
+
+fn collect_files(root: &FsPath, dir: &FsPath, out: &mut Vec<String>) -> std::io::Result<()> {
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let path = entry.path();
+        if entry.file_type()?.is_dir() {
+            collect_files(root, &path, out)?;
+        } else if let Ok(rel) = path.strip_prefix(root) {
+            out.push(rel.to_string_lossy().replace('\\', "/"));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_plain_relative_names_are_served() {
+        assert!(safe_relative("albedo.png").is_some());
+        assert!(safe_relative("previews/transfer_0050.png").is_some());
+        for bad in ["", "../x", "a/../../b", "/etc/passwd", "a\\b", "./a"] {
+            assert!(safe_relative(bad).is_none(), "{bad}");
+        }
+    }
+}

@@ -1,0 +1,107 @@
+//! `material-transfer serve`: load the bundle, start the job service, bind, serve until SIGTERM/ctrl-c, shut down gracefully.
+
+use std::io::Write;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+
+use super::{router, AppState, Limits};
+use crate::config::ServeArgs;
+use crate::jobs::{Defaults, JobService, RunnerFactory, ServiceConfig};
+use crate::runtime::Bundle;
+
+/// A factory whose every call fails with `why`: the server still starts, answers validation
+/// errors and explains the problem in `/ready` instead of exiting.
+fn failing_factory(why: String) -> RunnerFactory {
+    Arc::new(move || Err(anyhow::anyhow!("{why}")))
+}
+
+pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let bundle = Bundle::load(&args.engine.bundle).with_context(|| format!("loading the bundle {}", args.engine.bundle.display()))?;
+    let mut defaults = Defaults::from_manifest(&bundle.manifest)
+        .with_context(|| format!("reading the defaults of {}", args.engine.bundle.display()))?;
+    if let Some(every) = args.engine.preview_every {
+        defaults.preview_every = every;
+    }
+    let manifest = bundle.manifest.clone();
+    let threads = args.engine.threads_per_worker(args.workers);
+    let factory = match crate::engine::runner_factory(Arc::new(bundle), threads) {
+        Ok(f) => f,
+        Err(e) => {
+            tracing::error!("the engine cannot run jobs: {e:#}");
+            failing_factory(format!("{e:#}"))
+        }
+    };
+    let service = JobService::start(
+        ServiceConfig {
+            data_dir: args.data_dir.clone(),
+            workers: args.workers,
+            queue_capacity: args.queue_capacity,
+            job_ttl: args.job_ttl(),
+            retry_after_secs: args.retry_after_secs,
+        },
+        factory,
+    )?;
+    let limits = Limits { max_upload_bytes: args.max_upload_bytes, decode: args.engine.decode_limits() };
+    let app = AppState::new(service.clone(), manifest, defaults, limits)
+        .with_keep_alive(Duration::from_secs(args.sse_keep_alive_secs.max(1)));
+
+    let listener = tokio::net::TcpListener::bind(args.bind).await.with_context(|| format!("binding {}", args.bind))?;
+    let addr = listener.local_addr()?;
+    // The one line on stdout: scripts and tests read the address from it.
+    println!("listening on http://{addr}");
+    std::io::stdout().flush().ok();
+    tracing::info!(%addr, workers = args.workers, intra_threads = threads, data_dir = %args.data_dir.display(), "serving");
+
+    if args.job_ttl().is_some() {
+        tokio::spawn(service.clone().run_sweeper(Duration::from_secs(args.sweep_interval_secs.max(1))));
+    }
+    // A first sweep right away cleans up what expired while the server was down.
+    {
+        let svc = service.clone();
+        tokio::task::spawn_blocking(move || svc.sweep());
+    }
+
+    let on_signal = service.clone();
+    axum::serve(listener, router(app))
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            tracing::info!("shutting down: interrupting running jobs (they resume at the next start)");
+            // Ends event streams too, so open SSE connections do not hold the shutdown up.
+            on_signal.begin_shutdown();
+        })
+        .await
+        .context("serving HTTP")?;
+
+    let grace = Duration::from_secs(args.shutdown_grace_secs);
+    let svc = service.clone();
+    let all_stopped = tokio::task::spawn_blocking(move || svc.shutdown(grace)).await.unwrap_or(false);
+    if !all_stopped {
+        // Their jobs stay `running` in the database and are re-queued at the next start.
+        tracing::warn!("some workers did not stop within {} s; exiting anyway", grace.as_secs());
+    }
+    tracing::info!("stopped");
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}

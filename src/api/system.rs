@@ -1,0 +1,63 @@
+//! Service routes: liveness, readiness (every worker's runner built), and the model bundle.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::Json;
+use serde_json::{json, Value};
+
+use super::AppState;
+use crate::jobs::WorkerStatus;
+
+pub(super) async fn health() -> Json<Value> {
+    Json(json!({"status": "ok"}))
+}
+
+/// 200 once every worker built its runner (graphs loaded, sessions created); 503 with the reason
+/// before that or when one failed, so a load balancer never sends jobs to a server that would
+/// only queue them.
+pub(super) async fn ready(State(app): State<AppState>) -> (StatusCode, Json<Value>) {
+    let workers: Vec<WorkerStatus> = app.service().health().borrow().clone();
+    let problems: Vec<String> = workers
+        .iter()
+        .enumerate()
+        .filter_map(|(i, w)| match w {
+            WorkerStatus::Starting => Some(format!("worker {i} is still loading the model bundle")),
+            WorkerStatus::Failed { error } => Some(format!("worker {i} could not start: {error}")),
+            WorkerStatus::Stopped => Some(format!("worker {i} has stopped")),
+            _ => None,
+        })
+        .collect();
+    let shutting_down = app.service().is_shutting_down();
+    let ready = problems.is_empty() && !shutting_down;
+    let reason = if shutting_down { Some("the server is shutting down".to_string()) } else { problems.first().cloned() };
+    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
+    (status, Json(json!({"ready": ready, "reason": reason, "workers": workers})))
+}
+
+/// The bundle as the manifest describes it: what runs, at which resolution, with which weights.
+pub(super) async fn models(State(app): State<AppState>) -> Json<Value> {
+    let m = &app.inner.manifest;
+    let graphs: Vec<Value> = match m.get("graphs") {
+        Some(Value::Object(g)) => g
+            .iter()
+            .map(|(name, g)| {
+                json!({"name": name, "kind": g.get("kind"), "purpose": g.get("purpose"), "resolution": g.get("resolution")})
+            })
+            .collect(),
+        Some(Value::Array(a)) => a.clone(),
+        _ => Vec::new(),
+    };
+    let weights = m.get("weights").cloned().unwrap_or(Value::Null);
+    let model = json!({
+        "name": m.get("name"),
+        "description": m.get("description"),
+        "format_version": m.get("format_version"),
+        "resolution": m.get("resolution"),
+        "refine_resolution": m.get("refine_resolution"),
+        "graphs": graphs,
+        "weights": weights,
+        "provenance": m.pointer("/weights/provenance").cloned().unwrap_or(Value::Null),
+        "defaults": app.inner.defaults,
+    });
+    Json(json!({"models": [model]}))
+}

@@ -1,0 +1,62 @@
+//! A job's uploaded inputs, decoded from the job's input folder.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::Context;
+use ndarray::Array4;
+
+use crate::material::{self, DecodeLimits, LabelMap, MapInputs, NormalConvention, RawImage};
+
+pub struct JobInputs {
+    pub albedo: Option<RawImage>,
+    pub normal: Option<RawImage>,
+    pub roughness: Option<RawImage>,
+    pub specular: Option<RawImage>,
+    pub targets: Vec<RawImage>,
+    pub material_mask: Option<LabelMap>,
+    pub target_masks: BTreeMap<usize, LabelMap>,
+}
+
+fn read(dir: &Path, name: &str, limits: &DecodeLimits) -> anyhow::Result<Option<RawImage>> {
+    let path = dir.join(name);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Some(material::decode(&bytes, name, limits)?))
+}
+
+impl JobInputs {
+    pub fn load(dir: &Path, num_targets: usize, limits: &DecodeLimits) -> anyhow::Result<JobInputs> {
+        let mut targets = Vec::new();
+        let mut target_masks = BTreeMap::new();
+        for i in 0..num_targets.max(1) {
+            let t = read(dir, &format!("target{i}"), limits)?.with_context(|| format!("input target{i} is missing"))?;
+            targets.push(t);
+            if let Some(m) = read(dir, &format!("target_mask{i}"), limits)? {
+                target_masks.insert(i, LabelMap::from_image(&m));
+            }
+        }
+        Ok(JobInputs {
+            albedo: read(dir, "albedo", limits)?,
+            normal: read(dir, "normal", limits)?,
+            roughness: read(dir, "roughness", limits)?,
+            specular: read(dir, "specular", limits)?,
+            targets,
+            material_mask: read(dir, "material_mask", limits)?.map(|m| LabelMap::from_image(&m)),
+            target_masks,
+        })
+    }
+
+    /// The input maps at `res` x `res`.
+    pub fn maps(&self, res: usize, convention: NormalConvention) -> Array4<f32> {
+        let inputs = MapInputs {
+            albedo: self.albedo.as_ref(),
+            normal: self.normal.as_ref(),
+            roughness: self.roughness.as_ref(),
+            specular: self.specular.as_ref(),
+        };
+        material::maps_tensor(&inputs, res, convention)
+    }
+}

@@ -1,0 +1,138 @@
+//! The style side of a transfer: target features per slot, rule regions, and each step's
+//! directions, sample indices and sorted target projections (all outside the gradient graph).
+
+use ndarray::{ArrayView2, Axis};
+
+use super::sampling;
+use crate::runtime::{Input, SlotInfo};
+
+/// One target's features at one slot, `[C, h*w]` row-major.
+pub struct SlotFeatures {
+    pub channels: usize,
+    pub positions: usize,
+    pub data: Vec<f32>,
+}
+
+/// One transfer rule, resolved to regions at every slot.
+pub struct RuleRegions {
+    pub target: usize,
+    /// Per slot: material positions and target positions; `None` when either is empty after
+    /// erosion (the rule then contributes nothing at that slot).
+    pub regions: Vec<Option<(Vec<i64>, Vec<i64>)>>,
+}
+
+pub struct StyleProblem {
+    pub slots: Vec<SlotInfo>,
+    /// `targets[i][k]`: target i at slot k.
+    pub targets: Vec<Vec<SlotFeatures>>,
+    pub rules: Vec<RuleRegions>,
+    /// Rules the graph takes (unused ones are padded with weight 0).
+    pub graph_rules: usize,
+    /// Sliced Wasserstein wants sorted target projections; Cramér merges and sorts itself.
+    pub sort_targets: bool,
+}
+
+/// The inputs of one step for every slot.
+pub struct StyleStep {
+    pub names: Vec<[String; 4]>,
+    pub dirs: Vec<Vec<f32>>,
+    pub mat_idx: Vec<Vec<i64>>,
+    pub tgt_proj: Vec<Vec<f32>>,
+    pub rule_w: Vec<Vec<f32>>,
+    shapes: Vec<[Vec<usize>; 4]>,
+}
+
+impl StyleStep {
+    pub fn inputs(&self) -> anyhow::Result<Vec<(&str, Input<'_>)>> {
+        let mut v = Vec::with_capacity(self.dirs.len() * 4);
+        for k in 0..self.dirs.len() {
+            let [n0, n1, n2, n3] = &self.names[k];
+            let [s0, s1, s2, s3] = &self.shapes[k];
+            v.push((n0.as_str(), Input::f32(&self.dirs[k], s0)?));
+            v.push((n1.as_str(), Input::i64(&self.mat_idx[k], s1)?));
+            v.push((n2.as_str(), Input::f32(&self.tgt_proj[k], s2)?));
+            v.push((n3.as_str(), Input::f32(&self.rule_w[k], s3)?));
+        }
+        Ok(v)
+    }
+}
+
+impl StyleProblem {
+    /// Draw this step's directions and samples from (seed, stage, iteration) and project the
+    /// targets. The same three numbers always give the same step.
+    pub fn step(&self, seed: u64, stage: u64, iteration: u64) -> StyleStep {
+        let r = self.graph_rules;
+        let mut out = StyleStep { names: vec![], dirs: vec![], mat_idx: vec![], tgt_proj: vec![], rule_w: vec![], shapes: vec![] };
+        for (k, slot) in self.slots.iter().enumerate() {
+            let c = slot.channels;
+            let n = slot.samples;
+            let mut rng = sampling::rng(seed, stage * 64 + k as u64, iteration);
+            let dirs = sampling::directions(&mut rng, c);
+            let mut mat_idx = vec![0i64; r * n];
+            let mut tgt_proj = vec![0f32; r * c * n];
+            let mut rule_w = vec![0f32; r];
+            let dirs_view = ArrayView2::from_shape((c, c), &dirs).expect("square directions");
+            for (ri, rule) in self.rules.iter().enumerate() {
+                let Some((mat_region, tgt_region)) = &rule.regions[k] else { continue };
+                let feats = &self.targets[rule.target][k];
+                mat_idx[ri * n..(ri + 1) * n].copy_from_slice(&sampling::resample(&mut rng, mat_region, n));
+                let tgt_idx = sampling::resample(&mut rng, tgt_region, n);
+                let f = ArrayView2::from_shape((feats.channels, feats.positions), &feats.data).expect("target features");
+                // Gather the sampled target positions: [C, n].
+                let gathered = f.select(Axis(1), &tgt_idx.iter().map(|&i| i as usize).collect::<Vec<_>>());
+                let proj = dirs_view.t().dot(&gathered);
+                let dst = &mut tgt_proj[ri * c * n..(ri + 1) * c * n];
+                for (d, row) in proj.outer_iter().enumerate() {
+                    let out_row = &mut dst[d * n..(d + 1) * n];
+                    for (o, v) in out_row.iter_mut().zip(row.iter()) {
+                        *o = *v;
+                    }
+                    if self.sort_targets {
+                        out_row.sort_unstable_by(f32::total_cmp);
+                    }
+                }
+                rule_w[ri] = 1.0;
+            }
+            out.names.push([format!("dirs_{k}"), format!("mat_idx_{k}"), format!("tgt_proj_{k}"), format!("rule_weight_{k}")]);
+            out.shapes.push([vec![c, c], vec![r, n], vec![r, c, n], vec![r]]);
+            out.dirs.push(dirs);
+            out.mat_idx.push(mat_idx);
+            out.tgt_proj.push(tgt_proj);
+            out.rule_w.push(rule_w);
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn slot(c: usize, hw: usize) -> SlotInfo {
+        SlotInfo { index: 0, scale: 1, layer: "relu1_1".into(), channels: c, height: hw, width: hw, samples: hw * hw }
+    }
+
+    #[test]
+    fn step_is_deterministic_sorted_and_pads_rules() {
+        let s = slot(3, 4);
+        let data: Vec<f32> = (0..3 * 16).map(|i| ((i * 37) % 11) as f32).collect();
+        let full: Vec<i64> = (0..16).collect();
+        let p = StyleProblem {
+            slots: vec![s],
+            targets: vec![vec![SlotFeatures { channels: 3, positions: 16, data }]],
+            rules: vec![RuleRegions { target: 0, regions: vec![Some((full.clone(), vec![1, 2, 3]))] }],
+            graph_rules: 2,
+            sort_targets: true,
+        };
+        let a = p.step(5, 1, 9);
+        let b = p.step(5, 1, 9);
+        assert_eq!(a.tgt_proj, b.tgt_proj);
+        assert_eq!(a.rule_w[0], vec![1.0, 0.0]);
+        assert_eq!(&a.mat_idx[0][..16], &full[..]);
+        for row in a.tgt_proj[0][..3 * 16].chunks(16) {
+            assert!(row.windows(2).all(|w| w[0] <= w[1]));
+        }
+        assert!(a.tgt_proj[0][3 * 16..].iter().all(|&v| v == 0.0));
+        assert_ne!(p.step(5, 1, 10).dirs, a.dirs);
+    }
+}

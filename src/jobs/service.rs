@@ -1,0 +1,300 @@
+//! The job service: submit, cancel, delete, recovery at startup, retention sweeps and shutdown, over the store, queue and workers.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+
+use super::intake::ValidatedJob;
+use super::layout::DataLayout;
+use super::queue::JobQueue;
+use super::runner::RunnerFactory;
+use super::state::JobState;
+use super::store::{now_ms, JobRecord, Store, StoreError, TransitionUpdate};
+use super::worker::{self, WorkerStatus};
+
+#[derive(Debug, Clone)]
+pub struct ServiceConfig {
+    pub data_dir: PathBuf,
+    pub workers: usize,
+    pub queue_capacity: usize,
+    /// Finished jobs older than this are deleted; `None` keeps them forever.
+    pub job_ttl: Option<Duration>,
+    /// Seconds a client is told to wait when the queue is full.
+    pub retry_after_secs: u64,
+}
+
+/// Everything the service shares with its worker threads.
+pub(crate) struct Shared {
+    pub store: Store,
+    pub queue: JobQueue,
+    pub layout: DataLayout,
+    /// Cancellation of queued and running jobs, by id.
+    tokens: Mutex<HashMap<String, CancellationToken>>,
+    /// Set once at shutdown: running jobs stop at their next iteration and go back to queued.
+    pub shutdown: CancellationToken,
+    pub health: watch::Sender<Vec<WorkerStatus>>,
+}
+
+impl Shared {
+    pub fn token(&self, id: &str) -> CancellationToken {
+        self.tokens.lock().unwrap_or_else(|p| p.into_inner()).entry(id.to_string()).or_default().clone()
+    }
+
+    pub fn forget_token(&self, id: &str) {
+        self.tokens.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error("no job with id `{0}`")]
+    NotFound(String),
+    #[error("the queue is full ({capacity} jobs waiting); retry in {retry_after_secs} s")]
+    QueueFull { capacity: usize, retry_after_secs: u64 },
+    #[error("the job is {0}, not finished yet")]
+    NotFinished(JobState),
+    #[error("the job is already {0}")]
+    AlreadyFinished(JobState),
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    #[error("storage: {0:#}")]
+    Storage(anyhow::Error),
+}
+
+impl From<StoreError> for ServiceError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NotFound(id) => ServiceError::NotFound(id),
+            StoreError::Illegal(t) => ServiceError::AlreadyFinished(t.from),
+            StoreError::Db(e) => ServiceError::Storage(e),
+        }
+    }
+}
+
+pub struct JobService {
+    shared: Arc<Shared>,
+    cfg: ServiceConfig,
+    workers: Mutex<Vec<JoinHandle<()>>>,
+}
+
+impl JobService {
+    /// Open the data directory, re-queue what was queued or running at the last stop, and start
+    /// the workers (each builds its runner with `factory`).
+    pub fn start(cfg: ServiceConfig, factory: RunnerFactory) -> anyhow::Result<Arc<JobService>> {
+        let layout = DataLayout::create(&cfg.data_dir)
+            .with_context(|| format!("creating the data directory {}", cfg.data_dir.display()))?;
+        let store = Store::open(&layout.database())?;
+        let workers = cfg.workers.max(1);
+        let shared = Arc::new(Shared {
+            store,
+            queue: JobQueue::new(cfg.queue_capacity.max(1)),
+            layout,
+            tokens: Mutex::new(HashMap::new()),
+            shutdown: CancellationToken::new(),
+            health: watch::channel(vec![WorkerStatus::Starting; workers]).0,
+        });
+        let recovered = shared.store.recover().map_err(|e| anyhow::anyhow!("recovering jobs: {e}"))?;
+        if !recovered.is_empty() {
+            tracing::info!(jobs = recovered.len(), "re-queued jobs from the previous run");
+        }
+        for id in recovered {
+            shared.queue.push_unbounded(id);
+        }
+        let mut handles = Vec::new();
+        for i in 0..workers {
+            handles.push(worker::spawn(i, shared.clone(), factory.clone()).context("starting a worker thread")?);
+        }
+        Ok(Arc::new(JobService { shared, cfg, workers: Mutex::new(handles) }))
+    }
+
+    pub fn store(&self) -> &Store {
+        &self.shared.store
+    }
+
+    pub fn layout(&self) -> &DataLayout {
+        &self.shared.layout
+    }
+
+    pub fn config(&self) -> &ServiceConfig {
+        &self.cfg
+    }
+
+    /// Worker statuses, updated as they change.
+    pub fn health(&self) -> watch::Receiver<Vec<WorkerStatus>> {
+        self.shared.health.subscribe()
+    }
+
+    /// Place (0 = next) of a queued job.
+    pub fn queue_position(&self, id: &str) -> Option<usize> {
+        self.shared.queue.position(id)
+    }
+
+    /// Cancelled when the service shuts down (long-lived streams end on it).
+    pub fn shutdown_signal(&self) -> CancellationToken {
+        self.shared.shutdown.clone()
+    }
+
+    pub fn is_shutting_down(&self) -> bool {
+        self.shared.shutdown.is_cancelled()
+    }
+
+    /// Store a validated submission and queue it. Blocking (writes files): call off the runtime.
+    pub fn submit(&self, job: ValidatedJob) -> Result<JobRecord, ServiceError> {
+        if self.is_shutting_down() {
+            return Err(ServiceError::ShuttingDown);
+        }
+        // Reserve first, so a full queue costs nothing and two racing submissions cannot both
+        // take the last place.
+        let slot = self.shared.queue.reserve().map_err(|f| ServiceError::QueueFull {
+            capacity: f.capacity,
+            retry_after_secs: self.cfg.retry_after_secs,
+        })?;
+        let id = uuid::Uuid::new_v4().to_string();
+        let inputs = self.shared.layout.inputs(&id);
+        let write = || -> std::io::Result<()> {
+            std::fs::create_dir_all(&inputs)?;
+            std::fs::create_dir_all(self.shared.layout.outputs(&id))?;
+            for (name, bytes) in &job.inputs {
+                std::fs::write(inputs.join(name), bytes)?;
+            }
+            Ok(())
+        };
+        if let Err(e) = write() {
+            let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
+            return Err(ServiceError::Storage(anyhow::anyhow!("storing the inputs: {e}")));
+        }
+        let rec = match self.shared.store.insert(&id, &job.spec) {
+            Ok(r) => r,
+            Err(e) => {
+                let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
+                return Err(e.into());
+            }
+        };
+        self.shared.token(&id);
+        slot.push(id.clone());
+        tracing::info!(job = %id, "job queued");
+        Ok(rec)
+    }
+
+    /// Cancel a queued or running job: recorded as canceled first, then the work is stopped (a
+    /// running job notices within one iteration), so a client never sees it run on.
+    pub fn cancel(&self, id: &str) -> Result<JobRecord, ServiceError> {
+        let rec = self.shared.store.transition(
+            id,
+            JobState::Canceled,
+            TransitionUpdate { reason: Some("canceled by request".into()), ..Default::default() },
+        )?;
+        self.shared.token(id).cancel();
+        if self.shared.queue.remove(id) {
+            self.shared.forget_token(id);
+        }
+        tracing::info!(job = %id, "job canceled");
+        Ok(rec)
+    }
+
+    /// Remove a finished job, its events and its files. Blocking: call off the runtime.
+    pub fn delete(&self, id: &str) -> Result<(), ServiceError> {
+        let job = self.shared.store.get(id)?.ok_or_else(|| ServiceError::NotFound(id.into()))?;
+        if !job.state.is_terminal() {
+            return Err(ServiceError::NotFinished(job.state));
+        }
+        self.shared.store.delete(id)?;
+        self.remove_files(id);
+        Ok(())
+    }
+
+    fn remove_files(&self, id: &str) {
+        let dir = self.shared.layout.job_dir(id);
+        if let Err(e) = std::fs::remove_dir_all(&dir) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!(job = %id, "could not remove {}: {e}", dir.display());
+            }
+        }
+    }
+
+    /// Delete finished jobs past their TTL, and job directories the database does not know
+    /// (left by a crash between writing inputs and recording the job). Returns how many jobs
+    /// were deleted. Blocking.
+    pub fn sweep(&self) -> Result<usize, ServiceError> {
+        let mut n = 0;
+        if let Some(ttl) = self.cfg.job_ttl {
+            let before = now_ms() - ttl.as_millis() as i64;
+            for id in self.shared.store.expired(before)? {
+                self.shared.store.delete(&id)?;
+                self.remove_files(&id);
+                n += 1;
+            }
+        }
+        if let Ok(entries) = std::fs::read_dir(self.shared.layout.jobs_dir()) {
+            for entry in entries.flatten() {
+                let name = entry.file_name().to_string_lossy().to_string();
+                let old = entry
+                    .metadata()
+                    .and_then(|m| m.modified())
+                    .map(|t| t.elapsed().unwrap_or_default() > Duration::from_secs(3600))
+                    .unwrap_or(false);
+                if old && self.shared.store.get(&name)?.is_none() {
+                    tracing::info!("removing orphaned job directory {name}");
+                    let _ = std::fs::remove_dir_all(entry.path());
+                }
+            }
+        }
+        if n > 0 {
+            tracing::info!(jobs = n, "deleted expired jobs");
+        }
+        Ok(n)
+    }
+
+    /// Run `sweep` every `interval` until shutdown.
+    pub async fn run_sweeper(self: Arc<Self>, interval: Duration) {
+        loop {
+            tokio::select! {
+                _ = self.shared.shutdown.cancelled() => return,
+                _ = tokio::time::sleep(interval) => {}
+            }
+            let svc = self.clone();
+            match tokio::task::spawn_blocking(move || svc.sweep()).await {
+                Ok(Err(e)) => tracing::warn!("retention sweep failed: {e}"),
+                Err(e) => tracing::warn!("retention sweep panicked: {e}"),
+                Ok(Ok(_)) => {}
+            }
+        }
+    }
+
+    /// Stop handing out jobs, interrupt running ones and end event streams; returns at once.
+    pub fn begin_shutdown(&self) {
+        self.shared.shutdown.cancel();
+        self.shared.queue.close();
+    }
+
+    /// Stop taking jobs and ask running ones to stop (they go back to queued and resume at the
+    /// next start). Waits up to `grace` for the workers; returns whether they all stopped.
+    /// Blocking.
+    pub fn shutdown(&self, grace: Duration) -> bool {
+        self.begin_shutdown();
+        let deadline = Instant::now() + grace;
+        let mut handles = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|p| p.into_inner()));
+        while Instant::now() < deadline && handles.iter().any(|h| !h.is_finished()) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let all = handles.iter().all(|h| h.is_finished());
+        for h in handles.drain(..).filter(|h| h.is_finished()) {
+            let _ = h.join();
+        }
+        all
+    }
+}
+
+impl Drop for JobService {
+    fn drop(&mut self) {
+        // Let worker threads end when the service goes away (tests start many services).
+        self.shared.shutdown.cancel();
+        self.shared.queue.close();
+    }
+}

@@ -1,0 +1,103 @@
+//! One ONNX graph in one ORT session, with inputs and outputs checked by name against the manifest.
+
+use std::collections::HashMap;
+
+use anyhow::{anyhow, bail, Context};
+use ndarray::{ArrayD, ArrayViewD, IxDyn};
+use ort::session::builder::GraphOptimizationLevel;
+use ort::session::Session;
+use ort::value::TensorRef;
+
+use super::bundle::{Bundle, GraphInfo};
+use super::ort_env;
+
+/// A borrowed input tensor.
+pub enum Input<'a> {
+    F32(ArrayViewD<'a, f32>),
+    I64(ArrayViewD<'a, i64>),
+}
+
+impl<'a> Input<'a> {
+    /// A float input from a flat slice and a shape.
+    pub fn f32(data: &'a [f32], shape: &[usize]) -> anyhow::Result<Input<'a>> {
+        Ok(Input::F32(ArrayViewD::from_shape(IxDyn(shape), data).context("input shape does not match its data")?))
+    }
+    pub fn i64(data: &'a [i64], shape: &[usize]) -> anyhow::Result<Input<'a>> {
+        Ok(Input::I64(ArrayViewD::from_shape(IxDyn(shape), data).context("input shape does not match its data")?))
+    }
+}
+
+/// A graph's outputs by name.
+pub struct Outputs(pub HashMap<String, ArrayD<f32>>);
+
+impl Outputs {
+    pub fn take(&mut self, name: &str) -> anyhow::Result<ArrayD<f32>> {
+        self.0.remove(name).ok_or_else(|| anyhow!("graph output `{name}` missing"))
+    }
+    pub fn scalar(&self, name: &str) -> anyhow::Result<f32> {
+        self.0.get(name).and_then(|a| a.iter().next().copied()).ok_or_else(|| anyhow!("graph output `{name}` missing"))
+    }
+}
+
+pub struct GraphSession {
+    pub name: String,
+    pub info: GraphInfo,
+    session: Session,
+}
+
+impl GraphSession {
+    pub fn open(bundle: &Bundle, name: &str, intra_threads: usize) -> anyhow::Result<GraphSession> {
+        let info = bundle.graph(name)?.clone();
+        let env = ort_env::environment()?;
+        let path = bundle.dir.join(&info.file);
+        // Builder errors hold the builder (not Send): keep their text only.
+        let session = Session::builder(env)
+            .map_err(|e| anyhow!(e.to_string()))?
+            .with_optimization_level(GraphOptimizationLevel::Level3)
+            .map_err(|e| anyhow!(e.to_string()))?
+            .with_intra_threads(intra_threads.max(1))
+            .map_err(|e| anyhow!(e.to_string()))?
+            .commit_from_file(&path)
+            .map_err(|e| anyhow!(e.to_string()))
+            .with_context(|| format!("loading graph {name} from {}", path.display()))?;
+        Ok(GraphSession { name: name.to_string(), info, session })
+    }
+
+    /// Run with every input of the graph given by name (extra names are an error too: they
+    /// mean the caller and the manifest disagree).
+    pub fn run(&mut self, inputs: &[(&str, Input<'_>)]) -> anyhow::Result<Outputs> {
+        let given: HashMap<&str, &Input> = inputs.iter().map(|(n, v)| (*n, v)).collect();
+        let mut values = Vec::with_capacity(self.info.inputs.len());
+        for spec in &self.info.inputs {
+            let v = given
+                .get(spec.name.as_str())
+                .ok_or_else(|| anyhow!("graph {}: input `{}` not given", self.name, spec.name))?;
+            let shape: Vec<usize> = match v {
+                Input::F32(a) => a.shape().to_vec(),
+                Input::I64(a) => a.shape().to_vec(),
+            };
+            if shape.len() != spec.shape.len() || shape.iter().zip(&spec.shape).any(|(&a, &b)| b >= 0 && a as i64 != b) {
+                bail!("graph {}: input `{}` has shape {:?}, the manifest says {:?}", self.name, spec.name, shape, spec.shape);
+            }
+            let value: ort::session::SessionInputValue = match v {
+                Input::F32(a) => TensorRef::from_array_view(a.view()).map_err(|e| anyhow!(e.to_string()))?.into(),
+                Input::I64(a) => TensorRef::from_array_view(a.view()).map_err(|e| anyhow!(e.to_string()))?.into(),
+            };
+            values.push((spec.name.clone(), value));
+        }
+        if given.len() != self.info.inputs.len() {
+            let known: Vec<&str> = self.info.inputs.iter().map(|s| s.name.as_str()).collect();
+            let extra: Vec<&&str> = given.keys().filter(|k| !known.contains(k)).collect();
+            bail!("graph {}: unknown inputs {:?}", self.name, extra);
+        }
+        let outputs = self.session.run(values).map_err(|e| anyhow!("graph {}: {e}", self.name))?;
+        let mut out = HashMap::with_capacity(self.info.outputs.len());
+        for spec in &self.info.outputs {
+            let arr = outputs[spec.name.as_str()]
+                .try_extract_array::<f32>()
+                .map_err(|e| anyhow!("graph {}: output {}: {e}", self.name, spec.name))?;
+            out.insert(spec.name.clone(), arr.to_owned());
+        }
+        Ok(Outputs(out))
+    }
+}

@@ -1,0 +1,167 @@
+//! The engine on the tiny bundle, without HTTP: a job runs, the loss goes down, the output
+//! tiles, the same seed gives the same result, and a stopped job resumes to the same result.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::{Arc, Mutex};
+
+use material_transfer::engine::runner_factory;
+use material_transfer::jobs::runner::{JobContext, JobControl, Progress, RunOutcome};
+use material_transfer::jobs::spec::{self, Defaults, InputSummary};
+use material_transfer::jobs::state::Phase;
+use material_transfer::runtime::Bundle;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn tiny() -> Option<Arc<Bundle>> {
+    let dir = repo().join("models/bundles/tiny");
+    if !dir.join("manifest.json").exists() {
+        eprintln!("skipping: models/bundles/tiny is not exported");
+        return None;
+    }
+    Some(Arc::new(Bundle::load(&dir).expect("tiny bundle loads")))
+}
+
+/// Inputs: albedo from a CC0 photo fixture, a target photo, optional masks split left/right.
+fn job_dir(root: &Path, masks: bool) -> PathBuf {
+    let input = root.join("inputs");
+    std::fs::create_dir_all(&input).unwrap();
+    let fx = repo().join("tests/fixtures/material");
+    std::fs::copy(fx.join("brick_128.png"), input.join("albedo")).unwrap();
+    std::fs::copy(fx.join("gravel_128.png"), input.join("target0")).unwrap();
+    if masks {
+        let half = |w: u32, h: u32, left: u8, right: u8| {
+            let img = image::GrayImage::from_fn(w, h, |x, _| image::Luma([if x < w / 2 { left } else { right }]));
+            let mut bytes = Vec::new();
+            img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).unwrap();
+            bytes
+        };
+        std::fs::write(input.join("material_mask"), half(64, 64, 0, 255)).unwrap();
+        std::fs::write(input.join("target_mask0"), half(48, 48, 255, 0)).unwrap();
+    }
+    input
+}
+
+#[derive(Default)]
+struct Recorder {
+    progress: Mutex<Vec<Progress>>,
+    previews: Mutex<Vec<String>>,
+    cancel_after: Option<(Phase, u32)>,
+    canceled: AtomicU32,
+}
+
+impl JobControl for Recorder {
+    fn is_canceled(&self) -> bool {
+        if let Some((phase, it)) = self.cancel_after {
+            let p = self.progress.lock().unwrap();
+            if p.last().is_some_and(|l| l.phase == phase && l.iteration >= it) {
+                self.canceled.store(1, Ordering::SeqCst);
+                return true;
+            }
+        }
+        false
+    }
+    fn progress(&self, p: &Progress) {
+        self.progress.lock().unwrap().push(p.clone());
+    }
+    fn preview_ready(&self, file: &str) {
+        self.previews.lock().unwrap().push(file.to_string());
+    }
+}
+
+fn context(bundle: &Bundle, root: &Path, spec_json: &str, masks: bool) -> JobContext {
+    let defaults = Defaults::from_manifest(&bundle.manifest).unwrap();
+    let parsed = spec::parse(spec_json.as_bytes()).unwrap();
+    let mut summary = InputSummary { num_targets: 1, ..Default::default() };
+    if masks {
+        summary.material_labels = Some(BTreeSet::from([0, 255]));
+        summary.target_labels.insert(0, BTreeSet::from([0, 255]));
+    }
+    let spec = spec::resolve(&parsed, &defaults, &summary, || 1).unwrap();
+    let input_dir = job_dir(root, masks);
+    let output_dir = root.join("outputs");
+    std::fs::create_dir_all(&output_dir).unwrap();
+    JobContext { id: "test".into(), spec, input_dir, output_dir, checkpoint_path: root.join("checkpoint.bin") }
+}
+
+fn run(bundle: &Arc<Bundle>, ctx: &JobContext, ctl: &Recorder) -> RunOutcome {
+    let factory = runner_factory(bundle.clone(), 1).unwrap();
+    let mut runner = factory().unwrap();
+    runner.run(ctx, ctl).unwrap()
+}
+
+const SPEC: &str = r#"{"projection": {"iterations": 12}, "transfer": {"iterations": 25, "lr": 0.05}, "seed": 3, "preview_every": 10,
+                      "outputs": {"formats": ["png8", "png16", "exr"]}}"#;
+
+#[test]
+fn single_target_job_lowers_the_loss_and_tiles() {
+    let Some(bundle) = tiny() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let ctx = context(&bundle, tmp.path(), SPEC, false);
+    let ctl = Recorder::default();
+    let RunOutcome::Completed { files, summary } = run(&bundle, &ctx, &ctl) else { panic!("job did not complete") };
+    let names: BTreeSet<String> = files.iter().map(|f| f.name.clone()).collect();
+    for n in ["albedo.png", "normal_16.png", "roughness.exr", "specular.png", "render_output.png", "render_tiled.png", "report.json"] {
+        assert!(names.contains(n), "{n} missing from {names:?}");
+        assert!(ctx.output_dir.join(n).is_file(), "{n} not written");
+    }
+    assert!(!ctl.previews.lock().unwrap().is_empty());
+    let t = &summary["stages"]["transfer"];
+    let first = t["first_losses"]["loss"].as_f64().unwrap();
+    let best = t["best_loss"].as_f64().unwrap();
+    assert!(best < first, "transfer loss did not go down: {first} -> {best}");
+    let p = &summary["stages"]["projection"];
+    assert!(p["best_loss"].as_f64().unwrap() < p["first_losses"]["loss"].as_f64().unwrap());
+    let seam = summary["seam_ratio"]["maps"].as_f64().unwrap();
+    assert!(seam < 1.5, "output maps have a seam: ratio {seam}");
+    let img = image::open(ctx.output_dir.join("albedo.png")).unwrap();
+    assert_eq!((img.width(), img.height()), (32, 32));
+    let tiled = image::open(ctx.output_dir.join("render_tiled.png")).unwrap();
+    assert_eq!(tiled.width(), 64);
+    assert!(!ctx.checkpoint_path.exists(), "checkpoint left behind after success");
+}
+
+#[test]
+fn same_seed_same_result_and_resume_reproduces_it() {
+    let Some(bundle) = tiny() else { return };
+    let a = tempfile::tempdir().unwrap();
+    let ctx_a = context(&bundle, a.path(), SPEC, false);
+    assert!(matches!(run(&bundle, &ctx_a, &Recorder::default()), RunOutcome::Completed { .. }));
+
+    // Stopped in the middle of the transfer (after its checkpoint at 10), then resumed.
+    let b = tempfile::tempdir().unwrap();
+    let ctx_b = context(&bundle, b.path(), SPEC, false);
+    let stop = Recorder { cancel_after: Some((Phase::Transfer, 13)), ..Default::default() };
+    assert!(matches!(run(&bundle, &ctx_b, &stop), RunOutcome::Canceled));
+    assert!(ctx_b.checkpoint_path.exists());
+    let resumed = Recorder::default();
+    assert!(matches!(run(&bundle, &ctx_b, &resumed), RunOutcome::Completed { .. }));
+    let first = resumed.progress.lock().unwrap()[0].clone();
+    assert_eq!((first.phase, first.iteration), (Phase::Transfer, 14), "did not resume from the checkpoint");
+    for f in ["albedo.png", "normal_16.png", "roughness.exr"] {
+        assert_eq!(std::fs::read(ctx_a.output_dir.join(f)).unwrap(), std::fs::read(ctx_b.output_dir.join(f)).unwrap(), "{f} differs");
+    }
+}
+
+#[test]
+fn rules_with_label_maps_and_pixel_prior_with_refinement() {
+    let Some(bundle) = tiny() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = r#"{"transfer": {"iterations": 10}, "projection": {"iterations": 5}, "loss": "cramer",
+                   "labels": {"0": [0, 255], "255": [0, 0]}, "num_targets": 1, "seed": 5}"#;
+    let ctx = context(&bundle, tmp.path(), spec, true);
+    let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else { panic!() };
+    assert!(summary["stages"]["transfer"]["best_loss"].as_f64().unwrap().is_finite());
+
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = r#"{"prior": "pixel", "transfer": {"iterations": 10}, "refine": {"iterations": 5}, "seed": 5}"#;
+    let ctx = context(&bundle, tmp.path(), spec, false);
+    let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else { panic!() };
+    assert_eq!(summary["resolution"].as_u64(), Some(64), "refinement did not reach its resolution");
+    assert!(summary["stages"].get("projection").is_none());
+    let seam = summary["seam_ratio"]["maps"].as_f64().unwrap();
+    assert!(seam < 1.5, "per-pixel output has a seam: {seam}");
+}
