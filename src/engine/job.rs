@@ -235,7 +235,12 @@ impl<'a> JobRun<'a> {
         let maps = if let Some(refine) = self.spec.refine {
             let rres = self.eng.bundle.info.refine_resolution;
             anyhow::ensure!(refine.resolution as usize == rres, "the bundle refines at {rres} px only");
-            let start = material::upsample2x_circular(&maps);
+            // Circular bilinear doubling keeps the result tileable on the way up.
+            let mut start = maps;
+            while start.shape()[3] < rres {
+                start = material::upsample2x_circular(&start);
+            }
+            anyhow::ensure!(start.shape()[3] == rres, "refine resolution {rres} is not a power-of-two multiple of {}", self.res);
             let reference = self.inputs.maps(rres, self.spec.normals.input);
             let r = self.pixel_stage(&reference, start, STAGE_REFINE)?;
             if r.canceled {
@@ -481,8 +486,6 @@ impl<'a> JobRun<'a> {
             it0 = r.iteration;
             tracing::info!(job = %self.ctx.id, stage = name, iteration = it0, "resuming from checkpoint");
         }
-        let term_names: Vec<String> = Vec::new();
-        let _ = term_names;
         let mut last: BTreeMap<String, f32> = BTreeMap::new();
         let t0 = Instant::now();
         let mut it = it0;
@@ -509,7 +512,7 @@ impl<'a> JobRun<'a> {
             self.ctl.progress(&Progress { phase, iteration: it, total: iterations, losses: last.clone() });
             let every = self.spec.preview_every;
             if every > 0 && (it % every == 0 || it == iterations) {
-                self.preview(name, it, &vars, stage)?;
+                self.preview(name, it, &vars)?;
             }
             if it % CHECKPOINT_EVERY == 0 && it < iterations {
                 self.save(stage, it, &vars, &adam, &best, best_loss, &first)?;
@@ -544,9 +547,8 @@ impl<'a> JobRun<'a> {
         Ok(StageResult { best: best_vars, summary, canceled: false })
     }
 
-    fn preview(&mut self, name: &str, it: u32, vars: &Variables, stage: u64) -> anyhow::Result<()> {
+    fn preview(&mut self, name: &str, it: u32, vars: &Variables) -> anyhow::Result<()> {
         let maps = if vars.names.len() == 1 && vars.names[0] == "maps" { maps_of(vars)? } else { self.eng.generate(vars)? };
-        let _ = stage;
         let img = self.eng.render(&maps, &self.light)?;
         let file = format!("previews/{name}_{it:04}.png");
         let path = self.ctx.output_dir.join(&file);

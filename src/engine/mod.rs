@@ -2,6 +2,7 @@
 //! Adam, sampling from the job seed, checkpoints and outputs.
 
 pub mod adam;
+pub mod bench;
 pub mod checkpoint;
 pub mod inputs;
 pub mod job;

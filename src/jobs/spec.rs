@@ -310,6 +310,11 @@ pub fn parse(json: &[u8]) -> Result<JobSpec, SpecError> {
     if json.iter().all(|b| b.is_ascii_whitespace()) {
         return Ok(JobSpec::default());
     }
+    // serde would also read a struct from a JSON array (positionally); a spec is an object.
+    if json.iter().find(|b| !b.is_ascii_whitespace()) != Some(&b'{') {
+        let message = if std::str::from_utf8(json).is_err() { "is not UTF-8 text" } else { "must be a JSON object" };
+        return Err(SpecError::invalid("spec", message));
+    }
     let de = &mut serde_json::Deserializer::from_slice(json);
     let spec: JobSpec = serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
@@ -720,7 +725,7 @@ mod tests {
             assert_eq!(e.field, field, "{json}: {e}");
         }
         let e = resolve_json(r#"{"transfer": {"lr": 0.1, "steps": 3}}"#, &one_target()).unwrap_err();
-        assert_eq!((e.kind, e.field.as_str()), (SpecErrorKind::UnknownField, "spec.transfer"));
+        assert_eq!((e.kind, e.field.as_str()), (SpecErrorKind::UnknownField, "spec.transfer.steps"));
     }
 
     #[test]

@@ -315,20 +315,16 @@ pub fn maps_tensor(inputs: &MapInputs, res: usize, convention: NormalConvention)
         }
     }
 
-    match inputs.normal {
-        Some(img) => {
-            let [x, y, z] = normal_planes(img, convention);
-            let (w, h) = (img.width as usize, img.height as usize);
-            let (x, y, z) =
-                (resize_plane(&x, w, h, res, res, Edge::Wrap), resize_plane(&y, w, h, res, res, Edge::Wrap), resize_plane(&z, w, h, res, res, Edge::Wrap));
-            for i in 0..plane {
-                let (nx, ny, _) = normalize3(x[i], y[i], z[i].max(0.0));
-                // Tensor values are n itself: the file's (n+1)/2 mapped by 2v-1.
-                data[3 * plane + i] = nx;
-                data[4 * plane + i] = ny;
-            }
+    // Without a normal map x = y = 0 (flat) is already there.
+    if let Some(img) = inputs.normal {
+        let (w, h) = (img.width as usize, img.height as usize);
+        let [x, y, z] = normal_planes(img, convention).map(|p| resize_plane(&p, w, h, res, res, Edge::Wrap));
+        for i in 0..plane {
+            let (nx, ny, _) = normalize3(x[i], y[i], z[i].max(0.0));
+            // Tensor values are n itself: the file's (n+1)/2 mapped by 2v-1.
+            data[3 * plane + i] = nx;
+            data[4 * plane + i] = ny;
         }
-        None => {} // flat normal: x = y = 0, already there
     }
 
     match inputs.roughness {
@@ -428,17 +424,19 @@ fn upsample2x_plain(t: &Array4<f32>) -> Array4<f32> {
     let (tx, ty) = (upsample_taps(w), upsample_taps(h));
     let (ow, oh) = (2 * w, 2 * h);
     let mut data = vec![0.0f32; n * c * oh * ow];
-    let mut row = vec![0.0f32; ow];
+    // Separable: every input row is widened once, then output rows blend two widened rows.
+    let mut wide = vec![0.0f32; h * ow];
     for (p, out) in src.chunks_exact(h * w).zip(data.chunks_exact_mut(oh * ow)) {
-        // Horizontal pass into a row buffer per input row would be recomputed twice; the image is
-        // small enough (2x upsampling happens once per job) that clarity wins.
-        for (oy, &(y0, y1, wy)) in ty.iter().enumerate() {
-            for (ox, &(x0, x1, wx)) in tx.iter().enumerate() {
-                let a = p[y0 * w + x0] * wx + p[y0 * w + x1] * (1.0 - wx);
-                let b = p[y1 * w + x0] * wx + p[y1 * w + x1] * (1.0 - wx);
-                row[ox] = a * wy + b * (1.0 - wy);
+        for (row, wrow) in p.chunks_exact(w).zip(wide.chunks_exact_mut(ow)) {
+            for (o, &(x0, x1, wx)) in wrow.iter_mut().zip(&tx) {
+                *o = row[x0] * wx + row[x1] * (1.0 - wx);
             }
-            out[oy * ow..(oy + 1) * ow].copy_from_slice(&row);
+        }
+        for (orow, &(y0, y1, wy)) in out.chunks_exact_mut(ow).zip(&ty) {
+            let (a, b) = (&wide[y0 * ow..(y0 + 1) * ow], &wide[y1 * ow..(y1 + 1) * ow]);
+            for ((o, &va), &vb) in orow.iter_mut().zip(a).zip(b) {
+                *o = va * wy + vb * (1.0 - wy);
+            }
         }
     }
     Array4::from_shape_vec((n, c, oh, ow), data).expect("shape matches the data length")
@@ -449,30 +447,34 @@ fn upsample2x_plain(t: &Array4<f32>) -> Array4<f32> {
 fn with_normal_z(maps: &Array4<f32>, f: impl Fn(&Array4<f32>) -> Array4<f32>) -> Array4<f32> {
     let (n, c, h, w) = maps.dim();
     assert_eq!(c, 9, "a maps tensor has 9 channels");
-    // Channel 9 carries z so that the one resampling call treats all of x, y, z alike.
-    let mut ext = Array4::<f32>::zeros((n, 10, h, w));
-    ext.slice_mut(ndarray::s![.., 0..9, .., ..]).assign(maps);
-    for b in 0..n {
-        for y in 0..h {
-            for x in 0..w {
-                ext[[b, 9, y, x]] = normal_z(maps[[b, 3, y, x]], maps[[b, 4, y, x]]);
-            }
-        }
+    let plane = h * w;
+    let src = maps.as_standard_layout();
+    let src = src.as_slice().expect("standard layout is contiguous");
+    // A 10th channel carries z so that one resampling call treats x, y and z alike.
+    let mut ext = Vec::with_capacity(n * 10 * plane);
+    for b in src.chunks_exact(9 * plane) {
+        ext.extend_from_slice(b);
+        let (x, y) = (&b[3 * plane..4 * plane], &b[4 * plane..5 * plane]);
+        ext.extend(x.iter().zip(y).map(|(&x, &y)| normal_z(x, y)));
     }
+    let ext = Array4::from_shape_vec((n, 10, h, w), ext).expect("shape matches the data length");
     let r = f(&ext);
     let (_, _, oh, ow) = r.dim();
-    let mut out = r.slice(ndarray::s![.., 0..9, .., ..]).to_owned();
-    out.mapv_inplace(|v| v.clamp(-1.0, 1.0));
-    for b in 0..n {
-        for y in 0..oh {
-            for x in 0..ow {
-                let (nx, ny, _) = normalize3(r[[b, 3, y, x]], r[[b, 4, y, x]], r[[b, 9, y, x]].max(0.0));
-                out[[b, 3, y, x]] = nx;
-                out[[b, 4, y, x]] = ny;
-            }
+    let oplane = oh * ow;
+    let r = r.as_standard_layout();
+    let r = r.as_slice().expect("standard layout is contiguous");
+    let mut out = Vec::with_capacity(n * 9 * oplane);
+    for b in r.chunks_exact(10 * oplane) {
+        let start = out.len();
+        out.extend(b[..9 * oplane].iter().map(|v| v.clamp(-1.0, 1.0)));
+        let o = &mut out[start..];
+        for i in 0..oplane {
+            let (nx, ny, _) = normalize3(b[3 * oplane + i], b[4 * oplane + i], b[9 * oplane + i].max(0.0));
+            o[3 * oplane + i] = nx;
+            o[4 * oplane + i] = ny;
         }
     }
-    out
+    Array4::from_shape_vec((n, 9, oh, ow), out).expect("shape matches the data length")
 }
 
 /// Keep the normal channels (3:5) of a maps tensor inside the unit disk, so that

@@ -600,7 +600,7 @@ pub(crate) mod tests {
         let tight = DecodeLimits { max_pixels: 100, max_dimension: 50 };
         let png = png8(20, 20, ExtendedColorType::L8, &vec![0; 400]);
         assert_eq!(decode(&png, "a", &tight).unwrap_err().code(), "image_too_large");
-        let png = png8(60, 1, ExtendedColorType::L8, &vec![0; 60]);
+        let png = png8(60, 1, ExtendedColorType::L8, &[0; 60]);
         assert_eq!(decode(&png, "a", &tight).unwrap_err().code(), "image_too_large");
         let exr = exr_file(20, 20, &[("Y", vec![0.0; 400])], false);
         assert_eq!(decode(&exr, "a", &tight).unwrap_err().code(), "image_too_large");

@@ -87,10 +87,10 @@ impl LabelMap {
         for y in 0..h {
             let src = &mask[y * w..(y + 1) * w];
             let dst = &mut rows[y * w..(y + 1) * w];
-            for x in 0..w {
+            for (x, d) in dst.iter_mut().enumerate() {
                 let lo = x.saturating_sub(before);
                 let hi = (x + after).min(w - 1);
-                dst[x] = src[lo..=hi].iter().all(|&b| b);
+                *d = src[lo..=hi].iter().all(|&b| b);
             }
         }
         let mut out = vec![false; w * h];

@@ -45,20 +45,60 @@ pub struct GraphSession {
     session: Session,
 }
 
+/// ORT session settings. `SessionTuning::new(threads)` is what the engine uses; the benchmark
+/// (`benches/step.rs`) varies the rest to measure each one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionTuning {
+    pub intra_threads: usize,
+    /// 0 = disable all, 1 = basic, 2 = extended, 3 = all (layout) optimisations.
+    pub opt_level: u8,
+    /// Let idle intra-op threads spin between parallel sections (ORT's default).
+    pub spinning: bool,
+    /// ORT's memory pattern planner (default on).
+    pub memory_pattern: bool,
+    /// Write an ORT profile (JSON) with this file prefix.
+    pub profile: Option<std::path::PathBuf>,
+}
+
+impl SessionTuning {
+    pub fn new(intra_threads: usize) -> SessionTuning {
+        SessionTuning { intra_threads: intra_threads.max(1), opt_level: 3, spinning: true, memory_pattern: true, profile: None }
+    }
+}
+
 impl GraphSession {
     pub fn open(bundle: &Bundle, name: &str, intra_threads: usize) -> anyhow::Result<GraphSession> {
+        GraphSession::open_tuned(bundle, name, &SessionTuning::new(intra_threads))
+    }
+
+    pub fn open_tuned(bundle: &Bundle, name: &str, tuning: &SessionTuning) -> anyhow::Result<GraphSession> {
         let info = bundle.graph(name)?.clone();
         let env = ort_env::environment()?;
         let path = bundle.dir.join(&info.file);
+        let level = match tuning.opt_level {
+            0 => GraphOptimizationLevel::Disable,
+            1 => GraphOptimizationLevel::Level1,
+            2 => GraphOptimizationLevel::Level2,
+            _ => GraphOptimizationLevel::Level3,
+        };
         // Builder errors hold the builder (not Send): keep their text only.
-        let session = Session::builder(env)
-            .map_err(|e| anyhow!(e.to_string()))?
-            .with_optimization_level(GraphOptimizationLevel::Level3)
-            .map_err(|e| anyhow!(e.to_string()))?
-            .with_intra_threads(intra_threads.max(1))
-            .map_err(|e| anyhow!(e.to_string()))?
+        let e = |e: ort::Error| anyhow!(e.to_string());
+        let mut builder = Session::builder(env)
+            .map_err(e)?
+            .with_optimization_level(level)
+            .map_err(|x| anyhow!(x.to_string()))?
+            .with_intra_threads(tuning.intra_threads.max(1))
+            .map_err(|x| anyhow!(x.to_string()))?
+            .with_intra_op_spinning(tuning.spinning)
+            .map_err(|x| anyhow!(x.to_string()))?
+            .with_memory_pattern(tuning.memory_pattern)
+            .map_err(|x| anyhow!(x.to_string()))?;
+        if let Some(p) = &tuning.profile {
+            builder = builder.with_profiling(p).map_err(|x| anyhow!(x.to_string()))?;
+        }
+        let session = builder
             .commit_from_file(&path)
-            .map_err(|e| anyhow!(e.to_string()))
+            .map_err(|x| anyhow!(x.to_string()))
             .with_context(|| format!("loading graph {name} from {}", path.display()))?;
         Ok(GraphSession { name: name.to_string(), info, session })
     }

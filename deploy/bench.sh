@@ -1,0 +1,123 @@
+#!/usr/bin/env bash
+# make bench: the engine's optimisation steps (Rust code path, benches/step.rs) against the
+# PyTorch eager reference of the same steps on the same inputs, at the default bundle's
+# resolution and at 512 px with the research topology; a matmul peak; ORT profiles; the
+# settings tried; jobs/hour vs workers. Writes docs/benchmark.md (the generated part) and prints
+# the tables. Environment: RUNS (10), WARMUP (2), QUICK=1 (skip the research 512 rows),
+# SKIP_OPT=1 (skip the settings sweep), SKIP_WORKERS=1, BUNDLE (models/bundles/default).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+PY=${PY:-$ROOT/.venv/bin/python}
+RUNS=${RUNS:-10}
+WARMUP=${WARMUP:-2}
+BUNDLE=${BUNDLE:-models/bundles/default}
+CACHE=models/.cache
+RESEARCH=$CACHE/research512
+OUT=$CACHE/bench
+RESULTS=$OUT/results.jsonl
+THREADS=${THREADS:-$(nproc)}
+mkdir -p "$OUT"
+: > "$RESULTS"
+
+[ -f "$BUNDLE/manifest.json" ] || { echo "bench: $BUNDLE is not exported (make bundles)" >&2; exit 1; }
+
+# The research-topology bench bundle: only the two step graphs, random weights, cached.
+if [ "${QUICK:-0}" != 1 ] && [ ! -f "$RESEARCH/manifest.json" ]; then
+  echo "bench: exporting the research 512 px bench bundle into $RESEARCH (minutes, once)"
+  rm -rf "$RESEARCH.tmp"
+  (cd models && "$PY" -m mattransfer.export --config configs/research_bench.json --out "../$RESEARCH.tmp" \
+      --only transfer_wasserstein_r1 projection --skip-verify)
+  mv "$RESEARCH.tmp" "$RESEARCH"
+fi
+
+echo "bench: building the step bench (release)"
+cargo build --release --bench step --message-format=json 2>/dev/null \
+  | "$PY" -c 'import sys,json
+for l in sys.stdin:
+    m=json.loads(l)
+    if m.get("reason")=="compiler-artifact" and m.get("target",{}).get("name")=="step" and m.get("executable"): print(m["executable"])' \
+  > "$OUT/step_exe"
+STEP=$(tail -1 "$OUT/step_exe")
+[ -x "$STEP" ] || { echo "bench: could not build benches/step.rs (cargo build --release --bench step)" >&2; exit 1; }
+
+engine() { # label bundle step [extra args...]
+  local label=$1 bundle=$2 step=$3; shift 3
+  "$STEP" --bundle "$bundle" --step "$step" --runs "$RUNS" --warmup "$WARMUP" --threads "$THREADS" --label "$label" "$@" \
+    | sed -n 's/^BENCH_JSON //p' | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); d["kind"]="engine"; print(json.dumps(d))' >> "$RESULTS"
+  tail -1 "$RESULTS" | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); print(f"  engine  {d[\"label\"]:<34} median {d[\"median_s\"]*1e3:8.1f} ms  (run {d[\"run_median_s\"]*1e3:.1f}, style {d[\"style_median_s\"]*1e3:.1f})  rss {d[\"peak_rss_kib\"]/1024:.0f} MiB")'
+}
+torchref() { # label config inputs step
+  (cd models && "$PY" -m mattransfer.bench torch --config "$2" --inputs "../$3" --step "$4" --runs "$RUNS" --warmup "$WARMUP" \
+     --threads "$THREADS" --label "$1" --json "../$RESULTS" | sed -n 's/^BENCH_JSON //p' \
+     | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); print(f"  pytorch {d[\"label\"]:<34} median {d[\"median_s\"]*1e3:8.1f} ms  loss {d[\"first_loss\"]:.5g} (ORT {d[\"ort_loss\"]:.5g})  rss {d[\"peak_rss_kib\"]/1024:.0f} MiB")')
+}
+profile() { # label bundle graph inputs
+  (cd models && "$PY" -m mattransfer.bench profile --bundle "../$2" --graph "$3" --inputs "../$4" --outdir "../$OUT" \
+     --threads "$THREADS" --label "$1" --json "../$RESULTS" >/dev/null)
+}
+
+LOAD0=$(cut -d' ' -f1 /proc/loadavg)
+echo "bench: load average $LOAD0 (timings are noisy above ~1.2 on this machine)"
+(cd models && "$PY" -m mattransfer.bench peak --threads "$THREADS" --json "../$RESULTS" >/dev/null)
+
+DEFCFG=$("$PY" -c 'import json,sys; m=json.load(open(sys.argv[1])); print(m["name"])' "$BUNDLE/manifest.json")
+CFG=configs/$DEFCFG.json
+[ -f "models/$CFG" ] || CFG=configs/default.json
+
+echo "bench: default bundle ($BUNDLE)"
+for s in transfer projection; do
+  engine "default:$s" "$BUNDLE" "$s" --dump "$OUT/in_default_$s"
+  torchref "default:$s" "$CFG" "$OUT/in_default_$s" "$s"
+done
+if [ "${QUICK:-0}" != 1 ]; then
+  echo "bench: research topology at 512 px ($RESEARCH)"
+  for s in transfer projection; do
+    engine "research512:$s" "$RESEARCH" "$s" --dump "$OUT/in_research512_$s"
+    torchref "research512:$s" configs/research_bench.json "$OUT/in_research512_$s" "$s"
+  done
+fi
+
+echo "bench: ORT profiles"
+profile "default transfer" "$BUNDLE" transfer_wasserstein_r1 "$OUT/in_default_transfer"
+profile "default projection" "$BUNDLE" projection "$OUT/in_default_projection"
+if [ "${QUICK:-0}" != 1 ]; then
+  profile "research512 transfer" "$RESEARCH" transfer_wasserstein_r1 "$OUT/in_research512_transfer"
+fi
+
+if [ "${SKIP_OPT:-0}" != 1 ]; then
+  echo "bench: settings (default transfer step)"
+  engine "opt:engine defaults" "$BUNDLE" transfer
+  engine "opt:graph optimisation level 1 (basic)" "$BUNDLE" transfer --opt-level 1
+  engine "opt:graph optimisation level 2 (extended)" "$BUNDLE" transfer --opt-level 2
+  engine "opt:intra-op spinning off" "$BUNDLE" transfer --no-spin
+  engine "opt:memory pattern off" "$BUNDLE" transfer --no-mem-pattern
+  engine "opt:pipelined style inputs" "$BUNDLE" transfer --pipeline
+  engine "opt:pipelined, spinning off" "$BUNDLE" transfer --pipeline --no-spin
+fi
+
+if [ "${SKIP_WORKERS:-0}" != 1 ]; then
+  echo "bench: workers"
+  for w in 1 2; do
+    t=$(( THREADS / w )); [ "$t" -ge 1 ] || t=1
+    for s in transfer projection; do
+      engine "workers:$w:$s" "$BUNDLE" "$s" --workers "$w" --threads "$t"
+    done
+  done
+fi
+
+LOAD1=$(cut -d' ' -f1 /proc/loadavg)
+"$PY" - "$RESULTS" "$LOAD0" "$LOAD1" "$BUNDLE/manifest.json" <<'PYEOF'
+import json, sys, platform
+import onnxruntime, torch
+res, l0, l1, man = sys.argv[1:5]
+m = json.load(open(man))
+cpu = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), platform.processor())
+import os
+meta = {"kind": "meta", "cpu": cpu, "cores": os.cpu_count(), "load_start": l0, "load_end": l1,
+        "ort": onnxruntime.__version__, "torch": torch.__version__,
+        "job_iterations": {"projection": m["defaults"]["projection"]["iterations"], "transfer": m["defaults"]["transfer"]["iterations"]}}
+open(res, "a").write(json.dumps(meta) + "\n")
+PYEOF
+(cd models && "$PY" -m mattransfer.bench report --results "../$RESULTS" --out ../docs/benchmark.md)
+echo "bench: wrote docs/benchmark.md (raw results: $RESULTS)"

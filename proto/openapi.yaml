@@ -1,0 +1,686 @@
+openapi: 3.1.0
+info:
+  title: material-transfer
+  version: 0.1.0
+  summary: Make PBR material maps take on the look of photos.
+  description: |
+    Submit material maps and target photos as a job; a worker optimises the latent code of a
+    tileable generator (ONNX Runtime) so the maps, rendered, look like the photos. Jobs are
+    persisted: they survive restarts, running jobs resume from their checkpoint.
+
+    Every error answers with the same body, `Error`: clients switch on `code`, people read
+    `message`; `field` names the request field at fault when there is one.
+
+    Contract test: `tests/contract.rs` checks this document against the router, the error
+    codes and the JSON the server produces.
+  license:
+    name: MIT OR Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+tags:
+  - name: jobs
+  - name: results
+  - name: service
+
+paths:
+  /jobs:
+    post:
+      tags: [jobs]
+      operationId: submitJob
+      summary: Submit a job
+      description: |
+        multipart/form-data. All parts optional except at least one target photo. Images may be
+        PNG (8/16 bit; gray, gray+alpha, RGB, RGBA), JPEG, BMP or OpenEXR. Missing maps take the
+        defaults (roughness 0.5, specular 0.04, flat normal). The whole body is limited by the
+        server flag `--max-upload-bytes`, each image's declared size by `--max-image-pixels`.
+        Every image is decoded and the spec resolved before the job is accepted.
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                spec:
+                  description: JSON text of a `JobSpec` (a file part is fine too).
+                  type: string
+                albedo: {type: string, format: binary}
+                normal: {type: string, format: binary, description: "Tangent-space normal map; convention per `spec.normals.input`."}
+                roughness: {type: string, format: binary}
+                specular: {type: string, format: binary}
+                target: {type: string, format: binary, description: "The target photo (same as `target0`)."}
+                material_mask: {type: string, format: binary, description: "Label map of the material (gray values are labels); alias `mat_mask`."}
+                target_mask: {type: string, format: binary, description: "Label map of target 0 (same as `target_mask0`)."}
+              patternProperties:
+                "^target(0|[1-9][0-9]?)$": {type: string, format: binary, description: "Target photo i (0..15, without gaps)."}
+                "^target_mask(0|[1-9][0-9]?)$": {type: string, format: binary, description: "Label map of target i."}
+      responses:
+        "202":
+          description: Accepted and queued.
+          headers:
+            Location:
+              description: The job's URL.
+              schema: {type: string}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
+        "400": {$ref: "#/components/responses/Error"}
+        "413": {$ref: "#/components/responses/Error"}
+        "415": {$ref: "#/components/responses/Error"}
+        "422": {$ref: "#/components/responses/Error"}
+        "429":
+          description: The queue is full (`queue_full`).
+          headers:
+            Retry-After:
+              description: Seconds to wait before retrying.
+              schema: {type: integer}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Error"}
+        "503": {$ref: "#/components/responses/Error"}
+    get:
+      tags: [jobs]
+      operationId: listJobs
+      summary: List jobs, newest first
+      parameters:
+        - name: state
+          in: query
+          schema: {$ref: "#/components/schemas/JobState"}
+        - name: limit
+          in: query
+          schema: {type: integer, minimum: 1, maximum: 100, default: 20}
+        - name: cursor
+          in: query
+          description: "`next_cursor` of the previous page."
+          schema: {type: string}
+      responses:
+        "200":
+          description: One page of jobs.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/JobList"}
+        "400": {$ref: "#/components/responses/Error"}
+
+  /jobs/{id}:
+    parameters:
+      - $ref: "#/components/parameters/JobId"
+    get:
+      tags: [jobs]
+      operationId: getJob
+      summary: A job's state, progress, losses, timestamps, ETA, error and links
+      responses:
+        "200":
+          description: The job.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
+        "404": {$ref: "#/components/responses/Error"}
+    delete:
+      tags: [jobs]
+      operationId: deleteJob
+      summary: Delete a finished job with its events and files
+      responses:
+        "204": {description: Deleted.}
+        "404": {$ref: "#/components/responses/Error"}
+        "409": {$ref: "#/components/responses/Error"}
+
+  /jobs/{id}/cancel:
+    parameters:
+      - $ref: "#/components/parameters/JobId"
+    post:
+      tags: [jobs]
+      operationId: cancelJob
+      summary: Cancel a queued or running job
+      description: |
+        The job is recorded as canceled at once; a running job stops within one iteration.
+        Canceling a canceled job answers with the job; a succeeded or failed job gives 409.
+      responses:
+        "200":
+          description: The canceled job.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
+        "404": {$ref: "#/components/responses/Error"}
+        "409": {$ref: "#/components/responses/Error"}
+
+  /jobs/{id}/events:
+    parameters:
+      - $ref: "#/components/parameters/JobId"
+      - name: Last-Event-ID
+        in: header
+        description: Replay the events after this id (sent by EventSource on reconnect).
+        schema: {type: string}
+      - name: after
+        in: query
+        description: Same as `Last-Event-ID`, for clients that cannot set headers.
+        schema: {type: integer}
+    get:
+      tags: [jobs]
+      operationId: jobEvents
+      summary: The job's events as Server-Sent Events
+      description: |
+        Every stored event of the job after `Last-Event-ID` (all of them without it), then live
+        events until the `end` event, after which the stream closes. SSE `id` is the event id,
+        SSE `event` its kind, `data` an `Event` as JSON. Keep-alive comments are sent while idle.
+        Progress events are throttled (at most 4 per second).
+      responses:
+        "200":
+          description: The event stream.
+          content:
+            text/event-stream:
+              schema: {$ref: "#/components/schemas/Event"}
+        "400": {$ref: "#/components/responses/Error"}
+        "404": {$ref: "#/components/responses/Error"}
+
+  /jobs/{id}/result:
+    parameters:
+      - $ref: "#/components/parameters/JobId"
+    get:
+      tags: [results]
+      operationId: jobResult
+      summary: Links to the output files of a succeeded job
+      responses:
+        "200":
+          description: The result.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Result"}
+        "404": {$ref: "#/components/responses/Error"}
+        "409": {$ref: "#/components/responses/Error"}
+
+  /jobs/{id}/result.zip:
+    parameters:
+      - $ref: "#/components/parameters/JobId"
+    get:
+      tags: [results]
+      operationId: jobResultZip
+      summary: All output files of a succeeded job in one ZIP
+      responses:
+        "200":
+          description: The archive.
+          content:
+            application/zip:
+              schema: {type: string, format: binary}
+        "404": {$ref: "#/components/responses/Error"}
+        "409": {$ref: "#/components/responses/Error"}
+
+  /jobs/{id}/files/{name}:
+    parameters:
+      - $ref: "#/components/parameters/JobId"
+      - name: name
+        in: path
+        required: true
+        description: Path relative to the job's outputs, may contain `/` (e.g. `previews/transfer_0050.png`).
+        schema: {type: string}
+    get:
+      tags: [results]
+      operationId: jobFile
+      summary: One output file (maps, renderings, previews, report), with its content type
+      description: Previews can be fetched while the job runs.
+      responses:
+        "200":
+          description: The file.
+          content:
+            image/png:
+              schema: {type: string, format: binary}
+            image/x-exr:
+              schema: {type: string, format: binary}
+            application/json:
+              schema: {type: object}
+        "404": {$ref: "#/components/responses/Error"}
+
+  /health:
+    get:
+      tags: [service]
+      operationId: health
+      summary: Liveness
+      responses:
+        "200":
+          description: The process is up.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [status]
+                properties:
+                  status: {type: string, enum: [ok]}
+
+  /ready:
+    get:
+      tags: [service]
+      operationId: ready
+      summary: Readiness (every worker built its ONNX Runtime sessions)
+      responses:
+        "200":
+          description: Ready.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Ready"}
+        "503":
+          description: Not ready; `reason` says why.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Ready"}
+
+  /models:
+    get:
+      tags: [service]
+      operationId: models
+      summary: The loaded model bundle
+      responses:
+        "200":
+          description: The bundle from its manifest.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [models]
+                properties:
+                  models:
+                    type: array
+                    items: {$ref: "#/components/schemas/Model"}
+
+components:
+  parameters:
+    JobId:
+      name: id
+      in: path
+      required: true
+      schema: {type: string}
+
+  responses:
+    Error:
+      description: An error; see `code`.
+      content:
+        application/json:
+          schema: {$ref: "#/components/schemas/Error"}
+
+  schemas:
+    Error:
+      type: object
+      additionalProperties: false
+      required: [code, message]
+      properties:
+        code: {$ref: "#/components/schemas/ErrorCode"}
+        message: {type: string, description: For people; names the field at fault.}
+        field: {type: string, description: "The request field at fault (`spec.transfer.lr`, `target1`, `material_mask`, ...)."}
+
+    ErrorCode:
+      description: |
+        Stable machine-readable codes (HTTP status in brackets):
+        invalid_spec (422) a spec value is wrong or out of range, or rules do not fit the masks;
+        unknown_field (422) an unknown upload field or spec key;
+        missing_field (422) a required upload is missing (a target, a mask a rule needs);
+        duplicate_field (422) the same upload twice;
+        invalid_multipart (400) the multipart body is malformed;
+        unsupported_media_type (415) the body is not multipart/form-data;
+        unknown_format (415) an upload is not a PNG, JPEG, BMP or OpenEXR image;
+        invalid_image (422) a corrupt or truncated image;
+        unsupported_image (422) a readable image that cannot be used (e.g. a grayscale normal map);
+        image_too_large (413) declared dimensions over the limit (decompression bombs);
+        payload_too_large (413) the body is over --max-upload-bytes;
+        invalid_query (400) a bad query parameter or Last-Event-ID;
+        queue_full (429) retry after Retry-After seconds;
+        job_not_found (404); file_not_found (404); route_not_found (404); method_not_allowed (405);
+        job_not_finished (409) the job is still queued or running;
+        conflict (409) the request does not fit the job's state (e.g. cancel a succeeded job);
+        shutting_down (503); internal_error (500).
+      type: string
+      enum:
+        - invalid_spec
+        - unknown_field
+        - missing_field
+        - duplicate_field
+        - invalid_multipart
+        - unsupported_media_type
+        - unknown_format
+        - invalid_image
+        - unsupported_image
+        - image_too_large
+        - payload_too_large
+        - invalid_query
+        - queue_full
+        - job_not_found
+        - file_not_found
+        - route_not_found
+        - method_not_allowed
+        - job_not_finished
+        - conflict
+        - shutting_down
+        - internal_error
+
+    JobState:
+      type: string
+      enum: [queued, running, succeeded, failed, canceled]
+
+    Phase:
+      type: string
+      enum: [queued, projection, transfer, refine, writing, done]
+
+    Job:
+      type: object
+      additionalProperties: false
+      required: [id, state, phase, progress, losses, eta_seconds, queue_position, attempts, created_at,
+                 started_at, finished_at, updated_at, error, spec, links]
+      properties:
+        id: {type: string}
+        state: {$ref: "#/components/schemas/JobState"}
+        phase: {$ref: "#/components/schemas/Phase"}
+        progress:
+          type: object
+          additionalProperties: false
+          required: [iteration, total, fraction]
+          properties:
+            iteration: {type: integer, minimum: 0, description: Iterations done in the current phase.}
+            total: {type: integer, minimum: 0, description: Iterations of the current phase.}
+            fraction: {type: number, minimum: 0, maximum: 1}
+        losses:
+          type: object
+          description: Latest loss terms by name (`loss`, `style`, `content`, ...).
+          additionalProperties: {type: number}
+        eta_seconds: {type: [number, "null"], description: Estimated seconds left (running jobs).}
+        queue_position: {type: [integer, "null"], description: Jobs ahead in the queue (queued jobs).}
+        attempts: {type: integer, minimum: 0, description: Times a worker started the job (> 1 after a resume).}
+        created_at: {type: string, format: date-time}
+        started_at: {type: [string, "null"], format: date-time}
+        finished_at: {type: [string, "null"], format: date-time}
+        updated_at: {type: string, format: date-time}
+        error:
+          oneOf:
+            - type: "null"
+            - $ref: "#/components/schemas/JobError"
+        spec: {$ref: "#/components/schemas/ResolvedSpec"}
+        links:
+          type: object
+          additionalProperties: false
+          required: [self, events, cancel, result, result_zip]
+          properties:
+            self: {type: string}
+            events: {type: string}
+            cancel: {type: [string, "null"]}
+            result: {type: [string, "null"]}
+            result_zip: {type: [string, "null"]}
+
+    JobError:
+      type: object
+      additionalProperties: false
+      required: [code, message]
+      properties:
+        code: {type: string, description: "`engine_error`, `internal_error` or `storage_error`."}
+        message: {type: string}
+
+    JobList:
+      type: object
+      additionalProperties: false
+      required: [jobs, next_cursor]
+      properties:
+        jobs:
+          type: array
+          items: {$ref: "#/components/schemas/Job"}
+        next_cursor: {type: [string, "null"]}
+
+    EventKind:
+      type: string
+      enum: [state, progress, preview, end]
+
+    Event:
+      type: object
+      description: |
+        `state`: state, phase (and reason). `progress`: phase, iteration, total, losses,
+        eta_seconds. `preview`: file, url. `end`: state (and error); the last event of a job.
+      additionalProperties: false
+      required: [id, job_id, kind, at]
+      properties:
+        id: {type: integer, description: Increasing; also the SSE id.}
+        job_id: {type: string}
+        kind: {$ref: "#/components/schemas/EventKind"}
+        at: {type: string, format: date-time}
+        state: {$ref: "#/components/schemas/JobState"}
+        phase: {$ref: "#/components/schemas/Phase"}
+        reason: {type: string}
+        iteration: {type: integer}
+        total: {type: integer}
+        losses:
+          type: object
+          additionalProperties: {type: number}
+        eta_seconds: {type: [number, "null"]}
+        file: {type: string}
+        url: {type: string}
+        error: {$ref: "#/components/schemas/JobError"}
+
+    Result:
+      type: object
+      additionalProperties: false
+      required: [job_id, files, zip, summary]
+      properties:
+        job_id: {type: string}
+        files:
+          type: array
+          items:
+            type: object
+            additionalProperties: false
+            required: [name, media_type, kind, url, bytes]
+            properties:
+              name: {type: string}
+              media_type: {type: string}
+              kind: {type: string, enum: [map, render, preview, report]}
+              url: {type: string}
+              bytes: {type: [integer, "null"]}
+        zip: {type: string}
+        summary: {description: What the engine reports about the run (losses, timings).}
+
+    Ready:
+      type: object
+      required: [ready, reason, workers]
+      properties:
+        ready: {type: boolean}
+        reason: {type: [string, "null"]}
+        workers:
+          type: array
+          items:
+            type: object
+            required: [status]
+            properties:
+              status: {type: string, enum: [starting, idle, busy, failed, stopped]}
+              job_id: {type: string}
+              error: {type: string}
+
+    Model:
+      type: object
+      required: [name, resolution, graphs, weights, defaults]
+      properties:
+        name: {type: [string, "null"]}
+        description: {type: [string, "null"]}
+        format_version: {type: [integer, "null"]}
+        resolution: {type: [integer, "null"]}
+        refine_resolution: {type: [integer, "null"]}
+        graphs:
+          type: array
+          items:
+            type: object
+            properties:
+              name: {type: string}
+              kind: {type: [string, "null"]}
+              purpose: {type: [string, "null"]}
+              resolution: {type: [integer, "null"]}
+        weights: {description: "File, size, sha256 and provenance of the weights."}
+        provenance: {description: Where the weights come from.}
+        defaults: {type: object}
+
+    Stage:
+      type: object
+      additionalProperties: false
+      properties:
+        iterations: {type: integer, minimum: 0, maximum: 100000}
+        lr: {type: number, exclusiveMinimum: 0, maximum: 1}
+
+    Vec3:
+      type: array
+      items: {type: number}
+      minItems: 3
+      maxItems: 3
+
+    Rule:
+      type: object
+      additionalProperties: false
+      description: Material pixels labelled `material_label` take the look of target `target`'s pixels labelled `target_label`.
+      required: [material_label, target, target_label]
+      properties:
+        material_label: {type: integer, minimum: 0, maximum: 255}
+        target: {type: integer, minimum: 0}
+        target_label: {type: integer, minimum: 0, maximum: 255}
+
+    JobSpec:
+      type: object
+      additionalProperties: false
+      description: What a user sends as the `spec` part; every field optional, defaults from the bundle.
+      properties:
+        projection: {$ref: "#/components/schemas/Stage"}
+        transfer: {$ref: "#/components/schemas/Stage"}
+        refine:
+          description: Present (even `{}`) enables per-pixel refinement at the bundle's refine resolution.
+          oneOf:
+            - type: "null"
+            - $ref: "#/components/schemas/Stage"
+        loss: {type: string, enum: [wasserstein, cramer]}
+        prior: {type: string, enum: [gan, pixel]}
+        light:
+          oneOf:
+            - type: string
+              enum: [point, dir]
+            - type: object
+              additionalProperties: false
+              description: Missing fields come from the preset of the same kind.
+              properties:
+                kind: {type: string, enum: [point, dir]}
+                position: {$ref: "#/components/schemas/Vec3"}
+                camera: {$ref: "#/components/schemas/Vec3"}
+                power:
+                  oneOf:
+                    - {type: number, minimum: 0}
+                    - {$ref: "#/components/schemas/Vec3"}
+                size: {type: number, exclusiveMinimum: 0}
+        weights:
+          type: object
+          additionalProperties: false
+          properties:
+            style: {type: number, minimum: 0}
+            content: {type: number, minimum: 0}
+            style_layers:
+              type: array
+              description: One weight per style slot of the bundle (8 for the shipped bundles).
+              items: {type: number, minimum: 0}
+            normal_smoothness: {type: number, minimum: 0}
+            reference: {type: number, minimum: 0}
+        rules:
+          type: array
+          items: {$ref: "#/components/schemas/Rule"}
+          description: Needs `material_mask` and `target_mask<i>` for every target named; at most the bundle's `max_rules`.
+        labels:
+          type: object
+          description: 'The research config.json form, exclusive with `rules`: {"<material label>": [target, target label]}.'
+          additionalProperties:
+            type: array
+            items: {type: integer}
+            minItems: 2
+            maxItems: 2
+        num_targets: {type: integer, minimum: 1, description: Must equal the number of uploaded targets.}
+        seed: {type: integer, minimum: 0, description: Drawn and recorded when absent; same seed, same result.}
+        normals:
+          type: object
+          additionalProperties: false
+          properties:
+            input: {type: string, enum: [opengl, directx]}
+            output: {type: string, enum: [opengl, directx]}
+        outputs:
+          type: object
+          additionalProperties: false
+          properties:
+            formats:
+              type: array
+              minItems: 1
+              items: {type: string, enum: [png8, png16, exr]}
+        preview_every: {type: integer, minimum: 0, maximum: 100000, description: 0 = no previews.}
+
+    ResolvedSpec:
+      type: object
+      additionalProperties: false
+      description: The complete spec the job runs with (every default filled in), stored with the job.
+      required: [projection, transfer, refine, loss, prior, light, weights, rules, num_targets, seed, normals, formats, preview_every]
+      properties:
+        projection:
+          type: object
+          additionalProperties: false
+          required: [iterations, lr, normal_weight_start, normal_weight_end, early_stop_loss, vgg_weight, render_weight]
+          properties:
+            iterations: {type: integer}
+            lr: {type: number}
+            normal_weight_start: {type: number}
+            normal_weight_end: {type: number}
+            early_stop_loss: {type: number}
+            vgg_weight: {type: number}
+            render_weight: {type: number}
+        transfer:
+          type: object
+          additionalProperties: false
+          required: [iterations, lr, betas]
+          properties:
+            iterations: {type: integer}
+            lr: {type: number}
+            betas:
+              type: array
+              items: {type: number}
+              minItems: 2
+              maxItems: 2
+        refine:
+          oneOf:
+            - type: "null"
+            - type: object
+              additionalProperties: false
+              required: [iterations, lr, resolution]
+              properties:
+                iterations: {type: integer}
+                lr: {type: number}
+                resolution: {type: integer}
+        loss: {type: string, enum: [wasserstein, cramer]}
+        prior: {type: string, enum: [gan, pixel]}
+        light:
+          type: object
+          additionalProperties: false
+          required: [kind, position, camera, power, size]
+          properties:
+            kind: {type: string, enum: [point, dir]}
+            position: {$ref: "#/components/schemas/Vec3"}
+            camera: {$ref: "#/components/schemas/Vec3"}
+            power: {$ref: "#/components/schemas/Vec3"}
+            size: {type: number}
+        weights:
+          type: object
+          additionalProperties: false
+          required: [style, content, style_layers, normal_smoothness, reference]
+          properties:
+            style: {type: number}
+            content: {type: number}
+            style_layers:
+              type: array
+              items: {type: number}
+            normal_smoothness: {type: number}
+            reference: {type: number}
+        rules:
+          type: array
+          description: Empty = one rule covering the whole material with all of target 0.
+          items: {$ref: "#/components/schemas/Rule"}
+        num_targets: {type: integer}
+        seed: {type: integer}
+        normals:
+          type: object
+          additionalProperties: false
+          required: [input, output]
+          properties:
+            input: {type: string, enum: [opengl, directx]}
+            output: {type: string, enum: [opengl, directx]}
+        formats:
+          type: array
+          items: {type: string, enum: [png8, png16, exr]}
+        preview_every: {type: integer}

@@ -1,0 +1,432 @@
+//! Routes in-process (tower `oneshot`) over a real job service with a fake runner: the job life cycle, events, results, limits and recovery.
+
+mod common;
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::body::Body;
+use axum::http::{Method, Request, StatusCode};
+use common::fixtures::{self, Form};
+use common::inproc::{self, parse_sse, Options, Script, TestApp};
+use material_transfer::jobs::store::{Store, TransitionUpdate};
+use material_transfer::jobs::JobState;
+use serde_json::Value;
+
+const FAST: &str = r#"{"projection": {"iterations": 2}, "transfer": {"iterations": 4}, "preview_every": 2, "seed": 5}"#;
+
+#[tokio::test]
+async fn submit_poll_succeed_and_fetch_results() {
+    let app = TestApp::new(Options::default());
+    let r = app.submit(fixtures::simple_form(FAST)).await;
+    assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
+    let job = r.json();
+    let id = job["id"].as_str().unwrap();
+    assert_eq!(r.headers["location"], format!("/jobs/{id}"));
+    assert_eq!(job["spec"]["seed"], 5);
+    assert_eq!(job["spec"]["transfer"]["iterations"], 4);
+    assert_eq!(job["spec"]["light"]["size"], 30.0, "light resolved from the default preset");
+
+    let done = app.wait_state(id, "succeeded").await;
+    assert_eq!(done["phase"], "done");
+    assert_eq!(done["attempts"], 1);
+    assert!(done["finished_at"].is_string() && done["started_at"].is_string());
+    assert!(done["losses"]["loss"].is_number(), "{done}");
+    assert_eq!(done["links"]["result"], format!("/jobs/{id}/result"));
+    assert!(done["links"]["cancel"].is_null());
+
+    let result = app.get(&format!("/jobs/{id}/result")).await;
+    assert_eq!(result.status, StatusCode::OK);
+    let result = result.json();
+    let files = result["files"].as_array().unwrap();
+    assert_eq!(files.len(), 2);
+    assert_eq!(files[0]["url"], format!("/jobs/{id}/files/albedo.png"));
+    assert_eq!(result["summary"]["iterations"], 6);
+
+    let png = app.get(&format!("/jobs/{id}/files/albedo.png")).await;
+    assert_eq!(png.status, StatusCode::OK);
+    assert_eq!(png.headers["content-type"], "image/png");
+    assert!(png.body.starts_with(b"\x89PNG"));
+    let report = app.get(&format!("/jobs/{id}/files/report.json")).await;
+    assert_eq!(report.headers["content-type"], "application/json");
+    let preview = app.get(&format!("/jobs/{id}/files/previews/transfer_0002.png")).await;
+    assert_eq!((preview.status, preview.headers["content-type"].to_str().unwrap()), (StatusCode::OK, "image/png"));
+    app.get(&format!("/jobs/{id}/files/nope.png")).await.expect_error(404, "file_not_found", None);
+    app.get(&format!("/jobs/{id}/files/../../jobs.sqlite3")).await.expect_error(404, "file_not_found", None);
+    app.get(&format!("/jobs/{id}/files/%2e%2e/inputs/target0")).await.expect_error(404, "file_not_found", None);
+
+    let zip = app.get(&format!("/jobs/{id}/result.zip")).await;
+    assert_eq!(zip.status, StatusCode::OK);
+    assert_eq!(zip.headers["content-type"], "application/zip");
+    let archive = zip::ZipArchive::new(std::io::Cursor::new(zip.body.to_vec())).unwrap();
+    let mut names: Vec<&str> = archive.file_names().collect();
+    names.sort();
+    assert_eq!(names, ["albedo.png", "previews/transfer_0002.png", "previews/transfer_0004.png", "report.json"]);
+}
+
+#[tokio::test]
+async fn results_of_unfinished_or_failed_jobs_are_refused() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "running").await;
+    app.get(&format!("/jobs/{id}/result")).await.expect_error(409, "job_not_finished", None);
+    app.get(&format!("/jobs/{id}/result.zip")).await.expect_error(409, "job_not_finished", None);
+    *app.script.fail.lock().unwrap() = true;
+    app.script.gate.open();
+    let failed = app.wait_state(&id, "failed").await;
+    assert_eq!(failed["error"]["code"], "engine_error");
+    assert!(failed["error"]["message"].as_str().unwrap().contains("fails as asked"));
+    app.get(&format!("/jobs/{id}/result")).await.expect_error(409, "conflict", None);
+}
+
+#[tokio::test]
+async fn a_panicking_runner_fails_its_job_only() {
+    let app = TestApp::new(Options::default());
+    *app.script.panic.lock().unwrap() = true;
+    let bad = app.submit_ok(FAST).await;
+    let failed = app.wait_state(&bad, "failed").await;
+    assert_eq!(failed["error"]["code"], "internal_error");
+    *app.script.panic.lock().unwrap() = false;
+    let good = app.submit_ok(FAST).await;
+    app.wait_state(&good, "succeeded").await;
+    assert_eq!(app.script.factory_calls.load(Ordering::SeqCst), 2, "the worker rebuilt its runner after the panic");
+}
+
+#[tokio::test]
+async fn cancel_a_running_job() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "running").await;
+    let r = app.request(Method::POST, &format!("/jobs/{id}/cancel")).await;
+    assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+    assert_eq!(r.json()["state"], "canceled", "recorded as canceled at once");
+    // The runner notices within an iteration.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while app.script.cancels_seen.load(Ordering::SeqCst) == 0 {
+        assert!(std::time::Instant::now() < deadline, "the runner never saw the cancel");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    app.script.gate.open();
+    let job = app.get(&format!("/jobs/{id}")).await.json();
+    assert_eq!(job["state"], "canceled");
+    assert!(job["finished_at"].is_string());
+    // Canceling again is harmless; a finished job cannot be canceled.
+    assert_eq!(app.request(Method::POST, &format!("/jobs/{id}/cancel")).await.status, StatusCode::OK);
+    let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
+    let last = events.last().unwrap();
+    assert_eq!((last.1.as_str(), &last.2["state"]), ("end", &Value::from("canceled")));
+}
+
+#[tokio::test]
+async fn cancel_a_queued_job_and_cancel_a_finished_one() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    let first = app.submit_ok(FAST).await;
+    app.wait_state(&first, "running").await;
+    let second = app.submit_ok(FAST).await;
+    let queued = app.get(&format!("/jobs/{second}")).await.json();
+    assert_eq!((queued["state"].as_str(), queued["queue_position"].as_u64()), (Some("queued"), Some(0)));
+    assert_eq!(app.request(Method::POST, &format!("/jobs/{second}/cancel")).await.json()["state"], "canceled");
+    app.script.gate.open();
+    app.wait_state(&first, "succeeded").await;
+    assert_eq!(app.script.runs.load(Ordering::SeqCst), 1, "the canceled queued job never ran");
+    app.request(Method::POST, &format!("/jobs/{first}/cancel")).await.expect_error(409, "conflict", None);
+    app.request(Method::POST, "/jobs/nope/cancel").await.expect_error(404, "job_not_found", None);
+}
+
+#[tokio::test]
+async fn delete_only_finished_jobs() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "running").await;
+    app.request(Method::DELETE, &format!("/jobs/{id}")).await.expect_error(409, "job_not_finished", None);
+    app.script.gate.open();
+    app.wait_state(&id, "succeeded").await;
+    let dir = app.service.layout().job_dir(&id);
+    assert!(dir.is_dir());
+    assert_eq!(app.request(Method::DELETE, &format!("/jobs/{id}")).await.status, StatusCode::NO_CONTENT);
+    assert!(!dir.exists(), "files removed");
+    app.get(&format!("/jobs/{id}")).await.expect_error(404, "job_not_found", None);
+    app.get(&format!("/jobs/{id}/events")).await.expect_error(404, "job_not_found", None);
+    app.request(Method::DELETE, &format!("/jobs/{id}")).await.expect_error(404, "job_not_found", None);
+}
+
+#[tokio::test]
+async fn list_filters_and_paginates() {
+    let app = TestApp::new(Options::default());
+    let mut ids = Vec::new();
+    for _ in 0..5 {
+        ids.push(app.submit_ok(FAST).await);
+    }
+    for id in &ids {
+        app.wait_state(id, "succeeded").await;
+    }
+    let mut seen = Vec::new();
+    let mut path = "/jobs?limit=2".to_string();
+    loop {
+        let page = app.get(&path).await;
+        assert_eq!(page.status, StatusCode::OK, "{}", page.text());
+        let page = page.json();
+        let jobs = page["jobs"].as_array().unwrap();
+        assert!(jobs.len() <= 2);
+        seen.extend(jobs.iter().map(|j| j["id"].as_str().unwrap().to_string()));
+        match page["next_cursor"].as_str() {
+            Some(c) => path = format!("/jobs?limit=2&cursor={c}"),
+            None => break,
+        }
+    }
+    ids.reverse();
+    assert_eq!(seen, ids, "newest first, each job once");
+
+    let succeeded = app.get("/jobs?state=succeeded&limit=100").await.json();
+    assert_eq!(succeeded["jobs"].as_array().unwrap().len(), 5);
+    let queued = app.get("/jobs?state=queued").await.json();
+    assert!(queued["jobs"].as_array().unwrap().is_empty());
+    app.get("/jobs?state=done").await.expect_error(400, "invalid_query", Some("state"));
+    app.get("/jobs?limit=0").await.expect_error(400, "invalid_query", Some("limit"));
+    app.get("/jobs?limit=abc").await.expect_error(400, "invalid_query", Some("limit"));
+    app.get("/jobs?cursor=-3").await.expect_error(400, "invalid_query", Some("cursor"));
+    app.get("/jobs?page=2").await.expect_error(400, "invalid_query", Some("query"));
+}
+
+#[tokio::test]
+async fn events_replay_after_last_event_id_and_end() {
+    let app = TestApp::new(Options::default());
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "succeeded").await;
+    let all = app.get(&format!("/jobs/{id}/events")).await;
+    assert_eq!(all.headers["content-type"], "text/event-stream");
+    let events = parse_sse(&all.text());
+    let kinds: Vec<&str> = events.iter().map(|e| e.1.as_str()).collect();
+    assert_eq!(kinds.first(), Some(&"state"));
+    assert_eq!(kinds.last(), Some(&"end"));
+    assert!(kinds.contains(&"progress") && kinds.contains(&"preview"), "{kinds:?}");
+    assert!(events.windows(2).all(|w| w[0].0 < w[1].0), "ids increase");
+    for (id_, kind, data) in &events {
+        assert_eq!((&data["id"], data["kind"].as_str().unwrap()), (&Value::from(*id_), kind.as_str()));
+        assert_eq!(data["job_id"], id.as_str());
+    }
+    let states: Vec<&str> = events.iter().filter(|e| e.1 == "state").map(|e| e.2["state"].as_str().unwrap()).collect();
+    assert_eq!(states, ["queued", "running", "succeeded"]);
+    let preview = events.iter().find(|e| e.1 == "preview").unwrap();
+    assert_eq!(preview.2["url"], format!("/jobs/{id}/files/{}", preview.2["file"].as_str().unwrap()));
+
+    // Replay from the second event on: exactly the rest.
+    let after = events[1].0;
+    let req = Request::get(format!("/jobs/{id}/events")).header("last-event-id", after.to_string()).body(Body::empty()).unwrap();
+    let rest = parse_sse(&app.send(req).await.text());
+    assert_eq!(rest.iter().map(|e| e.0).collect::<Vec<_>>(), events[2..].iter().map(|e| e.0).collect::<Vec<_>>());
+    let rest_q = parse_sse(&app.get(&format!("/jobs/{id}/events?after={after}")).await.text());
+    assert_eq!(rest_q.len(), rest.len());
+    // Past the end: an empty stream that closes.
+    let past = events.last().unwrap().0;
+    let req = Request::get(format!("/jobs/{id}/events")).header("last-event-id", past.to_string()).body(Body::empty()).unwrap();
+    assert!(parse_sse(&app.send(req).await.text()).is_empty());
+    let req = Request::get(format!("/jobs/{id}/events")).header("last-event-id", "x").body(Body::empty()).unwrap();
+    app.send(req).await.expect_error(400, "invalid_query", Some("Last-Event-ID"));
+}
+
+#[tokio::test]
+async fn events_stream_live_until_the_end() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    *app.script.step.lock().unwrap() = Duration::from_millis(5);
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "running").await;
+    let router = app.router.clone();
+    let path = format!("/jobs/{id}/events");
+    let reader = tokio::spawn(async move {
+        use tower::ServiceExt;
+        let resp = router.oneshot(Request::get(path).body(Body::empty()).unwrap()).await.unwrap();
+        let body = http_body_util::BodyExt::collect(resp.into_body()).await.unwrap().to_bytes();
+        String::from_utf8_lossy(&body).to_string()
+    });
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    app.script.gate.open();
+    let text = tokio::time::timeout(Duration::from_secs(20), reader).await.expect("the stream ended").unwrap();
+    let events = parse_sse(&text);
+    assert_eq!(events.last().map(|e| e.1.as_str()), Some("end"), "{text}");
+    assert!(events.iter().any(|e| e.1 == "progress"));
+}
+
+#[tokio::test]
+async fn progress_is_throttled() {
+    let app = TestApp::new(Options::default());
+    // 2000 iterations as fast as the fake can: far more than 4 progress events per second.
+    let id = app.submit_ok(r#"{"projection": {"iterations": 1000}, "transfer": {"iterations": 1000}, "preview_every": 0}"#).await;
+    app.wait_state(&id, "succeeded").await;
+    let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
+    let progress = events.iter().filter(|e| e.1 == "progress").count();
+    assert!(progress < 100, "{progress} progress events for 2000 iterations");
+    assert!(progress >= 3, "phase boundaries are reported: {progress}");
+}
+
+#[tokio::test]
+async fn queue_full_gives_429_with_retry_after() {
+    let app = TestApp::new(Options { queue_capacity: 1, ..Options::default() });
+    app.script.gate.close();
+    let running = app.submit_ok(FAST).await;
+    app.wait_state(&running, "running").await;
+    let waiting = app.submit_ok(FAST).await;
+    let r = app.submit(fixtures::simple_form(FAST)).await;
+    r.expect_error(429, "queue_full", None);
+    assert_eq!(r.headers["retry-after"], "7");
+    // Canceling the waiting job frees its place.
+    app.request(Method::POST, &format!("/jobs/{waiting}/cancel")).await;
+    let third = app.submit_ok(FAST).await;
+    app.script.gate.open();
+    app.wait_state(&third, "succeeded").await;
+}
+
+#[tokio::test]
+async fn ready_waits_for_every_runner_and_says_why() {
+    let script = Arc::new(Script::default());
+    *script.factory_error.lock().unwrap() = Some("onnxruntime library not found".into());
+    let app = TestApp::in_dir(tempfile::tempdir().unwrap(), Options::default(), script);
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    let body = loop {
+        let r = app.get("/ready").await;
+        let v = r.json();
+        if v["workers"][0]["status"] == "failed" {
+            assert_eq!(r.status, StatusCode::SERVICE_UNAVAILABLE);
+            break v;
+        }
+        assert!(std::time::Instant::now() < deadline, "{v}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    assert!(body["reason"].as_str().unwrap().contains("onnxruntime library not found"), "{body}");
+    assert_eq!(app.get("/health").await.status, StatusCode::OK);
+
+    let ok = TestApp::new(Options::default());
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while ok.get("/ready").await.status != StatusCode::OK {
+        assert!(std::time::Instant::now() < deadline);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let models = ok.get("/models").await.json();
+    assert_eq!(models["models"][0]["name"], "fake");
+    assert_eq!(models["models"][0]["graphs"][0]["name"], "generator");
+    assert_eq!(models["models"][0]["provenance"]["generator"], "random init (test)");
+}
+
+#[tokio::test]
+async fn crash_mid_job_is_resumed_from_the_checkpoint_at_restart() {
+    // First life: a job is running (its runner wrote a checkpoint) when the process dies. The
+    // kill -9 is simulated by building that state in the data dir with no service running.
+    let dir = tempfile::tempdir().unwrap();
+    let id = {
+        let first = TestApp::in_dir(tempfile::tempdir().unwrap(), Options::default(), Arc::new(Script::default()));
+        first.script.gate.close();
+        let id = first.submit_ok(FAST).await;
+        first.wait_for(&id, |j| j["state"] == "running" && j["progress"]["iteration"].as_u64() >= Some(1)).await;
+        // Copy the data dir as it is at this instant: what a crash leaves behind.
+        copy_dir(first.dir.path(), dir.path());
+        first.script.gate.open();
+        id
+    };
+    let store = Store::open(&dir.path().join("jobs.sqlite3")).unwrap();
+    let job = store.get(&id).unwrap().unwrap();
+    assert_eq!(job.state, JobState::Running);
+    drop(store);
+    std::fs::write(dir.path().join("jobs").join(&id).join("checkpoint.bin"), "3").unwrap();
+
+    // Second life.
+    let second = TestApp::in_dir(dir, Options::default(), Arc::new(Script::default()));
+    let done = second.wait_state(&id, "succeeded").await;
+    assert_eq!(done["attempts"], 2);
+    assert_eq!(*second.script.resumed_from.lock().unwrap(), vec![3]);
+    let result = second.get(&format!("/jobs/{id}/result")).await.json();
+    assert_eq!(result["summary"]["resumed_from"], 3);
+    let events = parse_sse(&second.get(&format!("/jobs/{id}/events")).await.text());
+    let states: Vec<&str> = events.iter().filter(|e| e.1 == "state").map(|e| e.2["state"].as_str().unwrap()).collect();
+    assert_eq!(states, ["queued", "running", "queued", "running", "succeeded"]);
+    assert!(events.iter().any(|e| e.2["reason"].as_str().is_some_and(|r| r.contains("restarted"))));
+}
+
+#[tokio::test]
+async fn graceful_shutdown_requeues_and_restart_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().to_path_buf();
+    let first = TestApp::in_dir(dir, Options::default(), Arc::new(Script::default()));
+    first.script.gate.close();
+    let id = first.submit_ok(FAST).await;
+    let queued_behind = first.submit_ok(FAST).await;
+    first.wait_for(&id, |j| j["state"] == "running" && j["progress"]["iteration"].as_u64() >= Some(1)).await;
+    let svc = first.service.clone();
+    assert!(tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10))).await.unwrap());
+    assert_eq!(first.get(&format!("/jobs/{id}")).await.json()["state"], "queued");
+    let TestApp { dir, .. } = first;
+    assert_eq!(dir.path(), path);
+
+    let second = TestApp::in_dir(dir, Options::default(), Arc::new(Script::default()));
+    second.wait_state(&id, "succeeded").await;
+    second.wait_state(&queued_behind, "succeeded").await;
+    let resumed = second.script.resumed_from.lock().unwrap().clone();
+    assert!(resumed[0] >= 1, "resumed from its checkpoint: {resumed:?}");
+    assert_eq!(resumed[1], 0);
+}
+
+#[tokio::test]
+async fn finished_jobs_expire_after_their_ttl() {
+    let app = TestApp::new(Options { job_ttl: Some(Duration::from_millis(1)), ..Options::default() });
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "succeeded").await;
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    let svc = app.service.clone();
+    let n = tokio::task::spawn_blocking(move || svc.sweep()).await.unwrap().unwrap();
+    assert_eq!(n, 1);
+    app.get(&format!("/jobs/{id}")).await.expect_error(404, "job_not_found", None);
+    assert!(!app.service.layout().job_dir(&id).exists());
+}
+
+#[tokio::test]
+async fn store_transitions_are_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(&dir.path().join("db.sqlite3")).unwrap();
+    let defaults = material_transfer::jobs::Defaults::from_manifest(&inproc::manifest()).unwrap();
+    let spec = material_transfer::jobs::spec::resolve(
+        &Default::default(),
+        &defaults,
+        &material_transfer::jobs::spec::InputSummary { num_targets: 1, ..Default::default() },
+        || 1,
+    )
+    .unwrap();
+    store.insert("j1", &spec).unwrap();
+    assert!(store.transition("j1", JobState::Succeeded, TransitionUpdate::default()).is_err(), "queued cannot succeed");
+    store.transition("j1", JobState::Running, TransitionUpdate::default()).unwrap();
+    store.transition("j1", JobState::Succeeded, TransitionUpdate::default()).unwrap();
+    assert!(store.transition("j1", JobState::Canceled, TransitionUpdate::default()).is_err());
+    let events = store.events_after("j1", 0, 100).unwrap();
+    assert_eq!(events.iter().map(|e| e.kind.as_str()).collect::<Vec<_>>(), ["state", "state", "state", "end"]);
+}
+
+#[tokio::test]
+async fn unknown_routes_and_methods_answer_json() {
+    let app = TestApp::new(Options::default());
+    app.get("/nope").await.expect_error(404, "route_not_found", None);
+    app.request(Method::PUT, "/jobs").await.expect_error(405, "method_not_allowed", None);
+    app.get("/jobs/does-not-exist").await.expect_error(404, "job_not_found", None);
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}
+
+// Keep `Form` in scope for readers of this file: the bad-input suite builds forms by hand.
+#[allow(dead_code)]
+fn _form() -> Form {
+    Form::new()
+}

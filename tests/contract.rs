@@ -1,0 +1,323 @@
+//! `proto/openapi.yaml` against the code: routes both ways, error codes, the JSON the server sends validated against the schemas, and insta snapshots of every shape.
+
+mod common;
+
+use std::collections::BTreeSet;
+
+use axum::body::Body;
+use axum::http::{Method, Request, StatusCode};
+use common::inproc::{parse_sse, Options, TestApp};
+use material_transfer::api::{ApiError, ERROR_CODES, ROUTES};
+use serde_json::{json, Value};
+
+const METHODS: [&str; 5] = ["GET", "POST", "PUT", "DELETE", "PATCH"];
+
+fn openapi() -> Value {
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/openapi.yaml")).unwrap();
+    serde_yaml::from_str(&text).expect("proto/openapi.yaml parses")
+}
+
+fn documented_operations(doc: &Value) -> BTreeSet<(String, String)> {
+    let mut ops = BTreeSet::new();
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for m in METHODS {
+            if item.get(m.to_ascii_lowercase()).is_some() {
+                ops.insert((m.to_string(), path.clone()));
+            }
+        }
+    }
+    ops
+}
+
+fn concrete(path: &str) -> String {
+    path.replace("{id}", "00000000-0000-4000-8000-000000000000").replace("{name}", "albedo.png")
+}
+
+#[test]
+fn document_is_openapi_3_1() {
+    let doc = openapi();
+    assert_eq!(doc["openapi"], "3.1.0");
+    // Every $ref points at something.
+    fn refs(v: &Value, out: &mut Vec<String>) {
+        match v {
+            Value::Object(m) => {
+                if let Some(Value::String(r)) = m.get("$ref") {
+                    out.push(r.clone());
+                }
+                m.values().for_each(|x| refs(x, out));
+            }
+            Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+            _ => {}
+        }
+    }
+    let mut all = Vec::new();
+    refs(&doc, &mut all);
+    for r in all {
+        let pointer = r.strip_prefix('#').expect("local refs only");
+        assert!(doc.pointer(pointer).is_some(), "dangling $ref {r}");
+    }
+}
+
+#[test]
+fn route_table_matches_the_document() {
+    let doc = openapi();
+    let table: BTreeSet<(String, String)> = ROUTES.iter().map(|(m, p)| (m.to_string(), p.to_string())).collect();
+    assert_eq!(table, documented_operations(&doc), "api::ROUTES and proto/openapi.yaml list different operations");
+}
+
+#[tokio::test]
+async fn router_serves_exactly_the_documented_operations() {
+    let doc = openapi();
+    let app = TestApp::new(Options::default());
+    let documented = documented_operations(&doc);
+    let paths: BTreeSet<String> = documented.iter().map(|(_, p)| p.clone()).collect();
+    for path in &paths {
+        for m in METHODS {
+            let req = Request::builder().method(Method::from_bytes(m.as_bytes()).unwrap()).uri(concrete(path)).body(Body::empty()).unwrap();
+            let r = app.send(req).await;
+            let code = serde_json::from_slice::<Value>(&r.body).ok().and_then(|v| v["code"].as_str().map(str::to_string));
+            let routed = !matches!(code.as_deref(), Some("route_not_found") | Some("method_not_allowed"));
+            let is_documented = documented.contains(&(m.to_string(), path.clone()));
+            assert_eq!(routed, is_documented, "{m} {path}: answered {} {:?}", r.status, code);
+            if !is_documented {
+                assert_eq!(r.status, StatusCode::METHOD_NOT_ALLOWED, "{m} {path}");
+            }
+        }
+    }
+    app.get("/not/in/the/document").await.expect_error(404, "route_not_found", None);
+}
+
+#[test]
+fn error_codes_match_the_document() {
+    let doc = openapi();
+    let documented: Vec<&str> =
+        doc["components"]["schemas"]["ErrorCode"]["enum"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    assert_eq!(documented, ERROR_CODES, "ErrorCode enum in proto/openapi.yaml vs api::ERROR_CODES");
+    let description = doc["components"]["schemas"]["ErrorCode"]["description"].as_str().unwrap();
+    for e in ApiError::examples() {
+        let status = e.status().as_u16();
+        let entry = format!("{} ({status})", e.code());
+        let listed = description.contains(&entry) || description.contains(&format!("{} ({status}", e.code()));
+        assert!(listed, "the ErrorCode description should say `{entry}`");
+        validate(&doc, &serde_json::to_value(e.body()).unwrap(), &json!({"$ref": "#/components/schemas/Error"}), "Error");
+    }
+}
+
+#[tokio::test]
+async fn responses_validate_against_the_schemas() {
+    let doc = openapi();
+    let schema = |name: &str| json!({"$ref": format!("#/components/schemas/{name}")});
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    let r = app.submit(common::fixtures::simple_form(r#"{"refine": {}, "transfer": {"iterations": 2}, "projection": {"iterations": 1}}"#)).await;
+    let queued_or_running = r.json();
+    validate(&doc, &queued_or_running, &schema("Job"), "Job (new)");
+    let id = queued_or_running["id"].as_str().unwrap().to_string();
+    let running = app.wait_for(&id, |j| j["state"] == "running" && j["progress"]["iteration"] == 1).await;
+    validate(&doc, &running, &schema("Job"), "Job (running)");
+    app.script.gate.open();
+    let done = app.wait_state(&id, "succeeded").await;
+    validate(&doc, &done, &schema("Job"), "Job (succeeded)");
+    validate(&doc, &app.get("/jobs?limit=1").await.json(), &schema("JobList"), "JobList");
+    validate(&doc, &app.get(&format!("/jobs/{id}/result")).await.json(), &schema("Result"), "Result");
+    for (_, kind, data) in parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text()) {
+        validate(&doc, &data, &schema("Event"), &format!("Event {kind}"));
+    }
+    validate(&doc, &app.get("/ready").await.json(), &schema("Ready"), "Ready");
+    let models = app.get("/models").await.json();
+    validate(&doc, &models["models"][0], &schema("Model"), "Model");
+    for bad in ["/jobs?state=x", "/jobs/nope", "/nope"] {
+        validate(&doc, &app.get(bad).await.json(), &schema("Error"), bad);
+    }
+    // The spec a user may send: the brief's full example validates against JobSpec.
+    let full = json!({"projection": {"iterations": 200, "lr": 0.08}, "transfer": {"iterations": 300, "lr": 0.02},
+        "loss": "cramer", "prior": "gan", "refine": {"iterations": 100, "lr": 0.005},
+        "light": {"kind": "point", "position": [0, 0, 20], "camera": [0, 0, 20], "power": 3000, "size": 30},
+        "weights": {"style": 1.0, "content": 1.0, "style_layers": [5, 5, 5, 0.5, 5, 5, 5, 5], "normal_smoothness": 0.1, "reference": 0.1},
+        "rules": [{"material_label": 0, "target": 0, "target_label": 255}], "seed": 42,
+        "normals": {"input": "opengl", "output": "directx"}, "outputs": {"formats": ["png8", "png16", "exr"]}, "preview_every": 50});
+    validate(&doc, &full, &schema("JobSpec"), "JobSpec");
+}
+
+/// Replace values that change from run to run.
+fn redact(v: &mut Value) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m.iter_mut() {
+                match k.as_str() {
+                    "id" | "job_id" if x.is_string() => *x = json!("[id]"),
+                    "id" if x.is_number() => *x = json!("[event id]"),
+                    "seed" | "eta_seconds" if x.is_number() => *x = json!("[number]"),
+                    k if k.ends_with("_at") || k == "at" => {
+                        if x.is_string() {
+                            *x = json!("[timestamp]")
+                        }
+                    }
+                    "self" | "events" | "cancel" | "result" | "result_zip" | "url" | "zip" if x.is_string() => {
+                        let s = x.as_str().unwrap();
+                        let parts: Vec<&str> = s.split('/').collect();
+                        if parts.len() > 2 && parts[1] == "jobs" {
+                            let mut p = parts.clone();
+                            p[2] = "[id]";
+                            *x = json!(p.join("/"));
+                        }
+                    }
+                    _ => redact(x),
+                }
+            }
+        }
+        Value::Array(a) => a.iter_mut().for_each(redact),
+        _ => {}
+    }
+}
+
+#[tokio::test]
+async fn snapshots_of_what_clients_see() {
+    let app = TestApp::new(Options::default());
+    let id = app.submit_ok(r#"{"projection": {"iterations": 1}, "transfer": {"iterations": 2}, "preview_every": 2, "seed": 1}"#).await;
+    let mut job = app.wait_state(&id, "succeeded").await;
+    redact(&mut job);
+    insta::assert_json_snapshot!("job_succeeded", job);
+
+    let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
+    let mut one_of_each = Vec::new();
+    for kind in ["state", "progress", "preview", "end"] {
+        let mut e = events.iter().find(|e| e.1 == kind).unwrap_or_else(|| panic!("no {kind} event")).2.clone();
+        redact(&mut e);
+        one_of_each.push(e);
+    }
+    insta::assert_json_snapshot!("events", one_of_each);
+
+    let mut result = app.get(&format!("/jobs/{id}/result")).await.json();
+    redact(&mut result);
+    insta::assert_json_snapshot!("result", result);
+
+    let errors: Vec<Value> = ApiError::examples()
+        .iter()
+        .map(|e| json!({"status": e.status().as_u16(), "body": serde_json::to_value(e.body()).unwrap()}))
+        .collect();
+    insta::assert_json_snapshot!("errors", errors);
+}
+
+// -- a small JSON Schema validator: the subset proto/openapi.yaml uses ---------------------------
+
+fn resolve<'a>(doc: &'a Value, schema: &'a Value) -> &'a Value {
+    match schema.get("$ref").and_then(Value::as_str) {
+        Some(r) => resolve(doc, doc.pointer(r.trim_start_matches('#')).unwrap_or_else(|| panic!("bad $ref {r}"))),
+        None => schema,
+    }
+}
+
+fn type_ok(t: &str, v: &Value) -> bool {
+    match t {
+        "null" => v.is_null(),
+        "boolean" => v.is_boolean(),
+        "string" => v.is_string(),
+        "integer" => v.is_i64() || v.is_u64(),
+        "number" => v.is_number(),
+        "array" => v.is_array(),
+        "object" => v.is_object(),
+        other => panic!("unknown type {other} in the document"),
+    }
+}
+
+fn errors(doc: &Value, v: &Value, schema: &Value, path: &str, out: &mut Vec<String>) {
+    let s = resolve(doc, schema);
+    if let Some(t) = s.get("type") {
+        let ok = match t {
+            Value::String(t) => type_ok(t, v),
+            Value::Array(ts) => ts.iter().any(|t| type_ok(t.as_str().unwrap(), v)),
+            _ => panic!("bad type at {path}"),
+        };
+        if !ok {
+            out.push(format!("{path}: {v} is not of type {t}"));
+            return;
+        }
+    }
+    if let Some(Value::Array(allowed)) = s.get("enum") {
+        if !allowed.contains(v) {
+            out.push(format!("{path}: {v} is not one of {allowed:?}"));
+        }
+    }
+    for key in ["oneOf", "anyOf"] {
+        if let Some(Value::Array(options)) = s.get(key) {
+            let passing = options
+                .iter()
+                .filter(|o| {
+                    let mut e = Vec::new();
+                    errors(doc, v, o, path, &mut e);
+                    e.is_empty()
+                })
+                .count();
+            let ok = if key == "oneOf" { passing == 1 } else { passing >= 1 };
+            if !ok {
+                out.push(format!("{path}: {v} matches {passing} of the {key} options"));
+            }
+        }
+    }
+    if let (Some(min), Value::Number(n)) = (s.get("minimum").and_then(Value::as_f64), v) {
+        if n.as_f64().unwrap() < min {
+            out.push(format!("{path}: {n} < minimum {min}"));
+        }
+    }
+    if let (Some(max), Value::Number(n)) = (s.get("maximum").and_then(Value::as_f64), v) {
+        if n.as_f64().unwrap() > max {
+            out.push(format!("{path}: {n} > maximum {max}"));
+        }
+    }
+    if let Value::Array(items) = v {
+        if let Some(min) = s.get("minItems").and_then(Value::as_u64) {
+            if (items.len() as u64) < min {
+                out.push(format!("{path}: fewer than {min} items"));
+            }
+        }
+        if let Some(max) = s.get("maxItems").and_then(Value::as_u64) {
+            if items.len() as u64 > max {
+                out.push(format!("{path}: more than {max} items"));
+            }
+        }
+        if let Some(item) = s.get("items") {
+            for (i, x) in items.iter().enumerate() {
+                errors(doc, x, item, &format!("{path}[{i}]"), out);
+            }
+        }
+    }
+    if let Value::Object(obj) = v {
+        if let Some(Value::Array(required)) = s.get("required") {
+            for r in required {
+                if !obj.contains_key(r.as_str().unwrap()) {
+                    out.push(format!("{path}: missing required property {r}"));
+                }
+            }
+        }
+        let props = s.get("properties").and_then(Value::as_object);
+        for (k, x) in obj {
+            match props.and_then(|p| p.get(k)) {
+                Some(p) => errors(doc, x, p, &format!("{path}.{k}"), out),
+                None => match s.get("additionalProperties") {
+                    Some(Value::Bool(false)) => out.push(format!("{path}: property `{k}` is not in the document")),
+                    Some(extra @ Value::Object(_)) => errors(doc, x, extra, &format!("{path}.{k}"), out),
+                    _ => {}
+                },
+            }
+        }
+    }
+}
+
+fn validate(doc: &Value, v: &Value, schema: &Value, what: &str) {
+    let mut out = Vec::new();
+    errors(doc, v, schema, what, &mut out);
+    assert!(out.is_empty(), "{what} does not match proto/openapi.yaml:\n  {}\nvalue: {v:#}", out.join("\n  "));
+}
+
+#[test]
+fn the_validator_catches_drift() {
+    let doc = openapi();
+    let error = json!({"$ref": "#/components/schemas/Error"});
+    let mut out = Vec::new();
+    errors(&doc, &json!({"code": "nope", "message": "m", "extra": 1}), &error, "e", &mut out);
+    assert_eq!(out.len(), 2, "{out:?}");
+    out.clear();
+    errors(&doc, &json!({"message": "m"}), &error, "e", &mut out);
+    assert_eq!(out.len(), 1, "{out:?}");
+}
