@@ -20,5 +20,3 @@ for raw in sys.stdin:
             print(f"  preview    {d.get('file', d)}", flush=True)
         else:
             print(f"{event}: {json.dumps(d)}", flush=True)
-            if event in ("end", "done") or d.get("state") in ("succeeded", "failed", "canceled") and event == "state":
-                pass

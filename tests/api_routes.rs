@@ -258,7 +258,8 @@ async fn progress_is_throttled() {
     let app = TestApp::new(Options::default());
     // 2000 iterations as fast as the fake can: far more than 4 progress events per second.
     let id = app.submit_ok(r#"{"projection": {"iterations": 1000}, "transfer": {"iterations": 1000}, "preview_every": 0}"#).await;
-    app.wait_state(&id, "succeeded").await;
+    let done = app.wait_state(&id, "succeeded").await;
+    eprintln!("started {} finished {}", done["started_at"], done["finished_at"]);
     let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
     let progress = events.iter().filter(|e| e.1 == "progress").count();
     assert!(progress < 100, "{progress} progress events for 2000 iterations");

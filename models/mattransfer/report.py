@@ -200,7 +200,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(prog="python -m mattransfer.report")
     ap.add_argument("--run", help="run directory with snapshots/ (default runs/cpu64)",
                     default=str(MODELS / "runs" / "cpu64"))
-    ap.add_argument("--checkpoint", help="trained generator (default: the run's newest snapshot)")
+    ap.add_argument("--checkpoint", help="trained generator (default: the run's checkpoint.pt, else its "
+                    "newest snapshot)")
     ap.add_argument("--random-init", help="random-init generator (default: the run's 0-image snapshot)")
     ap.add_argument("--n", type=int, default=256, help="maps per set")
     ap.add_argument("--curve-n", type=int, default=128, help="maps per snapshot on the curve")
@@ -213,7 +214,9 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     snaps = sorted(Path(a.run, "snapshots").glob("g_ema_*.pt"))
     images_of = lambda p: int(re.findall(r"(\d+)", p.stem)[-1])  # noqa: E731
-    trained_path = Path(a.checkpoint) if a.checkpoint else (snaps[-1] if snaps else None)
+    run_ckpt = Path(a.run, "checkpoint.pt")
+    trained_path = Path(a.checkpoint) if a.checkpoint else (
+        run_ckpt if run_ckpt.exists() else (snaps[-1] if snaps else None))
     init_path = Path(a.random_init) if a.random_init else (snaps[0] if snaps and images_of(snaps[0]) == 0 else None)
     if trained_path is None:
         raise SystemExit("no generator: pass --checkpoint or a --run with snapshots/")

@@ -128,3 +128,18 @@ def test_new_run_from_committed_generator(tmp_path):
     r.run(max_images=12, init_generator=str(ckpt))
     meta = torch.load(Path(cfg2.run_dir) / "checkpoint.pt", weights_only=False)["training"]
     assert meta["images_seen"] == 12 and meta["initialised_from"]["images_seen"] == 8
+
+
+def test_report_metrics_separate_distributions():
+    from mattransfer.report import procedural, seam_stats, swd_report
+
+    real = procedural(24, 32, seed=1)
+    real2 = procedural(24, 32, seed=2)
+    noise = torch.rand(24, 9, 32, 32) * 2 - 1
+    floor = swd_report(real2, real, per_image=16)["all"]["mean"]
+    far = swd_report(noise, real, per_image=16)["all"]["mean"]
+    assert far > 3 * floor
+    assert abs(seam_stats(real)["seam_ratio"] - 1) < 0.5
+    r = torch.linspace(-0.5, 0.5, 32)
+    ramp = (r[:, None] + r[None, :]).expand(4, 9, 32, 32).contiguous()
+    assert seam_stats(ramp)["seam_ratio"] > 10

@@ -1,7 +1,8 @@
 //! The style side of a transfer: target features per slot, rule regions, and each step's
 //! directions, sample indices and sorted target projections (all outside the gradient graph).
 
-use ndarray::{ArrayView2, Axis};
+use ndarray::linalg::general_mat_mul;
+use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 
 use super::sampling;
 use crate::runtime::{Input, SlotInfo};
@@ -39,7 +40,7 @@ pub struct StyleStep {
     pub mat_idx: Vec<Vec<i64>>,
     pub tgt_proj: Vec<Vec<f32>>,
     pub rule_w: Vec<Vec<f32>>,
-    shapes: Vec<[Vec<usize>; 4]>,
+    pub shapes: Vec<[Vec<usize>; 4]>,
 }
 
 impl StyleStep {
@@ -78,17 +79,23 @@ impl StyleProblem {
                 mat_idx[ri * n..(ri + 1) * n].copy_from_slice(&sampling::resample(&mut rng, mat_region, n));
                 let tgt_idx = sampling::resample(&mut rng, tgt_region, n);
                 let f = ArrayView2::from_shape((feats.channels, feats.positions), &feats.data).expect("target features");
-                // Gather the sampled target positions: [C, n].
-                let gathered = f.select(Axis(1), &tgt_idx.iter().map(|&i| i as usize).collect::<Vec<_>>());
-                let proj = dirs_view.t().dot(&gathered);
                 let dst = &mut tgt_proj[ri * c * n..(ri + 1) * c * n];
-                for (d, row) in proj.outer_iter().enumerate() {
-                    let out_row = &mut dst[d * n..(d + 1) * n];
-                    for (o, v) in out_row.iter_mut().zip(row.iter()) {
-                        *o = *v;
+                // Project the sampled target positions, [C, C]^T x [C, n], straight into the
+                // input buffer. A region that is the whole map in order needs no gather.
+                let whole = tgt_idx.len() == feats.positions && tgt_idx.iter().enumerate().all(|(i, &v)| v == i as i64);
+                {
+                    let mut out = ArrayViewMut2::from_shape((c, n), &mut *dst).expect("projection rows");
+                    if whole {
+                        general_mat_mul(1.0, &dirs_view.t(), &f, 0.0, &mut out);
+                    } else {
+                        let gathered = f.select(Axis(1), &tgt_idx.iter().map(|&i| i as usize).collect::<Vec<_>>());
+                        general_mat_mul(1.0, &dirs_view.t(), &gathered, 0.0, &mut out);
                     }
-                    if self.sort_targets {
-                        out_row.sort_unstable_by(f32::total_cmp);
+                }
+                if self.sort_targets {
+                    let mut scratch = Vec::new();
+                    for row in dst.chunks_exact_mut(n) {
+                        sort_f32(row, &mut scratch);
                     }
                 }
                 rule_w[ri] = 1.0;
@@ -102,6 +109,61 @@ impl StyleProblem {
         }
         out
     }
+}
+
+/// Sort floats ascending in the order of `f32::total_cmp` (bit-identical to
+/// `sort_unstable_by(f32::total_cmp)`): an LSD radix sort on order-preserving u32 keys, three
+/// passes of 11 bits, for rows long enough to pay for it; `scratch` is reused between rows.
+pub fn sort_f32(row: &mut [f32], scratch: &mut Vec<u32>) {
+    let n = row.len();
+    if n < 512 {
+        row.sort_unstable_by(f32::total_cmp);
+        return;
+    }
+    // total_cmp's key: flip every bit of negatives, only the sign bit of non-negatives.
+    let key = |x: f32| {
+        let b = x.to_bits();
+        b ^ ((((b as i32) >> 31) as u32) | 0x8000_0000)
+    };
+    let unkey = |k: u32| {
+        let b = if k & 0x8000_0000 != 0 { k ^ 0x8000_0000 } else { !k };
+        f32::from_bits(b)
+    };
+    let mut a: Vec<u32> = row.iter().map(|&x| key(x)).collect();
+    scratch.clear();
+    scratch.resize(n, 0);
+    let mut b = std::mem::take(scratch);
+    const BITS: u32 = 11;
+    const BUCKETS: usize = 1 << BITS;
+    let mut counts = [[0u32; BUCKETS]; 3];
+    for &k in &a {
+        for (p, c) in counts.iter_mut().enumerate() {
+            c[((k >> (p as u32 * BITS)) as usize) & (BUCKETS - 1)] += 1;
+        }
+    }
+    for (p, c) in counts.iter_mut().enumerate() {
+        // A pass where every key falls in one bucket changes nothing.
+        if c.iter().any(|&v| v as usize == n) {
+            continue;
+        }
+        let mut sum = 0u32;
+        for v in c.iter_mut() {
+            let t = *v;
+            *v = sum;
+            sum += t;
+        }
+        let shift = p as u32 * BITS;
+        for &k in &a {
+            let d = ((k >> shift) as usize) & (BUCKETS - 1);
+            b[c[d] as usize] = k;
+            c[d] += 1;
+        }
+        std::mem::swap(&mut a, &mut b);
+    }
+    for (o, &k) in row.iter_mut().zip(&a) {
+        *o = unkey(k);
+    }
+    *scratch = b;
 }
 
 #[cfg(test)]
@@ -134,5 +196,25 @@ mod tests {
         }
         assert!(a.tgt_proj[0][3 * 16..].iter().all(|&v| v == 0.0));
         assert_ne!(p.step(5, 1, 10).dirs, a.dirs);
+    }
+
+    #[test]
+    fn radix_sort_matches_total_cmp() {
+        let mut rng = sampling::rng(1, 2, 3);
+        let mut scratch = Vec::new();
+        for n in [0usize, 1, 7, 511, 512, 4096, 16384] {
+            let mut v: Vec<f32> = sampling::normal_vec(&mut rng, n).into_iter().map(|x| x * 1e3).collect();
+            if n > 10 {
+                v[3] = -0.0;
+                v[4] = 0.0;
+                v[5] = f32::INFINITY;
+                v[6] = f32::NEG_INFINITY;
+                v[7] = v[8];
+            }
+            let mut want = v.clone();
+            want.sort_unstable_by(f32::total_cmp);
+            sort_f32(&mut v, &mut scratch);
+            assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), want.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), "n = {n}");
+        }
     }
 }

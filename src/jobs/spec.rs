@@ -318,8 +318,13 @@ pub fn parse(json: &[u8]) -> Result<JobSpec, SpecError> {
     let de = &mut serde_json::Deserializer::from_slice(json);
     let spec: JobSpec = serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
+        // Segments serde could not name ("?") appear when the JSON itself is broken.
+        let path = path.split(".?").next().unwrap_or("").trim_start_matches('?').to_string();
         let field = if path == "." || path.is_empty() { "spec".to_string() } else { format!("spec.{path}") };
         let inner = e.into_inner();
+        if inner.is_syntax() || inner.is_eof() {
+            return SpecError::invalid("spec", format!("is not valid JSON: {inner}"));
+        }
         let message = strip_position(&inner.to_string());
         let kind = if message.starts_with("unknown field") { SpecErrorKind::UnknownField } else { SpecErrorKind::Invalid };
         SpecError { kind, field, message }

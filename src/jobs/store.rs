@@ -266,7 +266,8 @@ impl Store {
                  started_ms = CASE WHEN ?2 = 'running' THEN ?4 ELSE started_ms END,
                  attempts = attempts + CASE WHEN ?2 = 'running' THEN 1 ELSE 0 END,
                  finished_ms = CASE WHEN ?5 THEN ?4 ELSE finished_ms END,
-                 eta_secs = CASE WHEN ?5 THEN NULL ELSE eta_secs END
+                 eta_secs = CASE WHEN ?5 THEN NULL ELSE eta_secs END,
+                 iteration = CASE WHEN ?2 = 'succeeded' THEN total ELSE iteration END
              WHERE id = ?1",
             params![id, to.as_str(), phase.as_str(), now, to.is_terminal()],
         )?;
@@ -306,14 +307,21 @@ impl Store {
         let mut conn = self.conn();
         let tx = conn.transaction()?;
         let n = tx.execute(
-            "UPDATE jobs SET phase = ?2, iteration = ?3, total = ?4, losses = ?5, eta_secs = ?6, updated_ms = ?7
+            // A report without losses (e.g. while writing outputs) keeps the last ones shown.
+            "UPDATE jobs SET phase = ?2, iteration = ?3, total = ?4, eta_secs = ?6, updated_ms = ?7,
+                 losses = CASE WHEN ?5 = '{}' THEN losses ELSE ?5 END
              WHERE id = ?1 AND state = 'running'",
             params![id, p.phase.as_str(), p.iteration, p.total, losses, eta_secs, now],
         )?;
         let mut ev = None;
         if n == 1 && event {
+            // f32 -> shortest decimal -> f64, so events show 0.14 rather than 0.14000000059604645.
+            let losses: serde_json::Map<String, Value> = finite_losses(&p.losses)
+                .into_iter()
+                .map(|(k, v)| (k, json!(v.to_string().parse::<f64>().unwrap_or(v as f64))))
+                .collect();
             let data = json!({"phase": p.phase, "iteration": p.iteration, "total": p.total,
-                              "losses": finite_losses(&p.losses), "eta_seconds": eta_secs});
+                              "losses": losses, "eta_seconds": eta_secs});
             ev = Some(append(&tx, id, EventKind::Progress, data, now)?);
         }
         tx.commit()?;

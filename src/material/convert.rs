@@ -53,7 +53,9 @@ impl FromStr for NormalConvention {
         match s.trim().to_ascii_lowercase().as_str() {
             "opengl" => Ok(NormalConvention::OpenGl),
             "directx" => Ok(NormalConvention::DirectX),
-            other => Err(format!("unknown normal convention `{other}`; use `opengl` or `directx`")),
+            other => Err(format!(
+                "unknown normal convention `{other}`; use `opengl` or `directx`"
+            )),
         }
     }
 }
@@ -124,7 +126,9 @@ fn lanczos_taps(n_in: usize, n_out: usize, edge: Edge) -> Vec<Vec<(usize, f32)>>
                 // Cannot happen for Lanczos3 with these supports; nearest neighbour as a safe net.
                 return vec![(map(center.floor() as i64), 1.0)];
             }
-            taps.into_iter().map(|(j, w)| (j, (w / sum) as f32)).collect()
+            taps.into_iter()
+                .map(|(j, w)| (j, (w / sum) as f32))
+                .collect()
         })
         .collect()
 }
@@ -132,15 +136,26 @@ fn lanczos_taps(n_in: usize, n_out: usize, edge: Edge) -> Vec<Vec<(usize, f32)>>
 /// Lanczos3 resampling of one row-major plane from `w`x`h` to `out_w`x`out_h` (separable, valid
 /// for both shrinking and enlarging, any aspect ratio). Ringing can overshoot the input range:
 /// callers clamp where the range matters.
-pub fn resize_plane(src: &[f32], w: usize, h: usize, out_w: usize, out_h: usize, edge: Edge) -> Vec<f32> {
+pub fn resize_plane(
+    src: &[f32],
+    w: usize,
+    h: usize,
+    out_w: usize,
+    out_h: usize,
+    edge: Edge,
+) -> Vec<f32> {
     assert_eq!(src.len(), w * h, "plane size does not match its dimensions");
-    assert!(w > 0 && h > 0 && out_w > 0 && out_h > 0, "empty planes cannot be resized");
+    assert!(
+        w > 0 && h > 0 && out_w > 0 && out_h > 0,
+        "empty planes cannot be resized"
+    );
     if w == out_w && h == out_h {
         return src.to_vec();
     }
     let tx = lanczos_taps(w, out_w, edge);
     let ty = lanczos_taps(h, out_h, edge);
-    let avg = |t: &Vec<Vec<(usize, f32)>>| t.iter().map(|v| v.len()).sum::<usize>() / t.len().max(1);
+    let avg =
+        |t: &Vec<Vec<(usize, f32)>>| t.iter().map(|v| v.len()).sum::<usize>() / t.len().max(1);
     let (kx, ky) = (avg(&tx), avg(&ty));
     // Do the pass that shrinks the data most first: the second pass then runs on less data.
     let cost_x_first = h * out_w * kx + out_w * out_h * ky;
@@ -155,7 +170,13 @@ pub fn resize_plane(src: &[f32], w: usize, h: usize, out_w: usize, out_h: usize,
 }
 
 fn pass_x(src: &[f32], w: usize, h: usize, taps: &[Vec<(usize, f32)>], out_w: usize) -> Vec<f32> {
-    if taps.len() == w && w == out_w && taps.iter().enumerate().all(|(i, t)| t.len() == 1 && t[0].0 == i) {
+    if taps.len() == w
+        && w == out_w
+        && taps
+            .iter()
+            .enumerate()
+            .all(|(i, t)| t.len() == 1 && t[0].0 == i)
+    {
         return src.to_vec();
     }
     let mut out = vec![0.0f32; out_w * h];
@@ -257,7 +278,11 @@ fn normal_planes(img: &RawImage, convention: NormalConvention) -> [Vec<f32>; 3] 
     let sy = convention.y_sign();
     for (i, px) in img.data.chunks_exact(ch).enumerate() {
         let dec = |v: f32| if img.linear { v } else { 2.0 * v - 1.0 };
-        let (x, y, mut z) = (dec(px[0]).clamp(-1.0, 1.0), sy * dec(px[1]).clamp(-1.0, 1.0), dec(px[2]).clamp(-1.0, 1.0));
+        let (x, y, mut z) = (
+            dec(px[0]).clamp(-1.0, 1.0),
+            sy * dec(px[1]).clamp(-1.0, 1.0),
+            dec(px[2]).clamp(-1.0, 1.0),
+        );
         if z <= 0.0 {
             z = normal_z(x, y);
         }
@@ -302,7 +327,13 @@ pub fn maps_tensor(inputs: &MapInputs, res: usize, convention: NormalConvention)
 
     match inputs.albedo {
         Some(img) => {
-            let planes = resize3(rgb_planes(img, true), img.width as usize, img.height as usize, res, Edge::Wrap);
+            let planes = resize3(
+                rgb_planes(img, true),
+                img.width as usize,
+                img.height as usize,
+                res,
+                Edge::Wrap,
+            );
             for (c, p) in planes.iter().enumerate() {
                 put(&mut data, plane, c, p);
             }
@@ -318,7 +349,8 @@ pub fn maps_tensor(inputs: &MapInputs, res: usize, convention: NormalConvention)
     // Without a normal map x = y = 0 (flat) is already there.
     if let Some(img) = inputs.normal {
         let (w, h) = (img.width as usize, img.height as usize);
-        let [x, y, z] = normal_planes(img, convention).map(|p| resize_plane(&p, w, h, res, res, Edge::Wrap));
+        let [x, y, z] =
+            normal_planes(img, convention).map(|p| resize_plane(&p, w, h, res, res, Edge::Wrap));
         for i in 0..plane {
             let (nx, ny, _) = normalize3(x[i], y[i], z[i].max(0.0));
             // Tensor values are n itself: the file's (n+1)/2 mapped by 2v-1.
@@ -331,18 +363,38 @@ pub fn maps_tensor(inputs: &MapInputs, res: usize, convention: NormalConvention)
         Some(img) => {
             let planes = rgb_planes(img, false);
             let mean: Vec<f32> = if img.channels >= 3 {
-                (0..planes[0].len()).map(|i| (planes[0][i] + planes[1][i] + planes[2][i]) / 3.0).collect()
+                (0..planes[0].len())
+                    .map(|i| (planes[0][i] + planes[1][i] + planes[2][i]) / 3.0)
+                    .collect()
             } else {
                 planes[0].clone()
             };
-            put(&mut data, plane, 5, &resize_plane(&mean, img.width as usize, img.height as usize, res, res, Edge::Wrap));
+            put(
+                &mut data,
+                plane,
+                5,
+                &resize_plane(
+                    &mean,
+                    img.width as usize,
+                    img.height as usize,
+                    res,
+                    res,
+                    Edge::Wrap,
+                ),
+            );
         }
         None => put(&mut data, plane, 5, &vec![DEFAULT_ROUGHNESS; plane]),
     }
 
     match inputs.specular {
         Some(img) => {
-            let planes = resize3(rgb_planes(img, false), img.width as usize, img.height as usize, res, Edge::Wrap);
+            let planes = resize3(
+                rgb_planes(img, false),
+                img.width as usize,
+                img.height as usize,
+                res,
+                Edge::Wrap,
+            );
             for (c, p) in planes.iter().enumerate() {
                 put(&mut data, plane, 6 + c, p);
             }
@@ -364,7 +416,13 @@ pub fn maps_tensor(inputs: &MapInputs, res: usize, convention: NormalConvention)
 /// Lanczos3 with clamped edges: a photo is not tileable.
 pub fn image_tensor(img: &RawImage, res: usize) -> Array4<f32> {
     assert!(res > 0, "resolution must be positive");
-    let planes = resize3(rgb_planes(img, true), img.width as usize, img.height as usize, res, Edge::Clamp);
+    let planes = resize3(
+        rgb_planes(img, true),
+        img.width as usize,
+        img.height as usize,
+        res,
+        Edge::Clamp,
+    );
     let mut data = Vec::with_capacity(3 * res * res);
     for p in &planes {
         data.extend(p.iter().map(|v| v.clamp(0.0, 1.0)));
@@ -469,7 +527,11 @@ fn with_normal_z(maps: &Array4<f32>, f: impl Fn(&Array4<f32>) -> Array4<f32>) ->
         out.extend(b[..9 * oplane].iter().map(|v| v.clamp(-1.0, 1.0)));
         let o = &mut out[start..];
         for i in 0..oplane {
-            let (nx, ny, _) = normalize3(b[3 * oplane + i], b[4 * oplane + i], b[9 * oplane + i].max(0.0));
+            let (nx, ny, _) = normalize3(
+                b[3 * oplane + i],
+                b[4 * oplane + i],
+                b[9 * oplane + i].max(0.0),
+            );
             o[3 * oplane + i] = nx;
             o[4 * oplane + i] = ny;
         }
@@ -507,11 +569,21 @@ pub(crate) mod tests {
 
     fn raw(w: u32, h: u32, channels: u8, data: Vec<f32>) -> RawImage {
         assert_eq!(data.len(), (w * h) as usize * channels as usize);
-        RawImage { width: w, height: h, channels, data, linear: false, bit_depth: 8 }
+        RawImage {
+            width: w,
+            height: h,
+            channels,
+            data,
+            linear: false,
+            bit_depth: 8,
+        }
     }
 
     fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
     }
 
     /// sin waves with whole periods across the image, sampled at pixel centres: tileable and
@@ -520,7 +592,10 @@ pub(crate) mod tests {
         let tau = std::f32::consts::TAU;
         (0..w * h)
             .map(|i| {
-                let (x, y) = (((i % w) as f32 + 0.5) / w as f32, ((i / w) as f32 + 0.5) / h as f32);
+                let (x, y) = (
+                    ((i % w) as f32 + 0.5) / w as f32,
+                    ((i / w) as f32 + 0.5) / h as f32,
+                );
                 0.5 + 0.25 * (tau * x).sin() + 0.2 * (tau * 2.0 * y + 1.0).cos()
             })
             .collect()
@@ -529,11 +604,21 @@ pub(crate) mod tests {
     #[test]
     fn constant_stays_constant_any_size() {
         for edge in [Edge::Wrap, Edge::Clamp] {
-            for &(w, h, ow, oh) in &[(64, 64, 16, 16), (16, 16, 64, 64), (37, 19, 24, 24), (1, 1, 5, 5), (3, 200, 7, 7), (512, 512, 7, 7)] {
+            for &(w, h, ow, oh) in &[
+                (64, 64, 16, 16),
+                (16, 16, 64, 64),
+                (37, 19, 24, 24),
+                (1, 1, 5, 5),
+                (3, 200, 7, 7),
+                (512, 512, 7, 7),
+            ] {
                 let src = vec![0.3f32; w * h];
                 let out = resize_plane(&src, w, h, ow, oh, edge);
                 assert_eq!(out.len(), ow * oh);
-                assert!(out.iter().all(|v| (v - 0.3).abs() < 1e-5), "{w}x{h} -> {ow}x{oh} {edge:?}");
+                assert!(
+                    out.iter().all(|v| (v - 0.3).abs() < 1e-5),
+                    "{w}x{h} -> {ow}x{oh} {edge:?}"
+                );
             }
         }
     }
@@ -551,7 +636,12 @@ pub(crate) mod tests {
     fn checkerboard_downscale_averages() {
         let (w, h) = (64, 64);
         let src: Vec<f32> = (0..w * h).map(|i| ((i % w + i / w) % 2) as f32).collect();
-        for (ow, edge) in [(32, Edge::Wrap), (16, Edge::Wrap), (21, Edge::Wrap), (32, Edge::Clamp)] {
+        for (ow, edge) in [
+            (32, Edge::Wrap),
+            (16, Edge::Wrap),
+            (21, Edge::Wrap),
+            (32, Edge::Clamp),
+        ] {
             let out = resize_plane(&src, w, h, ow, ow, edge);
             let worst = out.iter().map(|v| (v - 0.5).abs()).fold(0.0, f32::max);
             // Anti-aliasing: the finest pattern must average out instead of aliasing to 0/1.
@@ -600,9 +690,14 @@ pub(crate) mod tests {
     fn wrap_keeps_tileability() {
         let src = tileable_texture(96, 96);
         let before = seam_ratio(&Array4::from_shape_vec((1, 1, 96, 96), src.clone()).unwrap());
-        assert!((0.8..1.25).contains(&before), "test texture is tileable: {before}");
+        assert!(
+            (0.8..1.25).contains(&before),
+            "test texture is tileable: {before}"
+        );
         for m in [40usize, 150] {
-            let wrap = Array4::from_shape_vec((1, 1, m, m), resize_plane(&src, 96, 96, m, m, Edge::Wrap)).unwrap();
+            let wrap =
+                Array4::from_shape_vec((1, 1, m, m), resize_plane(&src, 96, 96, m, m, Edge::Wrap))
+                    .unwrap();
             let r = seam_ratio(&wrap);
             assert!((0.8..1.25).contains(&r), "{m}: seam ratio {r}");
         }
@@ -624,27 +719,66 @@ pub(crate) mod tests {
     #[test]
     fn albedo_gray_rgba_and_exr() {
         let gray = raw(4, 4, 1, vec![0.25; 16]);
-        let t = maps_tensor(&MapInputs { albedo: Some(&gray), ..Default::default() }, 4, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                albedo: Some(&gray),
+                ..Default::default()
+            },
+            4,
+            NormalConvention::OpenGl,
+        );
         for c in 0..3 {
             assert!((t[[0, c, 1, 1]] + 0.5).abs() < 1e-6);
         }
         let rgba = raw(2, 2, 4, [0.2, 0.4, 0.6, 0.0].repeat(4));
-        let t = maps_tensor(&MapInputs { albedo: Some(&rgba), ..Default::default() }, 2, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                albedo: Some(&rgba),
+                ..Default::default()
+            },
+            2,
+            NormalConvention::OpenGl,
+        );
         let px: Vec<f32> = (0..3).map(|c| t[[0, c, 0, 0]]).collect();
-        assert!(max_abs_diff(&px, &[-0.6, -0.2, 0.2]) < 1e-6, "alpha dropped, 2v-1: {px:?}");
+        assert!(
+            max_abs_diff(&px, &[-0.6, -0.2, 0.2]) < 1e-6,
+            "alpha dropped, 2v-1: {px:?}"
+        );
         let mut exr = raw(2, 2, 3, vec![0.5; 12]);
         exr.linear = true;
-        let t = maps_tensor(&MapInputs { albedo: Some(&exr), ..Default::default() }, 2, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                albedo: Some(&exr),
+                ..Default::default()
+            },
+            2,
+            NormalConvention::OpenGl,
+        );
         let expect = 2.0 * 0.5f32.powf(1.0 / 2.2) - 1.0;
-        assert!((t[[0, 0, 0, 0]] - expect).abs() < 1e-5, "linear albedo gamma-encoded");
+        assert!(
+            (t[[0, 0, 0, 0]] - expect).abs() < 1e-5,
+            "linear albedo gamma-encoded"
+        );
         // Out-of-range linear values are clamped.
         exr.data = vec![7.0; 12];
-        let t = maps_tensor(&MapInputs { albedo: Some(&exr), ..Default::default() }, 2, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                albedo: Some(&exr),
+                ..Default::default()
+            },
+            2,
+            NormalConvention::OpenGl,
+        );
         assert_eq!(t[[0, 1, 1, 1]], 1.0);
     }
 
     fn normal_file(x: f32, y: f32, z: f32) -> RawImage {
-        raw(3, 3, 3, [(x + 1.0) / 2.0, (y + 1.0) / 2.0, (z + 1.0) / 2.0].repeat(9))
+        raw(
+            3,
+            3,
+            3,
+            [(x + 1.0) / 2.0, (y + 1.0) / 2.0, (z + 1.0) / 2.0].repeat(9),
+        )
     }
 
     #[test]
@@ -652,15 +786,47 @@ pub(crate) mod tests {
         let (x, y) = (0.3f32, 0.5f32);
         let z = normal_z(x, y);
         let img = normal_file(x, y, z);
-        let gl = maps_tensor(&MapInputs { normal: Some(&img), ..Default::default() }, 3, NormalConvention::OpenGl);
-        let dx = maps_tensor(&MapInputs { normal: Some(&img), ..Default::default() }, 3, NormalConvention::DirectX);
+        let gl = maps_tensor(
+            &MapInputs {
+                normal: Some(&img),
+                ..Default::default()
+            },
+            3,
+            NormalConvention::OpenGl,
+        );
+        let dx = maps_tensor(
+            &MapInputs {
+                normal: Some(&img),
+                ..Default::default()
+            },
+            3,
+            NormalConvention::DirectX,
+        );
         assert!((gl[[0, 3, 1, 1]] - x).abs() < 1e-5 && (gl[[0, 4, 1, 1]] - y).abs() < 1e-5);
-        assert!((dx[[0, 3, 1, 1]] - x).abs() < 1e-5, "red is the same in both conventions");
-        assert!((dx[[0, 4, 1, 1]] + y).abs() < 1e-5, "DirectX green is inverted");
+        assert!(
+            (dx[[0, 3, 1, 1]] - x).abs() < 1e-5,
+            "red is the same in both conventions"
+        );
+        assert!(
+            (dx[[0, 4, 1, 1]] + y).abs() < 1e-5,
+            "DirectX green is inverted"
+        );
         // 16-bit RGBA normal: alpha ignored.
-        let mut rgba = raw(1, 1, 4, vec![(x + 1.0) / 2.0, (y + 1.0) / 2.0, (z + 1.0) / 2.0, 0.0]);
+        let mut rgba = raw(
+            1,
+            1,
+            4,
+            vec![(x + 1.0) / 2.0, (y + 1.0) / 2.0, (z + 1.0) / 2.0, 0.0],
+        );
         rgba.bit_depth = 16;
-        let t = maps_tensor(&MapInputs { normal: Some(&rgba), ..Default::default() }, 1, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                normal: Some(&rgba),
+                ..Default::default()
+            },
+            1,
+            NormalConvention::OpenGl,
+        );
         assert!((t[[0, 3, 0, 0]] - x).abs() < 1e-5);
     }
 
@@ -668,22 +834,60 @@ pub(crate) mod tests {
     fn normals_are_renormalised() {
         // (0.6, 0, 0.6) is not unit: the unit vector is (0.7071, 0, 0.7071).
         let img = normal_file(0.6, 0.0, 0.6);
-        let t = maps_tensor(&MapInputs { normal: Some(&img), ..Default::default() }, 6, NormalConvention::OpenGl);
-        assert!((t[[0, 3, 2, 2]] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-4, "{}", t[[0, 3, 2, 2]]);
+        let t = maps_tensor(
+            &MapInputs {
+                normal: Some(&img),
+                ..Default::default()
+            },
+            6,
+            NormalConvention::OpenGl,
+        );
+        assert!(
+            (t[[0, 3, 2, 2]] - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-4,
+            "{}",
+            t[[0, 3, 2, 2]]
+        );
         // Two-channel style map with blue 0: z is rebuilt, x and y kept.
         let img = raw(1, 1, 3, vec![0.65, 0.5, 0.0]);
-        let t = maps_tensor(&MapInputs { normal: Some(&img), ..Default::default() }, 1, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                normal: Some(&img),
+                ..Default::default()
+            },
+            1,
+            NormalConvention::OpenGl,
+        );
         assert!((t[[0, 3, 0, 0]] - 0.3).abs() < 1e-4);
         // EXR normals hold raw components.
         let mut exr = raw(2, 2, 3, [0.6, -0.0, 0.8].repeat(4));
         exr.linear = true;
-        let t = maps_tensor(&MapInputs { normal: Some(&exr), ..Default::default() }, 2, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                normal: Some(&exr),
+                ..Default::default()
+            },
+            2,
+            NormalConvention::OpenGl,
+        );
         assert!((t[[0, 3, 0, 0]] - 0.6).abs() < 1e-5 && t[[0, 4, 0, 0]].abs() < 1e-5);
         // After downscaling a map mixing two directions, x, y stay inside the unit disk.
         let data: Vec<f32> = (0..64 * 64)
-            .flat_map(|i| if (i % 64 + i / 64) % 2 == 0 { [0.95, 0.5, 0.8] } else { [0.05, 0.5, 0.8] })
+            .flat_map(|i| {
+                if (i % 64 + i / 64) % 2 == 0 {
+                    [0.95, 0.5, 0.8]
+                } else {
+                    [0.05, 0.5, 0.8]
+                }
+            })
             .collect();
-        let t = maps_tensor(&MapInputs { normal: Some(&raw(64, 64, 3, data)), ..Default::default() }, 16, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                normal: Some(&raw(64, 64, 3, data)),
+                ..Default::default()
+            },
+            16,
+            NormalConvention::OpenGl,
+        );
         for v in t.slice(ndarray::s![0, 3..5, .., ..]).iter() {
             assert!(v.abs() < 0.05, "opposite tilts average to flat: {v}");
         }
@@ -693,7 +897,15 @@ pub(crate) mod tests {
     fn roughness_mean_and_specular_gray() {
         let r = raw(2, 2, 3, [0.2, 0.4, 0.6].repeat(4));
         let s = raw(2, 2, 1, vec![0.1; 4]);
-        let t = maps_tensor(&MapInputs { roughness: Some(&r), specular: Some(&s), ..Default::default() }, 2, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                roughness: Some(&r),
+                specular: Some(&s),
+                ..Default::default()
+            },
+            2,
+            NormalConvention::OpenGl,
+        );
         assert!((t[[0, 5, 0, 0]] - (2.0 * 0.4 - 1.0)).abs() < 1e-6);
         for c in 6..9 {
             assert!((t[[0, c, 1, 0]] - (2.0 * 0.1 - 1.0)).abs() < 1e-6);
@@ -701,21 +913,41 @@ pub(crate) mod tests {
         // Linear EXR roughness is used as stored (no gamma): roughness is a linear quantity.
         let mut e = raw(1, 1, 1, vec![0.3]);
         e.linear = true;
-        let t = maps_tensor(&MapInputs { roughness: Some(&e), ..Default::default() }, 1, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                roughness: Some(&e),
+                ..Default::default()
+            },
+            1,
+            NormalConvention::OpenGl,
+        );
         assert!((t[[0, 5, 0, 0]] - (2.0 * 0.3 - 1.0)).abs() < 1e-6);
     }
 
     #[test]
     fn non_square_maps_become_square() {
         let img = raw(40, 10, 3, vec![0.5; 1200]);
-        let t = maps_tensor(&MapInputs { albedo: Some(&img), roughness: Some(&img), ..Default::default() }, 16, NormalConvention::OpenGl);
+        let t = maps_tensor(
+            &MapInputs {
+                albedo: Some(&img),
+                roughness: Some(&img),
+                ..Default::default()
+            },
+            16,
+            NormalConvention::OpenGl,
+        );
         assert_eq!(t.dim(), (1, 9, 16, 16));
         assert!(t.iter().all(|v| v.is_finite() && (-1.0..=1.0).contains(v)));
     }
 
     #[test]
     fn image_tensor_conversions() {
-        let gray = raw(30, 20, 1, (0..600).map(|i| (i % 30) as f32 / 29.0).collect());
+        let gray = raw(
+            30,
+            20,
+            1,
+            (0..600).map(|i| (i % 30) as f32 / 29.0).collect(),
+        );
         let t = image_tensor(&gray, 24);
         assert_eq!(t.dim(), (1, 3, 24, 24));
         assert!(t.iter().all(|v| (0.0..=1.0).contains(v)));
@@ -760,9 +992,19 @@ pub(crate) mod tests {
                 m[[0, 5, y, x]] = 0.9;
             }
         }
-        for out in [upsample2x_circular(&m), resize_maps(&m, 4), resize_maps(&m, 13)] {
-            assert!(out.iter().all(|v| v.is_finite() && (-1.0..=1.0).contains(v)));
-            for (&x, &y) in out.slice(ndarray::s![0, 3, .., ..]).iter().zip(out.slice(ndarray::s![0, 4, .., ..]).iter()) {
+        for out in [
+            upsample2x_circular(&m),
+            resize_maps(&m, 4),
+            resize_maps(&m, 13),
+        ] {
+            assert!(out
+                .iter()
+                .all(|v| v.is_finite() && (-1.0..=1.0).contains(v)));
+            for (&x, &y) in out
+                .slice(ndarray::s![0, 3, .., ..])
+                .iter()
+                .zip(out.slice(ndarray::s![0, 4, .., ..]).iter())
+            {
                 assert!(x * x + y * y <= 1.0 + 1e-5);
             }
         }
@@ -788,19 +1030,43 @@ pub(crate) mod tests {
     #[test]
     fn validation_rejects_gray_normals() {
         let g = raw(1, 1, 1, vec![0.5]);
-        let err = validate_inputs(&MapInputs { normal: Some(&g), ..Default::default() }).unwrap_err();
+        let err = validate_inputs(&MapInputs {
+            normal: Some(&g),
+            ..Default::default()
+        })
+        .unwrap_err();
         assert_eq!(err.code(), "unsupported_image");
         assert!(err.to_string().contains("normal"));
-        assert!(validate_inputs(&MapInputs { albedo: Some(&g), roughness: Some(&g), ..Default::default() }).is_ok());
+        assert!(validate_inputs(&MapInputs {
+            albedo: Some(&g),
+            roughness: Some(&g),
+            ..Default::default()
+        })
+        .is_ok());
     }
 
     #[test]
     fn convention_names() {
-        assert_eq!(serde_json::to_string(&NormalConvention::OpenGl).unwrap(), "\"opengl\"");
-        assert_eq!(serde_json::to_string(&NormalConvention::DirectX).unwrap(), "\"directx\"");
-        assert_eq!(serde_json::from_str::<NormalConvention>("\"directx\"").unwrap(), NormalConvention::DirectX);
-        assert!(serde_json::from_str::<NormalConvention>("\"DirectX\"").is_err(), "serde is strict");
-        assert_eq!("DirectX".parse::<NormalConvention>().unwrap(), NormalConvention::DirectX);
+        assert_eq!(
+            serde_json::to_string(&NormalConvention::OpenGl).unwrap(),
+            "\"opengl\""
+        );
+        assert_eq!(
+            serde_json::to_string(&NormalConvention::DirectX).unwrap(),
+            "\"directx\""
+        );
+        assert_eq!(
+            serde_json::from_str::<NormalConvention>("\"directx\"").unwrap(),
+            NormalConvention::DirectX
+        );
+        assert!(
+            serde_json::from_str::<NormalConvention>("\"DirectX\"").is_err(),
+            "serde is strict"
+        );
+        assert_eq!(
+            "DirectX".parse::<NormalConvention>().unwrap(),
+            NormalConvention::DirectX
+        );
         assert!("gl".parse::<NormalConvention>().is_err());
         assert_eq!(NormalConvention::default(), NormalConvention::OpenGl);
     }

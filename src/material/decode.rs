@@ -4,7 +4,8 @@ use std::fmt;
 use std::io::Cursor;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
-use image::{DynamicImage, ImageError, ImageFormat, ImageReader, Limits};
+use image::metadata::Orientation;
+use image::{DynamicImage, ImageDecoder, ImageError, ImageFormat, ImageReader, Limits};
 
 use super::error::MaterialError;
 
@@ -22,7 +23,10 @@ pub struct DecodeLimits {
 impl Default for DecodeLimits {
     /// 64 Mi pixels (so an 8192x8192 map passes) and 16384 pixels per side.
     fn default() -> Self {
-        DecodeLimits { max_pixels: 64 * 1024 * 1024, max_dimension: 16384 }
+        DecodeLimits {
+            max_pixels: 64 * 1024 * 1024,
+            max_dimension: 16384,
+        }
     }
 }
 
@@ -52,14 +56,20 @@ impl RawImage {
 
     /// Sample `c` of pixel (x, y). Panics when out of range, like slice indexing.
     pub fn get(&self, x: u32, y: u32, c: u8) -> f32 {
-        let idx = (y as usize * self.width as usize + x as usize) * self.channels as usize + c as usize;
+        let idx =
+            (y as usize * self.width as usize + x as usize) * self.channels as usize + c as usize;
         self.data[idx]
     }
 
     /// Channel `c` as a separate row-major plane.
     pub fn plane(&self, c: u8) -> Vec<f32> {
         let n = self.channels as usize;
-        self.data.iter().skip(c as usize).step_by(n).copied().collect()
+        self.data
+            .iter()
+            .skip(c as usize)
+            .step_by(n)
+            .copied()
+            .collect()
     }
 
     /// True when the image has an alpha channel (gray-alpha or RGBA).
@@ -181,13 +191,24 @@ pub fn decode(bytes: &[u8], field: &str, limits: &DecodeLimits) -> Result<RawIma
         SniffedFormat::Bmp => decode_with_image(bytes, ImageFormat::Bmp, field, limits),
     })) {
         Ok(result) => result,
-        Err(_) => Err(MaterialError::corrupt(field, "the decoder failed on malformed data")),
+        Err(_) => Err(MaterialError::corrupt(
+            field,
+            "the decoder failed on malformed data",
+        )),
     }
 }
 
-fn check_limits(field: &str, width: u64, height: u64, limits: &DecodeLimits) -> Result<(), MaterialError> {
+fn check_limits(
+    field: &str,
+    width: u64,
+    height: u64,
+    limits: &DecodeLimits,
+) -> Result<(), MaterialError> {
     if width == 0 || height == 0 {
-        return Err(MaterialError::corrupt(field, format!("the image declares a size of {width}x{height}")));
+        return Err(MaterialError::corrupt(
+            field,
+            format!("the image declares a size of {width}x{height}"),
+        ));
     }
     let max_dim = limits.max_dimension as u64;
     if width > max_dim || height > max_dim || width.saturating_mul(height) > limits.max_pixels {
@@ -204,18 +225,21 @@ fn check_limits(field: &str, width: u64, height: u64, limits: &DecodeLimits) -> 
     Ok(())
 }
 
-fn map_image_error(field: &str, err: ImageError) -> MaterialError {
+fn map_image_error(field: &str, err: ImageError, size: Option<(u32, u32)>) -> MaterialError {
     match err {
         ImageError::Unsupported(e) => MaterialError::unsupported(
             field,
             format!("this variant of the format is not supported ({e}); re-save it as a plain 8- or 16-bit PNG"),
         ),
-        ImageError::Limits(e) => MaterialError::TooLarge {
-            field: field.to_string(),
-            width: 0,
-            height: 0,
-            limit: format!("decoder memory limit: {e}"),
-        },
+        ImageError::Limits(e) => {
+            let (width, height) = size.unwrap_or((0, 0));
+            MaterialError::TooLarge {
+                field: field.to_string(),
+                width: width as u64,
+                height: height as u64,
+                limit: format!("the decoder's memory limit: {e}"),
+            }
+        }
         other => MaterialError::corrupt(field, other),
     }
 }
@@ -226,25 +250,38 @@ fn decode_with_image(
     field: &str,
     limits: &DecodeLimits,
 ) -> Result<RawImage, MaterialError> {
-    // Header only: nothing proportional to the image size is allocated here.
-    let (width, height) = ImageReader::with_format(Cursor::new(bytes), format)
-        .into_dimensions()
-        .map_err(|e| map_image_error(field, e))?;
-    check_limits(field, width as u64, height as u64, limits)?;
-
-    // Second line of defence: the decoder enforces the same bounds while decoding, and its
+    // The decoder enforces the same bounds while decoding (second line of defence), and its
     // allocations are capped at what the largest accepted image needs (4 channels x 16 bit) plus
-    // headroom for the decoder's own buffers.
+    // headroom for its own buffers.
     let mut decoder_limits = Limits::default();
-    decoder_limits.max_image_width = Some(limits.max_dimension);
-    decoder_limits.max_image_height = Some(limits.max_dimension);
     decoder_limits.max_alloc = Some(limits.max_pixels.saturating_mul(8).saturating_add(64 << 20));
     let mut reader = ImageReader::with_format(Cursor::new(bytes), format);
-    reader.limits(decoder_limits);
-    let img = reader.decode().map_err(|e| map_image_error(field, e))?;
-    if img.width() != width || img.height() != height {
-        return Err(MaterialError::corrupt(field, "decoded size differs from the declared size"));
-    }
+    reader.limits(decoder_limits.clone());
+    // Creating the decoder reads the header only: nothing proportional to the image size is
+    // allocated before the declared size has passed the limits. (The dimension limits are set
+    // after our own check, so the error can say which size was declared.)
+    let mut decoder = reader
+        .into_decoder()
+        .map_err(|e| map_image_error(field, e, None))?;
+    let (width, height) = decoder.dimensions();
+    check_limits(field, width as u64, height as u64, limits)?;
+    let size = Some((width, height));
+    decoder_limits.max_image_width = Some(limits.max_dimension);
+    decoder_limits.max_image_height = Some(limits.max_dimension);
+    decoder
+        .set_limits(decoder_limits.clone())
+        .map_err(|e| map_image_error(field, e, size))?;
+    decoder_limits
+        .reserve(decoder.total_bytes())
+        .map_err(|e| map_image_error(field, e, size))?;
+    // Photos from phones are often stored sideways with an EXIF orientation tag; label masks
+    // drawn on them follow the displayed orientation, so apply it. Unreadable metadata is not
+    // worth rejecting the image for.
+    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
+    let mut img =
+        DynamicImage::from_decoder(decoder).map_err(|e| map_image_error(field, e, size))?;
+    img.apply_orientation(orientation);
+    let (width, height) = (img.width(), img.height());
 
     fn scale8(raw: Vec<u8>) -> Vec<f32> {
         raw.into_iter().map(|v| v as f32 / 255.0).collect()
@@ -266,7 +303,14 @@ fn decode_with_image(
         DynamicImage::ImageRgba32F(b) => (4, 32, true, sanitize(b.into_raw())),
         other => (4, 32, true, sanitize(other.to_rgba32f().into_raw())),
     };
-    Ok(RawImage { width, height, channels, data, linear, bit_depth })
+    Ok(RawImage {
+        width,
+        height,
+        channels,
+        data,
+        linear,
+        bit_depth,
+    })
 }
 
 /// NaN would poison the optimisation and infinities overflow later arithmetic: NaN becomes 0 and
@@ -296,8 +340,9 @@ fn decode_exr(bytes: &[u8], field: &str, limits: &DecodeLimits) -> Result<RawIma
     for header in meta.headers.iter() {
         let size = header.layer_size;
         check_limits(field, size.0 as u64, size.1 as u64, limits)?;
-        total_samples = total_samples
-            .saturating_add((size.0 as u64 * size.1 as u64).saturating_mul(header.channels.list.len() as u64));
+        total_samples = total_samples.saturating_add(
+            (size.0 as u64 * size.1 as u64).saturating_mul(header.channels.list.len() as u64),
+        );
     }
     if total_samples > limits.max_pixels.saturating_mul(4) {
         let first = meta.headers[0].layer_size;
@@ -305,11 +350,17 @@ fn decode_exr(bytes: &[u8], field: &str, limits: &DecodeLimits) -> Result<RawIma
             field: field.to_string(),
             width: first.0 as u64,
             height: first.1 as u64,
-            limit: format!("at most {} samples over all layers and channels", limits.max_pixels.saturating_mul(4)),
+            limit: format!(
+                "at most {} samples over all layers and channels",
+                limits.max_pixels.saturating_mul(4)
+            ),
         });
     }
     if meta.headers.iter().all(|h| h.deep) {
-        return Err(MaterialError::unsupported(field, "deep EXR images are not supported; flatten the image first"));
+        return Err(MaterialError::unsupported(
+            field,
+            "deep EXR images are not supported; flatten the image first",
+        ));
     }
 
     // Sequential decoding: the service runs its own worker threads and ONNX Runtime pools, an
@@ -338,7 +389,10 @@ fn decode_exr(bytes: &[u8], field: &str, limits: &DecodeLimits) -> Result<RawIma
         })
     };
     let (r, g, b, a, y) = (find("R"), find("G"), find("B"), find("A"), find("Y"));
-    let selected: Vec<Option<&AnyChannel<FlatSamples>>> = if r.is_some() || g.is_some() || b.is_some() {
+    let selected: Vec<Option<&AnyChannel<FlatSamples>>> = if r.is_some()
+        || g.is_some()
+        || b.is_some()
+    {
         let mut v = vec![r, g, b];
         if a.is_some() {
             v.push(a);
@@ -369,7 +423,10 @@ fn decode_exr(bytes: &[u8], field: &str, limits: &DecodeLimits) -> Result<RawIma
         // A missing colour channel (e.g. a file with only R and G) stays 0.
         let Some(ch) = ch else { continue };
         if ch.sample_data.len() != pixels {
-            return Err(MaterialError::corrupt(field, "an EXR channel has the wrong number of samples"));
+            return Err(MaterialError::corrupt(
+                field,
+                "an EXR channel has the wrong number of samples",
+            ));
         }
         if !matches!(ch.sample_data, FlatSamples::F16(_)) {
             all_half = false;
@@ -396,7 +453,9 @@ pub(crate) mod tests {
     /// Encode raw samples with the `image` crate (8-bit: u8 samples, 16-bit: u16 samples).
     pub(crate) fn png8(w: u32, h: u32, color: ExtendedColorType, raw: &[u8]) -> Vec<u8> {
         let mut out = Vec::new();
-        image::codecs::png::PngEncoder::new(&mut out).write_image(raw, w, h, color).unwrap();
+        image::codecs::png::PngEncoder::new(&mut out)
+            .write_image(raw, w, h, color)
+            .unwrap();
         out
     }
 
@@ -404,11 +463,18 @@ pub(crate) mod tests {
         // ImageEncoder takes 16-bit samples in native byte order.
         let bytes: Vec<u8> = raw.iter().flat_map(|v| v.to_ne_bytes()).collect();
         let mut out = Vec::new();
-        image::codecs::png::PngEncoder::new(&mut out).write_image(&bytes, w, h, color).unwrap();
+        image::codecs::png::PngEncoder::new(&mut out)
+            .write_image(&bytes, w, h, color)
+            .unwrap();
         out
     }
 
-    pub(crate) fn exr_file(w: usize, h: usize, channels: &[(&str, Vec<f32>)], half: bool) -> Vec<u8> {
+    pub(crate) fn exr_file(
+        w: usize,
+        h: usize,
+        channels: &[(&str, Vec<f32>)],
+        half: bool,
+    ) -> Vec<u8> {
         use exr::prelude::*;
         let list: SmallVec<[AnyChannel<FlatSamples>; 4]> = channels
             .iter()
@@ -421,14 +487,25 @@ pub(crate) mod tests {
                 AnyChannel::new(*name, samples)
             })
             .collect();
-        let layer = Layer::new((w, h), LayerAttributes::default(), Encoding::FAST_LOSSLESS, AnyChannels::sort(list));
+        let layer = Layer::new(
+            (w, h),
+            LayerAttributes::default(),
+            Encoding::FAST_LOSSLESS,
+            AnyChannels::sort(list),
+        );
         let mut out = Cursor::new(Vec::new());
-        Image::from_layer(layer).write().non_parallel().to_buffered(&mut out).unwrap();
+        Image::from_layer(layer)
+            .write()
+            .non_parallel()
+            .to_buffered(&mut out)
+            .unwrap();
         out.into_inner()
     }
 
     fn gradient8(w: u32, h: u32, c: usize) -> Vec<u8> {
-        (0..(w * h) as usize * c).map(|i| ((i * 7) % 256) as u8).collect()
+        (0..(w * h) as usize * c)
+            .map(|i| ((i * 7) % 256) as u8)
+            .collect()
     }
 
     fn lim() -> DecodeLimits {
@@ -445,7 +522,16 @@ pub(crate) mod tests {
         ] {
             let raw = gradient8(5, 3, c as usize);
             let img = decode(&png8(5, 3, color, &raw), "albedo", &lim()).unwrap();
-            assert_eq!((img.width, img.height, img.channels, img.bit_depth, img.linear), (5, 3, c, 8, false));
+            assert_eq!(
+                (
+                    img.width,
+                    img.height,
+                    img.channels,
+                    img.bit_depth,
+                    img.linear
+                ),
+                (5, 3, c, 8, false)
+            );
             let expect: Vec<f32> = raw.iter().map(|&v| v as f32 / 255.0).collect();
             assert_eq!(img.data, expect, "{color:?}");
         }
@@ -464,9 +550,16 @@ pub(crate) mod tests {
             let img = decode(&png16(4, 2, color, &raw), "normal", &lim()).unwrap();
             assert_eq!((img.channels, img.bit_depth), (c, 16));
             for (v, r) in img.data.iter().zip(&raw) {
-                assert!((v * 65535.0 - *r as f32).abs() < 1e-2, "{color:?}: {v} vs {r}");
+                assert!(
+                    (v * 65535.0 - *r as f32).abs() < 1e-2,
+                    "{color:?}: {v} vs {r}"
+                );
             }
-            let distinct: std::collections::BTreeSet<u32> = img.data.iter().map(|v| (v * 65535.0).round() as u32).collect();
+            let distinct: std::collections::BTreeSet<u32> = img
+                .data
+                .iter()
+                .map(|v| (v * 65535.0).round() as u32)
+                .collect();
             assert_eq!(distinct.len(), raw.len());
         }
     }
@@ -479,22 +572,54 @@ pub(crate) mod tests {
             .write_image(&raw, 16, 16, ExtendedColorType::Rgb8)
             .unwrap();
         let img = decode(&jpg, "target0", &lim()).unwrap();
-        assert_eq!((img.width, img.height, img.channels, img.bit_depth), (16, 16, 3, 8));
+        assert_eq!(
+            (img.width, img.height, img.channels, img.bit_depth),
+            (16, 16, 3, 8)
+        );
         assert!(img.data.iter().all(|v| (v - 200.0 / 255.0).abs() < 0.02));
 
         let gray = vec![50u8; 8 * 8];
         let mut jpg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new(&mut jpg).write_image(&gray, 8, 8, ExtendedColorType::L8).unwrap();
+        image::codecs::jpeg::JpegEncoder::new(&mut jpg)
+            .write_image(&gray, 8, 8, ExtendedColorType::L8)
+            .unwrap();
         let img = decode(&jpg, "target0", &lim()).unwrap();
         assert_eq!(img.channels, 1);
 
         let raw = gradient8(7, 5, 3); // odd width: BMP rows are padded
         let mut bmp = Vec::new();
-        image::codecs::bmp::BmpEncoder::new(&mut bmp).write_image(&raw, 7, 5, ExtendedColorType::Rgb8).unwrap();
+        image::codecs::bmp::BmpEncoder::new(&mut bmp)
+            .write_image(&raw, 7, 5, ExtendedColorType::Rgb8)
+            .unwrap();
         let img = decode(&bmp, "roughness", &lim()).unwrap();
         assert_eq!((img.width, img.height, img.channels), (7, 5, 3));
         let expect: Vec<f32> = raw.iter().map(|&v| v as f32 / 255.0).collect();
         assert_eq!(img.data, expect);
+    }
+
+    #[test]
+    fn jpeg_exif_orientation_is_applied() {
+        // 4x2 image, left half dark, right half bright, tagged "rotate 90 degrees clockwise".
+        let raw: Vec<u8> = (0..8)
+            .flat_map(|i| if i % 4 < 2 { [0u8; 3] } else { [255u8; 3] })
+            .collect();
+        let mut exif = b"II*\0".to_vec();
+        exif.extend(8u32.to_le_bytes());
+        exif.extend(1u16.to_le_bytes());
+        exif.extend(0x0112u16.to_le_bytes());
+        exif.extend(3u16.to_le_bytes());
+        exif.extend(1u32.to_le_bytes());
+        exif.extend(6u16.to_le_bytes());
+        exif.extend([0, 0, 0, 0, 0, 0]);
+        let mut jpg = Vec::new();
+        let mut enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 100);
+        enc.set_exif_metadata(exif).unwrap();
+        enc.write_image(&raw, 4, 2, ExtendedColorType::Rgb8)
+            .unwrap();
+        let img = decode(&jpg, "target0", &lim()).unwrap();
+        assert_eq!((img.width, img.height), (2, 4), "displayed orientation");
+        // After a clockwise quarter turn the bright right half is at the bottom.
+        assert!(img.get(0, 0, 0) < 0.3 && img.get(1, 3, 0) > 0.7);
     }
 
     #[test]
@@ -505,22 +630,89 @@ pub(crate) mod tests {
         let g: Vec<f32> = (0..n).map(|i| 2.0 + i as f32).collect();
         let b: Vec<f32> = vec![0.25; n];
         let a: Vec<f32> = vec![1.0; n];
-        let img = decode(&exr_file(w, h, &[("R", r.clone()), ("G", g.clone()), ("B", b.clone())], false), "albedo", &lim()).unwrap();
-        assert_eq!((img.width, img.height, img.channels, img.linear, img.bit_depth), (6, 4, 3, true, 32));
+        let img = decode(
+            &exr_file(
+                w,
+                h,
+                &[("R", r.clone()), ("G", g.clone()), ("B", b.clone())],
+                false,
+            ),
+            "albedo",
+            &lim(),
+        )
+        .unwrap();
+        assert_eq!(
+            (
+                img.width,
+                img.height,
+                img.channels,
+                img.linear,
+                img.bit_depth
+            ),
+            (6, 4, 3, true, 32)
+        );
         for i in 0..n {
-            assert_eq!(&img.data[i * 3..i * 3 + 3], &[r[i], g[i], b[i]], "values kept as stored, out of [0,1] too");
+            assert_eq!(
+                &img.data[i * 3..i * 3 + 3],
+                &[r[i], g[i], b[i]],
+                "values kept as stored, out of [0,1] too"
+            );
         }
-        let img = decode(&exr_file(w, h, &[("R", r.clone()), ("G", g.clone()), ("B", b.clone()), ("A", a)], true), "albedo", &lim()).unwrap();
+        let img = decode(
+            &exr_file(
+                w,
+                h,
+                &[
+                    ("R", r.clone()),
+                    ("G", g.clone()),
+                    ("B", b.clone()),
+                    ("A", a),
+                ],
+                true,
+            ),
+            "albedo",
+            &lim(),
+        )
+        .unwrap();
         assert_eq!((img.channels, img.bit_depth), (4, 16));
         assert!((img.get(3, 1, 0) - r[9]).abs() < 1e-2);
 
-        let img = decode(&exr_file(w, h, &[("Y", b.clone())], false), "roughness", &lim()).unwrap();
+        let img = decode(
+            &exr_file(w, h, &[("Y", b.clone())], false),
+            "roughness",
+            &lim(),
+        )
+        .unwrap();
         assert_eq!(img.channels, 1);
-        let img = decode(&exr_file(w, h, &[("diffuse.R", r.clone()), ("diffuse.G", g), ("diffuse.B", b.clone())], false), "albedo", &lim()).unwrap();
+        let img = decode(
+            &exr_file(
+                w,
+                h,
+                &[
+                    ("diffuse.R", r.clone()),
+                    ("diffuse.G", g),
+                    ("diffuse.B", b.clone()),
+                ],
+                false,
+            ),
+            "albedo",
+            &lim(),
+        )
+        .unwrap();
         assert_eq!(img.channels, 3);
-        let img = decode(&exr_file(w, h, &[("height", b.clone())], false), "roughness", &lim()).unwrap();
+        let img = decode(
+            &exr_file(w, h, &[("height", b.clone())], false),
+            "roughness",
+            &lim(),
+        )
+        .unwrap();
         assert_eq!(img.channels, 1);
-        let err = decode(&exr_file(w, h, &[("U", b.clone()), ("V", b)], false), "normal", &lim()).unwrap_err();
+        let err = decode(
+            &exr_file(w, h, &[("U", b.clone()), ("V", b)], false),
+            "normal",
+            &lim(),
+        )
+        .unwrap_err();
         assert_eq!(err.code(), "unsupported_image");
     }
 
@@ -536,7 +728,11 @@ pub(crate) mod tests {
         for &b in data {
             crc ^= b as u32;
             for _ in 0..8 {
-                crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+                crc = if crc & 1 != 0 {
+                    (crc >> 1) ^ 0xEDB8_8320
+                } else {
+                    crc >> 1
+                };
             }
         }
         !crc
@@ -559,7 +755,11 @@ pub(crate) mod tests {
         ihdr.extend([8, 6, 0, 0, 0]);
         chunk(&mut out, b"IHDR", &ihdr);
         // zlib stream of a few zero bytes: far too little data, but a decoder would allocate first.
-        chunk(&mut out, b"IDAT", &[0x78, 0x9c, 0x63, 0x60, 0x00, 0x00, 0x00, 0x02, 0x00, 0x01]);
+        chunk(
+            &mut out,
+            b"IDAT",
+            &[0x78, 0x9c, 0x63, 0x60, 0x00, 0x00, 0x00, 0x02, 0x00, 0x01],
+        );
         chunk(&mut out, b"IEND", &[]);
         out
     }
@@ -571,8 +771,16 @@ pub(crate) mod tests {
         assert!(bomb.len() < 100);
         let err = decode(&bomb, "albedo", &lim()).unwrap_err();
         match &err {
-            MaterialError::TooLarge { field, width, height, .. } => {
-                assert_eq!((field.as_str(), *width, *height), ("albedo", 100_000, 100_000));
+            MaterialError::TooLarge {
+                field,
+                width,
+                height,
+                ..
+            } => {
+                assert_eq!(
+                    (field.as_str(), *width, *height),
+                    ("albedo", 100_000, 100_000)
+                );
             }
             other => panic!("expected TooLarge, got {other:?}"),
         }
@@ -587,7 +795,9 @@ pub(crate) mod tests {
     fn bmp_bomb_is_rejected() {
         let raw = gradient8(2, 2, 3);
         let mut bmp = Vec::new();
-        image::codecs::bmp::BmpEncoder::new(&mut bmp).write_image(&raw, 2, 2, ExtendedColorType::Rgb8).unwrap();
+        image::codecs::bmp::BmpEncoder::new(&mut bmp)
+            .write_image(&raw, 2, 2, ExtendedColorType::Rgb8)
+            .unwrap();
         // BITMAPINFOHEADER width and height at offsets 18 and 22.
         bmp[18..22].copy_from_slice(&60_000i32.to_le_bytes());
         bmp[22..26].copy_from_slice(&60_000i32.to_le_bytes());
@@ -597,18 +807,38 @@ pub(crate) mod tests {
 
     #[test]
     fn limits_apply_to_every_format() {
-        let tight = DecodeLimits { max_pixels: 100, max_dimension: 50 };
+        let tight = DecodeLimits {
+            max_pixels: 100,
+            max_dimension: 50,
+        };
         let png = png8(20, 20, ExtendedColorType::L8, &vec![0; 400]);
-        assert_eq!(decode(&png, "a", &tight).unwrap_err().code(), "image_too_large");
+        assert_eq!(
+            decode(&png, "a", &tight).unwrap_err().code(),
+            "image_too_large"
+        );
         let png = png8(60, 1, ExtendedColorType::L8, &[0; 60]);
-        assert_eq!(decode(&png, "a", &tight).unwrap_err().code(), "image_too_large");
+        assert_eq!(
+            decode(&png, "a", &tight).unwrap_err().code(),
+            "image_too_large"
+        );
         let exr = exr_file(20, 20, &[("Y", vec![0.0; 400])], false);
-        assert_eq!(decode(&exr, "a", &tight).unwrap_err().code(), "image_too_large");
+        assert_eq!(
+            decode(&exr, "a", &tight).unwrap_err().code(),
+            "image_too_large"
+        );
         let mut jpg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new(&mut jpg).write_image(&vec![0; 400], 20, 20, ExtendedColorType::L8).unwrap();
-        assert_eq!(decode(&jpg, "a", &tight).unwrap_err().code(), "image_too_large");
+        image::codecs::jpeg::JpegEncoder::new(&mut jpg)
+            .write_image(&vec![0; 400], 20, 20, ExtendedColorType::L8)
+            .unwrap();
+        assert_eq!(
+            decode(&jpg, "a", &tight).unwrap_err().code(),
+            "image_too_large"
+        );
         // Exactly at the limit passes.
-        let ok = DecodeLimits { max_pixels: 400, max_dimension: 20 };
+        let ok = DecodeLimits {
+            max_pixels: 400,
+            max_dimension: 20,
+        };
         assert!(decode(&exr, "a", &ok).is_ok());
     }
 
@@ -617,11 +847,17 @@ pub(crate) mod tests {
         let err = decode(b"hello world, not an image", "albedo", &lim()).unwrap_err();
         assert_eq!(err.code(), "unknown_format");
         assert!(err.to_string().contains("`albedo`"));
-        assert_eq!(decode(b"", "albedo", &lim()).unwrap_err().code(), "invalid_image");
+        assert_eq!(
+            decode(b"", "albedo", &lim()).unwrap_err().code(),
+            "invalid_image"
+        );
         let err = decode(b"GIF89a\x01\x00\x01\x00", "target0", &lim()).unwrap_err();
         assert_eq!(err.code(), "unsupported_image");
         assert!(err.to_string().contains("GIF") && err.to_string().contains("target0"));
-        assert_eq!(decode(b"II*\0rest", "x", &lim()).unwrap_err().code(), "unsupported_image");
+        assert_eq!(
+            decode(b"II*\0rest", "x", &lim()).unwrap_err().code(),
+            "unsupported_image"
+        );
     }
 
     /// Deterministic pseudo-random bytes (xorshift), no dependency needed.
@@ -640,24 +876,48 @@ pub(crate) mod tests {
     fn sample_files() -> Vec<(&'static str, Vec<u8>)> {
         let raw16: Vec<u16> = (0..32 * 32 * 4).map(|i| (i * 37 % 65536) as u16).collect();
         let mut jpg = Vec::new();
-        image::codecs::jpeg::JpegEncoder::new(&mut jpg).write_image(&gradient8(32, 32, 3), 32, 32, ExtendedColorType::Rgb8).unwrap();
+        image::codecs::jpeg::JpegEncoder::new(&mut jpg)
+            .write_image(&gradient8(32, 32, 3), 32, 32, ExtendedColorType::Rgb8)
+            .unwrap();
         let mut bmp = Vec::new();
-        image::codecs::bmp::BmpEncoder::new(&mut bmp).write_image(&gradient8(32, 32, 3), 32, 32, ExtendedColorType::Rgb8).unwrap();
+        image::codecs::bmp::BmpEncoder::new(&mut bmp)
+            .write_image(&gradient8(32, 32, 3), 32, 32, ExtendedColorType::Rgb8)
+            .unwrap();
         vec![
-            ("png8", png8(32, 32, ExtendedColorType::Rgb8, &gradient8(32, 32, 3))),
+            (
+                "png8",
+                png8(32, 32, ExtendedColorType::Rgb8, &gradient8(32, 32, 3)),
+            ),
             ("png16", png16(32, 32, ExtendedColorType::Rgba16, &raw16)),
             ("jpeg", jpg),
             ("bmp", bmp),
-            ("exr", exr_file(32, 32, &[("R", vec![0.5; 1024]), ("G", vec![0.1; 1024]), ("B", vec![0.9; 1024])], true)),
+            (
+                "exr",
+                exr_file(
+                    32,
+                    32,
+                    &[
+                        ("R", vec![0.5; 1024]),
+                        ("G", vec![0.1; 1024]),
+                        ("B", vec![0.9; 1024]),
+                    ],
+                    true,
+                ),
+            ),
         ]
     }
 
     #[test]
     fn truncated_files_error_and_never_panic() {
         for (name, file) in sample_files() {
-            assert!(decode(&file, "albedo", &lim()).is_ok(), "{name} decodes when complete");
+            assert!(
+                decode(&file, "albedo", &lim()).is_ok(),
+                "{name} decodes when complete"
+            );
             // Every cut of the first 200 bytes (headers) and a spread over the rest: no panic.
-            let cuts: Vec<usize> = (0..200.min(file.len())).chain((200..file.len()).step_by(37)).collect();
+            let cuts: Vec<usize> = (0..200.min(file.len()))
+                .chain((200..file.len()).step_by(37))
+                .collect();
             for cut in cuts {
                 let _ = decode(&file[..cut], "albedo", &lim());
             }
@@ -675,11 +935,19 @@ pub(crate) mod tests {
 
     #[test]
     fn random_bytes_behind_valid_magic_never_panic() {
-        let magics: [&[u8]; 4] = [b"\x89PNG\r\n\x1a\n", &[0xFF, 0xD8, 0xFF, 0xE0], b"BM", &[0x76, 0x2F, 0x31, 0x01]];
+        let magics: [&[u8]; 4] = [
+            b"\x89PNG\r\n\x1a\n",
+            &[0xFF, 0xD8, 0xFF, 0xE0],
+            b"BM",
+            &[0x76, 0x2F, 0x31, 0x01],
+        ];
         for (k, magic) in magics.iter().enumerate() {
             for seed in 0..40u64 {
                 let mut bytes = magic.to_vec();
-                bytes.extend(noise(seed * 31 + k as u64, 16 + (seed as usize * 97) % 3000));
+                bytes.extend(noise(
+                    seed * 31 + k as u64,
+                    16 + (seed as usize * 97) % 3000,
+                ));
                 let _ = decode(&bytes, "albedo", &lim());
             }
         }
@@ -689,7 +957,8 @@ pub(crate) mod tests {
                 let mut f = file.clone();
                 let r = noise(seed + 1000, 8);
                 for j in 0..4 {
-                    let pos = (r[j] as usize * 131 + r[j + 4] as usize * 7 + seed as usize * 13) % f.len();
+                    let pos = (r[j] as usize * 131 + r[j + 4] as usize * 7 + seed as usize * 13)
+                        % f.len();
                     f[pos] ^= 0x5A;
                 }
                 let _ = decode(&f, "albedo", &lim());
@@ -701,18 +970,31 @@ pub(crate) mod tests {
     fn sniffing() {
         assert_eq!(sniff(&png_claiming(1, 1)), Some(SniffedFormat::Png));
         assert_eq!(sniff(b"BM"), None, "too short for a BMP header");
-        assert_eq!(sniff(&[0x76, 0x2F, 0x31, 0x01, 2]), Some(SniffedFormat::Exr));
+        assert_eq!(
+            sniff(&[0x76, 0x2F, 0x31, 0x01, 2]),
+            Some(SniffedFormat::Exr)
+        );
         assert_eq!(SniffedFormat::Jpeg.as_str(), "jpeg");
     }
 
     #[test]
     fn raw_image_helpers() {
-        let img = RawImage { width: 2, height: 1, channels: 2, data: vec![0.1, 1.0, 0.3, 0.5], linear: false, bit_depth: 8 };
+        let img = RawImage {
+            width: 2,
+            height: 1,
+            channels: 2,
+            data: vec![0.1, 1.0, 0.3, 0.5],
+            linear: false,
+            bit_depth: 8,
+        };
         assert_eq!(img.plane(0), vec![0.1, 0.3]);
         assert_eq!(img.plane(1), vec![1.0, 0.5]);
         assert!(img.has_alpha());
         assert_eq!(img.color_channels(), 1);
         assert_eq!(img.get(1, 0, 0), 0.3);
-        assert!(!format!("{img:?}").contains("0.3"), "pixel data stays out of Debug");
+        assert!(
+            !format!("{img:?}").contains("0.3"),
+            "pixel data stays out of Debug"
+        );
     }
 }

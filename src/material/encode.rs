@@ -60,7 +60,9 @@ impl FromStr for MapFormat {
             "png8" => Ok(MapFormat::Png8),
             "png16" => Ok(MapFormat::Png16),
             "exr" => Ok(MapFormat::Exr),
-            other => Err(format!("unknown map format `{other}`; use `png8`, `png16` or `exr`")),
+            other => Err(format!(
+                "unknown map format `{other}`; use `png8`, `png16` or `exr`"
+            )),
         }
     }
 }
@@ -85,7 +87,11 @@ struct MapPlanes {
 /// PNG: albedo sRGB, normal (n+1)/2, roughness and specular as stored, all in [0, 1].
 /// EXR: albedo linear (`albedo^2.2`, what the renderer uses), normal raw components in [-1, 1],
 /// roughness and specular linear as they are.
-fn map_planes(maps: &Array4<f32>, convention: NormalConvention, format: MapFormat) -> Vec<MapPlanes> {
+fn map_planes(
+    maps: &Array4<f32>,
+    convention: NormalConvention,
+    format: MapFormat,
+) -> Vec<MapPlanes> {
     let (_, _, h, w) = maps.dim();
     let n = h * w;
     let std = maps.as_standard_layout();
@@ -95,7 +101,12 @@ fn map_planes(maps: &Array4<f32>, convention: NormalConvention, format: MapForma
     let exr = format == MapFormat::Exr;
 
     let albedo: Vec<Vec<f32>> = (0..3)
-        .map(|c| ch(c).iter().map(|&v| if exr { decode_gamma(file(v)) } else { file(v) }).collect())
+        .map(|c| {
+            ch(c)
+                .iter()
+                .map(|&v| if exr { decode_gamma(file(v)) } else { file(v) })
+                .collect()
+        })
         .collect();
 
     let sy = match convention {
@@ -125,17 +136,35 @@ fn map_planes(maps: &Array4<f32>, convention: NormalConvention, format: MapForma
     }
 
     let roughness: Vec<f32> = ch(5).iter().map(|&v| file(v)).collect();
-    let specular: Vec<Vec<f32>> = (6..9).map(|c| ch(c).iter().map(|&v| file(v)).collect()).collect();
+    let specular: Vec<Vec<f32>> = (6..9)
+        .map(|c| ch(c).iter().map(|&v| file(v)).collect())
+        .collect();
 
     vec![
-        MapPlanes { name: "albedo", planes: albedo },
-        MapPlanes { name: "normal", planes: vec![nx, ny, nz] },
-        MapPlanes { name: "roughness", planes: vec![roughness] },
-        MapPlanes { name: "specular", planes: specular },
+        MapPlanes {
+            name: "albedo",
+            planes: albedo,
+        },
+        MapPlanes {
+            name: "normal",
+            planes: vec![nx, ny, nz],
+        },
+        MapPlanes {
+            name: "roughness",
+            planes: vec![roughness],
+        },
+        MapPlanes {
+            name: "specular",
+            planes: specular,
+        },
     ]
 }
 
-fn check_shape(t: &Array4<f32>, channels: usize, what: &str) -> Result<(usize, usize), MaterialError> {
+fn check_shape(
+    t: &Array4<f32>,
+    channels: usize,
+    what: &str,
+) -> Result<(usize, usize), MaterialError> {
     let (n, c, h, w) = t.dim();
     if n != 1 || c != channels || h == 0 || w == 0 {
         return Err(MaterialError::encode(
@@ -174,7 +203,13 @@ pub fn encode_maps(
 }
 
 /// Interleave 1 or 3 planes of [0, 1] values and write a PNG (8- or 16-bit).
-fn write_png(planes: &[Vec<f32>], w: usize, h: usize, sixteen: bool, what: &str) -> Result<Vec<u8>, MaterialError> {
+fn write_png(
+    planes: &[Vec<f32>],
+    w: usize,
+    h: usize,
+    sixteen: bool,
+    what: &str,
+) -> Result<Vec<u8>, MaterialError> {
     let n = w * h;
     let c = planes.len();
     let mut out = Cursor::new(Vec::new());
@@ -188,8 +223,10 @@ fn write_png(planes: &[Vec<f32>], w: usize, h: usize, sixteen: bool, what: &str)
             }
         }
         match c {
-            1 => ImageBuffer::<Luma<u16>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
-            3 => ImageBuffer::<Rgb<u16>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            1 => ImageBuffer::<Luma<u16>, _>::from_raw(w32, h32, raw)
+                .map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            3 => ImageBuffer::<Rgb<u16>, _>::from_raw(w32, h32, raw)
+                .map(|b| b.write_to(&mut out, ImageFormat::Png)),
             _ => None,
         }
     } else {
@@ -200,8 +237,10 @@ fn write_png(planes: &[Vec<f32>], w: usize, h: usize, sixteen: bool, what: &str)
             }
         }
         match c {
-            1 => ImageBuffer::<Luma<u8>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
-            3 => ImageBuffer::<Rgb<u8>, _>::from_raw(w32, h32, raw).map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            1 => ImageBuffer::<Luma<u8>, _>::from_raw(w32, h32, raw)
+                .map(|b| b.write_to(&mut out, ImageFormat::Png)),
+            3 => ImageBuffer::<Rgb<u8>, _>::from_raw(w32, h32, raw)
+                .map(|b| b.write_to(&mut out, ImageFormat::Png)),
             _ => None,
         }
     }
@@ -212,19 +251,34 @@ fn write_png(planes: &[Vec<f32>], w: usize, h: usize, sixteen: bool, what: &str)
 
 /// Write 1 (channel "Y") or 3 (channels "R", "G", "B") planes as a 32-bit float, ZIP-compressed
 /// (lossless) OpenEXR.
-fn write_exr(planes: &[Vec<f32>], w: usize, h: usize, what: &str) -> Result<Vec<u8>, MaterialError> {
+fn write_exr(
+    planes: &[Vec<f32>],
+    w: usize,
+    h: usize,
+    what: &str,
+) -> Result<Vec<u8>, MaterialError> {
     use exr::prelude::*;
     let names: &[&str] = match planes.len() {
         1 => &["Y"],
         3 => &["R", "G", "B"],
-        _ => return Err(MaterialError::encode(what, "internal error: bad plane count")),
+        _ => {
+            return Err(MaterialError::encode(
+                what,
+                "internal error: bad plane count",
+            ))
+        }
     };
     let list: SmallVec<[AnyChannel<FlatSamples>; 4]> = names
         .iter()
         .zip(planes)
         .map(|(name, p)| AnyChannel::new(*name, FlatSamples::F32(p.clone())))
         .collect();
-    let layer = Layer::new((w, h), LayerAttributes::default(), Encoding::SMALL_LOSSLESS, AnyChannels::sort(list));
+    let layer = Layer::new(
+        (w, h),
+        LayerAttributes::default(),
+        Encoding::SMALL_LOSSLESS,
+        AnyChannels::sort(list),
+    );
     let mut out = Cursor::new(Vec::new());
     Image::from_layer(layer)
         .write()
@@ -255,7 +309,9 @@ pub fn encode_rgb_png8(img: &Array4<f32>) -> Vec<u8> {
 /// Repeat `[N, C, H, W]` 2x2 into `[N, C, 2H, 2W]`: the usual way to look at seams.
 pub fn tile2x2(img: &Array4<f32>) -> Array4<f32> {
     let (n, c, h, w) = img.dim();
-    Array4::from_shape_fn((n, c, 2 * h, 2 * w), |(b, ch, y, x)| img[[b, ch, y % h, x % w]])
+    Array4::from_shape_fn((n, c, 2 * h, 2 * w), |(b, ch, y, x)| {
+        img[[b, ch, y % h, x % w]]
+    })
 }
 
 /// How visible the wrap-around seam of an image is: the mean absolute difference across the seam
@@ -316,33 +372,62 @@ mod tests {
     }
 
     fn decode_all(files: &[(String, Vec<u8>)]) -> Vec<RawImage> {
-        files.iter().map(|(n, b)| decode(b, n, &DecodeLimits::default()).unwrap()).collect()
+        files
+            .iter()
+            .map(|(n, b)| decode(b, n, &DecodeLimits::default()).unwrap())
+            .collect()
     }
 
     fn reread(files: &[(String, Vec<u8>)], r: usize, conv: NormalConvention) -> Array4<f32> {
         let imgs = decode_all(files);
-        let inputs = MapInputs { albedo: Some(&imgs[0]), normal: Some(&imgs[1]), roughness: Some(&imgs[2]), specular: Some(&imgs[3]) };
+        let inputs = MapInputs {
+            albedo: Some(&imgs[0]),
+            normal: Some(&imgs[1]),
+            roughness: Some(&imgs[2]),
+            specular: Some(&imgs[3]),
+        };
         maps_tensor(&inputs, r, conv)
     }
 
     fn max_err(a: &Array4<f32>, b: &Array4<f32>) -> f32 {
-        a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+        a.iter()
+            .zip(b.iter())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
     }
 
     #[test]
     fn file_names_and_layout() {
         let m = sample_maps(8);
         for (fmt, names) in [
-            (MapFormat::Png8, ["albedo.png", "normal.png", "roughness.png", "specular.png"]),
-            (MapFormat::Png16, ["albedo_16.png", "normal_16.png", "roughness_16.png", "specular_16.png"]),
-            (MapFormat::Exr, ["albedo.exr", "normal.exr", "roughness.exr", "specular.exr"]),
+            (
+                MapFormat::Png8,
+                ["albedo.png", "normal.png", "roughness.png", "specular.png"],
+            ),
+            (
+                MapFormat::Png16,
+                [
+                    "albedo_16.png",
+                    "normal_16.png",
+                    "roughness_16.png",
+                    "specular_16.png",
+                ],
+            ),
+            (
+                MapFormat::Exr,
+                ["albedo.exr", "normal.exr", "roughness.exr", "specular.exr"],
+            ),
         ] {
             let files = encode_maps(&m, NormalConvention::OpenGl, fmt).unwrap();
             let got: Vec<&str> = files.iter().map(|f| f.0.as_str()).collect();
             assert_eq!(got, names);
             let imgs = decode_all(&files);
             let channels: Vec<u8> = imgs.iter().map(|i| i.channels).collect();
-            assert_eq!(channels, [3, 3, 1, 3], "{fmt:?}: roughness gray, others RGB");
+            assert_eq!(
+                channels,
+                [3, 3, 1, 3],
+                "{fmt:?}: roughness gray, others RGB"
+            );
             let depth: Vec<u8> = imgs.iter().map(|i| i.bit_depth).collect();
             let want = match fmt {
                 MapFormat::Png8 => 8,
@@ -357,7 +442,11 @@ mod tests {
     fn round_trips_for_each_format() {
         let r = 16;
         let m = sample_maps(r);
-        for (fmt, tol) in [(MapFormat::Png8, 0.012f32), (MapFormat::Png16, 1e-4), (MapFormat::Exr, 2e-5)] {
+        for (fmt, tol) in [
+            (MapFormat::Png8, 0.012f32),
+            (MapFormat::Png16, 1e-4),
+            (MapFormat::Exr, 2e-5),
+        ] {
             for conv in [NormalConvention::OpenGl, NormalConvention::DirectX] {
                 let files = encode_maps(&m, conv, fmt).unwrap();
                 let back = reread(&files, r, conv);
@@ -366,8 +455,22 @@ mod tests {
             }
         }
         // 16-bit really keeps more than 8 bits: its error is far below 8-bit quantisation.
-        let e16 = max_err(&m, &reread(&encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png16).unwrap(), r, NormalConvention::OpenGl));
-        let e8 = max_err(&m, &reread(&encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png8).unwrap(), r, NormalConvention::OpenGl));
+        let e16 = max_err(
+            &m,
+            &reread(
+                &encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png16).unwrap(),
+                r,
+                NormalConvention::OpenGl,
+            ),
+        );
+        let e8 = max_err(
+            &m,
+            &reread(
+                &encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png8).unwrap(),
+                r,
+                NormalConvention::OpenGl,
+            ),
+        );
         assert!(e16 < 1.0 / 1000.0 && e8 > 10.0 * e16, "e16 {e16}, e8 {e8}");
     }
 
@@ -377,8 +480,14 @@ mod tests {
         m[[0, 4, 0, 0]] = 0.6; // normal y up
         let files = encode_maps(&m, NormalConvention::OpenGl, MapFormat::Exr).unwrap();
         let imgs = decode_all(&files);
-        assert!((imgs[0].data[0] - 0.5f32.powf(2.2)).abs() < 1e-6, "EXR albedo is linear");
-        assert!((imgs[1].data[1] - 0.6).abs() < 1e-6 && (imgs[1].data[2] - 0.8).abs() < 1e-6, "EXR normal raw, z rebuilt");
+        assert!(
+            (imgs[0].data[0] - 0.5f32.powf(2.2)).abs() < 1e-6,
+            "EXR albedo is linear"
+        );
+        assert!(
+            (imgs[1].data[1] - 0.6).abs() < 1e-6 && (imgs[1].data[2] - 0.8).abs() < 1e-6,
+            "EXR normal raw, z rebuilt"
+        );
         assert_eq!(imgs[2].data[0], 0.5, "EXR roughness as is");
         let gl = decode_all(&encode_maps(&m, NormalConvention::OpenGl, MapFormat::Png16).unwrap());
         let dx = decode_all(&encode_maps(&m, NormalConvention::DirectX, MapFormat::Png16).unwrap());
@@ -396,14 +505,21 @@ mod tests {
     #[test]
     fn bad_shapes_are_errors() {
         let bad = Array4::<f32>::zeros((1, 3, 4, 4));
-        assert_eq!(encode_maps(&bad, NormalConvention::OpenGl, MapFormat::Png8).unwrap_err().code(), "encode_failed");
+        assert_eq!(
+            encode_maps(&bad, NormalConvention::OpenGl, MapFormat::Png8)
+                .unwrap_err()
+                .code(),
+            "encode_failed"
+        );
         assert!(try_encode_rgb_png8(&Array4::<f32>::zeros((1, 9, 4, 4))).is_err());
         assert!(try_encode_rgb_png8(&Array4::<f32>::zeros((1, 3, 0, 4))).is_err());
     }
 
     #[test]
     fn rgb_png8_round_trip() {
-        let img = Array4::from_shape_fn((1, 3, 5, 9), |(_, c, y, x)| ((c * 40 + y * 9 + x) % 256) as f32 / 255.0);
+        let img = Array4::from_shape_fn((1, 3, 5, 9), |(_, c, y, x)| {
+            ((c * 40 + y * 9 + x) % 256) as f32 / 255.0
+        });
         let mut with_out_of_range = img.clone();
         with_out_of_range[[0, 0, 0, 0]] = 1.7;
         with_out_of_range[[0, 1, 0, 0]] = -0.2;
@@ -415,7 +531,10 @@ mod tests {
         for y in 0..5u32 {
             for x in 1..9u32 {
                 for c in 0..3u8 {
-                    assert!((back.get(x, y, c) - img[[0, c as usize, y as usize, x as usize]]).abs() < 1e-6);
+                    assert!(
+                        (back.get(x, y, c) - img[[0, c as usize, y as usize, x as usize]]).abs()
+                            < 1e-6
+                    );
                 }
             }
         }
@@ -441,7 +560,8 @@ mod tests {
         let rt = seam_ratio(&tile2x2(&tileable));
         assert!((0.8..1.25).contains(&rt), "tiled: {rt}");
         // A ramp jumps at the seam.
-        let ramp = Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
+        let ramp =
+            Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
         assert!(seam_ratio(&ramp) > 10.0);
         // A constant image has no seam.
         assert!((seam_ratio(&Array4::from_elem((1, 3, 8, 8), 0.4)) - 1.0).abs() < 1e-6);
@@ -452,8 +572,14 @@ mod tests {
     fn seam_ratio_of_real_photos() {
         // Crops of real photos (CC0, scikit-image) are not tileable.
         for (name, bytes) in [
-            ("gravel", &include_bytes!("../../tests/fixtures/material/gravel_128.png")[..]),
-            ("brick", &include_bytes!("../../tests/fixtures/material/brick_128.png")[..]),
+            (
+                "gravel",
+                &include_bytes!("../../tests/fixtures/material/gravel_128.png")[..],
+            ),
+            (
+                "brick",
+                &include_bytes!("../../tests/fixtures/material/brick_128.png")[..],
+            ),
         ] {
             let img = decode(bytes, name, &DecodeLimits::default()).unwrap();
             let t = crate::material::convert::image_tensor(&img, 128);
@@ -461,7 +587,10 @@ mod tests {
             assert!(r > 1.3, "{name}: {r}");
             // Mirrored 2x2, the image becomes tileable: the seam joins identical pixels.
             let m = Array4::from_shape_fn((1, 3, 256, 256), |(_, c, y, x)| {
-                let (yy, xx) = (if y < 128 { y } else { 255 - y }, if x < 128 { x } else { 255 - x });
+                let (yy, xx) = (
+                    if y < 128 { y } else { 255 - y },
+                    if x < 128 { x } else { 255 - x },
+                );
                 t[[0, c, yy, xx]]
             });
             assert!(seam_ratio(&m) < 1.0, "{name} mirrored: {}", seam_ratio(&m));
@@ -470,9 +599,18 @@ mod tests {
 
     #[test]
     fn format_names() {
-        assert_eq!(serde_json::to_string(&MapFormat::Png16).unwrap(), "\"png16\"");
-        assert_eq!(serde_json::from_str::<MapFormat>("\"exr\"").unwrap(), MapFormat::Exr);
-        assert_eq!(serde_json::from_str::<MapFormat>("\"png8\"").unwrap(), MapFormat::Png8);
+        assert_eq!(
+            serde_json::to_string(&MapFormat::Png16).unwrap(),
+            "\"png16\""
+        );
+        assert_eq!(
+            serde_json::from_str::<MapFormat>("\"exr\"").unwrap(),
+            MapFormat::Exr
+        );
+        assert_eq!(
+            serde_json::from_str::<MapFormat>("\"png8\"").unwrap(),
+            MapFormat::Png8
+        );
         assert_eq!("PNG16".parse::<MapFormat>().unwrap(), MapFormat::Png16);
         assert!("tiff".parse::<MapFormat>().is_err());
         assert_eq!(MapFormat::Exr.content_type(), "image/x-exr");

@@ -21,7 +21,12 @@ pub enum MaterialError {
         "`{field}`: the image is {width}x{height} pixels, more than allowed ({limit}); downscale it \
          and upload again"
     )]
-    TooLarge { field: String, width: u64, height: u64, limit: String },
+    TooLarge {
+        field: String,
+        width: u64,
+        height: u64,
+        limit: String,
+    },
 
     #[error("`{field}`: {reason}")]
     Unsupported { field: String, reason: String },
@@ -54,14 +59,23 @@ impl MaterialError {
     }
 
     pub(crate) fn corrupt(field: &str, reason: impl std::fmt::Display) -> Self {
-        MaterialError::Corrupt { field: field.to_string(), reason: reason.to_string() }
+        MaterialError::Corrupt {
+            field: field.to_string(),
+            reason: reason.to_string(),
+        }
     }
 
     pub(crate) fn unsupported(field: &str, reason: impl Into<String>) -> Self {
-        MaterialError::Unsupported { field: field.to_string(), reason: reason.into() }
+        MaterialError::Unsupported {
+            field: field.to_string(),
+            reason: reason.into(),
+        }
     }
 
     pub(crate) fn encode(what: &str, reason: impl std::fmt::Display) -> Self {
-        MaterialError::Encode { what: what.to_string(), reason: reason.to_string() }
+        MaterialError::Encode {
+            what: what.to_string(),
+            reason: reason.to_string(),
+        }
     }
 }

@@ -33,7 +33,11 @@ impl LabelMap {
                 }
             })
             .collect();
-        LabelMap { width: img.width, height: img.height, labels }
+        LabelMap {
+            width: img.width,
+            height: img.height,
+            labels,
+        }
     }
 
     /// The labels that occur.
@@ -54,16 +58,26 @@ impl LabelMap {
         let (iw, ih) = (self.width as usize, self.height as usize);
         let (ow, oh) = (width as usize, height as usize);
         if iw == 0 || ih == 0 {
-            return LabelMap { width, height, labels: vec![0; ow * oh] };
+            return LabelMap {
+                width,
+                height,
+                labels: vec![0; ow * oh],
+            };
         }
-        let map = |i: usize, n_in: usize, n_out: usize| (((2 * i + 1) * n_in) / (2 * n_out)).min(n_in - 1);
+        let map = |i: usize, n_in: usize, n_out: usize| {
+            (((2 * i + 1) * n_in) / (2 * n_out)).min(n_in - 1)
+        };
         let xs: Vec<usize> = (0..ow).map(|x| map(x, iw, ow)).collect();
         let mut labels = Vec::with_capacity(ow * oh);
         for y in 0..oh {
             let row = &self.labels[map(y, ih, oh) * iw..][..iw];
             labels.extend(xs.iter().map(|&x| row[x]));
         }
-        LabelMap { width, height, labels }
+        LabelMap {
+            width,
+            height,
+            labels,
+        }
     }
 
     /// The mask of `label` eroded with a `kernel` x `kernel` square: a pixel stays when every
@@ -82,7 +96,7 @@ impl LabelMap {
         }
         let before = kernel / 2; // reach towards lower indices
         let after = kernel - 1 - before; // reach towards higher indices
-        // A square erosion is separable: a row-wise minimum, then a column-wise minimum.
+                                         // A square erosion is separable: a row-wise minimum, then a column-wise minimum.
         let mut rows = vec![false; w * h];
         for y in 0..h {
             let src = &mask[y * w..(y + 1) * w];
@@ -132,25 +146,55 @@ mod tests {
     use super::*;
 
     fn map(w: u32, h: u32, f: impl Fn(u32, u32) -> u8) -> LabelMap {
-        let labels = (0..h).flat_map(|y| (0..w).map(move |x| (x, y))).map(|(x, y)| f(x, y)).collect();
-        LabelMap { width: w, height: h, labels }
+        let labels = (0..h)
+            .flat_map(|y| (0..w).map(move |x| (x, y)))
+            .map(|(x, y)| f(x, y))
+            .collect();
+        LabelMap {
+            width: w,
+            height: h,
+            labels,
+        }
     }
 
     fn img(channels: u8, data: Vec<f32>, bit_depth: u8) -> RawImage {
         let n = data.len() as u32 / channels as u32;
-        RawImage { width: n, height: 1, channels, data, linear: false, bit_depth }
+        RawImage {
+            width: n,
+            height: 1,
+            channels,
+            data,
+            linear: false,
+            bit_depth,
+        }
     }
 
     #[test]
     fn labels_from_images() {
         let g8 = img(1, vec![0.0, 1.0, 128.0 / 255.0], 8);
         assert_eq!(LabelMap::from_image(&g8).labels, vec![0, 255, 128]);
-        let g16 = img(1, vec![65535.0 / 65535.0, 32768.0 / 65535.0, 100.0 / 65535.0], 16);
+        let g16 = img(
+            1,
+            vec![65535.0 / 65535.0, 32768.0 / 65535.0, 100.0 / 65535.0],
+            16,
+        );
         assert_eq!(LabelMap::from_image(&g16).labels, vec![255, 128, 0]);
         let ga = img(2, vec![0.5, 0.0, 1.0, 1.0], 8);
-        assert_eq!(LabelMap::from_image(&ga).labels, vec![128, 255], "alpha ignored");
-        let rgb = img(3, vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.2, 0.2, 0.2], 8);
-        assert_eq!(LabelMap::from_image(&rgb).labels, vec![76, 150, 29, 51], "PIL luminance; gray exact");
+        assert_eq!(
+            LabelMap::from_image(&ga).labels,
+            vec![128, 255],
+            "alpha ignored"
+        );
+        let rgb = img(
+            3,
+            vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.2, 0.2, 0.2],
+            8,
+        );
+        assert_eq!(
+            LabelMap::from_image(&rgb).labels,
+            vec![76, 150, 29, 51],
+            "PIL luminance; gray exact"
+        );
         let rgba = img(4, vec![1.0, 1.0, 1.0, 0.0], 8);
         assert_eq!(LabelMap::from_image(&rgba).labels, vec![255]);
     }
@@ -158,14 +202,20 @@ mod tests {
     #[test]
     fn distinct() {
         let m = map(4, 4, |x, _| if x < 2 { 0 } else { 255 });
-        assert_eq!(m.distinct_labels().into_iter().collect::<Vec<_>>(), vec![0, 255]);
+        assert_eq!(
+            m.distinct_labels().into_iter().collect::<Vec<_>>(),
+            vec![0, 255]
+        );
     }
 
     #[test]
     fn nearest_resize() {
         let m = map(2, 2, |x, y| (y * 2 + x) as u8);
         let up = m.resize_nearest(4, 4);
-        assert_eq!(up.labels, vec![0, 0, 1, 1, 0, 0, 1, 1, 2, 2, 3, 3, 2, 2, 3, 3]);
+        assert_eq!(
+            up.labels,
+            vec![0, 0, 1, 1, 0, 0, 1, 1, 2, 2, 3, 3, 2, 2, 3, 3]
+        );
         let m = map(4, 4, |x, y| (y * 4 + x) as u8);
         let down = m.resize_nearest(2, 2);
         assert_eq!(down.labels, vec![5, 7, 13, 15], "pixel centres");
@@ -174,7 +224,9 @@ mod tests {
         assert_eq!(m.resize_nearest(4, 4), m);
         // Labels never blend: only existing values appear.
         let big = map(17, 9, |x, y| if (x + y) % 3 == 0 { 7 } else { 200 }).resize_nearest(31, 5);
-        assert!(big.distinct_labels().is_subset(&[7u8, 200].into_iter().collect()));
+        assert!(big
+            .distinct_labels()
+            .is_subset(&[7u8, 200].into_iter().collect()));
     }
 
     fn count(mask: &[bool]) -> usize {
@@ -184,7 +236,13 @@ mod tests {
     #[test]
     fn erosion() {
         // A 10x10 square in the middle of 20x20.
-        let m = map(20, 20, |x, y| if (5..15).contains(&x) && (5..15).contains(&y) { 1 } else { 0 });
+        let m = map(20, 20, |x, y| {
+            if (5..15).contains(&x) && (5..15).contains(&y) {
+                1
+            } else {
+                0
+            }
+        });
         assert_eq!(count(&m.erode(1, 1)), 100);
         assert_eq!(count(&m.erode(1, 0)), 100);
         assert_eq!(count(&m.erode(1, 3)), 64);
@@ -214,7 +272,10 @@ mod tests {
         // Clamped border: the bottom-right 4x4 keeps the 3x3 away from its inner edges.
         assert_eq!(idx, vec![45, 46, 47, 53, 54, 55, 61, 62, 63]);
         assert_eq!(m.region_indices(9, 2, 2, 1), vec![3]);
-        assert!(m.region_indices(9, 2, 2, 3).is_empty(), "one pixel does not survive a 3x3 erosion");
+        assert!(
+            m.region_indices(9, 2, 2, 3).is_empty(),
+            "one pixel does not survive a 3x3 erosion"
+        );
         assert!(m.region_indices(9, 8, 8, 9).is_empty());
         let all = m.region_indices(0, 8, 8, 1).len() + m.region_indices(9, 8, 8, 1).len();
         assert_eq!(all, 64);

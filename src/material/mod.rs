@@ -10,10 +10,12 @@ pub mod labels;
 mod tests;
 
 pub use convert::{
-    image_tensor, maps_tensor, renormalize_normals, resize_maps, upsample2x_circular, validate_inputs, Edge, MapInputs,
-    NormalConvention,
+    image_tensor, maps_tensor, renormalize_normals, resize_maps, upsample2x_circular,
+    validate_inputs, Edge, MapInputs, NormalConvention,
 };
 pub use decode::{decode, DecodeLimits, RawImage};
-pub use encode::{encode_maps, encode_rgb_png8, seam_ratio, tile2x2, try_encode_rgb_png8, MapFormat};
+pub use encode::{
+    encode_maps, encode_rgb_png8, seam_ratio, tile2x2, try_encode_rgb_png8, MapFormat,
+};
 pub use error::MaterialError;
 pub use labels::{erosion_kernel, LabelMap};

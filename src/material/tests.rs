@@ -40,9 +40,19 @@ fn every_sample_image_decodes() {
             if !["png", "jpg", "bmp", "exr"].contains(&ext) {
                 continue;
             }
-            let img = decode(&std::fs::read(&f).unwrap(), "sample", &DecodeLimits::default())
-                .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
-            assert!(img.width > 0 && img.data.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)));
+            let img = decode(
+                &std::fs::read(&f).unwrap(),
+                "sample",
+                &DecodeLimits::default(),
+            )
+            .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+            assert!(
+                img.width > 0
+                    && img
+                        .data
+                        .iter()
+                        .all(|v| v.is_finite() && (0.0..=1.0).contains(v))
+            );
             n += 1;
         }
     }
@@ -61,10 +71,19 @@ fn tile_case() {
     assert_eq!((spec.channels, spec.bit_depth), (3, 8));
     assert_eq!(rough.bit_depth, 8);
     // The 16-bit files really use more than 256 levels.
-    let levels: std::collections::BTreeSet<u32> = normal.plane(0).iter().map(|v| (v * 65535.0).round() as u32).collect();
+    let levels: std::collections::BTreeSet<u32> = normal
+        .plane(0)
+        .iter()
+        .map(|v| (v * 65535.0).round() as u32)
+        .collect();
     assert!(levels.len() > 256, "{} levels", levels.len());
 
-    let inputs = MapInputs { albedo: Some(&albedo), normal: Some(&normal), roughness: Some(&rough), specular: Some(&spec) };
+    let inputs = MapInputs {
+        albedo: Some(&albedo),
+        normal: Some(&normal),
+        roughness: Some(&rough),
+        specular: Some(&spec),
+    };
     validate_inputs(&inputs).unwrap();
     for res in [512, 256] {
         let t = maps_tensor(&inputs, res, NormalConvention::OpenGl);
@@ -76,28 +95,49 @@ fn tile_case() {
     // 16-bit round trip keeps the maps within 16-bit precision.
     let t = maps_tensor(&inputs, 512, NormalConvention::OpenGl);
     let files = encode_maps(&t, NormalConvention::OpenGl, MapFormat::Png16).unwrap();
-    let back: Vec<RawImage> = files.iter().map(|(n, b)| decode(b, n, &DecodeLimits::default()).unwrap()).collect();
+    let back: Vec<RawImage> = files
+        .iter()
+        .map(|(n, b)| decode(b, n, &DecodeLimits::default()).unwrap())
+        .collect();
     let again = maps_tensor(
-        &MapInputs { albedo: Some(&back[0]), normal: Some(&back[1]), roughness: Some(&back[2]), specular: Some(&back[3]) },
+        &MapInputs {
+            albedo: Some(&back[0]),
+            normal: Some(&back[1]),
+            roughness: Some(&back[2]),
+            specular: Some(&back[3]),
+        },
         512,
         NormalConvention::OpenGl,
     );
-    let err = t.iter().zip(again.iter()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+    let err = t
+        .iter()
+        .zip(again.iter())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
     assert!(err < 2e-3, "png16 round trip error {err}");
 
     let mask = LabelMap::from_image(&load(&dir, "tile", "mat_mask.png"));
-    assert_eq!(mask.distinct_labels().into_iter().collect::<Vec<_>>(), vec![0, 255]);
+    assert_eq!(
+        mask.distinct_labels().into_iter().collect::<Vec<_>>(),
+        vec![0, 255]
+    );
     for res in [512u32, 256, 128, 64] {
         let k = erosion_kernel(res as usize);
         let a = mask.region_indices(0, res, res, k);
         let b = mask.region_indices(255, res, res, k);
         assert!(!a.is_empty() && !b.is_empty(), "{res}");
         assert!(a.len() + b.len() <= (res * res) as usize);
-        assert!(a.iter().chain(&b).all(|&i| i >= 0 && i < (res * res) as i64));
+        assert!(a
+            .iter()
+            .chain(&b)
+            .all(|&i| i >= 0 && i < (res * res) as i64));
     }
     // Both target masks are all label 0: the region is everything, erosion keeps it whole.
     let tmask = LabelMap::from_image(&load(&dir, "tile", "target_mask0.png"));
-    assert_eq!(tmask.region_indices(0, 64, 64, erosion_kernel(64)).len(), 64 * 64);
+    assert_eq!(
+        tmask.region_indices(0, 64, 64, erosion_kernel(64)).len(),
+        64 * 64
+    );
     let target = image_tensor(&load(&dir, "tile", "target0.jpg"), 512);
     assert_eq!(target.dim(), (1, 3, 512, 512));
 }
@@ -106,13 +146,26 @@ fn tile_case() {
 fn brick1_case() {
     let Some(dir) = samples() else { return };
     let normal = load(&dir, "brick1", "normal.png");
-    assert_eq!((normal.channels, normal.bit_depth, normal.width), (4, 16, 512));
+    assert_eq!(
+        (normal.channels, normal.bit_depth, normal.width),
+        (4, 16, 512)
+    );
     let albedo = load(&dir, "brick1", "albedo.png");
     let rough = load(&dir, "brick1", "roughness.png");
     assert_eq!(rough.channels, 1);
-    let inputs = MapInputs { albedo: Some(&albedo), normal: Some(&normal), roughness: Some(&rough), specular: None };
+    let inputs = MapInputs {
+        albedo: Some(&albedo),
+        normal: Some(&normal),
+        roughness: Some(&rough),
+        specular: None,
+    };
     let t = maps_tensor(&inputs, 512, NormalConvention::OpenGl);
-    assert!(t.slice(ndarray::s![0, 6..9, .., ..]).iter().all(|&v| (v + 0.92).abs() < 1e-6), "default specular");
+    assert!(
+        t.slice(ndarray::s![0, 6..9, .., ..])
+            .iter()
+            .all(|&v| (v + 0.92).abs() < 1e-6),
+        "default specular"
+    );
     // The DirectX reading of the same file flips the mean green.
     let dx = maps_tensor(&inputs, 512, NormalConvention::DirectX);
     assert!((mean(&t, 4) + mean(&dx, 4)).abs() < 1e-4);
@@ -125,12 +178,20 @@ fn brick1_case() {
         assert!(img.iter().all(|v| (0.0..=1.0).contains(v)));
     }
     let mat = LabelMap::from_image(&load(&dir, "brick1", "mat_mask.png"));
-    let tgt = LabelMap::from_image(&load(&dir, "brick1", "target_mask.png")).resize_nearest(239, 239);
+    let tgt =
+        LabelMap::from_image(&load(&dir, "brick1", "target_mask.png")).resize_nearest(239, 239);
     for m in [&mat, &tgt] {
-        assert_eq!(m.distinct_labels().into_iter().collect::<Vec<_>>(), vec![0, 255]);
+        assert_eq!(
+            m.distinct_labels().into_iter().collect::<Vec<_>>(),
+            vec![0, 255]
+        );
         for res in [512u32, 256, 128, 64] {
             for label in [0u8, 255] {
-                assert!(!m.region_indices(label, res, res, erosion_kernel(res as usize)).is_empty(), "{res} {label}");
+                assert!(
+                    !m.region_indices(label, res, res, erosion_kernel(res as usize))
+                        .is_empty(),
+                    "{res} {label}"
+                );
             }
         }
     }
@@ -143,7 +204,12 @@ fn sample_maps_are_usable_at_other_resolutions() {
         let albedo = load(&dir, case, "albedo.png");
         let normal = load(&dir, case, "normal.png");
         let rough = load(&dir, case, "roughness.png");
-        let inputs = MapInputs { albedo: Some(&albedo), normal: Some(&normal), roughness: Some(&rough), specular: None };
+        let inputs = MapInputs {
+            albedo: Some(&albedo),
+            normal: Some(&normal),
+            roughness: Some(&rough),
+            specular: None,
+        };
         let t = maps_tensor(&inputs, 256, NormalConvention::OpenGl);
         let up = upsample2x_circular(&t);
         assert_eq!(up.dim(), (1, 9, 512, 512));
@@ -152,8 +218,14 @@ fn sample_maps_are_usable_at_other_resolutions() {
         assert_eq!(big.dim(), (1, 9, 700, 700));
         let files = encode_maps(&up, NormalConvention::DirectX, MapFormat::Exr).unwrap();
         assert_eq!(files.len(), 4);
-        let preview = encode_rgb_png8(&tile2x2(&image_tensor(&load(&dir, case, "target.jpg"), 128)));
+        let preview = encode_rgb_png8(&tile2x2(&image_tensor(
+            &load(&dir, case, "target.jpg"),
+            128,
+        )));
         assert!(preview.starts_with(b"\x89PNG"));
-        eprintln!("{case}: albedo seam ratio {:.3}", seam_ratio(&t.slice(ndarray::s![.., 0..3, .., ..]).to_owned()));
+        eprintln!(
+            "{case}: albedo seam ratio {:.3}",
+            seam_ratio(&t.slice(ndarray::s![.., 0..3, .., ..]).to_owned())
+        );
     }
 }

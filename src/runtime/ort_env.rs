@@ -48,7 +48,11 @@ fn site_packages(venv: &Path) -> Vec<PathBuf> {
     if let Ok(entries) = std::fs::read_dir(venv.join("lib")) {
         let mut dirs: Vec<PathBuf> = entries
             .filter_map(|e| e.ok())
-            .filter(|e| e.file_name().to_str().is_some_and(|n| n.starts_with("python3")))
+            .filter(|e| {
+                e.file_name()
+                    .to_str()
+                    .is_some_and(|n| n.starts_with("python3"))
+            })
             .map(|e| e.path().join("site-packages"))
             .collect();
         // Newest Python first: compare by length, then name, so "python3.12" beats "python3.9".
@@ -59,7 +63,9 @@ fn site_packages(venv: &Path) -> Vec<PathBuf> {
 }
 
 fn library_in_venv(venv: &Path) -> Option<PathBuf> {
-    site_packages(venv).iter().find_map(|sp| library_in_package(&sp.join("onnxruntime")))
+    site_packages(venv)
+        .iter()
+        .find_map(|sp| library_in_package(&sp.join("onnxruntime")))
 }
 
 /// Locate the ONNX Runtime shared library, in this order:
@@ -74,7 +80,10 @@ pub fn find_onnxruntime() -> anyhow::Result<PathBuf> {
 
 /// `find_onnxruntime` with the two environment variables passed in (testable without touching
 /// the process environment).
-fn find_from(dylib_env: Option<OsString>, virtual_env: Option<OsString>) -> anyhow::Result<PathBuf> {
+fn find_from(
+    dylib_env: Option<OsString>,
+    virtual_env: Option<OsString>,
+) -> anyhow::Result<PathBuf> {
     if let Some(p) = dylib_env.filter(|p| !p.is_empty()) {
         let p = PathBuf::from(p);
         if p.is_file() {
@@ -101,7 +110,10 @@ fn find_from(dylib_env: Option<OsString>, virtual_env: Option<OsString>) -> anyh
     }
 
     if let Ok(out) = Command::new("python3")
-        .args(["-c", "import onnxruntime,os;print(os.path.dirname(onnxruntime.__file__))"])
+        .args([
+            "-c",
+            "import onnxruntime,os;print(os.path.dirname(onnxruntime.__file__))",
+        ])
         .output()
     {
         if out.status.success() {
@@ -177,7 +189,9 @@ mod tests {
     #[test]
     fn finds_library_in_a_fake_venv() {
         let dir = tempfile::tempdir().unwrap();
-        let capi = dir.path().join(".venv/lib/python3.11/site-packages/onnxruntime/capi");
+        let capi = dir
+            .path()
+            .join(".venv/lib/python3.11/site-packages/onnxruntime/capi");
         std::fs::create_dir_all(&capi).unwrap();
         #[cfg(not(any(target_os = "windows", target_os = "macos")))]
         {
@@ -213,8 +227,13 @@ mod tests {
         let env = environment().unwrap();
         assert!(std::ptr::eq(env, environment().unwrap()));
         // Concurrent callers get the same environment.
-        let handles: Vec<_> = (0..4).map(|_| std::thread::spawn(|| environment().map(|e| e as *const _ as usize))).collect();
-        let addrs: Vec<usize> = handles.into_iter().map(|h| h.join().unwrap().unwrap()).collect();
+        let handles: Vec<_> = (0..4)
+            .map(|_| std::thread::spawn(|| environment().map(|e| e as *const _ as usize)))
+            .collect();
+        let addrs: Vec<usize> = handles
+            .into_iter()
+            .map(|h| h.join().unwrap().unwrap())
+            .collect();
         assert!(addrs.iter().all(|&a| a == env as *const _ as usize));
 
         let dir = tempfile::tempdir().unwrap();
@@ -228,7 +247,11 @@ g = helper.make_graph([node], 'double', [x], [y])\n\
 m = helper.make_model(g, opset_imports=[helper.make_opsetid('', 17)])\n\
 m.ir_version = 8\n\
 onnx.save(m, sys.argv[1])\n";
-        let status = Command::new(&python).arg("-c").arg(script).arg(&model).status();
+        let status = Command::new(&python)
+            .arg("-c")
+            .arg(script)
+            .arg(&model)
+            .status();
         match status {
             Ok(s) if s.success() => {}
             _ => {
@@ -252,8 +275,13 @@ onnx.save(m, sys.argv[1])\n";
 
     #[test]
     fn dylib_env_var_wins_and_is_checked() {
-        let err = find_from(Some("/nope/libonnxruntime.so".into()), None).unwrap_err().to_string();
-        assert!(err.contains("ORT_DYLIB_PATH") && err.contains("/nope"), "{err}");
+        let err = find_from(Some("/nope/libonnxruntime.so".into()), None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("ORT_DYLIB_PATH") && err.contains("/nope"),
+            "{err}"
+        );
         let file = tempfile::NamedTempFile::new().unwrap();
         let found = find_from(Some(file.path().as_os_str().to_owned()), None).unwrap();
         assert_eq!(found, file.path());
@@ -262,7 +290,9 @@ onnx.save(m, sys.argv[1])\n";
     #[test]
     fn virtual_env_is_searched() {
         let dir = tempfile::tempdir().unwrap();
-        let capi = dir.path().join("lib/python3.12/site-packages/onnxruntime/capi");
+        let capi = dir
+            .path()
+            .join("lib/python3.12/site-packages/onnxruntime/capi");
         std::fs::create_dir_all(&capi).unwrap();
         #[cfg(not(any(target_os = "windows", target_os = "macos")))]
         {
