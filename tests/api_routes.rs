@@ -156,6 +156,56 @@ async fn delete_only_finished_jobs() {
 }
 
 #[tokio::test]
+async fn a_canceled_job_is_deleted_only_once_its_runner_stopped() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    *app.script.ignore_cancel.lock().unwrap() = true;
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "running").await;
+    assert_eq!(app.request(Method::POST, &format!("/jobs/{id}/cancel")).await.json()["state"], "canceled");
+    app.request(Method::DELETE, &format!("/jobs/{id}")).await.expect_error(409, "conflict", None);
+    app.script.gate.open();
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        let r = app.request(Method::DELETE, &format!("/jobs/{id}")).await;
+        if r.status == StatusCode::NO_CONTENT {
+            break;
+        }
+        r.expect_error(409, "conflict", None);
+        assert!(std::time::Instant::now() < deadline);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(!app.service.layout().job_dir(&id).exists());
+}
+
+#[tokio::test]
+async fn idle_event_streams_send_keep_alives() {
+    use http_body_util::BodyExt;
+    use tower::ServiceExt;
+    let app = TestApp::new(Options::default()); // keep-alive every second
+    app.script.gate.close();
+    let id = app.submit_ok(FAST).await;
+    app.wait_for(&id, |j| j["progress"]["iteration"] == 1).await;
+    let resp = app.router.clone().oneshot(Request::get(format!("/jobs/{id}/events")).body(Body::empty()).unwrap()).await.unwrap();
+    let mut body = resp.into_body();
+    let mut text = String::new();
+    let found = tokio::time::timeout(Duration::from_secs(5), async {
+        while let Some(Ok(frame)) = body.frame().await {
+            if let Some(data) = frame.data_ref() {
+                text.push_str(&String::from_utf8_lossy(data));
+                if text.lines().any(|l| l.starts_with(':')) {
+                    return true;
+                }
+            }
+        }
+        false
+    })
+    .await;
+    assert_eq!(found, Ok(true), "no keep-alive comment in {text:?}");
+    app.script.gate.open();
+}
+
+#[tokio::test]
 async fn list_filters_and_paginates() {
     let app = TestApp::new(Options::default());
     let mut ids = Vec::new();
@@ -258,8 +308,7 @@ async fn progress_is_throttled() {
     let app = TestApp::new(Options::default());
     // 2000 iterations as fast as the fake can: far more than 4 progress events per second.
     let id = app.submit_ok(r#"{"projection": {"iterations": 1000}, "transfer": {"iterations": 1000}, "preview_every": 0}"#).await;
-    let done = app.wait_state(&id, "succeeded").await;
-    eprintln!("started {} finished {}", done["started_at"], done["finished_at"]);
+    app.wait_state(&id, "succeeded").await;
     let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
     let progress = events.iter().filter(|e| e.1 == "progress").count();
     assert!(progress < 100, "{progress} progress events for 2000 iterations");

@@ -48,7 +48,9 @@ def main(argv: list[str] | None = None) -> int:
         f"# Example job\n\n`material/` holds a procedural {args.family} material ({DATASET_VERSION}, seed {args.seed}, "
         f"{args.res} px, made by `python -m mattransfer.make_example`) and `target.png`, the scikit-image `{args.target}.png` "
         "texture photo (CC0), resized to 256 px. Both may be redistributed.\n")
-    (out / "spec.json").write_text(json.dumps({"seed": 42, "preview_every": 25}, indent=2) + "\n")
+    spec = {"projection": {"iterations": 100}, "transfer": {"iterations": 150}, "seed": 42, "preview_every": 25,
+            "outputs": {"formats": ["png8", "png16"]}}
+    (out / "spec.json").write_text(json.dumps(spec, indent=2) + "\n")
     return 0
 
 

@@ -241,6 +241,7 @@ impl From<ServiceError> for ApiError {
             ServiceError::QueueFull { capacity, retry_after_secs } => ApiError::QueueFull { capacity, retry_after_secs },
             ServiceError::NotFinished(s) => ApiError::JobNotFinished(s),
             ServiceError::AlreadyFinished(s) => ApiError::Conflict(format!("the job is already {s}")),
+            ServiceError::Stopping => ApiError::Conflict(e.to_string()),
             ServiceError::ShuttingDown => ApiError::ShuttingDown,
             ServiceError::Storage(e) => ApiError::Internal(format!("{e:#}")),
         }

@@ -3,13 +3,14 @@
 use std::collections::VecDeque;
 use std::convert::Infallible;
 
-use axum::extract::{Path, Query, State};
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Query, State};
 use axum::http::HeaderMap;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use futures::Stream;
 use serde::Deserialize;
 
-use super::{ApiError, AppState};
+use super::{ApiError, ApiPath, AppState};
 use crate::jobs::store::EventRecord;
 use crate::jobs::EventKind;
 
@@ -24,10 +25,11 @@ pub(super) struct EventsQuery {
 
 pub(super) async fn stream(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<String>,
     headers: HeaderMap,
-    Query(q): Query<EventsQuery>,
+    query: Result<Query<EventsQuery>, QueryRejection>,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
+    let Query(q) = query.map_err(|e| ApiError::InvalidQuery { field: "after".into(), message: e.body_text() })?;
     app.service().store().get(&id).map_err(|e| ApiError::Internal(e.to_string()))?.ok_or_else(|| ApiError::JobNotFound(id.clone()))?;
     let header_id = headers.get("last-event-id").and_then(|v| v.to_str().ok()).map(str::trim);
     let after = match header_id {

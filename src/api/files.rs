@@ -4,14 +4,14 @@ use std::io::Write;
 use std::path::{Component, Path as FsPath, PathBuf};
 
 use axum::body::Body;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{header, HeaderValue};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use tokio_util::io::ReaderStream;
 
 use super::resource::{ResultFileView, ResultResource};
-use super::{ApiError, AppState};
+use super::{ApiError, ApiPath, AppState};
 use crate::jobs::{JobRecord, JobState};
 
 fn load(app: &AppState, id: &str) -> Result<JobRecord, ApiError> {
@@ -27,7 +27,7 @@ fn require_succeeded(job: &JobRecord) -> Result<(), ApiError> {
     }
 }
 
-pub(super) async fn result(State(app): State<AppState>, Path(id): Path<String>) -> Result<Json<ResultResource>, ApiError> {
+pub(super) async fn result(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Json<ResultResource>, ApiError> {
     let job = load(&app, &id)?;
     require_succeeded(&job)?;
     let out = app.service().layout().outputs(&id);
@@ -83,7 +83,7 @@ async fn send_file(path: &FsPath, media_type: &str, download_name: Option<&str>)
 }
 
 /// Any file under the job's outputs: the listed results, and previews while the job runs.
-pub(super) async fn file(State(app): State<AppState>, Path((id, name)): Path<(String, String)>) -> Result<Response, ApiError> {
+pub(super) async fn file(State(app): State<AppState>, ApiPath((id, name)): ApiPath<(String, String)>) -> Result<Response, ApiError> {
     let job = load(&app, &id)?;
     let not_found = || ApiError::FileNotFound { id: id.clone(), name: name.clone() };
     let rel = safe_relative(&name).ok_or_else(not_found)?;
@@ -96,7 +96,7 @@ pub(super) async fn file(State(app): State<AppState>, Path((id, name)): Path<(St
     send_file(&path, &media_type, None).await.map_err(|_| not_found())
 }
 
-pub(super) async fn result_zip(State(app): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+pub(super) async fn result_zip(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Response, ApiError> {
     let job = load(&app, &id)?;
     require_succeeded(&job)?;
     let layout = app.service().layout().clone();

@@ -3,14 +3,14 @@
 use axum::body::Bytes;
 use axum::extract::multipart::{MultipartError, MultipartRejection};
 use axum::extract::rejection::QueryRejection;
-use axum::extract::{Multipart, Path, Query, State};
+use axum::extract::{Multipart, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::IntoResponse;
 use axum::Json;
 use serde::Deserialize;
 
 use super::resource::{JobList, JobResource};
-use super::{ApiError, AppState};
+use super::{ApiError, ApiPath, AppState};
 use crate::jobs::intake::{self, Upload};
 use crate::jobs::{JobRecord, JobState, ServiceError};
 
@@ -135,12 +135,12 @@ pub(super) async fn list(
     Ok(Json(JobList { jobs: rows.iter().map(|r| resource(&app, r)).collect(), next_cursor }))
 }
 
-pub(super) async fn get_job(State(app): State<AppState>, Path(id): Path<String>) -> Result<Json<JobResource>, ApiError> {
+pub(super) async fn get_job(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Json<JobResource>, ApiError> {
     let rec = load(&app, &id)?;
     Ok(Json(resource(&app, &rec)))
 }
 
-pub(super) async fn cancel(State(app): State<AppState>, Path(id): Path<String>) -> Result<Json<JobResource>, ApiError> {
+pub(super) async fn cancel(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Json<JobResource>, ApiError> {
     match app.service().cancel(&id) {
         Ok(rec) => Ok(Json(resource(&app, &rec))),
         // Canceling twice is harmless: answer with the job as it is.
@@ -149,7 +149,7 @@ pub(super) async fn cancel(State(app): State<AppState>, Path(id): Path<String>) 
     }
 }
 
-pub(super) async fn delete_job(State(app): State<AppState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+pub(super) async fn delete_job(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<StatusCode, ApiError> {
     let svc = app.service().clone();
     blocking(move || Ok(svc.delete(&id)?)).await?;
     Ok(StatusCode::NO_CONTENT)

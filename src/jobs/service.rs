@@ -46,6 +46,11 @@ impl Shared {
         self.tokens.lock().unwrap_or_else(|p| p.into_inner()).entry(id.to_string()).or_default().clone()
     }
 
+    /// Whether a worker may still be working on the job (it holds a token until it lets go).
+    pub fn is_active(&self, id: &str) -> bool {
+        self.tokens.lock().unwrap_or_else(|p| p.into_inner()).contains_key(id)
+    }
+
     pub fn forget_token(&self, id: &str) {
         self.tokens.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
     }
@@ -61,6 +66,8 @@ pub enum ServiceError {
     NotFinished(JobState),
     #[error("the job is already {0}")]
     AlreadyFinished(JobState),
+    #[error("the job was canceled and its worker is still stopping; retry in a moment")]
+    Stopping,
     #[error("the server is shutting down")]
     ShuttingDown,
     #[error("storage: {0:#}")]
@@ -176,7 +183,6 @@ impl JobService {
                 return Err(e.into());
             }
         };
-        self.shared.token(&id);
         slot.push(id.clone());
         tracing::info!(job = %id, "job queued");
         Ok(rec)
@@ -203,6 +209,10 @@ impl JobService {
         let job = self.shared.store.get(id)?.ok_or_else(|| ServiceError::NotFound(id.into()))?;
         if !job.state.is_terminal() {
             return Err(ServiceError::NotFinished(job.state));
+        }
+        // A canceled job is terminal at once, but its runner may still be writing files.
+        if job.state == JobState::Canceled && self.shared.is_active(id) {
+            return Err(ServiceError::Stopping);
         }
         self.shared.store.delete(id)?;
         self.remove_files(id);

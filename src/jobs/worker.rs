@@ -78,6 +78,7 @@ fn worker_main(index: usize, shared: &Shared, factory: &RunnerFactory) {
         set_status(shared, index, WorkerStatus::Busy { job_id: id.clone() });
         let span = tracing::info_span!("job", id = %id, worker = index);
         let healthy = span.in_scope(|| run_job(shared, runner.as_mut(), &id));
+        shared.forget_token(&id);
         if !healthy {
             // A runner that panicked may hold broken state: build a fresh one so the next job
             // is not affected.
@@ -156,7 +157,6 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
             healthy = false;
         }
     }
-    shared.forget_token(id);
     healthy
 }
 

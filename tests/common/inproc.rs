@@ -49,6 +49,9 @@ impl Gate {
     pub fn close(&self) {
         *self.closed.lock().unwrap() = true;
     }
+    pub fn is_closed(&self) -> bool {
+        *self.closed.lock().unwrap()
+    }
     pub fn open(&self) {
         *self.closed.lock().unwrap() = false;
         self.cv.notify_all();
@@ -76,6 +79,8 @@ pub struct Script {
     pub fail: Mutex<bool>,
     /// Panic in the middle of the job.
     pub panic: Mutex<bool>,
+    /// Keep running through a closed gate's cancel (a runner slow to notice).
+    pub ignore_cancel: Mutex<bool>,
     /// Fail the factory (the runner cannot be built).
     pub factory_error: Mutex<Option<String>>,
     pub runs: AtomicU32,
@@ -117,7 +122,7 @@ impl JobRunner for FakeRunner {
                 if done <= start {
                     continue;
                 }
-                if ctl.is_canceled() {
+                if ctl.is_canceled() && !*s.ignore_cancel.lock().unwrap() {
                     s.cancels_seen.fetch_add(1, Ordering::SeqCst);
                     return Ok(RunOutcome::Canceled);
                 }
@@ -130,7 +135,11 @@ impl JobRunner for FakeRunner {
                 }
                 let losses: BTreeMap<String, f32> = [("loss".to_string(), 1.0 / done as f32), ("style".to_string(), 0.5)].into();
                 ctl.progress(&Progress { phase, iteration: i, total: n, losses });
-                std::fs::write(&ctx.checkpoint_path, done.to_string())?;
+                // File writes are slow on some disks (milliseconds): checkpoint only before
+                // waiting at a closed gate and every 50 iterations.
+                if s.gate.is_closed() || done % 50 == 0 {
+                    std::fs::write(&ctx.checkpoint_path, done.to_string())?;
+                }
                 if phase == Phase::Transfer && ctx.spec.preview_every > 0 && i % ctx.spec.preview_every == 0 {
                     let name = format!("previews/transfer_{i:04}.png");
                     std::fs::create_dir_all(ctx.output_dir.join("previews"))?;
@@ -139,7 +148,7 @@ impl JobRunner for FakeRunner {
                 }
                 // A closed gate holds the job after this iteration (progress and checkpoint
                 // written), until it is opened or the job is canceled.
-                if !s.gate.pass(|| ctl.is_canceled()) {
+                if !s.gate.pass(|| ctl.is_canceled() && !*s.ignore_cancel.lock().unwrap()) {
                     s.cancels_seen.fetch_add(1, Ordering::SeqCst);
                     return Ok(RunOutcome::Canceled);
                 }
