@@ -4,7 +4,10 @@
 # resolution and at 512 px with the research topology; a matmul peak; ORT profiles; the
 # settings tried; jobs/hour vs workers. Writes docs/benchmark.md (the generated part) and prints
 # the tables. Environment: RUNS (10), WARMUP (2), QUICK=1 (skip the research 512 rows),
-# SKIP_OPT=1 (skip the settings sweep), SKIP_WORKERS=1, BUNDLE (models/bundles/default).
+# SKIP_OPT=1 (skip the settings sweep), SKIP_WORKERS=1, BUNDLE (models/bundles/default),
+# RUNS_512 (3) / WARMUP_512 (1) for the research rows (about a minute per step each),
+# APPEND=1 (keep earlier results in models/.cache/bench/results.jsonl, e.g. research rows
+# measured in a separate run with ONLY=research), ONLY=research|default (one section only).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$PWD
@@ -18,9 +21,12 @@ OUT=$CACHE/bench
 RESULTS=$OUT/results.jsonl
 THREADS=${THREADS:-$(nproc)}
 mkdir -p "$OUT"
-: > "$RESULTS"
+[ "${APPEND:-0}" = 1 ] || : > "$RESULTS"
+ONLY=${ONLY:-}
+RUNS_512=${RUNS_512:-3}
+WARMUP_512=${WARMUP_512:-1}
 
-[ -f "$BUNDLE/manifest.json" ] || { echo "bench: $BUNDLE is not exported (make bundles)" >&2; exit 1; }
+[ "$ONLY" = research ] || [ -f "$BUNDLE/manifest.json" ] || { echo "bench: $BUNDLE is not exported (make bundles)" >&2; exit 1; }
 
 # The research-topology bench bundle: only the two step graphs, random weights, cached.
 if [ "${QUICK:-0}" != 1 ] && [ ! -f "$RESEARCH/manifest.json" ]; then
@@ -52,14 +58,25 @@ torchref() { # label config inputs step
      --threads "$THREADS" --label "$1" --json "../$RESULTS" | sed -n 's/^BENCH_JSON //p' \
      | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); print(f"  pytorch {d[\"label\"]:<34} median {d[\"median_s\"]*1e3:8.1f} ms  loss {d[\"first_loss\"]:.5g} (ORT {d[\"ort_loss\"]:.5g})  rss {d[\"peak_rss_kib\"]/1024:.0f} MiB")')
 }
-profile() { # label bundle graph inputs
-  (cd models && "$PY" -m mattransfer.bench profile --bundle "../$2" --graph "$3" --inputs "../$4" --outdir "../$OUT" \
+profile() { # label bundle graph inputs [runs]
+  (cd models && "$PY" -m mattransfer.bench profile --bundle "../$2" --graph "$3" --inputs "../$4" --outdir "../$OUT" --runs "${5:-3}" \
      --threads "$THREADS" --label "$1" --json "../$RESULTS" >/dev/null)
 }
 
 LOAD0=$(cut -d' ' -f1 /proc/loadavg)
 echo "bench: load average $LOAD0 (timings are noisy above ~1.2 on this machine)"
 (cd models && "$PY" -m mattransfer.bench peak --threads "$THREADS" --json "../$RESULTS" >/dev/null)
+
+if [ "$ONLY" = research ]; then QUICK=0; fi
+if [ "$ONLY" != default ] && [ "${QUICK:-0}" != 1 ]; then
+  echo "bench: research topology at 512 px ($RESEARCH), $RUNS_512 runs after $WARMUP_512 warm-up"
+  for s in transfer projection; do
+    RUNS=$RUNS_512 WARMUP=$WARMUP_512 engine "research512:$s" "$RESEARCH" "$s" --dump "$OUT/in_research512_$s"
+    RUNS=$RUNS_512 WARMUP=$WARMUP_512 torchref "research512:$s" configs/research_bench.json "$OUT/in_research512_$s" "$s"
+  done
+  profile "research512 transfer" "$RESEARCH" transfer_wasserstein_r1 "$OUT/in_research512_transfer" 1
+fi
+if [ "$ONLY" = research ]; then exit 0; fi
 
 DEFCFG=$("$PY" -c 'import json,sys; m=json.load(open(sys.argv[1])); print(m["name"])' "$BUNDLE/manifest.json")
 CFG=configs/$DEFCFG.json
@@ -70,20 +87,10 @@ for s in transfer projection; do
   engine "default:$s" "$BUNDLE" "$s" --dump "$OUT/in_default_$s"
   torchref "default:$s" "$CFG" "$OUT/in_default_$s" "$s"
 done
-if [ "${QUICK:-0}" != 1 ]; then
-  echo "bench: research topology at 512 px ($RESEARCH)"
-  for s in transfer projection; do
-    engine "research512:$s" "$RESEARCH" "$s" --dump "$OUT/in_research512_$s"
-    torchref "research512:$s" configs/research_bench.json "$OUT/in_research512_$s" "$s"
-  done
-fi
 
 echo "bench: ORT profiles"
 profile "default transfer" "$BUNDLE" transfer_wasserstein_r1 "$OUT/in_default_transfer"
 profile "default projection" "$BUNDLE" projection "$OUT/in_default_projection"
-if [ "${QUICK:-0}" != 1 ]; then
-  profile "research512 transfer" "$RESEARCH" transfer_wasserstein_r1 "$OUT/in_research512_transfer"
-fi
 
 if [ "${SKIP_OPT:-0}" != 1 ]; then
   echo "bench: settings (default transfer step)"

@@ -10,7 +10,11 @@ use clap::{Args, Parser, Subcommand};
 use crate::material::DecodeLimits;
 
 #[derive(Debug, Parser)]
-#[command(name = "material-transfer", version, about = "Make PBR material maps take on the look of photos")]
+#[command(
+    name = "material-transfer",
+    version,
+    about = "Make PBR material maps take on the look of photos"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -46,7 +50,10 @@ pub struct EngineArgs {
 
 impl EngineArgs {
     pub fn decode_limits(&self) -> DecodeLimits {
-        DecodeLimits { max_pixels: self.max_image_pixels, max_dimension: self.max_image_dimension }
+        DecodeLimits {
+            max_pixels: self.max_image_pixels,
+            max_dimension: self.max_image_dimension,
+        }
     }
 
     /// Intra-op threads for one of `workers` workers.
@@ -54,7 +61,9 @@ impl EngineArgs {
         if self.intra_threads > 0 {
             return self.intra_threads;
         }
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        let cores = std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1);
         (cores / workers.max(1)).max(1)
     }
 }
@@ -139,7 +148,10 @@ pub fn main() -> ExitCode {
     match cli.command {
         Command::Serve(args) => {
             init_tracing("info,tower_http=warn");
-            let rt = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+            let rt = match tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+            {
                 Ok(rt) => rt,
                 Err(e) => {
                     eprintln!("error: cannot start the async runtime: {e}");

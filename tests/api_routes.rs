@@ -26,7 +26,10 @@ async fn submit_poll_succeed_and_fetch_results() {
     assert_eq!(r.headers["location"], format!("/jobs/{id}"));
     assert_eq!(job["spec"]["seed"], 5);
     assert_eq!(job["spec"]["transfer"]["iterations"], 4);
-    assert_eq!(job["spec"]["light"]["size"], 30.0, "light resolved from the default preset");
+    assert_eq!(
+        job["spec"]["light"]["size"], 30.0,
+        "light resolved from the default preset"
+    );
 
     let done = app.wait_state(id, "succeeded").await;
     assert_eq!(done["phase"], "done");
@@ -50,11 +53,25 @@ async fn submit_poll_succeed_and_fetch_results() {
     assert!(png.body.starts_with(b"\x89PNG"));
     let report = app.get(&format!("/jobs/{id}/files/report.json")).await;
     assert_eq!(report.headers["content-type"], "application/json");
-    let preview = app.get(&format!("/jobs/{id}/files/previews/transfer_0002.png")).await;
-    assert_eq!((preview.status, preview.headers["content-type"].to_str().unwrap()), (StatusCode::OK, "image/png"));
-    app.get(&format!("/jobs/{id}/files/nope.png")).await.expect_error(404, "file_not_found", None);
-    app.get(&format!("/jobs/{id}/files/../../jobs.sqlite3")).await.expect_error(404, "file_not_found", None);
-    app.get(&format!("/jobs/{id}/files/%2e%2e/inputs/target0")).await.expect_error(404, "file_not_found", None);
+    let preview = app
+        .get(&format!("/jobs/{id}/files/previews/transfer_0002.png"))
+        .await;
+    assert_eq!(
+        (
+            preview.status,
+            preview.headers["content-type"].to_str().unwrap()
+        ),
+        (StatusCode::OK, "image/png")
+    );
+    app.get(&format!("/jobs/{id}/files/nope.png"))
+        .await
+        .expect_error(404, "file_not_found", None);
+    app.get(&format!("/jobs/{id}/files/../../jobs.sqlite3"))
+        .await
+        .expect_error(404, "file_not_found", None);
+    app.get(&format!("/jobs/{id}/files/%2e%2e/inputs/target0"))
+        .await
+        .expect_error(404, "file_not_found", None);
 
     let zip = app.get(&format!("/jobs/{id}/result.zip")).await;
     assert_eq!(zip.status, StatusCode::OK);
@@ -62,7 +79,15 @@ async fn submit_poll_succeed_and_fetch_results() {
     let archive = zip::ZipArchive::new(std::io::Cursor::new(zip.body.to_vec())).unwrap();
     let mut names: Vec<&str> = archive.file_names().collect();
     names.sort();
-    assert_eq!(names, ["albedo.png", "previews/transfer_0002.png", "previews/transfer_0004.png", "report.json"]);
+    assert_eq!(
+        names,
+        [
+            "albedo.png",
+            "previews/transfer_0002.png",
+            "previews/transfer_0004.png",
+            "report.json"
+        ]
+    );
 }
 
 #[tokio::test]
@@ -71,14 +96,23 @@ async fn results_of_unfinished_or_failed_jobs_are_refused() {
     app.script.gate.close();
     let id = app.submit_ok(FAST).await;
     app.wait_state(&id, "running").await;
-    app.get(&format!("/jobs/{id}/result")).await.expect_error(409, "job_not_finished", None);
-    app.get(&format!("/jobs/{id}/result.zip")).await.expect_error(409, "job_not_finished", None);
+    app.get(&format!("/jobs/{id}/result"))
+        .await
+        .expect_error(409, "job_not_finished", None);
+    app.get(&format!("/jobs/{id}/result.zip"))
+        .await
+        .expect_error(409, "job_not_finished", None);
     *app.script.fail.lock().unwrap() = true;
     app.script.gate.open();
     let failed = app.wait_state(&id, "failed").await;
     assert_eq!(failed["error"]["code"], "engine_error");
-    assert!(failed["error"]["message"].as_str().unwrap().contains("fails as asked"));
-    app.get(&format!("/jobs/{id}/result")).await.expect_error(409, "conflict", None);
+    assert!(failed["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("fails as asked"));
+    app.get(&format!("/jobs/{id}/result"))
+        .await
+        .expect_error(409, "conflict", None);
 }
 
 #[tokio::test]
@@ -91,7 +125,11 @@ async fn a_panicking_runner_fails_its_job_only() {
     *app.script.panic.lock().unwrap() = false;
     let good = app.submit_ok(FAST).await;
     app.wait_state(&good, "succeeded").await;
-    assert_eq!(app.script.factory_calls.load(Ordering::SeqCst), 2, "the worker rebuilt its runner after the panic");
+    assert_eq!(
+        app.script.factory_calls.load(Ordering::SeqCst),
+        2,
+        "the worker rebuilt its runner after the panic"
+    );
 }
 
 #[tokio::test]
@@ -100,13 +138,22 @@ async fn cancel_a_running_job() {
     app.script.gate.close();
     let id = app.submit_ok(FAST).await;
     app.wait_state(&id, "running").await;
-    let r = app.request(Method::POST, &format!("/jobs/{id}/cancel")).await;
+    let r = app
+        .request(Method::POST, &format!("/jobs/{id}/cancel"))
+        .await;
     assert_eq!(r.status, StatusCode::OK, "{}", r.text());
-    assert_eq!(r.json()["state"], "canceled", "recorded as canceled at once");
+    assert_eq!(
+        r.json()["state"],
+        "canceled",
+        "recorded as canceled at once"
+    );
     // The runner notices within an iteration.
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     while app.script.cancels_seen.load(Ordering::SeqCst) == 0 {
-        assert!(std::time::Instant::now() < deadline, "the runner never saw the cancel");
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the runner never saw the cancel"
+        );
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     app.script.gate.open();
@@ -114,10 +161,18 @@ async fn cancel_a_running_job() {
     assert_eq!(job["state"], "canceled");
     assert!(job["finished_at"].is_string());
     // Canceling again is harmless; a finished job cannot be canceled.
-    assert_eq!(app.request(Method::POST, &format!("/jobs/{id}/cancel")).await.status, StatusCode::OK);
+    assert_eq!(
+        app.request(Method::POST, &format!("/jobs/{id}/cancel"))
+            .await
+            .status,
+        StatusCode::OK
+    );
     let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
     let last = events.last().unwrap();
-    assert_eq!((last.1.as_str(), &last.2["state"]), ("end", &Value::from("canceled")));
+    assert_eq!(
+        (last.1.as_str(), &last.2["state"]),
+        ("end", &Value::from("canceled"))
+    );
 }
 
 #[tokio::test]
@@ -128,13 +183,29 @@ async fn cancel_a_queued_job_and_cancel_a_finished_one() {
     app.wait_state(&first, "running").await;
     let second = app.submit_ok(FAST).await;
     let queued = app.get(&format!("/jobs/{second}")).await.json();
-    assert_eq!((queued["state"].as_str(), queued["queue_position"].as_u64()), (Some("queued"), Some(0)));
-    assert_eq!(app.request(Method::POST, &format!("/jobs/{second}/cancel")).await.json()["state"], "canceled");
+    assert_eq!(
+        (queued["state"].as_str(), queued["queue_position"].as_u64()),
+        (Some("queued"), Some(0))
+    );
+    assert_eq!(
+        app.request(Method::POST, &format!("/jobs/{second}/cancel"))
+            .await
+            .json()["state"],
+        "canceled"
+    );
     app.script.gate.open();
     app.wait_state(&first, "succeeded").await;
-    assert_eq!(app.script.runs.load(Ordering::SeqCst), 1, "the canceled queued job never ran");
-    app.request(Method::POST, &format!("/jobs/{first}/cancel")).await.expect_error(409, "conflict", None);
-    app.request(Method::POST, "/jobs/nope/cancel").await.expect_error(404, "job_not_found", None);
+    assert_eq!(
+        app.script.runs.load(Ordering::SeqCst),
+        1,
+        "the canceled queued job never ran"
+    );
+    app.request(Method::POST, &format!("/jobs/{first}/cancel"))
+        .await
+        .expect_error(409, "conflict", None);
+    app.request(Method::POST, "/jobs/nope/cancel")
+        .await
+        .expect_error(404, "job_not_found", None);
 }
 
 #[tokio::test]
@@ -143,16 +214,29 @@ async fn delete_only_finished_jobs() {
     app.script.gate.close();
     let id = app.submit_ok(FAST).await;
     app.wait_state(&id, "running").await;
-    app.request(Method::DELETE, &format!("/jobs/{id}")).await.expect_error(409, "job_not_finished", None);
+    app.request(Method::DELETE, &format!("/jobs/{id}"))
+        .await
+        .expect_error(409, "job_not_finished", None);
     app.script.gate.open();
     app.wait_state(&id, "succeeded").await;
     let dir = app.service.layout().job_dir(&id);
     assert!(dir.is_dir());
-    assert_eq!(app.request(Method::DELETE, &format!("/jobs/{id}")).await.status, StatusCode::NO_CONTENT);
+    assert_eq!(
+        app.request(Method::DELETE, &format!("/jobs/{id}"))
+            .await
+            .status,
+        StatusCode::NO_CONTENT
+    );
     assert!(!dir.exists(), "files removed");
-    app.get(&format!("/jobs/{id}")).await.expect_error(404, "job_not_found", None);
-    app.get(&format!("/jobs/{id}/events")).await.expect_error(404, "job_not_found", None);
-    app.request(Method::DELETE, &format!("/jobs/{id}")).await.expect_error(404, "job_not_found", None);
+    app.get(&format!("/jobs/{id}"))
+        .await
+        .expect_error(404, "job_not_found", None);
+    app.get(&format!("/jobs/{id}/events"))
+        .await
+        .expect_error(404, "job_not_found", None);
+    app.request(Method::DELETE, &format!("/jobs/{id}"))
+        .await
+        .expect_error(404, "job_not_found", None);
 }
 
 #[tokio::test]
@@ -162,8 +246,15 @@ async fn a_canceled_job_is_deleted_only_once_its_runner_stopped() {
     *app.script.ignore_cancel.lock().unwrap() = true;
     let id = app.submit_ok(FAST).await;
     app.wait_state(&id, "running").await;
-    assert_eq!(app.request(Method::POST, &format!("/jobs/{id}/cancel")).await.json()["state"], "canceled");
-    app.request(Method::DELETE, &format!("/jobs/{id}")).await.expect_error(409, "conflict", None);
+    assert_eq!(
+        app.request(Method::POST, &format!("/jobs/{id}/cancel"))
+            .await
+            .json()["state"],
+        "canceled"
+    );
+    app.request(Method::DELETE, &format!("/jobs/{id}"))
+        .await
+        .expect_error(409, "conflict", None);
     app.script.gate.open();
     let deadline = std::time::Instant::now() + Duration::from_secs(10);
     loop {
@@ -186,7 +277,16 @@ async fn idle_event_streams_send_keep_alives() {
     app.script.gate.close();
     let id = app.submit_ok(FAST).await;
     app.wait_for(&id, |j| j["progress"]["iteration"] == 1).await;
-    let resp = app.router.clone().oneshot(Request::get(format!("/jobs/{id}/events")).body(Body::empty()).unwrap()).await.unwrap();
+    let resp = app
+        .router
+        .clone()
+        .oneshot(
+            Request::get(format!("/jobs/{id}/events"))
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await
+        .unwrap();
     let mut body = resp.into_body();
     let mut text = String::new();
     let found = tokio::time::timeout(Duration::from_secs(5), async {
@@ -236,11 +336,21 @@ async fn list_filters_and_paginates() {
     assert_eq!(succeeded["jobs"].as_array().unwrap().len(), 5);
     let queued = app.get("/jobs?state=queued").await.json();
     assert!(queued["jobs"].as_array().unwrap().is_empty());
-    app.get("/jobs?state=done").await.expect_error(400, "invalid_query", Some("state"));
-    app.get("/jobs?limit=0").await.expect_error(400, "invalid_query", Some("limit"));
-    app.get("/jobs?limit=abc").await.expect_error(400, "invalid_query", Some("limit"));
-    app.get("/jobs?cursor=-3").await.expect_error(400, "invalid_query", Some("cursor"));
-    app.get("/jobs?page=2").await.expect_error(400, "invalid_query", Some("query"));
+    app.get("/jobs?state=done")
+        .await
+        .expect_error(400, "invalid_query", Some("state"));
+    app.get("/jobs?limit=0")
+        .await
+        .expect_error(400, "invalid_query", Some("limit"));
+    app.get("/jobs?limit=abc")
+        .await
+        .expect_error(400, "invalid_query", Some("limit"));
+    app.get("/jobs?cursor=-3")
+        .await
+        .expect_error(400, "invalid_query", Some("cursor"));
+    app.get("/jobs?page=2")
+        .await
+        .expect_error(400, "invalid_query", Some("query"));
 }
 
 #[tokio::test]
@@ -254,30 +364,61 @@ async fn events_replay_after_last_event_id_and_end() {
     let kinds: Vec<&str> = events.iter().map(|e| e.1.as_str()).collect();
     assert_eq!(kinds.first(), Some(&"state"));
     assert_eq!(kinds.last(), Some(&"end"));
-    assert!(kinds.contains(&"progress") && kinds.contains(&"preview"), "{kinds:?}");
+    assert!(
+        kinds.contains(&"progress") && kinds.contains(&"preview"),
+        "{kinds:?}"
+    );
     assert!(events.windows(2).all(|w| w[0].0 < w[1].0), "ids increase");
     for (id_, kind, data) in &events {
-        assert_eq!((&data["id"], data["kind"].as_str().unwrap()), (&Value::from(*id_), kind.as_str()));
+        assert_eq!(
+            (&data["id"], data["kind"].as_str().unwrap()),
+            (&Value::from(*id_), kind.as_str())
+        );
         assert_eq!(data["job_id"], id.as_str());
     }
-    let states: Vec<&str> = events.iter().filter(|e| e.1 == "state").map(|e| e.2["state"].as_str().unwrap()).collect();
+    let states: Vec<&str> = events
+        .iter()
+        .filter(|e| e.1 == "state")
+        .map(|e| e.2["state"].as_str().unwrap())
+        .collect();
     assert_eq!(states, ["queued", "running", "succeeded"]);
     let preview = events.iter().find(|e| e.1 == "preview").unwrap();
-    assert_eq!(preview.2["url"], format!("/jobs/{id}/files/{}", preview.2["file"].as_str().unwrap()));
+    assert_eq!(
+        preview.2["url"],
+        format!("/jobs/{id}/files/{}", preview.2["file"].as_str().unwrap())
+    );
 
     // Replay from the second event on: exactly the rest.
     let after = events[1].0;
-    let req = Request::get(format!("/jobs/{id}/events")).header("last-event-id", after.to_string()).body(Body::empty()).unwrap();
+    let req = Request::get(format!("/jobs/{id}/events"))
+        .header("last-event-id", after.to_string())
+        .body(Body::empty())
+        .unwrap();
     let rest = parse_sse(&app.send(req).await.text());
-    assert_eq!(rest.iter().map(|e| e.0).collect::<Vec<_>>(), events[2..].iter().map(|e| e.0).collect::<Vec<_>>());
-    let rest_q = parse_sse(&app.get(&format!("/jobs/{id}/events?after={after}")).await.text());
+    assert_eq!(
+        rest.iter().map(|e| e.0).collect::<Vec<_>>(),
+        events[2..].iter().map(|e| e.0).collect::<Vec<_>>()
+    );
+    let rest_q = parse_sse(
+        &app.get(&format!("/jobs/{id}/events?after={after}"))
+            .await
+            .text(),
+    );
     assert_eq!(rest_q.len(), rest.len());
     // Past the end: an empty stream that closes.
     let past = events.last().unwrap().0;
-    let req = Request::get(format!("/jobs/{id}/events")).header("last-event-id", past.to_string()).body(Body::empty()).unwrap();
+    let req = Request::get(format!("/jobs/{id}/events"))
+        .header("last-event-id", past.to_string())
+        .body(Body::empty())
+        .unwrap();
     assert!(parse_sse(&app.send(req).await.text()).is_empty());
-    let req = Request::get(format!("/jobs/{id}/events")).header("last-event-id", "x").body(Body::empty()).unwrap();
-    app.send(req).await.expect_error(400, "invalid_query", Some("Last-Event-ID"));
+    let req = Request::get(format!("/jobs/{id}/events"))
+        .header("last-event-id", "x")
+        .body(Body::empty())
+        .unwrap();
+    app.send(req)
+        .await
+        .expect_error(400, "invalid_query", Some("Last-Event-ID"));
 }
 
 #[tokio::test]
@@ -291,13 +432,22 @@ async fn events_stream_live_until_the_end() {
     let path = format!("/jobs/{id}/events");
     let reader = tokio::spawn(async move {
         use tower::ServiceExt;
-        let resp = router.oneshot(Request::get(path).body(Body::empty()).unwrap()).await.unwrap();
-        let body = http_body_util::BodyExt::collect(resp.into_body()).await.unwrap().to_bytes();
+        let resp = router
+            .oneshot(Request::get(path).body(Body::empty()).unwrap())
+            .await
+            .unwrap();
+        let body = http_body_util::BodyExt::collect(resp.into_body())
+            .await
+            .unwrap()
+            .to_bytes();
         String::from_utf8_lossy(&body).to_string()
     });
     tokio::time::sleep(Duration::from_millis(50)).await;
     app.script.gate.open();
-    let text = tokio::time::timeout(Duration::from_secs(20), reader).await.expect("the stream ended").unwrap();
+    let text = tokio::time::timeout(Duration::from_secs(20), reader)
+        .await
+        .expect("the stream ended")
+        .unwrap();
     let events = parse_sse(&text);
     assert_eq!(events.last().map(|e| e.1.as_str()), Some("end"), "{text}");
     assert!(events.iter().any(|e| e.1 == "progress"));
@@ -311,13 +461,19 @@ async fn progress_is_throttled() {
     app.wait_state(&id, "succeeded").await;
     let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
     let progress = events.iter().filter(|e| e.1 == "progress").count();
-    assert!(progress < 100, "{progress} progress events for 2000 iterations");
+    assert!(
+        progress < 100,
+        "{progress} progress events for 2000 iterations"
+    );
     assert!(progress >= 3, "phase boundaries are reported: {progress}");
 }
 
 #[tokio::test]
 async fn queue_full_gives_429_with_retry_after() {
-    let app = TestApp::new(Options { queue_capacity: 1, ..Options::default() });
+    let app = TestApp::new(Options {
+        queue_capacity: 1,
+        ..Options::default()
+    });
     app.script.gate.close();
     let running = app.submit_ok(FAST).await;
     app.wait_state(&running, "running").await;
@@ -326,7 +482,8 @@ async fn queue_full_gives_429_with_retry_after() {
     r.expect_error(429, "queue_full", None);
     assert_eq!(r.headers["retry-after"], "7");
     // Canceling the waiting job frees its place.
-    app.request(Method::POST, &format!("/jobs/{waiting}/cancel")).await;
+    app.request(Method::POST, &format!("/jobs/{waiting}/cancel"))
+        .await;
     let third = app.submit_ok(FAST).await;
     app.script.gate.open();
     app.wait_state(&third, "succeeded").await;
@@ -348,7 +505,13 @@ async fn ready_waits_for_every_runner_and_says_why() {
         assert!(std::time::Instant::now() < deadline, "{v}");
         tokio::time::sleep(Duration::from_millis(10)).await;
     };
-    assert!(body["reason"].as_str().unwrap().contains("onnxruntime library not found"), "{body}");
+    assert!(
+        body["reason"]
+            .as_str()
+            .unwrap()
+            .contains("onnxruntime library not found"),
+        "{body}"
+    );
     assert_eq!(app.get("/health").await.status, StatusCode::OK);
 
     let ok = TestApp::new(Options::default());
@@ -360,7 +523,10 @@ async fn ready_waits_for_every_runner_and_says_why() {
     let models = ok.get("/models").await.json();
     assert_eq!(models["models"][0]["name"], "fake");
     assert_eq!(models["models"][0]["graphs"][0]["name"], "generator");
-    assert_eq!(models["models"][0]["provenance"]["generator"], "random init (test)");
+    assert_eq!(
+        models["models"][0]["provenance"]["generator"],
+        "random init (test)"
+    );
 }
 
 #[tokio::test]
@@ -369,10 +535,18 @@ async fn crash_mid_job_is_resumed_from_the_checkpoint_at_restart() {
     // kill -9 is simulated by building that state in the data dir with no service running.
     let dir = tempfile::tempdir().unwrap();
     let id = {
-        let first = TestApp::in_dir(tempfile::tempdir().unwrap(), Options::default(), Arc::new(Script::default()));
+        let first = TestApp::in_dir(
+            tempfile::tempdir().unwrap(),
+            Options::default(),
+            Arc::new(Script::default()),
+        );
         first.script.gate.close();
         let id = first.submit_ok(FAST).await;
-        first.wait_for(&id, |j| j["state"] == "running" && j["progress"]["iteration"].as_u64() >= Some(1)).await;
+        first
+            .wait_for(&id, |j| {
+                j["state"] == "running" && j["progress"]["iteration"].as_u64() >= Some(1)
+            })
+            .await;
         // Copy the data dir as it is at this instant: what a crash leaves behind.
         copy_dir(first.dir.path(), dir.path());
         first.script.gate.open();
@@ -382,7 +556,11 @@ async fn crash_mid_job_is_resumed_from_the_checkpoint_at_restart() {
     let job = store.get(&id).unwrap().unwrap();
     assert_eq!(job.state, JobState::Running);
     drop(store);
-    std::fs::write(dir.path().join("jobs").join(&id).join("checkpoint.bin"), "3").unwrap();
+    std::fs::write(
+        dir.path().join("jobs").join(&id).join("checkpoint.bin"),
+        "3",
+    )
+    .unwrap();
 
     // Second life.
     let second = TestApp::in_dir(dir, Options::default(), Arc::new(Script::default()));
@@ -392,9 +570,18 @@ async fn crash_mid_job_is_resumed_from_the_checkpoint_at_restart() {
     let result = second.get(&format!("/jobs/{id}/result")).await.json();
     assert_eq!(result["summary"]["resumed_from"], 3);
     let events = parse_sse(&second.get(&format!("/jobs/{id}/events")).await.text());
-    let states: Vec<&str> = events.iter().filter(|e| e.1 == "state").map(|e| e.2["state"].as_str().unwrap()).collect();
-    assert_eq!(states, ["queued", "running", "queued", "running", "succeeded"]);
-    assert!(events.iter().any(|e| e.2["reason"].as_str().is_some_and(|r| r.contains("restarted"))));
+    let states: Vec<&str> = events
+        .iter()
+        .filter(|e| e.1 == "state")
+        .map(|e| e.2["state"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        states,
+        ["queued", "running", "queued", "running", "succeeded"]
+    );
+    assert!(events.iter().any(|e| e.2["reason"]
+        .as_str()
+        .is_some_and(|r| r.contains("restarted"))));
 }
 
 #[tokio::test]
@@ -405,10 +592,21 @@ async fn graceful_shutdown_requeues_and_restart_resumes() {
     first.script.gate.close();
     let id = first.submit_ok(FAST).await;
     let queued_behind = first.submit_ok(FAST).await;
-    first.wait_for(&id, |j| j["state"] == "running" && j["progress"]["iteration"].as_u64() >= Some(1)).await;
+    first
+        .wait_for(&id, |j| {
+            j["state"] == "running" && j["progress"]["iteration"].as_u64() >= Some(1)
+        })
+        .await;
     let svc = first.service.clone();
-    assert!(tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10))).await.unwrap());
-    assert_eq!(first.get(&format!("/jobs/{id}")).await.json()["state"], "queued");
+    assert!(
+        tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10)))
+            .await
+            .unwrap()
+    );
+    assert_eq!(
+        first.get(&format!("/jobs/{id}")).await.json()["state"],
+        "queued"
+    );
     let TestApp { dir, .. } = first;
     assert_eq!(dir.path(), path);
 
@@ -422,14 +620,22 @@ async fn graceful_shutdown_requeues_and_restart_resumes() {
 
 #[tokio::test]
 async fn finished_jobs_expire_after_their_ttl() {
-    let app = TestApp::new(Options { job_ttl: Some(Duration::from_millis(1)), ..Options::default() });
+    let app = TestApp::new(Options {
+        job_ttl: Some(Duration::from_millis(1)),
+        ..Options::default()
+    });
     let id = app.submit_ok(FAST).await;
     app.wait_state(&id, "succeeded").await;
     tokio::time::sleep(Duration::from_millis(20)).await;
     let svc = app.service.clone();
-    let n = tokio::task::spawn_blocking(move || svc.sweep()).await.unwrap().unwrap();
+    let n = tokio::task::spawn_blocking(move || svc.sweep())
+        .await
+        .unwrap()
+        .unwrap();
     assert_eq!(n, 1);
-    app.get(&format!("/jobs/{id}")).await.expect_error(404, "job_not_found", None);
+    app.get(&format!("/jobs/{id}"))
+        .await
+        .expect_error(404, "job_not_found", None);
     assert!(!app.service.layout().job_dir(&id).exists());
 }
 
@@ -441,25 +647,48 @@ async fn store_transitions_are_checked() {
     let spec = material_transfer::jobs::spec::resolve(
         &Default::default(),
         &defaults,
-        &material_transfer::jobs::spec::InputSummary { num_targets: 1, ..Default::default() },
+        &material_transfer::jobs::spec::InputSummary {
+            num_targets: 1,
+            ..Default::default()
+        },
         || 1,
     )
     .unwrap();
     store.insert("j1", &spec).unwrap();
-    assert!(store.transition("j1", JobState::Succeeded, TransitionUpdate::default()).is_err(), "queued cannot succeed");
-    store.transition("j1", JobState::Running, TransitionUpdate::default()).unwrap();
-    store.transition("j1", JobState::Succeeded, TransitionUpdate::default()).unwrap();
-    assert!(store.transition("j1", JobState::Canceled, TransitionUpdate::default()).is_err());
+    assert!(
+        store
+            .transition("j1", JobState::Succeeded, TransitionUpdate::default())
+            .is_err(),
+        "queued cannot succeed"
+    );
+    store
+        .transition("j1", JobState::Running, TransitionUpdate::default())
+        .unwrap();
+    store
+        .transition("j1", JobState::Succeeded, TransitionUpdate::default())
+        .unwrap();
+    assert!(store
+        .transition("j1", JobState::Canceled, TransitionUpdate::default())
+        .is_err());
     let events = store.events_after("j1", 0, 100).unwrap();
-    assert_eq!(events.iter().map(|e| e.kind.as_str()).collect::<Vec<_>>(), ["state", "state", "state", "end"]);
+    assert_eq!(
+        events.iter().map(|e| e.kind.as_str()).collect::<Vec<_>>(),
+        ["state", "state", "state", "end"]
+    );
 }
 
 #[tokio::test]
 async fn unknown_routes_and_methods_answer_json() {
     let app = TestApp::new(Options::default());
-    app.get("/nope").await.expect_error(404, "route_not_found", None);
-    app.request(Method::PUT, "/jobs").await.expect_error(405, "method_not_allowed", None);
-    app.get("/jobs/does-not-exist").await.expect_error(404, "job_not_found", None);
+    app.get("/nope")
+        .await
+        .expect_error(404, "route_not_found", None);
+    app.request(Method::PUT, "/jobs")
+        .await
+        .expect_error(405, "method_not_allowed", None);
+    app.get("/jobs/does-not-exist")
+        .await
+        .expect_error(404, "job_not_found", None);
 }
 
 fn copy_dir(from: &std::path::Path, to: &std::path::Path) {

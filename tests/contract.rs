@@ -13,7 +13,8 @@ use serde_json::{json, Value};
 const METHODS: [&str; 5] = ["GET", "POST", "PUT", "DELETE", "PATCH"];
 
 fn openapi() -> Value {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/openapi.yaml")).unwrap();
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/openapi.yaml"))
+        .unwrap();
     serde_yaml::from_str(&text).expect("proto/openapi.yaml parses")
 }
 
@@ -30,7 +31,8 @@ fn documented_operations(doc: &Value) -> BTreeSet<(String, String)> {
 }
 
 fn concrete(path: &str) -> String {
-    path.replace("{id}", "00000000-0000-4000-8000-000000000000").replace("{name}", "albedo.png")
+    path.replace("{id}", "00000000-0000-4000-8000-000000000000")
+        .replace("{name}", "albedo.png")
 }
 
 #[test]
@@ -61,8 +63,15 @@ fn document_is_openapi_3_1() {
 #[test]
 fn route_table_matches_the_document() {
     let doc = openapi();
-    let table: BTreeSet<(String, String)> = ROUTES.iter().map(|(m, p)| (m.to_string(), p.to_string())).collect();
-    assert_eq!(table, documented_operations(&doc), "api::ROUTES and proto/openapi.yaml list different operations");
+    let table: BTreeSet<(String, String)> = ROUTES
+        .iter()
+        .map(|(m, p)| (m.to_string(), p.to_string()))
+        .collect();
+    assert_eq!(
+        table,
+        documented_operations(&doc),
+        "api::ROUTES and proto/openapi.yaml list different operations"
+    );
 }
 
 #[tokio::test]
@@ -73,33 +82,63 @@ async fn router_serves_exactly_the_documented_operations() {
     let paths: BTreeSet<String> = documented.iter().map(|(_, p)| p.clone()).collect();
     for path in &paths {
         for m in METHODS {
-            let req = Request::builder().method(Method::from_bytes(m.as_bytes()).unwrap()).uri(concrete(path)).body(Body::empty()).unwrap();
+            let req = Request::builder()
+                .method(Method::from_bytes(m.as_bytes()).unwrap())
+                .uri(concrete(path))
+                .body(Body::empty())
+                .unwrap();
             let r = app.send(req).await;
-            let code = serde_json::from_slice::<Value>(&r.body).ok().and_then(|v| v["code"].as_str().map(str::to_string));
-            let routed = !matches!(code.as_deref(), Some("route_not_found") | Some("method_not_allowed"));
+            let code = serde_json::from_slice::<Value>(&r.body)
+                .ok()
+                .and_then(|v| v["code"].as_str().map(str::to_string));
+            let routed = !matches!(
+                code.as_deref(),
+                Some("route_not_found") | Some("method_not_allowed")
+            );
             let is_documented = documented.contains(&(m.to_string(), path.clone()));
-            assert_eq!(routed, is_documented, "{m} {path}: answered {} {:?}", r.status, code);
+            assert_eq!(
+                routed, is_documented,
+                "{m} {path}: answered {} {:?}",
+                r.status, code
+            );
             if !is_documented {
                 assert_eq!(r.status, StatusCode::METHOD_NOT_ALLOWED, "{m} {path}");
             }
         }
     }
-    app.get("/not/in/the/document").await.expect_error(404, "route_not_found", None);
+    app.get("/not/in/the/document")
+        .await
+        .expect_error(404, "route_not_found", None);
 }
 
 #[test]
 fn error_codes_match_the_document() {
     let doc = openapi();
-    let documented: Vec<&str> =
-        doc["components"]["schemas"]["ErrorCode"]["enum"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
-    assert_eq!(documented, ERROR_CODES, "ErrorCode enum in proto/openapi.yaml vs api::ERROR_CODES");
-    let description = doc["components"]["schemas"]["ErrorCode"]["description"].as_str().unwrap();
+    let documented: Vec<&str> = doc["components"]["schemas"]["ErrorCode"]["enum"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    assert_eq!(
+        documented, ERROR_CODES,
+        "ErrorCode enum in proto/openapi.yaml vs api::ERROR_CODES"
+    );
+    let description = doc["components"]["schemas"]["ErrorCode"]["description"]
+        .as_str()
+        .unwrap();
     for e in ApiError::examples() {
         let status = e.status().as_u16();
         let entry = format!("{} ({status})", e.code());
-        let listed = description.contains(&entry) || description.contains(&format!("{} ({status}", e.code()));
+        let listed = description.contains(&entry)
+            || description.contains(&format!("{} ({status}", e.code()));
         assert!(listed, "the ErrorCode description should say `{entry}`");
-        validate(&doc, &serde_json::to_value(e.body()).unwrap(), &json!({"$ref": "#/components/schemas/Error"}), "Error");
+        validate(
+            &doc,
+            &serde_json::to_value(e.body()).unwrap(),
+            &json!({"$ref": "#/components/schemas/Error"}),
+            "Error",
+        );
     }
 }
 
@@ -109,21 +148,44 @@ async fn responses_validate_against_the_schemas() {
     let schema = |name: &str| json!({"$ref": format!("#/components/schemas/{name}")});
     let app = TestApp::new(Options::default());
     app.script.gate.close();
-    let r = app.submit(common::fixtures::simple_form(r#"{"refine": {}, "transfer": {"iterations": 2}, "projection": {"iterations": 1}}"#)).await;
+    let r = app
+        .submit(common::fixtures::simple_form(
+            r#"{"refine": {}, "transfer": {"iterations": 2}, "projection": {"iterations": 1}}"#,
+        ))
+        .await;
     let queued_or_running = r.json();
     validate(&doc, &queued_or_running, &schema("Job"), "Job (new)");
     let id = queued_or_running["id"].as_str().unwrap().to_string();
-    let running = app.wait_for(&id, |j| j["state"] == "running" && j["progress"]["iteration"] == 1).await;
+    let running = app
+        .wait_for(&id, |j| {
+            j["state"] == "running" && j["progress"]["iteration"] == 1
+        })
+        .await;
     validate(&doc, &running, &schema("Job"), "Job (running)");
     app.script.gate.open();
     let done = app.wait_state(&id, "succeeded").await;
     validate(&doc, &done, &schema("Job"), "Job (succeeded)");
-    validate(&doc, &app.get("/jobs?limit=1").await.json(), &schema("JobList"), "JobList");
-    validate(&doc, &app.get(&format!("/jobs/{id}/result")).await.json(), &schema("Result"), "Result");
+    validate(
+        &doc,
+        &app.get("/jobs?limit=1").await.json(),
+        &schema("JobList"),
+        "JobList",
+    );
+    validate(
+        &doc,
+        &app.get(&format!("/jobs/{id}/result")).await.json(),
+        &schema("Result"),
+        "Result",
+    );
     for (_, kind, data) in parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text()) {
         validate(&doc, &data, &schema("Event"), &format!("Event {kind}"));
     }
-    validate(&doc, &app.get("/ready").await.json(), &schema("Ready"), "Ready");
+    validate(
+        &doc,
+        &app.get("/ready").await.json(),
+        &schema("Ready"),
+        "Ready",
+    );
     let models = app.get("/models").await.json();
     validate(&doc, &models["models"][0], &schema("Model"), "Model");
     for bad in ["/jobs?state=x", "/jobs/nope", "/nope"] {
@@ -153,7 +215,9 @@ fn redact(v: &mut Value) {
                             *x = json!("[timestamp]")
                         }
                     }
-                    "self" | "events" | "cancel" | "result" | "result_zip" | "url" | "zip" if x.is_string() => {
+                    "self" | "events" | "cancel" | "result" | "result_zip" | "url" | "zip"
+                        if x.is_string() =>
+                    {
                         let s = x.as_str().unwrap();
                         let parts: Vec<&str> = s.split('/').collect();
                         if parts.len() > 2 && parts[1] == "jobs" {
@@ -182,7 +246,12 @@ async fn snapshots_of_what_clients_see() {
     let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
     let mut one_of_each = Vec::new();
     for kind in ["state", "progress", "preview", "end"] {
-        let mut e = events.iter().find(|e| e.1 == kind).unwrap_or_else(|| panic!("no {kind} event")).2.clone();
+        let mut e = events
+            .iter()
+            .find(|e| e.1 == kind)
+            .unwrap_or_else(|| panic!("no {kind} event"))
+            .2
+            .clone();
         redact(&mut e);
         one_of_each.push(e);
     }
@@ -203,7 +272,11 @@ async fn snapshots_of_what_clients_see() {
 
 fn resolve<'a>(doc: &'a Value, schema: &'a Value) -> &'a Value {
     match schema.get("$ref").and_then(Value::as_str) {
-        Some(r) => resolve(doc, doc.pointer(r.trim_start_matches('#')).unwrap_or_else(|| panic!("bad $ref {r}"))),
+        Some(r) => resolve(
+            doc,
+            doc.pointer(r.trim_start_matches('#'))
+                .unwrap_or_else(|| panic!("bad $ref {r}")),
+        ),
         None => schema,
     }
 }
@@ -249,9 +322,15 @@ fn errors(doc: &Value, v: &Value, schema: &Value, path: &str, out: &mut Vec<Stri
                     e.is_empty()
                 })
                 .count();
-            let ok = if key == "oneOf" { passing == 1 } else { passing >= 1 };
+            let ok = if key == "oneOf" {
+                passing == 1
+            } else {
+                passing >= 1
+            };
             if !ok {
-                out.push(format!("{path}: {v} matches {passing} of the {key} options"));
+                out.push(format!(
+                    "{path}: {v} matches {passing} of the {key} options"
+                ));
             }
         }
     }
@@ -295,8 +374,12 @@ fn errors(doc: &Value, v: &Value, schema: &Value, path: &str, out: &mut Vec<Stri
             match props.and_then(|p| p.get(k)) {
                 Some(p) => errors(doc, x, p, &format!("{path}.{k}"), out),
                 None => match s.get("additionalProperties") {
-                    Some(Value::Bool(false)) => out.push(format!("{path}: property `{k}` is not in the document")),
-                    Some(extra @ Value::Object(_)) => errors(doc, x, extra, &format!("{path}.{k}"), out),
+                    Some(Value::Bool(false)) => {
+                        out.push(format!("{path}: property `{k}` is not in the document"))
+                    }
+                    Some(extra @ Value::Object(_)) => {
+                        errors(doc, x, extra, &format!("{path}.{k}"), out)
+                    }
                     _ => {}
                 },
             }
@@ -307,7 +390,11 @@ fn errors(doc: &Value, v: &Value, schema: &Value, path: &str, out: &mut Vec<Stri
 fn validate(doc: &Value, v: &Value, schema: &Value, what: &str) {
     let mut out = Vec::new();
     errors(doc, v, schema, what, &mut out);
-    assert!(out.is_empty(), "{what} does not match proto/openapi.yaml:\n  {}\nvalue: {v:#}", out.join("\n  "));
+    assert!(
+        out.is_empty(),
+        "{what} does not match proto/openapi.yaml:\n  {}\nvalue: {v:#}",
+        out.join("\n  ")
+    );
 }
 
 #[test]
@@ -315,7 +402,13 @@ fn the_validator_catches_drift() {
     let doc = openapi();
     let error = json!({"$ref": "#/components/schemas/Error"});
     let mut out = Vec::new();
-    errors(&doc, &json!({"code": "nope", "message": "m", "extra": 1}), &error, "e", &mut out);
+    errors(
+        &doc,
+        &json!({"code": "nope", "message": "m", "extra": 1}),
+        &error,
+        "e",
+        &mut out,
+    );
     assert_eq!(out.len(), 2, "{out:?}");
     out.clear();
     errors(&doc, &json!({"message": "m"}), &error, "e", &mut out);

@@ -4,7 +4,9 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::fixtures::{corrupt_png, jpeg, mask, not_an_image, png_declaring, png_noise, png_rgb, truncated_png};
+use common::fixtures::{
+    corrupt_png, jpeg, mask, not_an_image, png_declaring, png_noise, png_rgb, truncated_png,
+};
 use common::{tiny_bundle, Server};
 
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
@@ -21,7 +23,15 @@ fn part(name: &str, path: &Path) -> String {
 #[test]
 fn bad_inputs_over_http() {
     let Some(bundle) = tiny_bundle() else { return };
-    let server = Server::start(&bundle, &["--max-upload-bytes", "1000000", "--max-image-pixels", "1000000"]);
+    let server = Server::start(
+        &bundle,
+        &[
+            "--max-upload-bytes",
+            "1000000",
+            "--max-image-pixels",
+            "1000000",
+        ],
+    );
     let dir = server.scratch().to_path_buf();
     let target = write(&dir, "target.jpg", &jpeg(32, 32));
     let t = part("target", &target);
@@ -40,7 +50,17 @@ fn bad_inputs_over_http() {
     assert_eq!(models["models"][0]["name"], "tiny", "{models}");
 
     // Wrong content type.
-    let r = server.curl(&["-X", "POST", "-H", "Content-Type: application/json", "-d", "{}"], "/jobs");
+    let r = server.curl(
+        &[
+            "-X",
+            "POST",
+            "-H",
+            "Content-Type: application/json",
+            "-d",
+            "{}",
+        ],
+        "/jobs",
+    );
     r.expect_error(415, "unsupported_media_type");
 
     // Corrupt, truncated and unknown images, each named.
@@ -69,14 +89,27 @@ fn bad_inputs_over_http() {
     let tm = write(&dir, "target_mask.png", &mask(32, 32, 0, 128));
     let masks = [part("material_mask", &m), part("target_mask", &tm)];
     let spec_file = |name: &str, json: &str| write(&dir, name, json.as_bytes());
-    let v = post(&[t.clone(), masks[0].clone(), masks[1].clone()]).expect_error(422, "invalid_spec");
+    let v =
+        post(&[t.clone(), masks[0].clone(), masks[1].clone()]).expect_error(422, "invalid_spec");
     assert_eq!(v["field"], "material_mask");
     let cases = [
-        (r#"{"rules": [{"material_label": 9, "target": 0, "target_label": 0}]}"#, "spec.rules[0].material_label"),
-        (r#"{"rules": [{"material_label": 0, "target": 0, "target_label": 9}]}"#, "spec.rules[0].target_label"),
-        (r#"{"labels": {"0": [3, 0]}, "num_targets": 1}"#, "spec.labels.0.target"),
+        (
+            r#"{"rules": [{"material_label": 9, "target": 0, "target_label": 0}]}"#,
+            "spec.rules[0].material_label",
+        ),
+        (
+            r#"{"rules": [{"material_label": 0, "target": 0, "target_label": 9}]}"#,
+            "spec.rules[0].target_label",
+        ),
+        (
+            r#"{"labels": {"0": [3, 0]}, "num_targets": 1}"#,
+            "spec.labels.0.target",
+        ),
         (r#"{"transfer": {"lr": 7}}"#, "spec.transfer.lr"),
-        (r#"{"projection": {"iterations": 1000001}}"#, "spec.projection.iterations"),
+        (
+            r#"{"projection": {"iterations": 1000001}}"#,
+            "spec.projection.iterations",
+        ),
     ];
     for (i, (json, field)) in cases.iter().enumerate() {
         let s = spec_file(&format!("spec{i}.json"), json);
@@ -98,12 +131,19 @@ fn bad_inputs_over_http() {
     post(&[part("albedo", &a)]).expect_error(422, "missing_field");
 
     // Unknown job, unknown route.
-    server.curl(&[], "/jobs/nope").expect_error(404, "job_not_found");
-    server.curl(&[], "/nope").expect_error(404, "route_not_found");
+    server
+        .curl(&[], "/jobs/nope")
+        .expect_error(404, "job_not_found");
+    server
+        .curl(&[], "/nope")
+        .expect_error(404, "route_not_found");
 
     // Still alive and nothing was queued.
     assert_eq!(server.curl(&[], "/health").status, 200);
-    assert!(server.curl(&[], "/jobs").json()["jobs"].as_array().unwrap().is_empty());
+    assert!(server.curl(&[], "/jobs").json()["jobs"]
+        .as_array()
+        .unwrap()
+        .is_empty());
     assert!(!server.log().contains("panicked"), "{}", server.log());
 }
 
@@ -112,7 +152,11 @@ fn sigterm_shuts_down_gracefully() {
     let Some(bundle) = tiny_bundle() else { return };
     let mut server = Server::start(&bundle, &[]);
     assert_eq!(server.curl(&[], "/health").status, 200);
-    assert!(server.terminate(std::time::Duration::from_secs(30)), "exit after SIGTERM:\n{}", server.log());
+    assert!(
+        server.terminate(std::time::Duration::from_secs(30)),
+        "exit after SIGTERM:\n{}",
+        server.log()
+    );
     // The same data dir opens again.
     let again = Server::start_in(&bundle, &server.data_dir.clone(), &[]);
     assert_eq!(again.curl(&[], "/health").status, 200);

@@ -36,7 +36,10 @@ pub enum ApiError {
     #[error("`{field}`: {message}")]
     InvalidQuery { field: String, message: String },
     #[error("the job queue is full ({capacity} jobs waiting); retry after {retry_after_secs} s")]
-    QueueFull { capacity: usize, retry_after_secs: u64 },
+    QueueFull {
+        capacity: usize,
+        retry_after_secs: u64,
+    },
     #[error("no job with id `{0}`")]
     JobNotFound(String),
     #[error("job `{id}` has no file `{name}`")]
@@ -126,11 +129,19 @@ impl ApiError {
             | ApiError::DuplicateField { .. }
             | ApiError::InvalidImage { .. }
             | ApiError::UnsupportedImage { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::InvalidMultipart(_) | ApiError::InvalidQuery { .. } => StatusCode::BAD_REQUEST,
-            ApiError::UnsupportedMediaType(_) | ApiError::UnknownFormat { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            ApiError::ImageTooLarge { .. } | ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::InvalidMultipart(_) | ApiError::InvalidQuery { .. } => {
+                StatusCode::BAD_REQUEST
+            }
+            ApiError::UnsupportedMediaType(_) | ApiError::UnknownFormat { .. } => {
+                StatusCode::UNSUPPORTED_MEDIA_TYPE
+            }
+            ApiError::ImageTooLarge { .. } | ApiError::PayloadTooLarge { .. } => {
+                StatusCode::PAYLOAD_TOO_LARGE
+            }
             ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
-            ApiError::JobNotFound(_) | ApiError::FileNotFound { .. } | ApiError::RouteNotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::JobNotFound(_)
+            | ApiError::FileNotFound { .. }
+            | ApiError::RouteNotFound(_) => StatusCode::NOT_FOUND,
             ApiError::MethodNotAllowed { .. } => StatusCode::METHOD_NOT_ALLOWED,
             ApiError::JobNotFinished(_) | ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
@@ -154,30 +165,69 @@ impl ApiError {
     }
 
     pub fn body(&self) -> ErrorBody {
-        ErrorBody { code: self.code(), message: self.to_string(), field: self.field().map(str::to_string) }
+        ErrorBody {
+            code: self.code(),
+            message: self.to_string(),
+            field: self.field().map(str::to_string),
+        }
     }
 
     /// One value of every variant, for the contract test and the snapshots.
     pub fn examples() -> Vec<ApiError> {
         let f = |s: &str| s.to_string();
         vec![
-            ApiError::InvalidSpec { field: f("spec.transfer.lr"), message: f("2 is out of range; a learning rate must be > 0 and <= 1") },
-            ApiError::UnknownField { field: f("texture"), message: f("unknown upload field") },
-            ApiError::MissingField { field: f("target"), message: f("at least one target photo is required") },
-            ApiError::DuplicateField { field: f("target0") },
+            ApiError::InvalidSpec {
+                field: f("spec.transfer.lr"),
+                message: f("2 is out of range; a learning rate must be > 0 and <= 1"),
+            },
+            ApiError::UnknownField {
+                field: f("texture"),
+                message: f("unknown upload field"),
+            },
+            ApiError::MissingField {
+                field: f("target"),
+                message: f("at least one target photo is required"),
+            },
+            ApiError::DuplicateField {
+                field: f("target0"),
+            },
             ApiError::InvalidMultipart(f("incomplete field data")),
             ApiError::UnsupportedMediaType(f("POST /jobs takes multipart/form-data")),
-            ApiError::UnknownFormat { field: f("albedo"), message: f("`albedo`: the file is not a PNG, JPEG, BMP or OpenEXR image") },
-            ApiError::InvalidImage { field: f("normal"), message: f("`normal`: the image could not be read") },
-            ApiError::UnsupportedImage { field: f("normal"), message: f("`normal`: the normal map is grayscale") },
-            ApiError::ImageTooLarge { field: f("target0"), message: f("`target0`: the image is 100000x100000 pixels") },
+            ApiError::UnknownFormat {
+                field: f("albedo"),
+                message: f("`albedo`: the file is not a PNG, JPEG, BMP or OpenEXR image"),
+            },
+            ApiError::InvalidImage {
+                field: f("normal"),
+                message: f("`normal`: the image could not be read"),
+            },
+            ApiError::UnsupportedImage {
+                field: f("normal"),
+                message: f("`normal`: the normal map is grayscale"),
+            },
+            ApiError::ImageTooLarge {
+                field: f("target0"),
+                message: f("`target0`: the image is 100000x100000 pixels"),
+            },
             ApiError::PayloadTooLarge { limit: 1024 },
-            ApiError::InvalidQuery { field: f("state"), message: f("unknown state `done`") },
-            ApiError::QueueFull { capacity: 8, retry_after_secs: 30 },
+            ApiError::InvalidQuery {
+                field: f("state"),
+                message: f("unknown state `done`"),
+            },
+            ApiError::QueueFull {
+                capacity: 8,
+                retry_after_secs: 30,
+            },
             ApiError::JobNotFound(f("4b0c1f4e-0000-4000-8000-000000000000")),
-            ApiError::FileNotFound { id: f("4b0c1f4e-0000-4000-8000-000000000000"), name: f("albedo.png") },
+            ApiError::FileNotFound {
+                id: f("4b0c1f4e-0000-4000-8000-000000000000"),
+                name: f("albedo.png"),
+            },
             ApiError::RouteNotFound(f("GET /nope")),
-            ApiError::MethodNotAllowed { method: f("PUT"), path: f("/jobs") },
+            ApiError::MethodNotAllowed {
+                method: f("PUT"),
+                path: f("/jobs"),
+            },
             ApiError::JobNotFinished(JobState::Running),
             ApiError::Conflict(f("the job is already succeeded")),
             ApiError::ShuttingDown,
@@ -193,12 +243,15 @@ impl IntoResponse for ApiError {
         }
         let mut resp = (self.status(), axum::Json(self.body())).into_response();
         let retry = match &self {
-            ApiError::QueueFull { retry_after_secs, .. } => Some(*retry_after_secs),
+            ApiError::QueueFull {
+                retry_after_secs, ..
+            } => Some(*retry_after_secs),
             ApiError::ShuttingDown => Some(5),
             _ => None,
         };
         if let Some(secs) = retry {
-            resp.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from(secs));
+            resp.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(secs));
         }
         resp
     }
@@ -222,14 +275,27 @@ impl From<IntakeError> for ApiError {
     fn from(e: IntakeError) -> Self {
         match e {
             IntakeError::Spec(s) => match s.kind {
-                SpecErrorKind::Invalid => ApiError::InvalidSpec { field: s.field, message: s.message },
-                SpecErrorKind::UnknownField => ApiError::UnknownField { field: s.field, message: s.message },
-                SpecErrorKind::MissingInput => ApiError::MissingField { field: s.field, message: s.message },
+                SpecErrorKind::Invalid => ApiError::InvalidSpec {
+                    field: s.field,
+                    message: s.message,
+                },
+                SpecErrorKind::UnknownField => ApiError::UnknownField {
+                    field: s.field,
+                    message: s.message,
+                },
+                SpecErrorKind::MissingInput => ApiError::MissingField {
+                    field: s.field,
+                    message: s.message,
+                },
             },
             IntakeError::Image(m) => m.into(),
-            IntakeError::UnknownField { field, message } => ApiError::UnknownField { field, message },
+            IntakeError::UnknownField { field, message } => {
+                ApiError::UnknownField { field, message }
+            }
             IntakeError::DuplicateField { field } => ApiError::DuplicateField { field },
-            IntakeError::MissingField { field, message } => ApiError::MissingField { field, message },
+            IntakeError::MissingField { field, message } => {
+                ApiError::MissingField { field, message }
+            }
         }
     }
 }
@@ -238,9 +304,17 @@ impl From<ServiceError> for ApiError {
     fn from(e: ServiceError) -> Self {
         match e {
             ServiceError::NotFound(id) => ApiError::JobNotFound(id),
-            ServiceError::QueueFull { capacity, retry_after_secs } => ApiError::QueueFull { capacity, retry_after_secs },
+            ServiceError::QueueFull {
+                capacity,
+                retry_after_secs,
+            } => ApiError::QueueFull {
+                capacity,
+                retry_after_secs,
+            },
             ServiceError::NotFinished(s) => ApiError::JobNotFinished(s),
-            ServiceError::AlreadyFinished(s) => ApiError::Conflict(format!("the job is already {s}")),
+            ServiceError::AlreadyFinished(s) => {
+                ApiError::Conflict(format!("the job is already {s}"))
+            }
             ServiceError::Stopping => ApiError::Conflict(e.to_string()),
             ServiceError::ShuttingDown => ApiError::ShuttingDown,
             ServiceError::Storage(e) => ApiError::Internal(format!("{e:#}")),
@@ -260,7 +334,10 @@ mod tests {
         table.sort();
         assert_eq!(from_examples, table);
         for e in ApiError::examples() {
-            assert!(e.status().is_client_error() || e.status().is_server_error(), "{e:?}");
+            assert!(
+                e.status().is_client_error() || e.status().is_server_error(),
+                "{e:?}"
+            );
         }
     }
 }

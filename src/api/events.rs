@@ -29,9 +29,19 @@ pub(super) async fn stream(
     headers: HeaderMap,
     query: Result<Query<EventsQuery>, QueryRejection>,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
-    let Query(q) = query.map_err(|e| ApiError::InvalidQuery { field: "after".into(), message: e.body_text() })?;
-    app.service().store().get(&id).map_err(|e| ApiError::Internal(e.to_string()))?.ok_or_else(|| ApiError::JobNotFound(id.clone()))?;
-    let header_id = headers.get("last-event-id").and_then(|v| v.to_str().ok()).map(str::trim);
+    let Query(q) = query.map_err(|e| ApiError::InvalidQuery {
+        field: "after".into(),
+        message: e.body_text(),
+    })?;
+    app.service()
+        .store()
+        .get(&id)
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .ok_or_else(|| ApiError::JobNotFound(id.clone()))?;
+    let header_id = headers
+        .get("last-event-id")
+        .and_then(|v| v.to_str().ok())
+        .map(str::trim);
     let after = match header_id {
         Some(s) if !s.is_empty() => s.parse::<i64>().map_err(|_| ApiError::InvalidQuery {
             field: "Last-Event-ID".into(),
@@ -40,10 +50,21 @@ pub(super) async fn stream(
         _ => q.after.unwrap_or(0),
     };
     let keep_alive = app.inner.keep_alive;
-    let state = Cursor { rx: app.service().store().subscribe(), app, id, after, pending: VecDeque::new(), done: false };
+    let state = Cursor {
+        rx: app.service().store().subscribe(),
+        app,
+        id,
+        after,
+        pending: VecDeque::new(),
+        done: false,
+    };
     let events = futures::stream::unfold(state, |mut c| async move {
         let rec = c.next().await?;
-        let ev = Event::default().id(rec.id.to_string()).event(rec.kind.as_str()).json_data(&rec.data).unwrap_or_default();
+        let ev = Event::default()
+            .id(rec.id.to_string())
+            .event(rec.kind.as_str())
+            .json_data(&rec.data)
+            .unwrap_or_default();
         Some((Ok(ev), c))
     });
     Ok(Sse::new(events).keep_alive(KeepAlive::new().interval(keep_alive)))

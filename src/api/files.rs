@@ -15,7 +15,11 @@ use super::{ApiError, ApiPath, AppState};
 use crate::jobs::{JobRecord, JobState};
 
 fn load(app: &AppState, id: &str) -> Result<JobRecord, ApiError> {
-    app.service().store().get(id).map_err(|e| ApiError::Internal(e.to_string()))?.ok_or_else(|| ApiError::JobNotFound(id.into()))
+    app.service()
+        .store()
+        .get(id)
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .ok_or_else(|| ApiError::JobNotFound(id.into()))
 }
 
 /// Results exist only for succeeded jobs; say why otherwise.
@@ -23,11 +27,17 @@ fn require_succeeded(job: &JobRecord) -> Result<(), ApiError> {
     match job.state {
         JobState::Succeeded => Ok(()),
         JobState::Queued | JobState::Running => Err(ApiError::JobNotFinished(job.state)),
-        other => Err(ApiError::Conflict(format!("the job is {other}; it has no result (previews stay under /jobs/{}/files/)", job.id))),
+        other => Err(ApiError::Conflict(format!(
+            "the job is {other}; it has no result (previews stay under /jobs/{}/files/)",
+            job.id
+        ))),
     }
 }
 
-pub(super) async fn result(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Json<ResultResource>, ApiError> {
+pub(super) async fn result(
+    State(app): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Json<ResultResource>, ApiError> {
     let job = load(&app, &id)?;
     require_succeeded(&job)?;
     let out = app.service().layout().outputs(&id);
@@ -42,7 +52,12 @@ pub(super) async fn result(State(app): State<AppState>, ApiPath(id): ApiPath<Str
             bytes: std::fs::metadata(out.join(&f.name)).ok().map(|m| m.len()),
         })
         .collect();
-    Ok(Json(ResultResource { job_id: id.clone(), files, zip: format!("/jobs/{id}/result.zip"), summary: job.summary }))
+    Ok(Json(ResultResource {
+        job_id: id.clone(),
+        files,
+        zip: format!("/jobs/{id}/result.zip"),
+        summary: job.summary,
+    }))
 }
 
 /// A relative path with plain components only: no `..`, no root, no drive, no backslashes.
@@ -51,11 +66,16 @@ fn safe_relative(name: &str) -> Option<PathBuf> {
         return None;
     }
     let p = PathBuf::from(name);
-    p.components().all(|c| matches!(c, Component::Normal(_))).then_some(p)
+    p.components()
+        .all(|c| matches!(c, Component::Normal(_)))
+        .then_some(p)
 }
 
 pub fn media_type_for(name: &str) -> &'static str {
-    let ext = name.rsplit_once('.').map(|(_, e)| e.to_ascii_lowercase()).unwrap_or_default();
+    let ext = name
+        .rsplit_once('.')
+        .map(|(_, e)| e.to_ascii_lowercase())
+        .unwrap_or_default();
     match ext.as_str() {
         "png" => "image/png",
         "jpg" | "jpeg" => "image/jpeg",
@@ -67,12 +87,20 @@ pub fn media_type_for(name: &str) -> &'static str {
     }
 }
 
-async fn send_file(path: &FsPath, media_type: &str, download_name: Option<&str>) -> Result<Response, std::io::Error> {
+async fn send_file(
+    path: &FsPath,
+    media_type: &str,
+    download_name: Option<&str>,
+) -> Result<Response, std::io::Error> {
     let file = tokio::fs::File::open(path).await?;
     let len = file.metadata().await?.len();
     let mut resp = Body::from_stream(ReaderStream::new(file)).into_response();
     let h = resp.headers_mut();
-    h.insert(header::CONTENT_TYPE, HeaderValue::from_str(media_type).unwrap_or(HeaderValue::from_static("application/octet-stream")));
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_str(media_type)
+            .unwrap_or(HeaderValue::from_static("application/octet-stream")),
+    );
     h.insert(header::CONTENT_LENGTH, HeaderValue::from(len));
     if let Some(name) = download_name {
         if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
@@ -83,20 +111,39 @@ async fn send_file(path: &FsPath, media_type: &str, download_name: Option<&str>)
 }
 
 /// Any file under the job's outputs: the listed results, and previews while the job runs.
-pub(super) async fn file(State(app): State<AppState>, ApiPath((id, name)): ApiPath<(String, String)>) -> Result<Response, ApiError> {
+pub(super) async fn file(
+    State(app): State<AppState>,
+    ApiPath((id, name)): ApiPath<(String, String)>,
+) -> Result<Response, ApiError> {
     let job = load(&app, &id)?;
-    let not_found = || ApiError::FileNotFound { id: id.clone(), name: name.clone() };
+    let not_found = || ApiError::FileNotFound {
+        id: id.clone(),
+        name: name.clone(),
+    };
     let rel = safe_relative(&name).ok_or_else(not_found)?;
     let path = app.service().layout().outputs(&id).join(rel);
-    if !tokio::fs::metadata(&path).await.map(|m| m.is_file()).unwrap_or(false) {
+    if !tokio::fs::metadata(&path)
+        .await
+        .map(|m| m.is_file())
+        .unwrap_or(false)
+    {
         return Err(not_found());
     }
-    let media_type = job.files.iter().find(|f| f.name == name).map(|f| f.media_type.clone());
+    let media_type = job
+        .files
+        .iter()
+        .find(|f| f.name == name)
+        .map(|f| f.media_type.clone());
     let media_type = media_type.unwrap_or_else(|| media_type_for(&name).to_string());
-    send_file(&path, &media_type, None).await.map_err(|_| not_found())
+    send_file(&path, &media_type, None)
+        .await
+        .map_err(|_| not_found())
 }
 
-pub(super) async fn result_zip(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Response, ApiError> {
+pub(super) async fn result_zip(
+    State(app): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Response, ApiError> {
     let job = load(&app, &id)?;
     require_succeeded(&job)?;
     let layout = app.service().layout().clone();
@@ -108,7 +155,9 @@ pub(super) async fn result_zip(State(app): State<AppState>, ApiPath(id): ApiPath
             .map_err(|e| ApiError::Internal(format!("zip task: {e}")))?
             .map_err(|e| ApiError::Internal(format!("writing the zip: {e:#}")))?;
     }
-    send_file(&zip_path, "application/zip", Some(&format!("{id}.zip"))).await.map_err(|e| ApiError::Internal(format!("reading the zip: {e}")))
+    send_file(&zip_path, "application/zip", Some(&format!("{id}.zip")))
+        .await
+        .map_err(|e| ApiError::Internal(format!("reading the zip: {e}")))
 }
 
 /// Zip every file under `dir` (relative names, sorted) into `target`, via a temporary file and a
@@ -121,9 +170,18 @@ fn write_zip(dir: &FsPath, target: &FsPath) -> anyhow::Result<()> {
     let mut zip = zip::ZipWriter::new(std::fs::File::create(&tmp)?);
     for rel in &files {
         // PNG and EXR are compressed already; deflating them again only costs time.
-        let stored = matches!(media_type_for(rel), "image/png" | "image/jpeg" | "image/x-exr");
-        let method = if stored { zip::CompressionMethod::Stored } else { zip::CompressionMethod::Deflated };
-        let opts = zip::write::SimpleFileOptions::default().compression_method(method).large_file(true);
+        let stored = matches!(
+            media_type_for(rel),
+            "image/png" | "image/jpeg" | "image/x-exr"
+        );
+        let method = if stored {
+            zip::CompressionMethod::Stored
+        } else {
+            zip::CompressionMethod::Deflated
+        };
+        let opts = zip::write::SimpleFileOptions::default()
+            .compression_method(method)
+            .large_file(true);
         zip.start_file(rel.as_str(), opts)?;
         let mut f = std::fs::File::open(dir.join(rel))?;
         std::io::copy(&mut f, &mut zip)?;

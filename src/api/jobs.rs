@@ -17,15 +17,23 @@ use crate::jobs::{JobRecord, JobState, ServiceError};
 /// Store lookups are indexed single-row queries on a local SQLite file (well under a
 /// millisecond), so handlers make them inline rather than hopping to the blocking pool.
 fn load(app: &AppState, id: &str) -> Result<JobRecord, ApiError> {
-    app.service().store().get(id).map_err(|e| ApiError::Internal(e.to_string()))?.ok_or_else(|| ApiError::JobNotFound(id.into()))
+    app.service()
+        .store()
+        .get(id)
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .ok_or_else(|| ApiError::JobNotFound(id.into()))
 }
 
 pub(super) fn resource(app: &AppState, rec: &JobRecord) -> JobResource {
     JobResource::new(rec, app.service().queue_position(&rec.id))
 }
 
-async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + Send + 'static) -> Result<T, ApiError> {
-    tokio::task::spawn_blocking(f).await.map_err(|e| ApiError::Internal(format!("a blocking task failed: {e}")))?
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, ApiError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| ApiError::Internal(format!("a blocking task failed: {e}")))?
 }
 
 pub(super) async fn submit(
@@ -35,7 +43,10 @@ pub(super) async fn submit(
 ) -> Result<impl IntoResponse, ApiError> {
     let limit = app.inner.limits.max_upload_bytes;
     // Refuse a declared oversize body before reading any of it.
-    let declared = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
     if declared.is_some_and(|n| n > limit) {
         return Err(ApiError::PayloadTooLarge { limit });
     }
@@ -49,12 +60,21 @@ pub(super) async fn submit(
     let worker_app = app.clone();
     let rec = blocking(move || {
         let inner = &worker_app.inner;
-        let job = intake::validate(spec.as_deref(), uploads, &inner.defaults, &inner.limits.decode)?;
+        let job = intake::validate(
+            spec.as_deref(),
+            uploads,
+            &inner.defaults,
+            &inner.limits.decode,
+        )?;
         Ok(inner.service.submit(job)?)
     })
     .await?;
     let res = resource(&app, &rec);
-    Ok((StatusCode::ACCEPTED, [(header::LOCATION, res.links.self_.clone())], Json(res)))
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, res.links.self_.clone())],
+        Json(res),
+    ))
 }
 
 fn multipart_error(e: MultipartError, limit: u64) -> ApiError {
@@ -69,11 +89,16 @@ fn multipart_error(e: MultipartError, limit: u64) -> ApiError {
 async fn collect(mut mp: Multipart, limit: u64) -> Result<(Option<Bytes>, Vec<Upload>), ApiError> {
     let mut spec = None;
     let mut uploads = Vec::new();
-    while let Some(field) = mp.next_field().await.map_err(|e| multipart_error(e, limit))? {
-        let name = field
-            .name()
-            .map(str::to_string)
-            .ok_or_else(|| ApiError::InvalidMultipart("a part has no name (Content-Disposition: form-data; name=...)".into()))?;
+    while let Some(field) = mp
+        .next_field()
+        .await
+        .map_err(|e| multipart_error(e, limit))?
+    {
+        let name = field.name().map(str::to_string).ok_or_else(|| {
+            ApiError::InvalidMultipart(
+                "a part has no name (Content-Disposition: form-data; name=...)".into(),
+            )
+        })?;
         let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
         if name == "spec" {
             if spec.replace(bytes).is_some() {
@@ -103,53 +128,85 @@ pub(super) async fn list(
 ) -> Result<Json<JobList>, ApiError> {
     let Query(q) = query.map_err(|e| ApiError::InvalidQuery {
         field: "query".into(),
-        message: format!("{}; the parameters are state, limit and cursor", e.body_text()),
+        message: format!(
+            "{}; the parameters are state, limit and cursor",
+            e.body_text()
+        ),
     })?;
     let state = match q.state.as_deref() {
         None | Some("") => None,
         Some(s) => Some(JobState::parse(s).ok_or_else(|| ApiError::InvalidQuery {
             field: "state".into(),
-            message: format!("unknown state `{s}`; use queued, running, succeeded, failed or canceled"),
+            message: format!(
+                "unknown state `{s}`; use queued, running, succeeded, failed or canceled"
+            ),
         })?),
     };
     let limit = match q.limit.as_deref() {
         None => DEFAULT_PAGE,
-        Some(s) => s.parse::<u32>().ok().filter(|n| (1..=MAX_PAGE).contains(n)).ok_or_else(|| ApiError::InvalidQuery {
-            field: "limit".into(),
-            message: format!("`{s}` is not a page size; use 1 to {MAX_PAGE}"),
-        })?,
+        Some(s) => s
+            .parse::<u32>()
+            .ok()
+            .filter(|n| (1..=MAX_PAGE).contains(n))
+            .ok_or_else(|| ApiError::InvalidQuery {
+                field: "limit".into(),
+                message: format!("`{s}` is not a page size; use 1 to {MAX_PAGE}"),
+            })?,
     };
     let before = match q.cursor.as_deref() {
         None | Some("") => None,
-        Some(s) => Some(s.parse::<i64>().ok().filter(|n| *n > 0).ok_or_else(|| ApiError::InvalidQuery {
-            field: "cursor".into(),
-            message: "not a cursor returned by this API (`next_cursor`)".into(),
+        Some(s) => Some(s.parse::<i64>().ok().filter(|n| *n > 0).ok_or_else(|| {
+            ApiError::InvalidQuery {
+                field: "cursor".into(),
+                message: "not a cursor returned by this API (`next_cursor`)".into(),
+            }
         })?),
     };
     // One extra row tells whether another page exists.
-    let mut rows =
-        app.service().store().list(state, before, limit + 1).map_err(|e| ApiError::Internal(e.to_string()))?;
+    let mut rows = app
+        .service()
+        .store()
+        .list(state, before, limit + 1)
+        .map_err(|e| ApiError::Internal(e.to_string()))?;
     let more = rows.len() > limit as usize;
     rows.truncate(limit as usize);
-    let next_cursor = if more { rows.last().map(|r| r.seq.to_string()) } else { None };
-    Ok(Json(JobList { jobs: rows.iter().map(|r| resource(&app, r)).collect(), next_cursor }))
+    let next_cursor = if more {
+        rows.last().map(|r| r.seq.to_string())
+    } else {
+        None
+    };
+    Ok(Json(JobList {
+        jobs: rows.iter().map(|r| resource(&app, r)).collect(),
+        next_cursor,
+    }))
 }
 
-pub(super) async fn get_job(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Json<JobResource>, ApiError> {
+pub(super) async fn get_job(
+    State(app): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Json<JobResource>, ApiError> {
     let rec = load(&app, &id)?;
     Ok(Json(resource(&app, &rec)))
 }
 
-pub(super) async fn cancel(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<Json<JobResource>, ApiError> {
+pub(super) async fn cancel(
+    State(app): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Json<JobResource>, ApiError> {
     match app.service().cancel(&id) {
         Ok(rec) => Ok(Json(resource(&app, &rec))),
         // Canceling twice is harmless: answer with the job as it is.
-        Err(ServiceError::AlreadyFinished(JobState::Canceled)) => Ok(Json(resource(&app, &load(&app, &id)?))),
+        Err(ServiceError::AlreadyFinished(JobState::Canceled)) => {
+            Ok(Json(resource(&app, &load(&app, &id)?)))
+        }
         Err(e) => Err(e.into()),
     }
 }
 
-pub(super) async fn delete_job(State(app): State<AppState>, ApiPath(id): ApiPath<String>) -> Result<StatusCode, ApiError> {
+pub(super) async fn delete_job(
+    State(app): State<AppState>,
+    ApiPath(id): ApiPath<String>,
+) -> Result<StatusCode, ApiError> {
     let svc = app.service().clone();
     blocking(move || Ok(svc.delete(&id)?)).await?;
     Ok(StatusCode::NO_CONTENT)

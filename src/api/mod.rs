@@ -50,15 +50,30 @@ struct Inner {
 impl AppState {
     /// `manifest` is the bundle manifest (for `/models`); `defaults` its resolved `defaults`
     /// (possibly adjusted by server flags).
-    pub fn new(service: Arc<JobService>, manifest: serde_json::Value, defaults: Defaults, limits: Limits) -> AppState {
-        AppState { inner: Arc::new(Inner { service, defaults, manifest, limits, keep_alive: Duration::from_secs(15) }) }
+    pub fn new(
+        service: Arc<JobService>,
+        manifest: serde_json::Value,
+        defaults: Defaults,
+        limits: Limits,
+    ) -> AppState {
+        AppState {
+            inner: Arc::new(Inner {
+                service,
+                defaults,
+                manifest,
+                limits,
+                keep_alive: Duration::from_secs(15),
+            }),
+        }
     }
 
     /// How often an idle event stream sends a keep-alive comment.
     pub fn with_keep_alive(self, every: Duration) -> AppState {
         let mut inner = (*self.inner).clone();
         inner.keep_alive = every;
-        AppState { inner: Arc::new(inner) }
+        AppState {
+            inner: Arc::new(inner),
+        }
     }
 
     pub(crate) fn service(&self) -> &Arc<JobService> {
@@ -87,7 +102,12 @@ pub fn router(state: AppState) -> Router {
     // Uploads of maps and photos are far beyond axum's 2 MB default; the limit is a server flag.
     let upload_limit = usize::try_from(state.inner.limits.max_upload_bytes).unwrap_or(usize::MAX);
     Router::new()
-        .route("/jobs", get(jobs::list).post(jobs::submit).layer(DefaultBodyLimit::max(upload_limit)))
+        .route(
+            "/jobs",
+            get(jobs::list)
+                .post(jobs::submit)
+                .layer(DefaultBodyLimit::max(upload_limit)),
+        )
         .route("/jobs/{id}", get(jobs::get_job).delete(jobs::delete_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel))
         .route("/jobs/{id}/events", get(events::stream))
@@ -112,7 +132,10 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned + Send> FromRequestParts<S> 
     async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, ApiError> {
         match Path::<T>::from_request_parts(parts, state).await {
             Ok(Path(v)) => Ok(ApiPath(v)),
-            Err(e) => Err(ApiError::InvalidQuery { field: "path".into(), message: e.body_text() }),
+            Err(e) => Err(ApiError::InvalidQuery {
+                field: "path".into(),
+                message: e.body_text(),
+            }),
         }
     }
 }
@@ -122,5 +145,8 @@ async fn not_found(method: Method, uri: Uri) -> ApiError {
 }
 
 async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
-    ApiError::MethodNotAllowed { method: method.to_string(), path: uri.path().to_string() }
+    ApiError::MethodNotAllowed {
+        method: method.to_string(),
+        path: uri.path().to_string(),
+    }
 }

@@ -71,11 +71,19 @@ impl JobResource {
             progress: ProgressView {
                 iteration: rec.iteration,
                 total: rec.total,
-                fraction: if rec.total > 0 { (rec.iteration as f64 / rec.total as f64).min(1.0) } else { 0.0 },
+                fraction: if rec.total > 0 {
+                    (rec.iteration as f64 / rec.total as f64).min(1.0)
+                } else {
+                    0.0
+                },
             },
             losses: rec.losses.clone(),
             eta_seconds,
-            queue_position: if rec.state == JobState::Queued { queue_position } else { None },
+            queue_position: if rec.state == JobState::Queued {
+                queue_position
+            } else {
+                None
+            },
             attempts: rec.attempts,
             created_at: rfc3339(rec.created_ms),
             started_at: rec.started_ms.map(rfc3339),

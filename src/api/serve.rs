@@ -18,7 +18,8 @@ fn failing_factory(why: String) -> RunnerFactory {
 }
 
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let bundle = Bundle::load(&args.engine.bundle).with_context(|| format!("loading the bundle {}", args.engine.bundle.display()))?;
+    let bundle = Bundle::load(&args.engine.bundle)
+        .with_context(|| format!("loading the bundle {}", args.engine.bundle.display()))?;
     let mut defaults = Defaults::from_manifest(&bundle.manifest)
         .with_context(|| format!("reading the defaults of {}", args.engine.bundle.display()))?;
     if let Some(every) = args.engine.preview_every {
@@ -43,11 +44,16 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         },
         factory,
     )?;
-    let limits = Limits { max_upload_bytes: args.max_upload_bytes, decode: args.engine.decode_limits() };
+    let limits = Limits {
+        max_upload_bytes: args.max_upload_bytes,
+        decode: args.engine.decode_limits(),
+    };
     let app = AppState::new(service.clone(), manifest, defaults, limits)
         .with_keep_alive(Duration::from_secs(args.sse_keep_alive_secs.max(1)));
 
-    let listener = tokio::net::TcpListener::bind(args.bind).await.with_context(|| format!("binding {}", args.bind))?;
+    let listener = tokio::net::TcpListener::bind(args.bind)
+        .await
+        .with_context(|| format!("binding {}", args.bind))?;
     let addr = listener.local_addr()?;
     // The one line on stdout: scripts and tests read the address from it.
     println!("listening on http://{addr}");
@@ -55,7 +61,11 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     tracing::info!(%addr, workers = args.workers, intra_threads = threads, data_dir = %args.data_dir.display(), "serving");
 
     if args.job_ttl().is_some() {
-        tokio::spawn(service.clone().run_sweeper(Duration::from_secs(args.sweep_interval_secs.max(1))));
+        tokio::spawn(
+            service
+                .clone()
+                .run_sweeper(Duration::from_secs(args.sweep_interval_secs.max(1))),
+        );
     }
     // A first sweep right away cleans up what expired while the server was down.
     {
@@ -67,7 +77,9 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     axum::serve(listener, router(app))
         .with_graceful_shutdown(async move {
             shutdown_signal().await;
-            tracing::info!("shutting down: interrupting running jobs (they resume at the next start)");
+            tracing::info!(
+                "shutting down: interrupting running jobs (they resume at the next start)"
+            );
             // Ends event streams too, so open SSE connections do not hold the shutdown up.
             on_signal.begin_shutdown();
         })
@@ -76,10 +88,15 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
 
     let grace = Duration::from_secs(args.shutdown_grace_secs);
     let svc = service.clone();
-    let all_stopped = tokio::task::spawn_blocking(move || svc.shutdown(grace)).await.unwrap_or(false);
+    let all_stopped = tokio::task::spawn_blocking(move || svc.shutdown(grace))
+        .await
+        .unwrap_or(false);
     if !all_stopped {
         // Their jobs stay `running` in the database and are re-queued at the next start.
-        tracing::warn!("some workers did not stop within {} s; exiting anyway", grace.as_secs());
+        tracing::warn!(
+            "some workers did not stop within {} s; exiting anyway",
+            grace.as_secs()
+        );
     }
     tracing::info!("stopped");
     Ok(())

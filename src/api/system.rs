@@ -29,9 +29,20 @@ pub(super) async fn ready(State(app): State<AppState>) -> (StatusCode, Json<Valu
         .collect();
     let shutting_down = app.service().is_shutting_down();
     let ready = problems.is_empty() && !shutting_down;
-    let reason = if shutting_down { Some("the server is shutting down".to_string()) } else { problems.first().cloned() };
-    let status = if ready { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
-    (status, Json(json!({"ready": ready, "reason": reason, "workers": workers})))
+    let reason = if shutting_down {
+        Some("the server is shutting down".to_string())
+    } else {
+        problems.first().cloned()
+    };
+    let status = if ready {
+        StatusCode::OK
+    } else {
+        StatusCode::SERVICE_UNAVAILABLE
+    };
+    (
+        status,
+        Json(json!({"ready": ready, "reason": reason, "workers": workers})),
+    )
 }
 
 /// The bundle as the manifest describes it: what runs, at which resolution, with which weights.

@@ -55,7 +55,8 @@ impl InputKind {
 
 /// "0", "1", ... "15": no signs, no leading zeros, below MAX_TARGETS.
 fn index(s: &str) -> Option<u32> {
-    if s.is_empty() || (s.len() > 1 && s.starts_with('0')) || !s.bytes().all(|b| b.is_ascii_digit()) {
+    if s.is_empty() || (s.len() > 1 && s.starts_with('0')) || !s.bytes().all(|b| b.is_ascii_digit())
+    {
         return None;
     }
     s.parse().ok().filter(|&i| i < MAX_TARGETS)
@@ -119,18 +120,30 @@ pub fn validate(
                 .into(),
         })?;
         if by_kind.contains_key(&kind) {
-            return Err(IntakeError::DuplicateField { field: kind.canonical() });
+            return Err(IntakeError::DuplicateField {
+                field: kind.canonical(),
+            });
         }
         by_kind.insert(kind, up);
     }
 
     // Targets must be numbered 0..n without gaps, so "target 1" always means the same photo.
-    let target_ids: Vec<u32> =
-        by_kind.keys().filter_map(|k| if let InputKind::Target(i) = k { Some(*i) } else { None }).collect();
+    let target_ids: Vec<u32> = by_kind
+        .keys()
+        .filter_map(|k| {
+            if let InputKind::Target(i) = k {
+                Some(*i)
+            } else {
+                None
+            }
+        })
+        .collect();
     if target_ids.is_empty() {
         return Err(IntakeError::MissingField {
             field: "target".into(),
-            message: "at least one target photo is required (`target`, or `target0`, `target1`, ...)".into(),
+            message:
+                "at least one target photo is required (`target`, or `target0`, `target1`, ...)"
+                    .into(),
         });
     }
     let num_targets = target_ids.len() as u32;
@@ -143,21 +156,33 @@ pub fn validate(
         }
     }
 
-    let mut summary = InputSummary { num_targets, ..Default::default() };
+    let mut summary = InputSummary {
+        num_targets,
+        ..Default::default()
+    };
     for (kind, up) in &by_kind {
         let field = up.field.as_str();
         let img = material::decode(&up.bytes, field, limits)?;
         match kind {
-            InputKind::Map("normal") => material::validate_inputs(&MapInputs { normal: Some(&img), ..Default::default() })?,
-            InputKind::MaterialMask => summary.material_labels = Some(LabelMap::from_image(&img).distinct_labels()),
+            InputKind::Map("normal") => material::validate_inputs(&MapInputs {
+                normal: Some(&img),
+                ..Default::default()
+            })?,
+            InputKind::MaterialMask => {
+                summary.material_labels = Some(LabelMap::from_image(&img).distinct_labels())
+            }
             InputKind::TargetMask(i) => {
                 if *i >= num_targets {
                     return Err(IntakeError::UnknownField {
                         field: field.to_string(),
-                        message: format!("a mask for target {i}, but only {num_targets} target(s) were uploaded"),
+                        message: format!(
+                            "a mask for target {i}, but only {num_targets} target(s) were uploaded"
+                        ),
                     });
                 }
-                summary.target_labels.insert(*i, LabelMap::from_image(&img).distinct_labels());
+                summary
+                    .target_labels
+                    .insert(*i, LabelMap::from_image(&img).distinct_labels());
             }
             _ => {}
         }
@@ -166,7 +191,10 @@ pub fn validate(
     let parsed = spec::parse(spec_json.unwrap_or(b""))?;
     // Below 2^53 so the seed survives any JSON client (JavaScript numbers are doubles).
     let spec = spec::resolve(&parsed, defaults, &summary, || rand::random::<u64>() >> 11)?;
-    let inputs = by_kind.into_iter().map(|(k, up)| (k.canonical(), up.bytes)).collect();
+    let inputs = by_kind
+        .into_iter()
+        .map(|(k, up)| (k.canonical(), up.bytes))
+        .collect();
     Ok(ValidatedJob { spec, inputs })
 }
 
@@ -178,10 +206,21 @@ mod tests {
     fn field_names() {
         assert_eq!(InputKind::from_field("target"), Some(InputKind::Target(0)));
         assert_eq!(InputKind::from_field("target3"), Some(InputKind::Target(3)));
-        assert_eq!(InputKind::from_field("target_mask"), Some(InputKind::TargetMask(0)));
-        assert_eq!(InputKind::from_field("target_mask12"), Some(InputKind::TargetMask(12)));
-        assert_eq!(InputKind::from_field("mat_mask"), Some(InputKind::MaterialMask));
-        for bad in ["target01", "target-1", "target16", "targets", "Albedo", "spec", ""] {
+        assert_eq!(
+            InputKind::from_field("target_mask"),
+            Some(InputKind::TargetMask(0))
+        );
+        assert_eq!(
+            InputKind::from_field("target_mask12"),
+            Some(InputKind::TargetMask(12))
+        );
+        assert_eq!(
+            InputKind::from_field("mat_mask"),
+            Some(InputKind::MaterialMask)
+        );
+        for bad in [
+            "target01", "target-1", "target16", "targets", "Albedo", "spec", "",
+        ] {
             assert_eq!(InputKind::from_field(bad), None, "{bad}");
         }
     }

@@ -11,7 +11,9 @@ impl DataLayout {
     /// Creates the directory tree if needed.
     pub fn create(root: &Path) -> std::io::Result<DataLayout> {
         std::fs::create_dir_all(root.join("jobs"))?;
-        Ok(DataLayout { root: root.to_path_buf() })
+        Ok(DataLayout {
+            root: root.to_path_buf(),
+        })
     }
 
     pub fn root(&self) -> &Path {

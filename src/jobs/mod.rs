@@ -11,7 +11,9 @@ pub mod state;
 pub mod store;
 pub mod worker;
 
-pub use runner::{JobContext, JobControl, JobRunner, Progress, ResultFile, RunOutcome, RunnerFactory};
+pub use runner::{
+    JobContext, JobControl, JobRunner, Progress, ResultFile, RunOutcome, RunnerFactory,
+};
 pub use service::{JobService, ServiceConfig, ServiceError};
 pub use spec::{Defaults, ResolvedSpec};
 pub use state::{JobState, Phase};

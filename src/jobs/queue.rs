@@ -52,7 +52,15 @@ impl Drop for Slot<'_> {
 
 impl JobQueue {
     pub fn new(capacity: usize) -> JobQueue {
-        JobQueue { inner: Mutex::new(Inner { items: VecDeque::new(), reserved: 0, closed: false }), ready: Condvar::new(), capacity }
+        JobQueue {
+            inner: Mutex::new(Inner {
+                items: VecDeque::new(),
+                reserved: 0,
+                closed: false,
+            }),
+            ready: Condvar::new(),
+            capacity,
+        }
     }
 
     fn lock(&self) -> MutexGuard<'_, Inner> {
@@ -63,10 +71,15 @@ impl JobQueue {
     pub fn reserve(&self) -> Result<Slot<'_>, QueueFull> {
         let mut g = self.lock();
         if g.items.len() + g.reserved >= self.capacity {
-            return Err(QueueFull { capacity: self.capacity });
+            return Err(QueueFull {
+                capacity: self.capacity,
+            });
         }
         g.reserved += 1;
-        Ok(Slot { queue: self, used: false })
+        Ok(Slot {
+            queue: self,
+            used: false,
+        })
     }
 
     /// Enqueue without the capacity check (recovery after a restart).

@@ -55,7 +55,10 @@ pub struct ResultFile {
 }
 
 pub enum RunOutcome {
-    Completed { files: Vec<ResultFile>, summary: serde_json::Value },
+    Completed {
+        files: Vec<ResultFile>,
+        summary: serde_json::Value,
+    },
     Canceled,
 }
 

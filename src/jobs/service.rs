@@ -43,16 +43,27 @@ pub(crate) struct Shared {
 
 impl Shared {
     pub fn token(&self, id: &str) -> CancellationToken {
-        self.tokens.lock().unwrap_or_else(|p| p.into_inner()).entry(id.to_string()).or_default().clone()
+        self.tokens
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .entry(id.to_string())
+            .or_default()
+            .clone()
     }
 
     /// Whether a worker may still be working on the job (it holds a token until it lets go).
     pub fn is_active(&self, id: &str) -> bool {
-        self.tokens.lock().unwrap_or_else(|p| p.into_inner()).contains_key(id)
+        self.tokens
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .contains_key(id)
     }
 
     pub fn forget_token(&self, id: &str) {
-        self.tokens.lock().unwrap_or_else(|p| p.into_inner()).remove(id);
+        self.tokens
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(id);
     }
 }
 
@@ -61,7 +72,10 @@ pub enum ServiceError {
     #[error("no job with id `{0}`")]
     NotFound(String),
     #[error("the queue is full ({capacity} jobs waiting); retry in {retry_after_secs} s")]
-    QueueFull { capacity: usize, retry_after_secs: u64 },
+    QueueFull {
+        capacity: usize,
+        retry_after_secs: u64,
+    },
     #[error("the job is {0}, not finished yet")]
     NotFinished(JobState),
     #[error("the job is already {0}")]
@@ -106,18 +120,31 @@ impl JobService {
             shutdown: CancellationToken::new(),
             health: watch::channel(vec![WorkerStatus::Starting; workers]).0,
         });
-        let recovered = shared.store.recover().map_err(|e| anyhow::anyhow!("recovering jobs: {e}"))?;
+        let recovered = shared
+            .store
+            .recover()
+            .map_err(|e| anyhow::anyhow!("recovering jobs: {e}"))?;
         if !recovered.is_empty() {
-            tracing::info!(jobs = recovered.len(), "re-queued jobs from the previous run");
+            tracing::info!(
+                jobs = recovered.len(),
+                "re-queued jobs from the previous run"
+            );
         }
         for id in recovered {
             shared.queue.push_unbounded(id);
         }
         let mut handles = Vec::new();
         for i in 0..workers {
-            handles.push(worker::spawn(i, shared.clone(), factory.clone()).context("starting a worker thread")?);
+            handles.push(
+                worker::spawn(i, shared.clone(), factory.clone())
+                    .context("starting a worker thread")?,
+            );
         }
-        Ok(Arc::new(JobService { shared, cfg, workers: Mutex::new(handles) }))
+        Ok(Arc::new(JobService {
+            shared,
+            cfg,
+            workers: Mutex::new(handles),
+        }))
     }
 
     pub fn store(&self) -> &Store {
@@ -158,10 +185,14 @@ impl JobService {
         }
         // Reserve first, so a full queue costs nothing and two racing submissions cannot both
         // take the last place.
-        let slot = self.shared.queue.reserve().map_err(|f| ServiceError::QueueFull {
-            capacity: f.capacity,
-            retry_after_secs: self.cfg.retry_after_secs,
-        })?;
+        let slot = self
+            .shared
+            .queue
+            .reserve()
+            .map_err(|f| ServiceError::QueueFull {
+                capacity: f.capacity,
+                retry_after_secs: self.cfg.retry_after_secs,
+            })?;
         let id = uuid::Uuid::new_v4().to_string();
         let inputs = self.shared.layout.inputs(&id);
         let write = || -> std::io::Result<()> {
@@ -174,7 +205,9 @@ impl JobService {
         };
         if let Err(e) = write() {
             let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
-            return Err(ServiceError::Storage(anyhow::anyhow!("storing the inputs: {e}")));
+            return Err(ServiceError::Storage(anyhow::anyhow!(
+                "storing the inputs: {e}"
+            )));
         }
         let rec = match self.shared.store.insert(&id, &job.spec) {
             Ok(r) => r,
@@ -194,7 +227,10 @@ impl JobService {
         let rec = self.shared.store.transition(
             id,
             JobState::Canceled,
-            TransitionUpdate { reason: Some("canceled by request".into()), ..Default::default() },
+            TransitionUpdate {
+                reason: Some("canceled by request".into()),
+                ..Default::default()
+            },
         )?;
         self.shared.token(id).cancel();
         if self.shared.queue.remove(id) {
@@ -206,7 +242,11 @@ impl JobService {
 
     /// Remove a finished job, its events and its files. Blocking: call off the runtime.
     pub fn delete(&self, id: &str) -> Result<(), ServiceError> {
-        let job = self.shared.store.get(id)?.ok_or_else(|| ServiceError::NotFound(id.into()))?;
+        let job = self
+            .shared
+            .store
+            .get(id)?
+            .ok_or_else(|| ServiceError::NotFound(id.into()))?;
         if !job.state.is_terminal() {
             return Err(ServiceError::NotFinished(job.state));
         }
@@ -289,7 +329,8 @@ impl JobService {
     pub fn shutdown(&self, grace: Duration) -> bool {
         self.begin_shutdown();
         let deadline = Instant::now() + grace;
-        let mut handles = std::mem::take(&mut *self.workers.lock().unwrap_or_else(|p| p.into_inner()));
+        let mut handles =
+            std::mem::take(&mut *self.workers.lock().unwrap_or_else(|p| p.into_inner()));
         while Instant::now() < deadline && handles.iter().any(|h| !h.is_finished()) {
             std::thread::sleep(Duration::from_millis(20));
         }

@@ -219,7 +219,10 @@ impl Defaults {
         let d: Defaults = serde_path_to_error::deserialize(v)
             .map_err(|e| anyhow::anyhow!("manifest `defaults.{}`: {}", e.path(), e.inner()))?;
         if !d.light_presets.contains_key(&d.light) {
-            anyhow::bail!("manifest `defaults.light` names the preset `{}`, which `light_presets` lacks", d.light);
+            anyhow::bail!(
+                "manifest `defaults.light` names the preset `{}`, which `light_presets` lacks",
+                d.light
+            );
         }
         if d.max_rules == 0 {
             anyhow::bail!("manifest `defaults.max_rules` is 0");
@@ -261,8 +264,14 @@ pub struct Normals {
 impl ResolvedSpec {
     /// Iterations of every stage that will run, for progress totals and ETAs.
     pub fn total_iterations(&self) -> u64 {
-        let projection = if self.prior == PriorKind::Gan { self.projection.iterations } else { 0 };
-        projection as u64 + self.transfer.iterations as u64 + self.refine.map_or(0, |r| r.iterations as u64)
+        let projection = if self.prior == PriorKind::Gan {
+            self.projection.iterations
+        } else {
+            0
+        };
+        projection as u64
+            + self.transfer.iterations as u64
+            + self.refine.map_or(0, |r| r.iterations as u64)
     }
 }
 
@@ -301,7 +310,11 @@ pub struct SpecError {
 
 impl SpecError {
     fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
-        SpecError { kind: SpecErrorKind::Invalid, field: field.into(), message: message.into() }
+        SpecError {
+            kind: SpecErrorKind::Invalid,
+            field: field.into(),
+            message: message.into(),
+        }
     }
 }
 
@@ -312,22 +325,43 @@ pub fn parse(json: &[u8]) -> Result<JobSpec, SpecError> {
     }
     // serde would also read a struct from a JSON array (positionally); a spec is an object.
     if json.iter().find(|b| !b.is_ascii_whitespace()) != Some(&b'{') {
-        let message = if std::str::from_utf8(json).is_err() { "is not UTF-8 text" } else { "must be a JSON object" };
+        let message = if std::str::from_utf8(json).is_err() {
+            "is not UTF-8 text"
+        } else {
+            "must be a JSON object"
+        };
         return Err(SpecError::invalid("spec", message));
     }
     let de = &mut serde_json::Deserializer::from_slice(json);
     let spec: JobSpec = serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
         // Segments serde could not name ("?") appear when the JSON itself is broken.
-        let path = path.split(".?").next().unwrap_or("").trim_start_matches('?').to_string();
-        let field = if path == "." || path.is_empty() { "spec".to_string() } else { format!("spec.{path}") };
+        let path = path
+            .split(".?")
+            .next()
+            .unwrap_or("")
+            .trim_start_matches('?')
+            .to_string();
+        let field = if path == "." || path.is_empty() {
+            "spec".to_string()
+        } else {
+            format!("spec.{path}")
+        };
         let inner = e.into_inner();
         if inner.is_syntax() || inner.is_eof() {
             return SpecError::invalid("spec", format!("is not valid JSON: {inner}"));
         }
         let message = strip_position(&inner.to_string());
-        let kind = if message.starts_with("unknown field") { SpecErrorKind::UnknownField } else { SpecErrorKind::Invalid };
-        SpecError { kind, field, message }
+        let kind = if message.starts_with("unknown field") {
+            SpecErrorKind::UnknownField
+        } else {
+            SpecErrorKind::Invalid
+        };
+        SpecError {
+            kind,
+            field,
+            message,
+        }
     })?;
     Ok(spec)
 }
@@ -352,18 +386,29 @@ pub fn resolve(
 
     let proj = spec.projection.clone().unwrap_or_default();
     let projection = ProjectionParams {
-        iterations: iterations("spec.projection.iterations", proj.iterations, defaults.projection.iterations)?,
+        iterations: iterations(
+            "spec.projection.iterations",
+            proj.iterations,
+            defaults.projection.iterations,
+        )?,
         lr: lr("spec.projection.lr", proj.lr, defaults.projection.lr)?,
         ..defaults.projection.clone()
     };
 
     let stage_defaults = match prior {
-        PriorKind::Gan => Stage { iterations: defaults.transfer.iterations, lr: defaults.transfer.lr },
+        PriorKind::Gan => Stage {
+            iterations: defaults.transfer.iterations,
+            lr: defaults.transfer.lr,
+        },
         PriorKind::Pixel => defaults.pixel,
     };
     let tr = spec.transfer.clone().unwrap_or_default();
     let transfer = TransferParams {
-        iterations: iterations("spec.transfer.iterations", tr.iterations, stage_defaults.iterations)?,
+        iterations: iterations(
+            "spec.transfer.iterations",
+            tr.iterations,
+            stage_defaults.iterations,
+        )?,
         lr: lr("spec.transfer.lr", tr.lr, stage_defaults.lr)?,
         betas: defaults.transfer.betas,
     };
@@ -371,7 +416,11 @@ pub fn resolve(
     let refine = match &spec.refine {
         None => None,
         Some(r) => Some(RefineParams {
-            iterations: iterations("spec.refine.iterations", r.iterations, defaults.refine.iterations)?,
+            iterations: iterations(
+                "spec.refine.iterations",
+                r.iterations,
+                defaults.refine.iterations,
+            )?,
             lr: lr("spec.refine.lr", r.lr, defaults.refine.lr)?,
             resolution: defaults.refine.resolution,
         }),
@@ -382,13 +431,19 @@ pub fn resolve(
 
     let preview_every = spec.preview_every.unwrap_or(defaults.preview_every);
     if preview_every > MAX_ITERATIONS {
-        return Err(SpecError::invalid("spec.preview_every", format!("must be between 0 and {MAX_ITERATIONS}")));
+        return Err(SpecError::invalid(
+            "spec.preview_every",
+            format!("must be between 0 and {MAX_ITERATIONS}"),
+        ));
     }
 
     let formats = match spec.outputs.as_ref().and_then(|o| o.formats.clone()) {
         None => vec![MapFormat::Png8],
         Some(list) if list.is_empty() => {
-            return Err(SpecError::invalid("spec.outputs.formats", "must name at least one of `png8`, `png16`, `exr`"))
+            return Err(SpecError::invalid(
+                "spec.outputs.formats",
+                "must name at least one of `png8`, `png16`, `exr`",
+            ))
         }
         Some(list) => {
             // Keep the user's order but drop repeats: each format is written once.
@@ -403,8 +458,16 @@ pub fn resolve(
     };
 
     let normals = Normals {
-        input: spec.normals.as_ref().and_then(|n| n.input).unwrap_or_default(),
-        output: spec.normals.as_ref().and_then(|n| n.output).unwrap_or_default(),
+        input: spec
+            .normals
+            .as_ref()
+            .and_then(|n| n.input)
+            .unwrap_or_default(),
+        output: spec
+            .normals
+            .as_ref()
+            .and_then(|n| n.output)
+            .unwrap_or_default(),
     };
 
     let (rules, num_targets) = resolve_rules(spec, defaults, inputs)?;
@@ -429,7 +492,10 @@ pub fn resolve(
 fn iterations(field: &str, given: Option<u32>, default: u32) -> Result<u32, SpecError> {
     let v = given.unwrap_or(default);
     if v > MAX_ITERATIONS {
-        return Err(SpecError::invalid(field, format!("{v} is out of range; use 0 to {MAX_ITERATIONS}")));
+        return Err(SpecError::invalid(
+            field,
+            format!("{v} is out of range; use 0 to {MAX_ITERATIONS}"),
+        ));
     }
     Ok(v)
 }
@@ -437,14 +503,20 @@ fn iterations(field: &str, given: Option<u32>, default: u32) -> Result<u32, Spec
 fn lr(field: &str, given: Option<f32>, default: f32) -> Result<f32, SpecError> {
     let v = given.unwrap_or(default);
     if !(v.is_finite() && v > 0.0 && v <= 1.0) {
-        return Err(SpecError::invalid(field, format!("{v} is out of range; a learning rate must be > 0 and <= 1")));
+        return Err(SpecError::invalid(
+            field,
+            format!("{v} is out of range; a learning rate must be > 0 and <= 1"),
+        ));
     }
     Ok(v)
 }
 
 fn weight(field: &str, v: f32) -> Result<f32, SpecError> {
     if !(v.is_finite() && v >= 0.0) {
-        return Err(SpecError::invalid(field, format!("{v} is out of range; weights must be finite and >= 0")));
+        return Err(SpecError::invalid(
+            field,
+            format!("{v} is out of range; weights must be finite and >= 0"),
+        ));
     }
     Ok(v)
 }
@@ -457,7 +529,11 @@ fn resolve_weights(spec: Option<&WeightsSpec>, d: &Weights) -> Result<Weights, S
             if list.len() != d.style_layers.len() {
                 return Err(SpecError::invalid(
                     "spec.weights.style_layers",
-                    format!("needs {} numbers, one per style slot of the bundle; got {}", d.style_layers.len(), list.len()),
+                    format!(
+                        "needs {} numbers, one per style slot of the bundle; got {}",
+                        d.style_layers.len(),
+                        list.len()
+                    ),
                 ));
             }
             for (i, &w) in list.iter().enumerate() {
@@ -470,7 +546,10 @@ fn resolve_weights(spec: Option<&WeightsSpec>, d: &Weights) -> Result<Weights, S
         style: weight("spec.weights.style", s.style.unwrap_or(d.style))?,
         content: weight("spec.weights.content", s.content.unwrap_or(d.content))?,
         style_layers,
-        normal_smoothness: weight("spec.weights.normal_smoothness", s.normal_smoothness.unwrap_or(d.normal_smoothness))?,
+        normal_smoothness: weight(
+            "spec.weights.normal_smoothness",
+            s.normal_smoothness.unwrap_or(d.normal_smoothness),
+        )?,
         reference: weight("spec.weights.reference", s.reference.unwrap_or(d.reference))?,
     })
 }
@@ -478,7 +557,13 @@ fn resolve_weights(spec: Option<&WeightsSpec>, d: &Weights) -> Result<Weights, S
 fn preset<'a>(defaults: &'a Defaults, name: &str, field: &str) -> Result<&'a Light, SpecError> {
     defaults.light_presets.get(name).ok_or_else(|| {
         let names: Vec<&str> = defaults.light_presets.keys().map(String::as_str).collect();
-        SpecError::invalid(field, format!("unknown light preset `{name}`; use one of {}", names.join(", ")))
+        SpecError::invalid(
+            field,
+            format!(
+                "unknown light preset `{name}`; use one of {}",
+                names.join(", ")
+            ),
+        )
     })
 }
 
@@ -524,35 +609,60 @@ fn resolve_light(spec: Option<&Value>, defaults: &Defaults) -> Result<Light, Spe
     };
     for (name, v) in [("position", light.position), ("camera", light.camera)] {
         if v.iter().any(|c| !c.is_finite()) {
-            return Err(SpecError::invalid(format!("spec.light.{name}"), "must be three finite numbers"));
+            return Err(SpecError::invalid(
+                format!("spec.light.{name}"),
+                "must be three finite numbers",
+            ));
         }
     }
     if light.kind == LightKind::Dir && light.position.iter().all(|&c| c == 0.0) {
-        return Err(SpecError::invalid("spec.light.position", "a directional light needs a non-zero direction"));
+        return Err(SpecError::invalid(
+            "spec.light.position",
+            "a directional light needs a non-zero direction",
+        ));
     }
     if light.power.iter().any(|p| !(p.is_finite() && *p >= 0.0)) {
-        return Err(SpecError::invalid("spec.light.power", "must be finite and >= 0"));
+        return Err(SpecError::invalid(
+            "spec.light.power",
+            "must be finite and >= 0",
+        ));
     }
     if !(light.size.is_finite() && light.size > 0.0) {
-        return Err(SpecError::invalid("spec.light.size", format!("{} is out of range; the plane size must be > 0", light.size)));
+        return Err(SpecError::invalid(
+            "spec.light.size",
+            format!("{} is out of range; the plane size must be > 0", light.size),
+        ));
     }
     Ok(light)
 }
 
 fn labels_list(set: &BTreeSet<u8>) -> String {
-    set.iter().map(|l| l.to_string()).collect::<Vec<_>>().join(", ")
+    set.iter()
+        .map(|l| l.to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// Rules from `rules` or the research `labels` form, checked against targets and masks.
-fn resolve_rules(spec: &JobSpec, defaults: &Defaults, inputs: &InputSummary) -> Result<(Vec<Rule>, u32), SpecError> {
+fn resolve_rules(
+    spec: &JobSpec,
+    defaults: &Defaults,
+    inputs: &InputSummary,
+) -> Result<(Vec<Rule>, u32), SpecError> {
     if spec.rules.is_some() && spec.labels.is_some() {
-        return Err(SpecError::invalid("spec.labels", "give either `rules` or `labels` (the config.json form), not both"));
+        return Err(SpecError::invalid(
+            "spec.labels",
+            "give either `rules` or `labels` (the config.json form), not both",
+        ));
     }
     if let Some(n) = spec.num_targets {
         if n != inputs.num_targets {
             return Err(SpecError::invalid(
                 "spec.num_targets",
-                format!("says {n} target(s) but {} target image(s) were uploaded", inputs.num_targets),
+                format!(
+                    "says {n} target(s) but {} target image(s) were uploaded",
+                    inputs.num_targets
+                ),
             ));
         }
     }
@@ -566,9 +676,19 @@ fn resolve_rules(spec: &JobSpec, defaults: &Defaults, inputs: &InputSummary) -> 
     if let Some(labels) = &spec.labels {
         for (key, &(target, target_label)) in labels {
             let material_label: u8 = key.trim().parse().map_err(|_| {
-                SpecError::invalid(format!("spec.labels.{key}"), "keys must be material label values 0 to 255")
+                SpecError::invalid(
+                    format!("spec.labels.{key}"),
+                    "keys must be material label values 0 to 255",
+                )
             })?;
-            rules.push((format!("spec.labels.{key}"), Rule { material_label, target, target_label }));
+            rules.push((
+                format!("spec.labels.{key}"),
+                Rule {
+                    material_label,
+                    target,
+                    target_label,
+                },
+            ));
         }
     }
 
@@ -578,7 +698,10 @@ fn resolve_rules(spec: &JobSpec, defaults: &Defaults, inputs: &InputSummary) -> 
             let field = if inputs.material_labels.is_some() {
                 "material_mask".to_string()
             } else {
-                format!("target_mask{}", inputs.target_labels.keys().next().copied().unwrap_or(0))
+                format!(
+                    "target_mask{}",
+                    inputs.target_labels.keys().next().copied().unwrap_or(0)
+                )
             };
             return Err(SpecError::invalid(
                 field,
@@ -595,29 +718,45 @@ fn resolve_rules(spec: &JobSpec, defaults: &Defaults, inputs: &InputSummary) -> 
     }
 
     if rules.len() > defaults.max_rules as usize {
-        let field = if spec.rules.is_some() { "spec.rules" } else { "spec.labels" };
+        let field = if spec.rules.is_some() {
+            "spec.rules"
+        } else {
+            "spec.labels"
+        };
         return Err(SpecError::invalid(
             field,
-            format!("{} rules given; this bundle supports at most {}", rules.len(), defaults.max_rules),
+            format!(
+                "{} rules given; this bundle supports at most {}",
+                rules.len(),
+                defaults.max_rules
+            ),
         ));
     }
     let material_labels = inputs.material_labels.as_ref().ok_or_else(|| SpecError {
         kind: SpecErrorKind::MissingInput,
         field: "material_mask".into(),
-        message: "the spec has rules, so a material_mask (label map of the material) must be uploaded".into(),
+        message:
+            "the spec has rules, so a material_mask (label map of the material) must be uploaded"
+                .into(),
     })?;
     let mut used_material_labels = BTreeSet::new();
     for (prefix, r) in &rules {
         if r.target >= inputs.num_targets {
             return Err(SpecError::invalid(
                 format!("{prefix}.target"),
-                format!("names target {} but only {} target(s) were uploaded (indices start at 0)", r.target, inputs.num_targets),
+                format!(
+                    "names target {} but only {} target(s) were uploaded (indices start at 0)",
+                    r.target, inputs.num_targets
+                ),
             ));
         }
         if !used_material_labels.insert(r.material_label) {
             return Err(SpecError::invalid(
                 format!("{prefix}.material_label"),
-                format!("material label {} appears in more than one rule", r.material_label),
+                format!(
+                    "material label {} appears in more than one rule",
+                    r.material_label
+                ),
             ));
         }
         if !material_labels.contains(&r.material_label) {
@@ -630,11 +769,17 @@ fn resolve_rules(spec: &JobSpec, defaults: &Defaults, inputs: &InputSummary) -> 
                 ),
             ));
         }
-        let target_labels = inputs.target_labels.get(&r.target).ok_or_else(|| SpecError {
-            kind: SpecErrorKind::MissingInput,
-            field: format!("target_mask{}", r.target),
-            message: format!("a rule uses target {}, so target_mask{} must be uploaded", r.target, r.target),
-        })?;
+        let target_labels = inputs
+            .target_labels
+            .get(&r.target)
+            .ok_or_else(|| SpecError {
+                kind: SpecErrorKind::MissingInput,
+                field: format!("target_mask{}", r.target),
+                message: format!(
+                    "a rule uses target {}, so target_mask{} must be uploaded",
+                    r.target, r.target
+                ),
+            })?;
         if !target_labels.contains(&r.target_label) {
             return Err(SpecError::invalid(
                 format!("{prefix}.target_label"),
@@ -647,7 +792,10 @@ fn resolve_rules(spec: &JobSpec, defaults: &Defaults, inputs: &InputSummary) -> 
             ));
         }
     }
-    Ok((rules.into_iter().map(|(_, r)| r).collect(), inputs.num_targets))
+    Ok((
+        rules.into_iter().map(|(_, r)| r).collect(),
+        inputs.num_targets,
+    ))
 }
 
 #[cfg(test)]
@@ -662,12 +810,15 @@ mod tests {
             "weights": {"style": 1.0, "content": 1.0, "style_layers": [5,5,5,0.5,5,5,5,5], "normal_smoothness": 0.1, "reference": 0.1},
             "light": "point", "loss": "wasserstein", "prior": "gan", "preview_every": 50, "max_rules": 4,
             "light_presets": {"point": {"kind":"point","position":[0,0,25],"camera":[0,0,25],"power":[3300,3300,3300],"size":30},
-                              "dir": {"kind":"dir","position":[0,0,1],"camera":[0,0,2],"power":[3.14159,3.14159,3.14159],"size":1}}}});
+                              "dir": {"kind":"dir","position":[0,0,1],"camera":[0,0,2],"power":[3.0, 3.0, 3.0],"size":1}}}});
         Defaults::from_manifest(&manifest).unwrap()
     }
 
     fn one_target() -> InputSummary {
-        InputSummary { num_targets: 1, ..Default::default() }
+        InputSummary {
+            num_targets: 1,
+            ..Default::default()
+        }
     }
 
     fn resolve_json(json: &str, inputs: &InputSummary) -> Result<ResolvedSpec, SpecError> {
@@ -698,7 +849,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(r.transfer.lr, 0.004);
-        assert_eq!(r.transfer.iterations, 500, "pixel prior takes its iterations from defaults.pixel");
+        assert_eq!(
+            r.transfer.iterations, 500,
+            "pixel prior takes its iterations from defaults.pixel"
+        );
         assert_eq!(r.refine.unwrap().resolution, 256);
         assert_eq!(r.light.power, [2.0; 3]);
         assert_eq!(r.light.camera, [0.0, 0.0, 2.0]);
@@ -712,25 +866,44 @@ mod tests {
         let cases = [
             (r#"{"transfer": {"lr": 2}}"#, "spec.transfer.lr"),
             (r#"{"transfer": {"lr": 0}}"#, "spec.transfer.lr"),
-            (r#"{"projection": {"iterations": 100001}}"#, "spec.projection.iterations"),
-            (r#"{"projection": {"iterations": -1}}"#, "spec.projection.iterations"),
-            (r#"{"weights": {"style_layers": [1, 2]}}"#, "spec.weights.style_layers"),
+            (
+                r#"{"projection": {"iterations": 100001}}"#,
+                "spec.projection.iterations",
+            ),
+            (
+                r#"{"projection": {"iterations": -1}}"#,
+                "spec.projection.iterations",
+            ),
+            (
+                r#"{"weights": {"style_layers": [1, 2]}}"#,
+                "spec.weights.style_layers",
+            ),
             (r#"{"weights": {"content": -1}}"#, "spec.weights.content"),
             (r#"{"light": {"size": 0}}"#, "spec.light.size"),
             (r#"{"light": {"power": "x"}}"#, "spec.light.power"),
             (r#"{"light": "spot"}"#, "spec.light"),
             (r#"{"loss": "l2"}"#, "spec.loss"),
-            (r#"{"outputs": {"formats": ["tiff"]}}"#, "spec.outputs.formats[0]"),
+            (
+                r#"{"outputs": {"formats": ["tiff"]}}"#,
+                "spec.outputs.formats[0]",
+            ),
             (r#"{"num_targets": 2}"#, "spec.num_targets"),
-            (r#"{"rules": [{"material_label": 0, "target": 0, "target_label": 0}]}"#, "material_mask"),
+            (
+                r#"{"rules": [{"material_label": 0, "target": 0, "target_label": 0}]}"#,
+                "material_mask",
+            ),
             (r#"[1]"#, "spec"),
         ];
         for (json, field) in cases {
             let e = resolve_json(json, &one_target()).unwrap_err();
             assert_eq!(e.field, field, "{json}: {e}");
         }
-        let e = resolve_json(r#"{"transfer": {"lr": 0.1, "steps": 3}}"#, &one_target()).unwrap_err();
-        assert_eq!((e.kind, e.field.as_str()), (SpecErrorKind::UnknownField, "spec.transfer.steps"));
+        let e =
+            resolve_json(r#"{"transfer": {"lr": 0.1, "steps": 3}}"#, &one_target()).unwrap_err();
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            (SpecErrorKind::UnknownField, "spec.transfer.steps")
+        );
     }
 
     #[test]
@@ -740,26 +913,53 @@ mod tests {
             material_labels: Some([0, 255].into()),
             target_labels: [(0, [0].into()), (1, [0, 128].into())].into(),
         };
-        let ok = resolve_json(r#"{"labels": {"0": [0, 0], "255": [1, 128]}, "num_targets": 2}"#, &inputs).unwrap();
+        let ok = resolve_json(
+            r#"{"labels": {"0": [0, 0], "255": [1, 128]}, "num_targets": 2}"#,
+            &inputs,
+        )
+        .unwrap();
         assert_eq!(ok.rules.len(), 2);
-        assert_eq!(ok.rules[1], Rule { material_label: 255, target: 1, target_label: 128 });
+        assert_eq!(
+            ok.rules[1],
+            Rule {
+                material_label: 255,
+                target: 1,
+                target_label: 128
+            }
+        );
 
         let e = resolve_json(r#"{"labels": {"0": [0, 9]}}"#, &inputs).unwrap_err();
         assert_eq!(e.field, "spec.labels.0.target_label");
-        let e = resolve_json(r#"{"rules": [{"material_label": 7, "target": 0, "target_label": 0}]}"#, &inputs).unwrap_err();
+        let e = resolve_json(
+            r#"{"rules": [{"material_label": 7, "target": 0, "target_label": 0}]}"#,
+            &inputs,
+        )
+        .unwrap_err();
         assert_eq!(e.field, "spec.rules[0].material_label");
-        let e = resolve_json(r#"{"rules": [{"material_label": 0, "target": 2, "target_label": 0}]}"#, &inputs).unwrap_err();
+        let e = resolve_json(
+            r#"{"rules": [{"material_label": 0, "target": 2, "target_label": 0}]}"#,
+            &inputs,
+        )
+        .unwrap_err();
         assert_eq!(e.field, "spec.rules[0].target");
         let e = resolve_json("{}", &inputs).unwrap_err();
         assert_eq!(e.field, "material_mask");
-        let five: Vec<String> =
-            (0..5).map(|i| format!(r#"{{"material_label": {i}, "target": 0, "target_label": 0}}"#)).collect();
-        let e = resolve_json(&format!(r#"{{"rules": [{}]}}"#, five.join(",")), &inputs).unwrap_err();
+        let five: Vec<String> = (0..5)
+            .map(|i| format!(r#"{{"material_label": {i}, "target": 0, "target_label": 0}}"#))
+            .collect();
+        let e =
+            resolve_json(&format!(r#"{{"rules": [{}]}}"#, five.join(",")), &inputs).unwrap_err();
         assert_eq!(e.field, "spec.rules");
 
-        let no_target_mask = InputSummary { target_labels: BTreeMap::new(), ..inputs.clone() };
+        let no_target_mask = InputSummary {
+            target_labels: BTreeMap::new(),
+            ..inputs.clone()
+        };
         let e = resolve_json(r#"{"labels": {"0": [1, 0]}}"#, &no_target_mask).unwrap_err();
-        assert_eq!((e.kind, e.field.as_str()), (SpecErrorKind::MissingInput, "target_mask1"));
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            (SpecErrorKind::MissingInput, "target_mask1")
+        );
     }
 
     #[test]

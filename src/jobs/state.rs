@@ -14,12 +14,20 @@ pub enum JobState {
 }
 
 impl JobState {
-    pub const ALL: [JobState; 5] =
-        [JobState::Queued, JobState::Running, JobState::Succeeded, JobState::Failed, JobState::Canceled];
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Canceled,
+    ];
 
     /// True for succeeded, failed and canceled: nothing will happen to the job any more.
     pub fn is_terminal(self) -> bool {
-        matches!(self, JobState::Succeeded | JobState::Failed | JobState::Canceled)
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Canceled
+        )
     }
 
     /// The name used in JSON, in the database and in query strings.
@@ -47,8 +55,13 @@ impl JobState {
         use JobState::*;
         let ok = matches!(
             (self, to),
-            (Queued, Running) | (Queued, Canceled) | (Queued, Failed)
-                | (Running, Succeeded) | (Running, Failed) | (Running, Canceled) | (Running, Queued)
+            (Queued, Running)
+                | (Queued, Canceled)
+                | (Queued, Failed)
+                | (Running, Succeeded)
+                | (Running, Failed)
+                | (Running, Canceled)
+                | (Running, Queued)
         );
         if ok {
             Ok(to)
@@ -91,8 +104,14 @@ pub enum Phase {
 }
 
 impl Phase {
-    pub const ALL: [Phase; 6] =
-        [Phase::Queued, Phase::Projection, Phase::Transfer, Phase::Refine, Phase::Writing, Phase::Done];
+    pub const ALL: [Phase; 6] = [
+        Phase::Queued,
+        Phase::Projection,
+        Phase::Transfer,
+        Phase::Refine,
+        Phase::Writing,
+        Phase::Done,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -143,8 +162,14 @@ mod tests {
 
     #[test]
     fn cancel_only_before_the_end() {
-        assert_eq!(JobState::Queued.transition(JobState::Canceled), Ok(JobState::Canceled));
-        assert_eq!(JobState::Running.transition(JobState::Canceled), Ok(JobState::Canceled));
+        assert_eq!(
+            JobState::Queued.transition(JobState::Canceled),
+            Ok(JobState::Canceled)
+        );
+        assert_eq!(
+            JobState::Running.transition(JobState::Canceled),
+            Ok(JobState::Canceled)
+        );
         assert!(JobState::Queued.transition(JobState::Succeeded).is_err());
     }
 }

@@ -93,7 +93,12 @@ pub enum EventKind {
 }
 
 impl EventKind {
-    pub const ALL: [EventKind; 4] = [EventKind::State, EventKind::Progress, EventKind::Preview, EventKind::End];
+    pub const ALL: [EventKind; 4] = [
+        EventKind::State,
+        EventKind::Progress,
+        EventKind::Preview,
+        EventKind::End,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -105,7 +110,10 @@ impl EventKind {
     }
 
     fn parse(s: &str) -> EventKind {
-        EventKind::ALL.into_iter().find(|k| k.as_str() == s).unwrap_or(EventKind::State)
+        EventKind::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .unwrap_or(EventKind::State)
     }
 }
 
@@ -153,7 +161,8 @@ pub fn now_ms() -> i64 {
 pub fn rfc3339(ms: i64) -> String {
     let t = time::OffsetDateTime::from_unix_timestamp_nanos(ms as i128 * 1_000_000)
         .unwrap_or(time::OffsetDateTime::UNIX_EPOCH);
-    t.format(&time::format_description::well_known::Rfc3339).unwrap_or_default()
+    t.format(&time::format_description::well_known::Rfc3339)
+        .unwrap_or_default()
 }
 
 /// The job database. Queries are short and indexed, so one connection behind a mutex is plenty;
@@ -165,16 +174,22 @@ pub struct Store {
 
 impl Store {
     pub fn open(path: &Path) -> anyhow::Result<Store> {
-        let conn = Connection::open(path).with_context(|| format!("opening the job database {}", path.display()))?;
+        let conn = Connection::open(path)
+            .with_context(|| format!("opening the job database {}", path.display()))?;
         // WAL: readers never wait for the writer, and a kill -9 loses at most the transaction in
         // flight. NORMAL sync is durable against process crashes (power loss may drop the last
         // commits, which only costs a re-run of some iterations).
         conn.pragma_update(None, "journal_mode", "WAL")?;
         conn.pragma_update(None, "synchronous", "NORMAL")?;
         conn.busy_timeout(std::time::Duration::from_secs(5))?;
-        conn.execute_batch(SCHEMA).context("creating the job tables")?;
-        let last: i64 = conn.query_row("SELECT COALESCE(MAX(id), 0) FROM events", [], |r| r.get(0))?;
-        Ok(Store { conn: Mutex::new(conn), last_event: watch::channel(last).0 })
+        conn.execute_batch(SCHEMA)
+            .context("creating the job tables")?;
+        let last: i64 =
+            conn.query_row("SELECT COALESCE(MAX(id), 0) FROM events", [], |r| r.get(0))?;
+        Ok(Store {
+            conn: Mutex::new(conn),
+            last_event: watch::channel(last).0,
+        })
     }
 
     fn conn(&self) -> MutexGuard<'_, Connection> {
@@ -211,7 +226,13 @@ impl Store {
             "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?5)",
             params![id, JobState::Queued.as_str(), Phase::Queued.as_str(), spec_json, now],
         )?;
-        let ev = append(&tx, id, EventKind::State, json!({"state": "queued", "phase": "queued"}), now)?;
+        let ev = append(
+            &tx,
+            id,
+            EventKind::State,
+            json!({"state": "queued", "phase": "queued"}),
+            now,
+        )?;
         tx.commit()?;
         drop(conn);
         self.notify(Some(ev));
@@ -221,19 +242,31 @@ impl Store {
     pub fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
         let conn = self.conn();
         let rec = conn
-            .query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], from_row)
+            .query_row(
+                &format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"),
+                [id],
+                from_row,
+            )
             .optional()?;
         rec.transpose().map_err(StoreError::Db)
     }
 
     /// Jobs newest first, optionally of one state, strictly older than `before_seq`.
-    pub fn list(&self, state: Option<JobState>, before_seq: Option<i64>, limit: u32) -> Result<Vec<JobRecord>, StoreError> {
+    pub fn list(
+        &self,
+        state: Option<JobState>,
+        before_seq: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<JobRecord>, StoreError> {
         let conn = self.conn();
         let mut stmt = conn.prepare(&format!(
             "SELECT {COLUMNS} FROM jobs WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR seq < ?2) \
              ORDER BY seq DESC LIMIT ?3"
         ))?;
-        let rows = stmt.query_map(params![state.map(|s| s.as_str()), before_seq, limit], from_row)?;
+        let rows = stmt.query_map(
+            params![state.map(|s| s.as_str()), before_seq, limit],
+            from_row,
+        )?;
         let mut out = Vec::new();
         for r in rows {
             out.push(r??);
@@ -243,21 +276,29 @@ impl Store {
 
     /// Change a job's state through `JobState::transition`, atomically with its side fields and
     /// its events (`state`, plus `end` when the new state is terminal).
-    pub fn transition(&self, id: &str, to: JobState, update: TransitionUpdate) -> Result<JobRecord, StoreError> {
+    pub fn transition(
+        &self,
+        id: &str,
+        to: JobState,
+        update: TransitionUpdate,
+    ) -> Result<JobRecord, StoreError> {
         let now = now_ms();
         let mut conn = self.conn();
         let tx = conn.transaction()?;
-        let current: Option<String> =
-            tx.query_row("SELECT state FROM jobs WHERE id = ?1", [id], |r| r.get(0)).optional()?;
+        let current: Option<String> = tx
+            .query_row("SELECT state FROM jobs WHERE id = ?1", [id], |r| r.get(0))
+            .optional()?;
         let current = current.ok_or_else(|| StoreError::NotFound(id.into()))?;
-        let from = JobState::parse(&current).ok_or_else(|| anyhow::anyhow!("unknown state `{current}` in the database"))?;
+        let from = JobState::parse(&current)
+            .ok_or_else(|| anyhow::anyhow!("unknown state `{current}` in the database"))?;
         from.transition(to)?;
 
         let phase = update.phase.unwrap_or(match to {
             JobState::Queued => Phase::Queued,
             JobState::Succeeded => Phase::Done,
             _ => {
-                let p: String = tx.query_row("SELECT phase FROM jobs WHERE id = ?1", [id], |r| r.get(0))?;
+                let p: String =
+                    tx.query_row("SELECT phase FROM jobs WHERE id = ?1", [id], |r| r.get(0))?;
                 Phase::parse(&p).unwrap_or(Phase::Queued)
             }
         });
@@ -272,14 +313,23 @@ impl Store {
             params![id, to.as_str(), phase.as_str(), now, to.is_terminal()],
         )?;
         if let Some(e) = &update.error {
-            tx.execute("UPDATE jobs SET error_code = ?2, error_message = ?3 WHERE id = ?1", params![id, e.code, e.message])?;
+            tx.execute(
+                "UPDATE jobs SET error_code = ?2, error_message = ?3 WHERE id = ?1",
+                params![id, e.code, e.message],
+            )?;
         }
         if let Some(files) = &update.files {
             let files = serde_json::to_string(files).map_err(anyhow::Error::from)?;
-            tx.execute("UPDATE jobs SET files = ?2 WHERE id = ?1", params![id, files])?;
+            tx.execute(
+                "UPDATE jobs SET files = ?2 WHERE id = ?1",
+                params![id, files],
+            )?;
         }
         if let Some(summary) = &update.summary {
-            tx.execute("UPDATE jobs SET summary = ?2 WHERE id = ?1", params![id, summary.to_string()])?;
+            tx.execute(
+                "UPDATE jobs SET summary = ?2 WHERE id = ?1",
+                params![id, summary.to_string()],
+            )?;
         }
         let mut data = json!({"state": to.as_str(), "phase": phase.as_str()});
         if let Some(reason) = &update.reason {
@@ -301,9 +351,16 @@ impl Store {
 
     /// Record progress of a running job; with `event`, also append a progress event. Returns
     /// false (and writes nothing) when the job is no longer running, e.g. just canceled.
-    pub fn progress(&self, id: &str, p: &Progress, eta_secs: Option<f64>, event: bool) -> Result<bool, StoreError> {
+    pub fn progress(
+        &self,
+        id: &str,
+        p: &Progress,
+        eta_secs: Option<f64>,
+        event: bool,
+    ) -> Result<bool, StoreError> {
         let now = now_ms();
-        let losses = serde_json::to_string(&finite_losses(&p.losses)).map_err(anyhow::Error::from)?;
+        let losses =
+            serde_json::to_string(&finite_losses(&p.losses)).map_err(anyhow::Error::from)?;
         let mut conn = self.conn();
         let tx = conn.transaction()?;
         let n = tx.execute(
@@ -331,12 +388,22 @@ impl Store {
     }
 
     /// Append an event with no state change (previews), only while the job runs.
-    pub fn event_if_running(&self, id: &str, kind: EventKind, data: Value) -> Result<bool, StoreError> {
+    pub fn event_if_running(
+        &self,
+        id: &str,
+        kind: EventKind,
+        data: Value,
+    ) -> Result<bool, StoreError> {
         let now = now_ms();
         let mut conn = self.conn();
         let tx = conn.transaction()?;
-        let running: Option<i64> =
-            tx.query_row("SELECT 1 FROM jobs WHERE id = ?1 AND state = 'running'", [id], |r| r.get(0)).optional()?;
+        let running: Option<i64> = tx
+            .query_row(
+                "SELECT 1 FROM jobs WHERE id = ?1 AND state = 'running'",
+                [id],
+                |r| r.get(0),
+            )
+            .optional()?;
         let ev = match running {
             Some(_) => Some(append(&tx, id, kind, data, now)?),
             None => None,
@@ -348,7 +415,12 @@ impl Store {
     }
 
     /// Events of a job with id greater than `after`, oldest first.
-    pub fn events_after(&self, job_id: &str, after: i64, limit: u32) -> Result<Vec<EventRecord>, StoreError> {
+    pub fn events_after(
+        &self,
+        job_id: &str,
+        after: i64,
+        limit: u32,
+    ) -> Result<Vec<EventRecord>, StoreError> {
         let conn = self.conn();
         let mut stmt = conn.prepare(
             "SELECT id, job_id, kind, data, created_ms FROM events WHERE job_id = ?1 AND id > ?2 ORDER BY id LIMIT ?3",
@@ -365,11 +437,19 @@ impl Store {
         for row in rows {
             let (id, job_id, kind, data, created) = row?;
             let kind = EventKind::parse(&kind);
-            let mut body = json!({"id": id, "job_id": job_id, "kind": kind.as_str(), "at": rfc3339(created)});
-            if let (Some(obj), Ok(Value::Object(fields))) = (body.as_object_mut(), serde_json::from_str::<Value>(&data)) {
+            let mut body =
+                json!({"id": id, "job_id": job_id, "kind": kind.as_str(), "at": rfc3339(created)});
+            if let (Some(obj), Ok(Value::Object(fields))) =
+                (body.as_object_mut(), serde_json::from_str::<Value>(&data))
+            {
                 obj.extend(fields);
             }
-            out.push(EventRecord { id, job_id, kind, data: body });
+            out.push(EventRecord {
+                id,
+                job_id,
+                kind,
+                data: body,
+            });
         }
         Ok(out)
     }
@@ -379,20 +459,30 @@ impl Store {
     pub fn recover(&self) -> Result<Vec<String>, StoreError> {
         let running: Vec<String> = {
             let conn = self.conn();
-            let mut stmt = conn.prepare("SELECT id FROM jobs WHERE state = 'running' ORDER BY seq")?;
-            let ids = stmt.query_map([], |r| r.get(0))?.collect::<Result<Vec<String>, _>>()?;
+            let mut stmt =
+                conn.prepare("SELECT id FROM jobs WHERE state = 'running' ORDER BY seq")?;
+            let ids = stmt
+                .query_map([], |r| r.get(0))?
+                .collect::<Result<Vec<String>, _>>()?;
             ids
         };
         for id in &running {
             self.transition(
                 id,
                 JobState::Queued,
-                TransitionUpdate { reason: Some("the server restarted; the job resumes from its checkpoint".into()), ..Default::default() },
+                TransitionUpdate {
+                    reason: Some(
+                        "the server restarted; the job resumes from its checkpoint".into(),
+                    ),
+                    ..Default::default()
+                },
             )?;
         }
         let conn = self.conn();
         let mut stmt = conn.prepare("SELECT id FROM jobs WHERE state = 'queued' ORDER BY seq")?;
-        let ids = stmt.query_map([], |r| r.get(0))?.collect::<Result<Vec<String>, _>>()?;
+        let ids = stmt
+            .query_map([], |r| r.get(0))?
+            .collect::<Result<Vec<String>, _>>()?;
         Ok(ids)
     }
 
@@ -402,7 +492,9 @@ impl Store {
         let mut stmt = conn.prepare(
             "SELECT id FROM jobs WHERE state IN ('succeeded', 'failed', 'canceled') AND finished_ms < ?1 ORDER BY seq",
         )?;
-        let ids = stmt.query_map([before_ms], |r| r.get(0))?.collect::<Result<Vec<String>, _>>()?;
+        let ids = stmt
+            .query_map([before_ms], |r| r.get(0))?
+            .collect::<Result<Vec<String>, _>>()?;
         Ok(ids)
     }
 
@@ -419,10 +511,19 @@ impl Store {
 
 /// JSON has no NaN or infinity: such loss values are dropped rather than breaking the body.
 fn finite_losses(l: &BTreeMap<String, f32>) -> BTreeMap<String, f32> {
-    l.iter().filter(|(_, v)| v.is_finite()).map(|(k, v)| (k.clone(), *v)).collect()
+    l.iter()
+        .filter(|(_, v)| v.is_finite())
+        .map(|(k, v)| (k.clone(), *v))
+        .collect()
 }
 
-fn append(tx: &rusqlite::Transaction<'_>, job_id: &str, kind: EventKind, data: Value, now: i64) -> rusqlite::Result<i64> {
+fn append(
+    tx: &rusqlite::Transaction<'_>,
+    job_id: &str,
+    kind: EventKind,
+    data: Value,
+    now: i64,
+) -> rusqlite::Result<i64> {
     tx.execute(
         "INSERT INTO events (job_id, kind, data, created_ms) VALUES (?1, ?2, ?3, ?4)",
         params![job_id, kind.as_str(), data.to_string(), now],
@@ -430,7 +531,8 @@ fn append(tx: &rusqlite::Transaction<'_>, job_id: &str, kind: EventKind, data: V
     Ok(tx.last_insert_rowid())
 }
 
-const COLUMNS: &str = "seq, id, state, phase, iteration, total, losses, eta_secs, spec, error_code, error_message, \
+const COLUMNS: &str =
+    "seq, id, state, phase, iteration, total, losses, eta_secs, spec, error_code, error_message, \
                        files, summary, attempts, created_ms, started_ms, finished_ms, updated_ms";
 
 /// Row -> record; the outer error is SQLite's, the inner one a column we cannot interpret.
@@ -444,19 +546,26 @@ fn from_row(r: &Row<'_>) -> rusqlite::Result<anyhow::Result<JobRecord>> {
     let error_message: Option<String> = r.get(10)?;
     let files: String = r.get(11)?;
     let summary: Option<String> = r.get(12)?;
-    let (seq, iteration, total, eta_secs, attempts) = (r.get(0)?, r.get(4)?, r.get(5)?, r.get(7)?, r.get(13)?);
-    let (created_ms, started_ms, finished_ms, updated_ms) = (r.get(14)?, r.get(15)?, r.get(16)?, r.get(17)?);
+    let (seq, iteration, total, eta_secs, attempts) =
+        (r.get(0)?, r.get(4)?, r.get(5)?, r.get(7)?, r.get(13)?);
+    let (created_ms, started_ms, finished_ms, updated_ms) =
+        (r.get(14)?, r.get(15)?, r.get(16)?, r.get(17)?);
     Ok((|| {
         Ok(JobRecord {
             seq,
-            state: JobState::parse(&state).with_context(|| format!("job {id}: unknown state `{state}`"))?,
-            phase: Phase::parse(&phase).with_context(|| format!("job {id}: unknown phase `{phase}`"))?,
+            state: JobState::parse(&state)
+                .with_context(|| format!("job {id}: unknown state `{state}`"))?,
+            phase: Phase::parse(&phase)
+                .with_context(|| format!("job {id}: unknown phase `{phase}`"))?,
             iteration,
             total,
             losses: serde_json::from_str(&losses).with_context(|| format!("job {id}: losses"))?,
             eta_secs,
             spec: serde_json::from_str(&spec).with_context(|| format!("job {id}: spec"))?,
-            error: error_code.map(|code| JobError { code, message: error_message.unwrap_or_default() }),
+            error: error_code.map(|code| JobError {
+                code,
+                message: error_message.unwrap_or_default(),
+            }),
             files: serde_json::from_str(&files).with_context(|| format!("job {id}: files"))?,
             summary: summary.and_then(|s| serde_json::from_str(&s).ok()),
             attempts,

@@ -40,8 +40,14 @@ impl WorkerStatus {
     }
 }
 
-pub(crate) fn spawn(index: usize, shared: Arc<Shared>, factory: RunnerFactory) -> std::io::Result<std::thread::JoinHandle<()>> {
-    std::thread::Builder::new().name(format!("worker-{index}")).spawn(move || worker_main(index, &shared, &factory))
+pub(crate) fn spawn(
+    index: usize,
+    shared: Arc<Shared>,
+    factory: RunnerFactory,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    std::thread::Builder::new()
+        .name(format!("worker-{index}"))
+        .spawn(move || worker_main(index, &shared, &factory))
 }
 
 fn set_status(shared: &Shared, index: usize, status: WorkerStatus) {
@@ -61,19 +67,33 @@ fn build(index: usize, shared: &Shared, factory: &RunnerFactory) -> Option<Box<d
         }
         Ok(Err(e)) => {
             tracing::error!(worker = index, "the job runner could not be built: {e:#}");
-            set_status(shared, index, WorkerStatus::Failed { error: format!("{e:#}") });
+            set_status(
+                shared,
+                index,
+                WorkerStatus::Failed {
+                    error: format!("{e:#}"),
+                },
+            );
             None
         }
         Err(_) => {
             tracing::error!(worker = index, "building the job runner panicked");
-            set_status(shared, index, WorkerStatus::Failed { error: "building the job runner panicked".into() });
+            set_status(
+                shared,
+                index,
+                WorkerStatus::Failed {
+                    error: "building the job runner panicked".into(),
+                },
+            );
             None
         }
     }
 }
 
 fn worker_main(index: usize, shared: &Shared, factory: &RunnerFactory) {
-    let Some(mut runner) = build(index, shared, factory) else { return };
+    let Some(mut runner) = build(index, shared, factory) else {
+        return;
+    };
     while let Some(id) = shared.queue.pop() {
         set_status(shared, index, WorkerStatus::Busy { job_id: id.clone() });
         let span = tracing::info_span!("job", id = %id, worker = index);
@@ -106,7 +126,10 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
         return true; // canceled while waiting
     }
     let token = shared.token(id);
-    if let Err(e) = shared.store.transition(id, JobState::Running, TransitionUpdate::default()) {
+    if let Err(e) = shared
+        .store
+        .transition(id, JobState::Running, TransitionUpdate::default())
+    {
         tracing::info!("not started: {e}");
         return true;
     }
@@ -119,7 +142,12 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
         checkpoint_path: shared.layout.checkpoint(id),
     };
     if let Err(e) = std::fs::create_dir_all(&ctx.output_dir) {
-        fail(shared, id, "storage_error", format!("cannot create the output directory: {e}"));
+        fail(
+            shared,
+            id,
+            "storage_error",
+            format!("cannot create the output directory: {e}"),
+        );
         return true;
     }
     let ctl = Control::new(shared, id, token.clone(), &job.spec);
@@ -129,7 +157,11 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
     let mut healthy = true;
     match outcome {
         Ok(Ok(RunOutcome::Completed { files, summary })) => {
-            let update = TransitionUpdate { files: Some(files), summary: Some(summary), ..Default::default() };
+            let update = TransitionUpdate {
+                files: Some(files),
+                summary: Some(summary),
+                ..Default::default()
+            };
             match shared.store.transition(id, JobState::Succeeded, update) {
                 Ok(_) => tracing::info!(seconds = elapsed, "job succeeded"),
                 // Canceled at the last moment: the cancel won, the outputs stay unlisted.
@@ -153,7 +185,12 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
                 .or_else(|| panic.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "unknown panic".into());
             tracing::error!("the runner panicked: {what}");
-            fail(shared, id, "internal_error", format!("the engine crashed on this job ({what})"));
+            fail(
+                shared,
+                id,
+                "internal_error",
+                format!("the engine crashed on this job ({what})"),
+            );
             healthy = false;
         }
     }
@@ -168,8 +205,18 @@ fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
         return;
     }
     if shared.shutdown.is_cancelled() {
-        let reason = Some("the server is shutting down; the job resumes from its checkpoint at the next start".into());
-        if let Err(e) = shared.store.transition(id, JobState::Queued, TransitionUpdate { reason, ..Default::default() }) {
+        let reason = Some(
+            "the server is shutting down; the job resumes from its checkpoint at the next start"
+                .into(),
+        );
+        if let Err(e) = shared.store.transition(
+            id,
+            JobState::Queued,
+            TransitionUpdate {
+                reason,
+                ..Default::default()
+            },
+        ) {
             tracing::warn!("could not re-queue the interrupted job: {e}");
         } else {
             tracing::info!("job interrupted by shutdown, re-queued");
@@ -178,11 +225,24 @@ fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
     }
     // The runner gave up by itself without being asked: record that as a cancel.
     let reason = Some("the engine stopped the job".into());
-    let _ = shared.store.transition(id, JobState::Canceled, TransitionUpdate { reason, ..Default::default() });
+    let _ = shared.store.transition(
+        id,
+        JobState::Canceled,
+        TransitionUpdate {
+            reason,
+            ..Default::default()
+        },
+    );
 }
 
 fn fail(shared: &Shared, id: &str, code: &str, message: String) {
-    let update = TransitionUpdate { error: Some(JobError { code: code.into(), message }), ..Default::default() };
+    let update = TransitionUpdate {
+        error: Some(JobError {
+            code: code.into(),
+            message,
+        }),
+        ..Default::default()
+    };
     if let Err(e) = shared.store.transition(id, JobState::Failed, update) {
         tracing::info!("failure not recorded: {e}");
     }
@@ -217,8 +277,19 @@ impl<'a> Control<'a> {
         if let Some(r) = spec.refine {
             plan.push((Phase::Refine, r.iterations));
         }
-        let clock = Clock { last_write: None, phase: None, phase_start: (Instant::now(), 0), seconds_per_iteration: None };
-        Control { shared, id, token, plan, clock: Mutex::new(clock) }
+        let clock = Clock {
+            last_write: None,
+            phase: None,
+            phase_start: (Instant::now(), 0),
+            seconds_per_iteration: None,
+        };
+        Control {
+            shared,
+            id,
+            token,
+            plan,
+            clock: Mutex::new(clock),
+        }
     }
 
     fn eta(&self, clock: &Clock, p: &Progress) -> Option<f64> {
@@ -250,7 +321,9 @@ impl JobControl for Control<'_> {
             c.seconds_per_iteration = Some(secs / (p.iteration - c.phase_start.1) as f64);
         }
         // Phase boundaries are always reported; in between, at most one write per interval.
-        let due = c.last_write.is_none_or(|t| now.duration_since(t) >= PROGRESS_INTERVAL);
+        let due = c
+            .last_write
+            .is_none_or(|t| now.duration_since(t) >= PROGRESS_INTERVAL);
         if !(phase_changed || p.iteration >= p.total || due) {
             return;
         }
@@ -264,7 +337,11 @@ impl JobControl for Control<'_> {
 
     fn preview_ready(&self, file: &str) {
         let data = json!({"file": file, "url": format!("/jobs/{}/files/{}", self.id, file)});
-        if let Err(e) = self.shared.store.event_if_running(self.id, EventKind::Preview, data) {
+        if let Err(e) = self
+            .shared
+            .store
+            .event_if_running(self.id, EventKind::Preview, data)
+        {
             tracing::warn!("preview event not recorded: {e}");
         }
     }

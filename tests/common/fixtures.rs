@@ -12,7 +12,9 @@ fn encode(img: DynamicImage, format: ImageFormat) -> Vec<u8> {
 
 /// An 8-bit RGB PNG with a smooth pattern.
 pub fn png_rgb(w: u32, h: u32) -> Vec<u8> {
-    let img = ImageBuffer::from_fn(w, h, |x, y| Rgb([(x * 255 / w.max(1)) as u8, (y * 255 / h.max(1)) as u8, 128]));
+    let img = ImageBuffer::from_fn(w, h, |x, y| {
+        Rgb([(x * 255 / w.max(1)) as u8, (y * 255 / h.max(1)) as u8, 128])
+    });
     encode(DynamicImage::ImageRgb8(img), ImageFormat::Png)
 }
 
@@ -34,7 +36,13 @@ pub fn png_noise(w: u32, h: u32) -> Vec<u8> {
 
 /// A JPEG photo-like target.
 pub fn jpeg(w: u32, h: u32) -> Vec<u8> {
-    let img = ImageBuffer::from_fn(w, h, |x, y| Rgb([((x + y) % 256) as u8, (x * 3 % 256) as u8, (y * 5 % 256) as u8]));
+    let img = ImageBuffer::from_fn(w, h, |x, y| {
+        Rgb([
+            ((x + y) % 256) as u8,
+            (x * 3 % 256) as u8,
+            (y * 5 % 256) as u8,
+        ])
+    });
     encode(DynamicImage::ImageRgb8(img), ImageFormat::Jpeg)
 }
 
@@ -68,7 +76,11 @@ fn crc32(data: &[u8]) -> u32 {
     for &byte in data {
         crc ^= byte as u32;
         for _ in 0..8 {
-            crc = if crc & 1 != 0 { (crc >> 1) ^ 0xEDB8_8320 } else { crc >> 1 };
+            crc = if crc & 1 != 0 {
+                (crc >> 1) ^ 0xEDB8_8320
+            } else {
+                crc >> 1
+            };
         }
     }
     !crc
@@ -91,7 +103,11 @@ pub fn png_declaring(w: u32, h: u32) -> Vec<u8> {
     ihdr.extend(h.to_be_bytes());
     ihdr.extend([8, 2, 0, 0, 0]); // 8-bit RGB
     chunk(&mut out, b"IHDR", &ihdr);
-    chunk(&mut out, b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]);
+    chunk(
+        &mut out,
+        b"IDAT",
+        &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01],
+    );
     chunk(&mut out, b"IEND", &[]);
     out
 }
@@ -105,11 +121,20 @@ pub struct Form {
 
 impl Form {
     pub fn new() -> Form {
-        Form { boundary: "----mt-test-boundary-7d3f".into(), body: Vec::new() }
+        Form {
+            boundary: "----mt-test-boundary-7d3f".into(),
+            body: Vec::new(),
+        }
     }
 
     pub fn text(mut self, name: &str, value: &str) -> Form {
-        self.body.extend(format!("--{}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n", self.boundary).as_bytes());
+        self.body.extend(
+            format!(
+                "--{}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n",
+                self.boundary
+            )
+            .as_bytes(),
+        );
         self.body.extend(value.as_bytes());
         self.body.extend(b"\r\n");
         self
@@ -134,7 +159,8 @@ impl Form {
 
     /// The finished body (with the closing boundary).
     pub fn finish(mut self) -> (String, Vec<u8>) {
-        self.body.extend(format!("--{}--\r\n", self.boundary).as_bytes());
+        self.body
+            .extend(format!("--{}--\r\n", self.boundary).as_bytes());
         (self.content_type(), self.body)
     }
 
@@ -146,5 +172,8 @@ impl Form {
 
 /// A minimal valid submission: one small target and an albedo, with `spec`.
 pub fn simple_form(spec: &str) -> Form {
-    Form::new().text("spec", spec).file("albedo", "albedo.png", &png_rgb(16, 16)).file("target", "t.jpg", &jpeg(16, 16))
+    Form::new()
+        .text("spec", spec)
+        .file("albedo", "albedo.png", &png_rgb(16, 16))
+        .file("target", "t.jpg", &jpeg(16, 16))
 }

@@ -11,7 +11,9 @@ use axum::http::{HeaderMap, Method, Request, StatusCode};
 use axum::Router;
 use http_body_util::BodyExt;
 use material_transfer::api::{self, AppState, Limits};
-use material_transfer::jobs::runner::{JobContext, JobControl, JobRunner, Progress, ResultFile, RunOutcome, RunnerFactory};
+use material_transfer::jobs::runner::{
+    JobContext, JobControl, JobRunner, Progress, ResultFile, RunOutcome, RunnerFactory,
+};
 use material_transfer::jobs::{Defaults, JobService, Phase, ServiceConfig};
 use material_transfer::material::DecodeLimits;
 use serde_json::{json, Value};
@@ -32,7 +34,7 @@ pub fn manifest() -> Value {
             "light": "point", "loss": "wasserstein", "prior": "gan", "preview_every": 2, "max_rules": 4,
             "light_presets": {
                 "point": {"kind": "point", "position": [0, 0, 25], "camera": [0, 0, 25], "power": [3300, 3300, 3300], "size": 30},
-                "dir": {"kind": "dir", "position": [0, 0, 1], "camera": [0, 0, 2], "power": [3.14159, 3.14159, 3.14159], "size": 1}
+                "dir": {"kind": "dir", "position": [0, 0, 1], "camera": [0, 0, 2], "power": [3.0, 3.0, 3.0], "size": 1}
             }
         }
     })
@@ -63,7 +65,11 @@ impl Gate {
             if stop() {
                 return false;
             }
-            g = self.cv.wait_timeout(g, Duration::from_millis(10)).unwrap().0;
+            g = self
+                .cv
+                .wait_timeout(g, Duration::from_millis(10))
+                .unwrap()
+                .0;
         }
         true
     }
@@ -100,7 +106,9 @@ pub fn fake_factory(script: Arc<Script>) -> RunnerFactory {
         if let Some(e) = script.factory_error.lock().unwrap().clone() {
             anyhow::bail!("{e}");
         }
-        Ok(Box::new(FakeRunner { script: script.clone() }) as Box<dyn JobRunner>)
+        Ok(Box::new(FakeRunner {
+            script: script.clone(),
+        }) as Box<dyn JobRunner>)
     })
 }
 
@@ -111,10 +119,19 @@ impl JobRunner for FakeRunner {
     fn run(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> anyhow::Result<RunOutcome> {
         let s = &self.script;
         s.runs.fetch_add(1, Ordering::SeqCst);
-        anyhow::ensure!(ctx.input_dir.join("target0").is_file(), "no target0 in the inputs");
-        let start: u32 = std::fs::read_to_string(&ctx.checkpoint_path).ok().and_then(|t| t.trim().parse().ok()).unwrap_or(0);
+        anyhow::ensure!(
+            ctx.input_dir.join("target0").is_file(),
+            "no target0 in the inputs"
+        );
+        let start: u32 = std::fs::read_to_string(&ctx.checkpoint_path)
+            .ok()
+            .and_then(|t| t.trim().parse().ok())
+            .unwrap_or(0);
         s.resumed_from.lock().unwrap().push(start);
-        let stages = [(Phase::Projection, ctx.spec.projection.iterations), (Phase::Transfer, ctx.spec.transfer.iterations)];
+        let stages = [
+            (Phase::Projection, ctx.spec.projection.iterations),
+            (Phase::Transfer, ctx.spec.transfer.iterations),
+        ];
         let mut done = 0u32;
         for (phase, n) in stages {
             for i in 1..=n {
@@ -133,14 +150,26 @@ impl JobRunner for FakeRunner {
                 if *s.panic.lock().unwrap() && phase == Phase::Transfer {
                     panic!("fake runner panics as asked");
                 }
-                let losses: BTreeMap<String, f32> = [("loss".to_string(), 1.0 / done as f32), ("style".to_string(), 0.5)].into();
-                ctl.progress(&Progress { phase, iteration: i, total: n, losses });
+                let losses: BTreeMap<String, f32> = [
+                    ("loss".to_string(), 1.0 / done as f32),
+                    ("style".to_string(), 0.5),
+                ]
+                .into();
+                ctl.progress(&Progress {
+                    phase,
+                    iteration: i,
+                    total: n,
+                    losses,
+                });
                 // File writes are slow on some disks (milliseconds): checkpoint only before
                 // waiting at a closed gate and every 50 iterations.
-                if s.gate.is_closed() || done % 50 == 0 {
+                if s.gate.is_closed() || done.is_multiple_of(50) {
                     std::fs::write(&ctx.checkpoint_path, done.to_string())?;
                 }
-                if phase == Phase::Transfer && ctx.spec.preview_every > 0 && i % ctx.spec.preview_every == 0 {
+                if phase == Phase::Transfer
+                    && ctx.spec.preview_every > 0
+                    && i % ctx.spec.preview_every == 0
+                {
                     let name = format!("previews/transfer_{i:04}.png");
                     std::fs::create_dir_all(ctx.output_dir.join("previews"))?;
                     std::fs::write(ctx.output_dir.join(&name), super::fixtures::png_rgb(4, 4))?;
@@ -148,7 +177,10 @@ impl JobRunner for FakeRunner {
                 }
                 // A closed gate holds the job after this iteration (progress and checkpoint
                 // written), until it is opened or the job is canceled.
-                if !s.gate.pass(|| ctl.is_canceled() && !*s.ignore_cancel.lock().unwrap()) {
+                if !s
+                    .gate
+                    .pass(|| ctl.is_canceled() && !*s.ignore_cancel.lock().unwrap())
+                {
                     s.cancels_seen.fetch_add(1, Ordering::SeqCst);
                     return Ok(RunOutcome::Canceled);
                 }
@@ -157,13 +189,29 @@ impl JobRunner for FakeRunner {
         if *s.fail.lock().unwrap() {
             anyhow::bail!("fake runner fails as asked");
         }
-        ctl.progress(&Progress { phase: Phase::Writing, iteration: 0, total: 1, losses: BTreeMap::new() });
-        std::fs::write(ctx.output_dir.join("albedo.png"), super::fixtures::png_rgb(8, 8))?;
+        ctl.progress(&Progress {
+            phase: Phase::Writing,
+            iteration: 0,
+            total: 1,
+            losses: BTreeMap::new(),
+        });
+        std::fs::write(
+            ctx.output_dir.join("albedo.png"),
+            super::fixtures::png_rgb(8, 8),
+        )?;
         std::fs::write(ctx.output_dir.join("report.json"), br#"{"ok": true}"#)?;
         Ok(RunOutcome::Completed {
             files: vec![
-                ResultFile { name: "albedo.png".into(), media_type: "image/png".into(), kind: "map".into() },
-                ResultFile { name: "report.json".into(), media_type: "application/json".into(), kind: "report".into() },
+                ResultFile {
+                    name: "albedo.png".into(),
+                    media_type: "image/png".into(),
+                    kind: "map".into(),
+                },
+                ResultFile {
+                    name: "report.json".into(),
+                    media_type: "application/json".into(),
+                    kind: "report".into(),
+                },
             ],
             summary: json!({"resumed_from": start, "iterations": done}),
         })
@@ -184,7 +232,10 @@ impl Default for Options {
             workers: 1,
             queue_capacity: 16,
             max_upload_bytes: 8 * 1024 * 1024,
-            decode: DecodeLimits { max_pixels: 4096 * 4096, max_dimension: 8192 },
+            decode: DecodeLimits {
+                max_pixels: 4096 * 4096,
+                max_dimension: 8192,
+            },
             job_ttl: None,
         }
     }
@@ -206,11 +257,21 @@ impl TestApp {
 
     /// Start (again) on an existing data dir: the restart of a server.
     pub fn in_dir(dir: tempfile::TempDir, opts: Options, script: Arc<Script>) -> TestApp {
-        let service = JobService::start(config(dir.path(), &opts), fake_factory(script.clone())).unwrap();
+        let service =
+            JobService::start(config(dir.path(), &opts), fake_factory(script.clone())).unwrap();
         let defaults = Defaults::from_manifest(&manifest()).unwrap();
-        let limits = Limits { max_upload_bytes: opts.max_upload_bytes, decode: opts.decode };
-        let state = AppState::new(service.clone(), manifest(), defaults, limits).with_keep_alive(Duration::from_secs(1));
-        TestApp { router: api::router(state), service, script, dir }
+        let limits = Limits {
+            max_upload_bytes: opts.max_upload_bytes,
+            decode: opts.decode,
+        };
+        let state = AppState::new(service.clone(), manifest(), defaults, limits)
+            .with_keep_alive(Duration::from_secs(1));
+        TestApp {
+            router: api::router(state),
+            service,
+            script,
+            dir,
+        }
     }
 
     pub async fn send(&self, req: Request<Body>) -> Reply {
@@ -218,15 +279,27 @@ impl TestApp {
         let status = resp.status();
         let headers = resp.headers().clone();
         let body = resp.into_body().collect().await.unwrap().to_bytes();
-        Reply { status, headers, body }
+        Reply {
+            status,
+            headers,
+            body,
+        }
     }
 
     pub async fn get(&self, path: &str) -> Reply {
-        self.send(Request::get(path).body(Body::empty()).unwrap()).await
+        self.send(Request::get(path).body(Body::empty()).unwrap())
+            .await
     }
 
     pub async fn request(&self, method: Method, path: &str) -> Reply {
-        self.send(Request::builder().method(method).uri(path).body(Body::empty()).unwrap()).await
+        self.send(
+            Request::builder()
+                .method(method)
+                .uri(path)
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await
     }
 
     /// POST /jobs with a multipart form (with Content-Length, as curl sends it).
@@ -235,7 +308,12 @@ impl TestApp {
         self.post_body(&ct, body, true).await
     }
 
-    pub async fn post_body(&self, content_type: &str, body: Vec<u8>, content_length: bool) -> Reply {
+    pub async fn post_body(
+        &self,
+        content_type: &str,
+        body: Vec<u8>,
+        content_length: bool,
+    ) -> Reply {
         let mut req = Request::post("/jobs").header("content-type", content_type);
         if content_length {
             req = req.header("content-length", body.len());
@@ -258,7 +336,10 @@ impl TestApp {
             if done(&job) {
                 return job;
             }
-            assert!(Instant::now() < deadline, "timed out waiting for job {id}: {job}");
+            assert!(
+                Instant::now() < deadline,
+                "timed out waiting for job {id}: {job}"
+            );
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
     }
@@ -286,7 +367,8 @@ pub struct Reply {
 
 impl Reply {
     pub fn json(&self) -> Value {
-        serde_json::from_slice(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}), status {}: {}", self.status, self.text()))
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|e| panic!("not JSON ({e}), status {}: {}", self.status, self.text()))
     }
 
     pub fn text(&self) -> String {
@@ -301,7 +383,10 @@ impl Reply {
         assert!(v["message"].as_str().is_some_and(|m| !m.is_empty()), "{v}");
         if let Some(f) = field {
             assert_eq!(v["field"], f, "{v}");
-            assert!(v["message"].as_str().unwrap().contains(f), "the message should name {f}: {v}");
+            assert!(
+                v["message"].as_str().unwrap().contains(f),
+                "the message should name {f}: {v}"
+            );
         }
         v
     }
@@ -322,7 +407,11 @@ pub fn parse_sse(text: &str) -> Vec<(i64, String, Value)> {
             }
         }
         if let Some(id) = id {
-            out.push((id, event, serde_json::from_str(&data).unwrap_or(Value::Null)));
+            out.push((
+                id,
+                event,
+                serde_json::from_str(&data).unwrap_or(Value::Null),
+            ));
         }
     }
     out

@@ -19,7 +19,10 @@ pub fn tiny_bundle() -> Option<PathBuf> {
     if dir.join("manifest.json").is_file() {
         Some(dir)
     } else {
-        eprintln!("skipping: {} has no manifest.json yet (build it with `make bundles`)", dir.display());
+        eprintln!(
+            "skipping: {} has no manifest.json yet (build it with `make bundles`)",
+            dir.display()
+        );
         None
     }
 }
@@ -47,11 +50,18 @@ impl Server {
 
     /// Start on an existing data dir (to test restarts).
     pub fn start_in(bundle: &Path, data_dir: &Path, extra: &[&str]) -> Server {
-        Server::spawn(bundle, data_dir, extra, tempfile::tempdir().expect("temp dir"))
+        Server::spawn(
+            bundle,
+            data_dir,
+            extra,
+            tempfile::tempdir().expect("temp dir"),
+        )
     }
 
     fn spawn(bundle: &Path, data_dir: &Path, extra: &[&str], scratch: tempfile::TempDir) -> Server {
-        let log = scratch.path().join(format!("server-{}.log", std::process::id()));
+        let log = scratch
+            .path()
+            .join(format!("server-{}.log", std::process::id()));
         let log_file = std::fs::File::create(&log).expect("log file");
         let mut child = Command::new(env!("CARGO_BIN_EXE_material-transfer"))
             .arg("serve")
@@ -59,7 +69,14 @@ impl Server {
             .arg(bundle)
             .arg("--data-dir")
             .arg(data_dir)
-            .args(["--bind", "127.0.0.1:0", "--workers", "1", "--intra-threads", "1"])
+            .args([
+                "--bind",
+                "127.0.0.1:0",
+                "--workers",
+                "1",
+                "--intra-threads",
+                "1",
+            ])
             .args(extra)
             .env("RUST_LOG", "info")
             .stdin(Stdio::null())
@@ -83,11 +100,17 @@ impl Server {
                 break addr;
             }
             if let Ok(Some(status)) = child.try_wait() {
-                panic!("the server exited ({status}) before listening:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+                panic!(
+                    "the server exited ({status}) before listening:\n{}",
+                    std::fs::read_to_string(&log).unwrap_or_default()
+                );
             }
             if Instant::now() > deadline {
                 let _ = child.kill();
-                panic!("the server did not print `listening on` in time:\n{}", std::fs::read_to_string(&log).unwrap_or_default());
+                panic!(
+                    "the server did not print `listening on` in time:\n{}",
+                    std::fs::read_to_string(&log).unwrap_or_default()
+                );
             }
         };
         Server {
@@ -132,7 +155,10 @@ impl Server {
             .arg(self.url(path))
             .output()
             .expect("running curl (is it installed?)");
-        let status = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap_or(0);
+        let status = String::from_utf8_lossy(&out.stdout)
+            .trim()
+            .parse()
+            .unwrap_or(0);
         let headers = std::fs::read_to_string(&header_file).unwrap_or_default();
         let headers = headers
             .lines()
@@ -148,7 +174,12 @@ impl Server {
     }
 
     /// Poll `GET path` until `done(json)` or the deadline; returns the last JSON.
-    pub fn poll_json(&self, path: &str, timeout: Duration, done: impl Fn(&serde_json::Value) -> bool) -> serde_json::Value {
+    pub fn poll_json(
+        &self,
+        path: &str,
+        timeout: Duration,
+        done: impl Fn(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
         let deadline = Instant::now() + timeout;
         loop {
             let r = self.curl(&[], path);
@@ -157,7 +188,10 @@ impl Server {
                 return v;
             }
             if Instant::now() > deadline {
-                panic!("timed out polling {path}; last answer {v}\nserver log:\n{}", self.log());
+                panic!(
+                    "timed out polling {path}; last answer {v}\nserver log:\n{}",
+                    self.log()
+                );
             }
             std::thread::sleep(Duration::from_millis(100));
         }
@@ -174,8 +208,12 @@ impl Server {
     /// SIGTERM and wait for the process to exit (graceful shutdown); returns whether it exited
     /// within the timeout with success.
     pub fn terminate(&mut self, timeout: Duration) -> bool {
-        let Some(mut c) = self.child.take() else { return true };
-        let _ = Command::new("kill").args(["-TERM", &c.id().to_string()]).status();
+        let Some(mut c) = self.child.take() else {
+            return true;
+        };
+        let _ = Command::new("kill")
+            .args(["-TERM", &c.id().to_string()])
+            .status();
         let deadline = Instant::now() + timeout;
         loop {
             if let Ok(Some(status)) = c.try_wait() {
@@ -210,20 +248,36 @@ pub struct Curl {
 impl Curl {
     pub fn json(&self) -> serde_json::Value {
         serde_json::from_slice(&self.body).unwrap_or_else(|e| {
-            panic!("not JSON ({e}), status {}: {}\n{}", self.status, String::from_utf8_lossy(&self.body), self.stderr)
+            panic!(
+                "not JSON ({e}), status {}: {}\n{}",
+                self.status,
+                String::from_utf8_lossy(&self.body),
+                self.stderr
+            )
         })
     }
 
     pub fn header(&self, name: &str) -> Option<&str> {
         let name = name.to_ascii_lowercase();
-        self.headers.iter().rev().find(|(k, _)| *k == name).map(|(_, v)| v.as_str())
+        self.headers
+            .iter()
+            .rev()
+            .find(|(k, _)| *k == name)
+            .map(|(_, v)| v.as_str())
     }
 
     /// Assert an error answer with this status and code; returns the body.
     pub fn expect_error(&self, status: u16, code: &str) -> serde_json::Value {
         let v = self.json();
-        assert_eq!((self.status, v["code"].as_str().unwrap_or("")), (status, code), "body: {v}");
-        assert!(v["message"].as_str().is_some_and(|m| !m.is_empty()), "no message: {v}");
+        assert_eq!(
+            (self.status, v["code"].as_str().unwrap_or("")),
+            (status, code),
+            "body: {v}"
+        );
+        assert!(
+            v["message"].as_str().is_some_and(|m| !m.is_empty()),
+            "no message: {v}"
+        );
         v
     }
 }
