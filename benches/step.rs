@@ -8,7 +8,7 @@
 //!
 //! Options: --runs N (10) --warmup N (2) --threads T (2, ORT intra-op threads per worker)
 //! --workers K (1; K workers step concurrently, each with its own sessions) --pipeline
-//! (prefetch the next step's style inputs during the run) --opt-level 0..3 (3) --no-spin
+//! (prefetch the next step's style inputs during the run) --opt-level 0..3 (3) --spin / --no-spin
 //! --reference-style (the style side as before issue 5) --no-mem-pattern --profile PREFIX (ORT profile) --dump DIR (write the first step's inputs for
 //! the PyTorch reference) --label TEXT --seed S.
 
@@ -61,6 +61,7 @@ fn parse() -> anyhow::Result<Args> {
             "--reference-style" => a.reference_style = true,
             "--opt-level" => a.tuning.opt_level = val()?.parse()?,
             "--no-spin" => a.tuning.spinning = false,
+            "--spin" => a.tuning.spinning = true,
             "--no-mem-pattern" => a.tuning.memory_pattern = false,
             "--profile" => a.tuning.profile = Some(PathBuf::from(val()?)),
             "--dump" => a.dump = Some(PathBuf::from(val()?)),

@@ -37,6 +37,7 @@ if [ "${QUICK:-0}" != 1 ] && [ ! -f "$RESEARCH/manifest.json" ]; then
   mv "$RESEARCH.tmp" "$RESEARCH"
 fi
 
+if [ -n "${STEP_EXE:-}" ]; then echo "$STEP_EXE" > "$OUT/step_exe"; else
 echo "bench: building the step bench (release)"
 cargo build --release --bench step --message-format=json 2>/dev/null \
   | "$PY" -c 'import sys,json
@@ -44,6 +45,7 @@ for l in sys.stdin:
     m=json.loads(l)
     if m.get("reason")=="compiler-artifact" and m.get("target",{}).get("name")=="step" and m.get("executable"): print(m["executable"])' \
   > "$OUT/step_exe"
+fi
 STEP=$(tail -1 "$OUT/step_exe")
 [ -x "$STEP" ] || { echo "bench: could not build benches/step.rs (cargo build --release --bench step)" >&2; exit 1; }
 
@@ -51,12 +53,12 @@ engine() { # label bundle step [extra args...]
   local label=$1 bundle=$2 step=$3; shift 3
   "$STEP" --bundle "$bundle" --step "$step" --runs "$RUNS" --warmup "$WARMUP" --threads "$THREADS" --label "$label" "$@" \
     | sed -n 's/^BENCH_JSON //p' | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); d["kind"]="engine"; print(json.dumps(d))' >> "$RESULTS"
-  tail -1 "$RESULTS" | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); print(f"  engine  {d[\"label\"]:<34} median {d[\"median_s\"]*1e3:8.1f} ms  (run {d[\"run_median_s\"]*1e3:.1f}, style {d[\"style_median_s\"]*1e3:.1f})  rss {d[\"peak_rss_kib\"]/1024:.0f} MiB")'
+  tail -1 "$RESULTS" | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); g=d.get; print("  engine  %-40s median %9.1f ms  (run %.1f, style %.1f)  rss %.0f MiB" % (g("label"), 1e3*g("median_s"), 1e3*g("run_median_s"), 1e3*g("style_median_s"), g("peak_rss_kib")/1024))'
 }
 torchref() { # label config inputs step
   (cd models && "$PY" -m mattransfer.bench torch --config "$2" --inputs "../$3" --step "$4" --runs "$RUNS" --warmup "$WARMUP" \
      --threads "$THREADS" --label "$1" --json "../$RESULTS" | sed -n 's/^BENCH_JSON //p' \
-     | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); print(f"  pytorch {d[\"label\"]:<34} median {d[\"median_s\"]*1e3:8.1f} ms  loss {d[\"first_loss\"]:.5g} (ORT {d[\"ort_loss\"]:.5g})  rss {d[\"peak_rss_kib\"]/1024:.0f} MiB")')
+     | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); g=d.get; print("  pytorch %-40s median %9.1f ms  loss %.5g (ORT %.5g)  rss %.0f MiB" % (g("label"), 1e3*g("median_s"), g("first_loss"), g("ort_loss"), g("peak_rss_kib")/1024))')
 }
 profile() { # label bundle graph inputs [runs]
   (cd models && "$PY" -m mattransfer.bench profile --bundle "../$2" --graph "$3" --inputs "../$4" --outdir "../$OUT" --runs "${5:-3}" \
@@ -97,10 +99,11 @@ if [ "${SKIP_OPT:-0}" != 1 ]; then
   engine "opt:engine defaults" "$BUNDLE" transfer
   engine "opt:graph optimisation level 1 (basic)" "$BUNDLE" transfer --opt-level 1
   engine "opt:graph optimisation level 2 (extended)" "$BUNDLE" transfer --opt-level 2
-  engine "opt:intra-op spinning off" "$BUNDLE" transfer --no-spin
+  engine "opt:intra-op spinning on (ORT default, the engine's before issue 5)" "$BUNDLE" transfer --spin
   engine "opt:memory pattern off" "$BUNDLE" transfer --no-mem-pattern
   engine "opt:pipelined style inputs" "$BUNDLE" transfer --pipeline
-  engine "opt:pipelined, spinning off" "$BUNDLE" transfer --pipeline --no-spin
+  engine "opt:pipelined, spinning on" "$BUNDLE" transfer --pipeline --spin
+  engine "opt:style side as before issue 5" "$BUNDLE" transfer --reference-style
 fi
 
 if [ "${SKIP_WORKERS:-0}" != 1 ]; then

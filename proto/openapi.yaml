@@ -120,6 +120,10 @@ paths:
       tags: [jobs]
       operationId: deleteJob
       summary: Delete a finished job with its events and files
+      description: |
+        Queued or running jobs give 409 `job_not_finished` (cancel them first). A job canceled
+        while running is deleted once its runner has stopped (the request waits up to 10 s for
+        that, then answers 409 `conflict`).
       responses:
         "204": {description: Deleted.}
         "404": {$ref: "#/components/responses/Error"}

@@ -88,7 +88,7 @@ fn context(bundle: &Bundle, root: &Path, spec_json: &str, masks: bool) -> JobCon
 }
 
 fn run(bundle: &Arc<Bundle>, ctx: &JobContext, ctl: &Recorder) -> RunOutcome {
-    let factory = runner_factory(bundle.clone(), 1).unwrap();
+    let factory = runner_factory(bundle.clone(), 1, Default::default()).unwrap();
     let mut runner = factory().unwrap();
     runner.run(ctx, ctl).unwrap()
 }

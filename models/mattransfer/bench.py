@@ -220,7 +220,7 @@ def cmd_report(args) -> str:
     out.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for label, e in eng.items():
         t = tor.get(label)
-        if e.get("workers", 1) != 1 or label.startswith("opt:"):
+        if e.get("workers", 1) != 1 or label.startswith(("opt:", "workers:", "ab:")):
             continue
         gfl = t["flops"] / 1e9 if t else float("nan")
         ratio = e["median_s"] / t["median_s"] if t else float("nan")

@@ -32,6 +32,9 @@ pub struct Limits {
     pub decode: DecodeLimits,
 }
 
+/// Submissions validated concurrently (see `Inner::decoding`).
+const DECODE_CONCURRENCY: usize = 2;
+
 /// What the handlers share.
 #[derive(Clone)]
 pub struct AppState {
@@ -45,6 +48,9 @@ struct Inner {
     manifest: serde_json::Value,
     limits: Limits,
     keep_alive: Duration,
+    /// Submissions decoded at the same time: each decode holds a whole image as f32, so a
+    /// burst of large uploads must not multiply that.
+    decoding: Arc<tokio::sync::Semaphore>,
 }
 
 impl AppState {
@@ -63,6 +69,7 @@ impl AppState {
                 manifest,
                 limits,
                 keep_alive: Duration::from_secs(15),
+                decoding: Arc::new(tokio::sync::Semaphore::new(DECODE_CONCURRENCY)),
             }),
         }
     }

@@ -27,7 +27,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     let manifest = bundle.manifest.clone();
     let threads = args.engine.threads_per_worker(args.workers);
-    let factory = match crate::engine::runner_factory(Arc::new(bundle), threads) {
+    let factory = match crate::engine::runner_factory(Arc::new(bundle), threads, args.engine.decode_limits()) {
         Ok(f) => f,
         Err(e) => {
             tracing::error!("the engine cannot run jobs: {e:#}");
@@ -41,6 +41,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             queue_capacity: args.queue_capacity,
             job_ttl: args.job_ttl(),
             retry_after_secs: args.retry_after_secs,
+            stop_wait: Duration::from_secs(10),
         },
         factory,
     )?;

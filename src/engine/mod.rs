@@ -16,10 +16,16 @@ use std::sync::Arc;
 pub use job::EngineRunner;
 
 use crate::jobs::runner::{JobRunner, RunnerFactory};
+use crate::material::DecodeLimits;
 use crate::runtime::Bundle;
 
 /// What each worker thread calls once to get its own runner (its own ORT sessions).
-pub fn runner_factory(bundle: Arc<Bundle>, intra_threads: usize) -> anyhow::Result<RunnerFactory> {
+/// `limits` are the decode limits the API validated uploads with, so a job it accepted decodes.
+pub fn runner_factory(bundle: Arc<Bundle>, intra_threads: usize, limits: DecodeLimits) -> anyhow::Result<RunnerFactory> {
     crate::runtime::ort_env::init()?;
-    Ok(Arc::new(move || Ok(Box::new(EngineRunner::new(bundle.clone(), intra_threads)?) as Box<dyn JobRunner>)))
+    Ok(Arc::new(move || {
+        let mut runner = EngineRunner::new(bundle.clone(), intra_threads)?;
+        runner.limits = limits;
+        Ok(Box::new(runner) as Box<dyn JobRunner>)
+    }))
 }

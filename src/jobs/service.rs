@@ -27,6 +27,9 @@ pub struct ServiceConfig {
     pub job_ttl: Option<Duration>,
     /// Seconds a client is told to wait when the queue is full.
     pub retry_after_secs: u64,
+    /// How long deleting a just-canceled job waits for its runner to stop (it checks every
+    /// iteration) before answering "still stopping".
+    pub stop_wait: Duration,
 }
 
 /// Everything the service shares with its worker threads.
@@ -250,9 +253,16 @@ impl JobService {
         if !job.state.is_terminal() {
             return Err(ServiceError::NotFinished(job.state));
         }
-        // A canceled job is terminal at once, but its runner may still be writing files.
-        if job.state == JobState::Canceled && self.shared.is_active(id) {
-            return Err(ServiceError::Stopping);
+        // A canceled job is terminal at once, but its runner may still be writing files: give
+        // it the time of an iteration or so to let go.
+        if job.state == JobState::Canceled {
+            let deadline = Instant::now() + self.cfg.stop_wait;
+            while self.shared.is_active(id) {
+                if Instant::now() >= deadline {
+                    return Err(ServiceError::Stopping);
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
         }
         self.shared.store.delete(id)?;
         self.remove_files(id);

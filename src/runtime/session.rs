@@ -52,7 +52,9 @@ pub struct SessionTuning {
     pub intra_threads: usize,
     /// 0 = disable all, 1 = basic, 2 = extended, 3 = all (layout) optimisations.
     pub opt_level: u8,
-    /// Let idle intra-op threads spin between parallel sections (ORT's default).
+    /// Let idle intra-op threads spin between parallel sections (ORT's default; off here: the
+    /// benchmark measured it 20-40% slower per step on a 2-core machine shared with other work
+    /// or other workers, docs/benchmark.md).
     pub spinning: bool,
     /// ORT's memory pattern planner (default on).
     pub memory_pattern: bool,
@@ -62,7 +64,7 @@ pub struct SessionTuning {
 
 impl SessionTuning {
     pub fn new(intra_threads: usize) -> SessionTuning {
-        SessionTuning { intra_threads: intra_threads.max(1), opt_level: 3, spinning: true, memory_pattern: true, profile: None }
+        SessionTuning { intra_threads: intra_threads.max(1), opt_level: 3, spinning: false, memory_pattern: true, profile: None }
     }
 }
 

@@ -356,6 +356,7 @@ pub fn config(dir: &Path, opts: &Options) -> ServiceConfig {
         queue_capacity: opts.queue_capacity,
         job_ttl: opts.job_ttl,
         retry_after_secs: 7,
+        stop_wait: Duration::from_millis(200),
     }
 }
 

@@ -1,0 +1,75 @@
+//! `material-transfer run` on a folder in the research layout (maps, target, masks, config.json) with the tiny bundle.
+
+mod common;
+
+use std::process::Command;
+
+use common::fixtures::{jpeg, mask, png_rgb};
+use common::tiny_bundle;
+
+#[test]
+fn run_a_research_layout_folder() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let folder = dir.path().join("brick");
+    std::fs::create_dir_all(&folder).unwrap();
+    std::fs::write(folder.join("albedo.png"), png_rgb(48, 48)).unwrap();
+    std::fs::write(folder.join("normal.png"), png_rgb(48, 48)).unwrap();
+    std::fs::write(folder.join("target.jpg"), jpeg(40, 40)).unwrap();
+    std::fs::write(folder.join("mat_mask.png"), mask(48, 48, 0, 255)).unwrap();
+    std::fs::write(folder.join("target_mask.png"), mask(40, 40, 255, 0)).unwrap();
+    std::fs::write(
+        folder.join("config.json"),
+        r#"{"num_targets": 1, "labels": {"0": [0, 255], "255": [0, 0]}}"#,
+    )
+    .unwrap();
+    let spec = dir.path().join("spec.json");
+    std::fs::write(&spec, r#"{"projection": {"iterations": 3}, "transfer": {"iterations": 3}, "preview_every": 0, "seed": 9}"#)
+        .unwrap();
+    let out = dir.path().join("out");
+    let run = Command::new(env!("CARGO_BIN_EXE_material-transfer"))
+        .args(["run", "--intra-threads", "1", "--bundle"])
+        .arg(&bundle)
+        .arg("--material")
+        .arg(&folder)
+        .arg("--spec")
+        .arg(&spec)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "run failed: {stderr}");
+    // stdout lists the files written.
+    let listed: Vec<String> = String::from_utf8_lossy(&run.stdout)
+        .lines()
+        .map(str::to_string)
+        .collect();
+    assert!(
+        listed.iter().any(|l| l.ends_with("albedo.png")),
+        "{listed:?}"
+    );
+    for l in &listed {
+        assert!(std::path::Path::new(l).is_file(), "{l} listed but missing");
+    }
+    assert!(
+        !out.join(".job").exists(),
+        "work files removed after success"
+    );
+
+    // A bad folder gives a clear error, not a panic.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let bad = Command::new(env!("CARGO_BIN_EXE_material-transfer"))
+        .args(["run", "--bundle"])
+        .arg(&bundle)
+        .arg("--material")
+        .arg(&empty)
+        .arg("--out")
+        .arg(dir.path().join("out2"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("no target photo"), "{stderr}");
+}
