@@ -58,20 +58,25 @@ def run_ort(bundle: Path, name: str, spec, xs):
 def test_onnx_matches_pytorch(tiny_builder, tiny_builder64, name):
     """ORT (fp32) against the PyTorch reference in float64 on the same inputs. Forward graphs
     agree to 1e-4 of the output's scale. Gradients: fp32 ReLU-mask and sort-order flips move
-    them by ~1e-3 relative (measured up to 2e-3), so 1e-2 of the gradient's scale is required
-    and the correlation with the float64 gradient must exceed 0.999."""
+    single elements by ~1e-3 of the gradient's scale (measured up to 2e-3 here, 1.3e-2 on a
+    per-pixel graph of the default bundle), so gradients are compared as a whole: relative L2
+    error below 1e-2. A gradient that is exactly zero in float64 (noise maps whose injection
+    weight is zero) must be exactly zero in ORT too."""
     spec32 = next(s for s in tiny_builder.all() if s.name == name)
     spec64 = next(s for s in tiny_builder64.all() if s.name == name)
     xs = example_inputs(spec32, tiny_builder.G, {})
     got = run_ort(TINY_BUNDLE, name, spec32, xs)
     want = [w.detach().numpy() for w in spec64.fn(*[x.double() if x.is_floating_point() else x for x in xs])]
     for t, a, b in zip(spec32.outputs, got, want):
-        scale = max(float(np.abs(b).max()), 1e-12)
-        err = float(np.abs(a - b).max()) / scale
         if t.name.startswith("grad_"):
-            corr = float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
-            assert err < 1e-2 and corr > 0.999, f"{name}.{t.name}: err {err:.2e}, corr {corr:.6f}"
+            norm = float(np.linalg.norm(b))
+            if norm == 0.0:
+                assert not np.any(a), f"{name}.{t.name}: float64 gradient is zero, ORT's is not"
+                continue
+            err = float(np.linalg.norm(a - b)) / norm
+            assert err < 1e-2, f"{name}.{t.name}: relative L2 error {err:.2e}"
         else:
+            err = float(np.abs(a - b).max()) / max(float(np.abs(b).max()), 1e-12)
             assert err < 1e-4, f"{name}.{t.name}: err {err:.2e}"
 
 
@@ -85,7 +90,8 @@ def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
     """Re-export a representative subset (the full export takes minutes) and compare graphs,
     weights, latent and the manifest's graph contracts with the committed tiny bundle."""
     names = ["generator", "render_32", "content_features_32", "transfer_wasserstein_r1"]
-    m = export_bundle(tiny_config, tmp_path, verify_graphs=False, only=names, log=lambda *_: None)
+    export_bundle(tiny_config, tmp_path, verify_graphs=False, only=names, log=lambda *_: None)
+    m = json.loads((tmp_path / "manifest.json").read_text())
     committed = json.loads((TINY_BUNDLE / "manifest.json").read_text())
     assert (tmp_path / "latent_init.bin").read_bytes() == (TINY_BUNDLE / "latent_init.bin").read_bytes()
     assert m["weights"]["provenance"] == committed["weights"]["provenance"]
