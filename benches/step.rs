@@ -9,7 +9,7 @@
 //! Options: --runs N (10) --warmup N (2) --threads T (2, ORT intra-op threads per worker)
 //! --workers K (1; K workers step concurrently, each with its own sessions) --pipeline
 //! (prefetch the next step's style inputs during the run) --opt-level 0..3 (3) --spin / --no-spin
-//! --reference-style (the style side as before issue 5) --no-mem-pattern --profile PREFIX (ORT profile) --dump DIR (write the first step's inputs for
+//! --no-mem-pattern --profile PREFIX (ORT profile) --dump DIR (write the first step's inputs for
 //! the PyTorch reference) --label TEXT --seed S.
 
 use std::path::PathBuf;
@@ -26,7 +26,6 @@ struct Args {
     warmup: usize,
     workers: usize,
     pipeline: bool,
-    reference_style: bool,
     tuning: SessionTuning,
     dump: Option<PathBuf>,
     label: String,
@@ -41,7 +40,6 @@ fn parse() -> anyhow::Result<Args> {
         warmup: 2,
         workers: 1,
         pipeline: false,
-        reference_style: false,
         tuning: SessionTuning::new(2),
         dump: None,
         label: String::new(),
@@ -58,7 +56,6 @@ fn parse() -> anyhow::Result<Args> {
             "--threads" => a.tuning.intra_threads = val()?.parse()?,
             "--workers" => a.workers = val()?.parse()?,
             "--pipeline" => a.pipeline = true,
-            "--reference-style" => a.reference_style = true,
             "--opt-level" => a.tuning.opt_level = val()?.parse()?,
             "--no-spin" => a.tuning.spinning = false,
             "--spin" => a.tuning.spinning = true,
@@ -92,7 +89,6 @@ fn main() -> anyhow::Result<()> {
     for w in 0..a.workers {
         let mut b = StepBench::new(bundle.clone(), a.step, &a.tuning, a.seed + w as u64)?;
         b.pipeline = a.pipeline;
-        b.reference_style = a.reference_style;
         benches.push(b);
     }
     let open_s = t_open.elapsed().as_secs_f64();
@@ -141,7 +137,6 @@ fn main() -> anyhow::Result<()> {
         "workers": a.workers,
         "threads": a.tuning.intra_threads,
         "pipeline": a.pipeline,
-        "reference_style": a.reference_style,
         "opt_level": a.tuning.opt_level,
         "spinning": a.tuning.spinning,
         "memory_pattern": a.tuning.memory_pattern,

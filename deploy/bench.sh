@@ -103,7 +103,6 @@ if [ "${SKIP_OPT:-0}" != 1 ]; then
   engine "opt:memory pattern off" "$BUNDLE" transfer --no-mem-pattern
   engine "opt:pipelined style inputs" "$BUNDLE" transfer --pipeline
   engine "opt:pipelined, spinning on" "$BUNDLE" transfer --pipeline --spin
-  engine "opt:style side as before issue 5" "$BUNDLE" transfer --reference-style
 fi
 
 if [ "${SKIP_WORKERS:-0}" != 1 ]; then

@@ -90,52 +90,6 @@ pub struct StepBench {
     pub iteration: u64,
     /// Compute iteration t+1's style inputs on a second thread while ORT runs iteration t.
     pub pipeline: bool,
-    /// Time the style side as it was before the benchmark (gather copy, `dot`, comparison sort).
-    pub reference_style: bool,
-}
-
-/// The style side as the engine computed it before issue 5 (kept to measure the change):
-/// gather with `select`, `dot`, copy, `sort_unstable_by(total_cmp)`.
-pub fn reference_style_step(p: &StyleProblem, seed: u64, stage: u64, iteration: u64) -> StyleStep {
-    use ndarray::{ArrayView2, Axis};
-    let r = p.graph_rules;
-    let mut out = StyleStep { names: vec![], dirs: vec![], mat_idx: vec![], tgt_proj: vec![], rule_w: vec![], shapes: vec![] };
-    for (k, slot) in p.slots.iter().enumerate() {
-        let (c, n) = (slot.channels, slot.samples);
-        let mut rng = sampling::rng(seed, stage * 64 + k as u64, iteration);
-        let dirs = sampling::directions(&mut rng, c);
-        let mut mat_idx = vec![0i64; r * n];
-        let mut tgt_proj = vec![0f32; r * c * n];
-        let mut rule_w = vec![0f32; r];
-        let dirs_view = ArrayView2::from_shape((c, c), &dirs).expect("square directions");
-        for (ri, rule) in p.rules.iter().enumerate() {
-            let Some((mat_region, tgt_region)) = &rule.regions[k] else { continue };
-            let feats = &p.targets[rule.target][k];
-            mat_idx[ri * n..(ri + 1) * n].copy_from_slice(&sampling::resample(&mut rng, mat_region, n));
-            let tgt_idx = sampling::resample(&mut rng, tgt_region, n);
-            let f = ArrayView2::from_shape((feats.channels, feats.positions), &feats.data).expect("target features");
-            let gathered = f.select(Axis(1), &tgt_idx.iter().map(|&i| i as usize).collect::<Vec<_>>());
-            let proj = dirs_view.t().dot(&gathered);
-            let dst = &mut tgt_proj[ri * c * n..(ri + 1) * c * n];
-            for (d, row) in proj.outer_iter().enumerate() {
-                let out_row = &mut dst[d * n..(d + 1) * n];
-                for (o, v) in out_row.iter_mut().zip(row.iter()) {
-                    *o = *v;
-                }
-                if p.sort_targets {
-                    out_row.sort_unstable_by(f32::total_cmp);
-                }
-            }
-            rule_w[ri] = 1.0;
-        }
-        out.names.push([format!("dirs_{k}"), format!("mat_idx_{k}"), format!("tgt_proj_{k}"), format!("rule_weight_{k}")]);
-        out.shapes.push([vec![c, c], vec![r, n], vec![r, c, n], vec![r]]);
-        out.dirs.push(dirs);
-        out.mat_idx.push(mat_idx);
-        out.tgt_proj.push(tgt_proj);
-        out.rule_w.push(rule_w);
-    }
-    out
 }
 
 const STAGE_TRANSFER: u64 = 2;
@@ -291,7 +245,7 @@ impl StepBench {
         let session = GraphSession::open_tuned(&bundle, kind.graph(), tuning)?;
         let vars = initial_latent(&bundle, seed)?;
         let adam = Adam::new(vars.data.len(), lr, betas[0], betas[1]);
-        Ok(StepBench { kind, session, vars, adam, light, transfer, projection, seed, iteration: 0, pipeline: false, reference_style: false })
+        Ok(StepBench { kind, session, vars, adam, light, transfer, projection, seed, iteration: 0, pipeline: false })
     }
 
     fn forward(bundle: &Bundle, tuning: &SessionTuning, name: &str, inputs: &[(&str, Input<'_>)]) -> anyhow::Result<Outputs> {
@@ -326,7 +280,6 @@ impl StepBench {
         let style = match self.transfer.as_mut() {
             Some(t) => Some(match t.prefetched.take() {
                 Some(s) => s,
-                None if self.reference_style => reference_style_step(&t.style, self.seed, STAGE_TRANSFER, it),
                 None => t.style.step(self.seed, STAGE_TRANSFER, it),
             }),
             None => None,

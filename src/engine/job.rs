@@ -357,9 +357,7 @@ impl<'a> JobRun<'a> {
             inputs.extend(light.inputs());
             inputs.push(("content_target", Input::F32(content.view())));
             inputs.extend(step.inputs()?);
-            inputs.push(("style_weight", Input::f32(&sw, &[1])?));
-            inputs.push(("content_weight", Input::f32(&cw, &[1])?));
-            inputs.push(("style_layer_weights", Input::f32(&w.style_layers, &[w.style_layers.len()])?));
+            inputs.extend(loss_weight_inputs(&sw, &cw, &w.style_layers)?);
             session.run(&inputs)
         }, |_| {});
         self.eng.checkin(session);
@@ -397,9 +395,7 @@ impl<'a> JobRun<'a> {
             inputs.extend(light.inputs());
             inputs.push(("content_target", Input::F32(content.view())));
             inputs.extend(step.inputs()?);
-            inputs.push(("style_weight", Input::f32(&sw, &[1])?));
-            inputs.push(("content_weight", Input::f32(&cw, &[1])?));
-            inputs.push(("style_layer_weights", Input::f32(&w.style_layers, &[w.style_layers.len()])?));
+            inputs.extend(loss_weight_inputs(&sw, &cw, &w.style_layers)?);
             inputs.push(("reference_weight", Input::f32(&rw, &[1])?));
             inputs.push(("smooth_weight", Input::f32(&smw, &[1])?));
             session.run(&inputs)
@@ -591,6 +587,15 @@ fn load_resume(path: &std::path::Path) -> anyhow::Result<Resume> {
         v: c.arrays.remove("v").context("v")?,
         best: c.arrays.remove("best").context("best")?,
     })
+}
+
+/// The loss weights every transfer and per-pixel graph takes.
+fn loss_weight_inputs<'w>(style: &'w [f32; 1], content: &'w [f32; 1], layers: &'w [f32]) -> anyhow::Result<[(&'static str, Input<'w>); 3]> {
+    Ok([
+        ("style_weight", Input::f32(style, &[1])?),
+        ("content_weight", Input::f32(content, &[1])?),
+        ("style_layer_weights", Input::f32(layers, &[layers.len()])?),
+    ])
 }
 
 fn scalar_terms(out: &Outputs) -> BTreeMap<String, f32> {
