@@ -61,6 +61,7 @@ fn parse() -> anyhow::Result<Args> {
             "--spin" => a.tuning.spinning = true,
             "--no-mem-pattern" => a.tuning.memory_pattern = false,
             "--profile" => a.tuning.profile = Some(PathBuf::from(val()?)),
+            "--device" => a.tuning.device = val()?.parse().map_err(anyhow::Error::msg)?,
             "--dump" => a.dump = Some(PathBuf::from(val()?)),
             "--label" => a.label = val()?,
             "--seed" => a.seed = val()?.parse()?,

@@ -28,13 +28,27 @@ WARMUP_512=${WARMUP_512:-1}
 
 [ "$ONLY" = research ] || [ -f "$BUNDLE/manifest.json" ] || { echo "bench: $BUNDLE is not exported (make bundles)" >&2; exit 1; }
 
-# The research-topology bench bundle: only the two step graphs, random weights, cached.
-if [ "${QUICK:-0}" != 1 ] && [ ! -f "$RESEARCH/manifest.json" ]; then
-  echo "bench: exporting the research 512 px bench bundle into $RESEARCH (minutes, once)"
-  rm -rf "$RESEARCH.tmp"
-  (cd models && "$PY" -m mattransfer.export --config configs/research_bench.json --out "../$RESEARCH.tmp" \
+# Bench-only bundles (the two step graphs, random weights), exported once and cached: the
+# research topology at 512 px, and the default topology at 256 px.
+bench_bundle() { # config dir
+  if [ -f "$2/manifest.json" ]; then
+    # A cache from an older exporter: rewrite its manifest (the two step graphs are unchanged).
+    (cd models && "$PY" -c 'import json,sys; from mattransfer.export import FORMAT_VERSION as v
+sys.exit(json.load(open(sys.argv[1]))["format_version"] != v)' "../$2/manifest.json") && return 0
+    echo "bench: rewriting the manifest of $2 for this exporter"
+    (cd models && "$PY" -m mattransfer.export --config "$1" --out "../$2" --only transfer_wasserstein_r1 projection \
+        --skip-verify --reuse-graphs) && return 0
+  fi
+  echo "bench: exporting the bench bundle $1 into $2 (minutes, once)"
+  rm -rf "$2.tmp"
+  (cd models && "$PY" -m mattransfer.export --config "$1" --out "../$2.tmp" \
       --only transfer_wasserstein_r1 projection --skip-verify)
-  mv "$RESEARCH.tmp" "$RESEARCH"
+  mv "$2.tmp" "$2"
+}
+SCALE256=$CACHE/bench256
+if [ "${QUICK:-0}" != 1 ]; then
+  [ "$ONLY" = default ] || bench_bundle configs/research_bench.json "$RESEARCH"
+  [ "$ONLY" = research ] || bench_bundle configs/bench256.json "$SCALE256"
 fi
 
 if [ -n "${STEP_EXE:-}" ]; then echo "$STEP_EXE" > "$OUT/step_exe"; else
@@ -93,6 +107,14 @@ done
 echo "bench: ORT profiles"
 profile "default transfer" "$BUNDLE" transfer_wasserstein_r1 "$OUT/in_default_transfer"
 profile "default projection" "$BUNDLE" projection "$OUT/in_default_projection"
+
+if [ "${QUICK:-0}" != 1 ]; then
+  echo "bench: default topology at 256 px ($SCALE256)"
+  for s in transfer projection; do
+    engine "bench256:$s" "$SCALE256" "$s" --dump "$OUT/in_bench256_$s"
+    torchref "bench256:$s" configs/bench256.json "$OUT/in_bench256_$s" "$s"
+  done
+fi
 
 if [ "${SKIP_OPT:-0}" != 1 ]; then
   echo "bench: settings (default transfer step)"

@@ -8,6 +8,7 @@ use std::time::Duration;
 use clap::{Args, Parser, Subcommand};
 
 use crate::material::DecodeLimits;
+use crate::runtime::{Device, SessionTuning};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -46,6 +47,10 @@ pub struct EngineArgs {
     /// Write a preview every N iterations unless a job's spec says otherwise (default: the bundle's).
     #[arg(long, env = "MT_PREVIEW_EVERY")]
     pub preview_every: Option<u32>,
+    /// Where the graphs run: cpu, or cuda[:N] (a build with `--features cuda` and an ONNX Runtime
+    /// with the CUDA execution provider, e.g. onnxruntime-gpu's library via ORT_DYLIB_PATH).
+    #[arg(long, env = "MT_DEVICE", default_value = "cpu")]
+    pub device: Device,
 }
 
 impl EngineArgs {
@@ -54,6 +59,11 @@ impl EngineArgs {
             max_pixels: self.max_image_pixels,
             max_dimension: self.max_image_dimension,
         }
+    }
+
+    /// ORT session settings for one of `workers` workers.
+    pub fn tuning(&self, workers: usize) -> SessionTuning {
+        SessionTuning { device: self.device, ..SessionTuning::new(self.threads_per_worker(workers)) }
     }
 
     /// Intra-op threads for one of `workers` workers.

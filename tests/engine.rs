@@ -10,7 +10,7 @@ use material_transfer::engine::runner_factory;
 use material_transfer::jobs::runner::{JobContext, JobControl, Progress, RunOutcome};
 use material_transfer::jobs::spec::{self, Defaults, InputSummary};
 use material_transfer::jobs::state::Phase;
-use material_transfer::runtime::Bundle;
+use material_transfer::runtime::{Bundle, SessionTuning};
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -88,7 +88,7 @@ fn context(bundle: &Bundle, root: &Path, spec_json: &str, masks: bool) -> JobCon
 }
 
 fn run(bundle: &Arc<Bundle>, ctx: &JobContext, ctl: &Recorder) -> RunOutcome {
-    let factory = runner_factory(bundle.clone(), 1, Default::default()).unwrap();
+    let factory = runner_factory(bundle.clone(), SessionTuning::new(1), Default::default()).unwrap();
     let mut runner = factory().unwrap();
     runner.run(ctx, ctl).unwrap()
 }
@@ -157,11 +157,33 @@ fn rules_with_label_maps_and_pixel_prior_with_refinement() {
     assert!(summary["stages"]["transfer"]["best_loss"].as_f64().unwrap().is_finite());
 
     let tmp = tempfile::tempdir().unwrap();
-    let spec = r#"{"prior": "pixel", "transfer": {"iterations": 10}, "refine": {"iterations": 5}, "seed": 5}"#;
-    let ctx = context(&bundle, tmp.path(), spec, false);
+    // The per-pixel graphs see the maps from a new origin each step; the rule regions follow it.
+    let spec = r#"{"prior": "pixel", "transfer": {"iterations": 10}, "refine": {"iterations": 5}, "seed": 5,
+                   "labels": {"0": [0, 255], "255": [0, 0]}, "num_targets": 1}"#;
+    let ctx = context(&bundle, tmp.path(), spec, true);
     let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else { panic!() };
     assert_eq!(summary["resolution"].as_u64(), Some(64), "refinement did not reach its resolution");
     assert!(summary["stages"].get("projection").is_none());
     let seam = summary["seam_ratio"]["maps"].as_f64().unwrap();
     assert!(seam < 1.5, "per-pixel output has a seam: {seam}");
+    let z = summary["seam_z"]["maps"].as_f64().unwrap();
+    assert!(z < 3.0, "per-pixel output has a seam: z {z}");
+}
+
+#[test]
+fn devices_parse_and_a_cpu_build_refuses_cuda_plainly() {
+    use material_transfer::runtime::{Device, GraphSession};
+    assert_eq!("cpu".parse::<Device>(), Ok(Device::Cpu));
+    assert_eq!("cuda".parse::<Device>(), Ok(Device::Cuda { device_id: 0 }));
+    assert_eq!("cuda:1".parse::<Device>(), Ok(Device::Cuda { device_id: 1 }));
+    assert!("gpu".parse::<Device>().unwrap_err().contains("cpu, cuda or cuda:N"));
+    let Some(bundle) = tiny() else { return };
+    material_transfer::runtime::ort_env::init().unwrap();
+    let tuning = SessionTuning { device: Device::Cuda { device_id: 0 }, ..SessionTuning::new(1) };
+    let err = GraphSession::open_tuned(&bundle, "generator", &tuning).err().expect("no GPU here");
+    if cfg!(feature = "cuda") {
+        assert!(format!("{err:#}").contains("CUDA"), "{err:#}");
+    } else {
+        assert!(format!("{err:#}").contains("--features cuda"), "{err:#}");
+    }
 }

@@ -23,11 +23,11 @@ from torch.fx.experimental.proxy_tensor import make_fx
 
 from .generator import Generator, GeneratorConfig, load_rosinality
 from .graphs import GraphBuilder, GraphSpec, style_slot_shapes
-from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, STYLE_SLOT_WEIGHTS, STYLE_SLOTS
+from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, STYLE_SLOTS
 from .render import LIGHT_PRESETS
 from .vgg import VGG19, VGGConfig
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: per-pixel graphs take `shift`
 OPSET = 18
 WEIGHTS_FILE = "weights.bin"
 LATENT_FILE = "latent_init.bin"
@@ -118,6 +118,8 @@ def example_inputs(spec: GraphSpec, g: Generator, defaults: dict, seed: int = 0)
             x = torch.randint(0, t.shape[1], t.shape, generator=gen, dtype=torch.int64)
         elif n.startswith("tgt_proj_"):
             x = torch.sort(torch.randn(t.shape, generator=gen).abs() * 3, dim=-1).values
+        elif n == "shift":
+            x = torch.randint(0, spec.resolution // SHIFT_MULTIPLE, (2,), generator=gen) * SHIFT_MULTIPLE
         elif n.startswith("rule_weight_"):
             x = torch.ones(t.shape)
             if t.shape[0] > 1:
@@ -143,7 +145,7 @@ def share_weights(graph_dir: Path, names: list[str], out_dir: Path) -> dict:
     """Move every large initializer of every graph into one `weights.bin`, each distinct tensor
     stored once (graphs that use the same weights point at the same bytes)."""
     offsets: dict[str, tuple[int, int]] = {}
-    stats = {"tensors": 0, "shared_refs": 0}
+    stats = {"tensors": 0, "shared_refs": 0, "filled": 0}
     with open(out_dir / WEIGHTS_FILE, "wb") as blob:
         for name in names:
             model = onnx.load(str(graph_dir / f"{name}.onnx"), load_external_data=True)
@@ -152,6 +154,7 @@ def share_weights(graph_dir: Path, names: list[str], out_dir: Path) -> dict:
             keep = [t for t in model.graph.initializer if t.name in used]
             del model.graph.initializer[:]
             model.graph.initializer.extend(keep)
+            stats["filled"] += fill_constants(model)
             for t in model.graph.initializer:
                 raw = numpy_helper.to_array(t).tobytes()
                 if len(raw) < EXTERNAL_THRESHOLD:
@@ -179,6 +182,29 @@ def share_weights(graph_dir: Path, names: list[str], out_dir: Path) -> dict:
     return stats
 
 
+def fill_constants(model: onnx.ModelProto) -> int:
+    """Replace every large initializer whose elements are all equal (the zero buffers and
+    broadcast constants that the backward passes fold into) with a ConstantOfShape node: the same
+    values, without their bytes in the bundle. Returns how many were replaced."""
+    nodes, keep = [], []
+    for t in model.graph.initializer:
+        a = numpy_helper.to_array(t)
+        if a.nbytes < EXTERNAL_THRESHOLD or not (a == a.flat[0]).all():
+            keep.append(t)
+            continue
+        shape = numpy_helper.from_array(np.array(a.shape, dtype=np.int64), f"{t.name}__shape")
+        keep.append(shape)
+        value = numpy_helper.from_array(a.reshape(-1)[:1].copy(), "value")
+        nodes.append(onnx.helper.make_node("ConstantOfShape", [shape.name], [t.name], value=value))
+    if nodes:
+        del model.graph.initializer[:]
+        model.graph.initializer.extend(keep)
+        rest = list(model.graph.node)
+        del model.graph.node[:]
+        model.graph.node.extend(nodes + rest)  # first, so the node list stays topologically sorted
+    return len(nodes)
+
+
 def strip_debug_info(model: onnx.ModelProto) -> None:
     """Drop the exporter's per-node stack traces and names scopes (most of a graph file's
     bytes) and intermediate value infos; the graph itself is unchanged."""
@@ -191,14 +217,15 @@ def strip_debug_info(model: onnx.ModelProto) -> None:
 
 def stored_weight_stats(out_dir: Path, names: list[str]) -> dict:
     """The `share_weights` statistics of graphs already in a bundle."""
-    refs, distinct = 0, set()
+    refs, distinct, filled = 0, set(), 0
     for name in names:
         model = onnx.load(str(out_dir / f"{name}.onnx"), load_external_data=False)
+        filled += sum(n.op_type == "ConstantOfShape" and n.input[0].endswith("__shape") for n in model.graph.node)
         for t in model.graph.initializer:
             if t.data_location == onnx.TensorProto.EXTERNAL:
                 refs += 1
                 distinct.add(next(e.value for e in t.external_data if e.key == "offset"))
-    return {"tensors": len(distinct), "shared_refs": refs - len(distinct)}
+    return {"tensors": len(distinct), "shared_refs": refs - len(distinct), "filled": filled}
 
 
 def check_ops(path: Path) -> list[str]:
@@ -297,6 +324,10 @@ def manifest(config: dict, g: Generator, vgg: VGG19, builder: GraphBuilder, grap
             "resampling": "per rule and slot: material and target region positions (after nearest resize and erosion) resampled "
                           "uniformly with replacement to n_k = h_k*w_k samples; arange when a region is the whole map",
             "erosion": "5x5 at 512 px, scaled with the resolution of each layer's map",
+            "pixel_shift": f"per step of a per-pixel graph: shift = (rows, columns), each uniform over the multiples of "
+                           f"{SHIFT_MULTIPLE} below the resolution; material sample indices are positions in the shifted view: "
+                           f"(y, x) of a slot with cell f = resolution / height maps to ((y - rows/f) mod h, (x - columns/f) mod w)",
+            "pixel_shift_multiple": SHIFT_MULTIPLE,
         },
         "defaults": defaults,
         "graphs": {s.name: s.manifest() for s in graphs},

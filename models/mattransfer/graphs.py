@@ -12,7 +12,7 @@ import torch
 from torch import Tensor
 
 from .generator import Generator
-from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, STYLE_SLOTS, Method, StyleInputs
+from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, SHIFT_MULTIPLE, STYLE_SLOTS, Method, StyleInputs
 from .render import LIGHT_PRESETS, Light, render
 from .vgg import VGG19, layer_channels, layer_downscale
 
@@ -257,14 +257,17 @@ class GraphBuilder:
         inputs = var + [maps_spec("reference_maps", res, "maps the result is regularised towards")] + LIGHT_INPUTS + [
             content] + self.style_inputs(res, rules, loss) + self.weight_inputs() + [
             TensorSpec("reference_weight", [1], "float32", "weight of the L1 towards reference_maps"),
-            TensorSpec("smooth_weight", [1], "float32", "weight of the normal smoothness term")]
+            TensorSpec("smooth_weight", [1], "float32", "weight of the normal smoothness term"),
+            TensorSpec("shift", [2], "int64", f"origin (rows, columns) of the wrapped view the style loss renders, "
+                       f"drawn anew each step; a multiple of {SHIFT_MULTIPLE} keeps the style sample indices, "
+                       "which are positions in that view, exact at every slot")]
 
         def terms(args: list[Tensor]) -> dict[str, Tensor]:
             maps, ref = args[0], args[1]
             light = light_from(list(args[2:7]))
             ct = args[7]
-            st, weights = self._style_args(args[8:-2])
-            return self.method.pixel(maps, ref, light, ct, st, *weights, args[-2], args[-1], loss)
+            st, weights = self._style_args(args[8:-3])
+            return self.method.pixel(maps, ref, light, ct, st, *weights, args[-3], args[-2], args[-1], loss)
 
         specs = self._material_term_specs() + [
             TensorSpec("loss_reference", [], "float32", "L1 towards the reference maps"),

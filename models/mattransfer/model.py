@@ -11,7 +11,7 @@ from torch import Tensor
 from . import losses, ops
 from .generator import Generator
 from .render import Light, map_images, render
-from .vgg import VGG19
+from .vgg import VGG19, layer_downscale
 
 # Style slots: (scale divisor, layer), research layers and weights (REFERENCE.md).
 STYLE_SLOTS: list[tuple[int, str]] = [
@@ -24,6 +24,8 @@ STYLE_SCALES = (1, 2, 4)
 CONTENT_LAYER = "relu4_2"
 PROJECTION_LAYERS = ["relu1_2", "relu2_2", "relu3_2", "relu4_2"]
 PROJECTION_SCALES = (1, 2)
+# Per-pixel shifts in multiples of the coarsest style slot's cell keep sample indices exact.
+SHIFT_MULTIPLE = max(scale * layer_downscale(layer) for scale, layer in STYLE_SLOTS)
 
 
 def downscale(img: Tensor, factor: int) -> Tensor:
@@ -93,8 +95,8 @@ class Method:
 
     def material_terms(self, maps: Tensor, light: Light, content_tgt: Tensor, style: StyleInputs,
                        style_weight: Tensor, content_weight: Tensor, layer_weights: Tensor,
-                       loss: str, vgg: VGG19) -> dict[str, Tensor]:
-        img = render(maps, light)
+                       loss: str, vgg: VGG19, shift: Tensor | None = None) -> dict[str, Tensor]:
+        img = render(maps if shift is None else ops.wrap_shift(maps, shift), light)
         slots = self.style_terms(img, style, loss, vgg)
         # Scales are averaged: each scale's weighted layer sum, divided by the number of scales.
         style_loss = (slots * layer_weights).sum() / len(STYLE_SCALES)
@@ -112,11 +114,17 @@ class Method:
     def pixel(self, maps: Tensor, reference: Tensor, light: Light, content_tgt: Tensor,
               style: StyleInputs, style_weight: Tensor, content_weight: Tensor,
               layer_weights: Tensor, reference_weight: Tensor, smooth_weight: Tensor,
-              loss: str) -> dict[str, Tensor]:
-        """Per-pixel step: the maps are the variable. Circular VGG padding keeps them tileable."""
+              shift: Tensor, loss: str) -> dict[str, Tensor]:
+        """Per-pixel step: the maps are the variable.
+
+        Every loss sees the maps as a tile: circular VGG padding, wrap-around smoothness, and the
+        style rendering is of the maps seen from a random origin `shift` (a new one each step).
+        A point-light rendering is not periodic, so without the shift the pixels next to the
+        wrap boundary would always get the gradients of that one lighting jump and grow a seam.
+        Style sample indices are positions in the shifted frame."""
         maps = torch.clamp(maps, -1.0, 1.0)
         terms = self.material_terms(maps, light, content_tgt, style, style_weight, content_weight,
-                                    layer_weights, loss, self.vgg_circular)
+                                    layer_weights, loss, self.vgg_circular, shift)
         ref = losses.l1(maps, reference)
         smooth = losses.normal_smoothness(maps)
         terms["loss_reference"] = ref

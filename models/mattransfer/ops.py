@@ -111,3 +111,33 @@ def maxpool2x2(x: Tensor) -> Tensor:
 def avgpool2x2(x: Tensor) -> Tensor:
     n, c, h, w = x.shape
     return x.reshape(n, c, h // 2, 2, w // 2, 2).mean(dim=(3, 5))
+
+
+def _wrap_rows(n: int, offset: Tensor) -> Tensor:
+    return torch.remainder(torch.arange(n, dtype=torch.int64) + offset, n)
+
+
+class _WrapShift(torch.autograd.Function):
+    """out[..., y, x] = x[..., (y + dy) mod H, (x + dx) mod W] for a shift given as a tensor.
+
+    A permutation, so the backward is the inverse permutation: a gather, never a scatter."""
+
+    @staticmethod
+    def forward(x: Tensor, shift: Tensor) -> Tensor:
+        h, w = x.shape[-2:]
+        x = torch.index_select(x, -2, _wrap_rows(h, shift[0]))
+        return torch.index_select(x, -1, _wrap_rows(w, shift[1]))
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[1])
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        (shift,) = ctx.saved_tensors
+        return _WrapShift.apply(g, -shift), None
+
+
+def wrap_shift(x: Tensor, shift: Tensor) -> Tensor:
+    """View of a tileable image from another origin: int64 shift [2] = (rows, columns)."""
+    return _WrapShift.apply(x, shift)

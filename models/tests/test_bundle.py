@@ -13,7 +13,7 @@ import torch
 from onnx import numpy_helper
 
 from conftest import MODELS, TINY_BUNDLE
-from mattransfer.export import example_inputs, export_bundle
+from mattransfer.export import FORMAT_VERSION, example_inputs, export_bundle
 
 BUNDLES = [p for p in (MODELS / "bundles").iterdir() if (p / "manifest.json").exists()] if (MODELS / "bundles").exists() else []
 needs_tiny = pytest.mark.skipif(not (TINY_BUNDLE / "manifest.json").exists(), reason="tiny bundle not exported")
@@ -22,7 +22,7 @@ needs_tiny = pytest.mark.skipif(not (TINY_BUNDLE / "manifest.json").exists(), re
 @pytest.mark.parametrize("bundle", BUNDLES, ids=lambda p: p.name)
 def test_manifest_contract(bundle: Path):
     m = json.loads((bundle / "manifest.json").read_text())
-    assert m["format_version"] == 1 and m["opset"] >= 17
+    assert m["format_version"] == FORMAT_VERSION and m["opset"] >= 17
     for key in ("resolution", "maps", "latent", "style_slots", "defaults", "graphs", "weights"):
         assert key in m
     prov = m["weights"]["provenance"]
@@ -87,18 +87,18 @@ def initializers(path: Path) -> list[tuple[str, bytes]]:
 
 @needs_tiny
 def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
-    """Re-export a representative subset (the full export takes minutes) and compare graphs,
-    weights, latent and the manifest's graph contracts with the committed tiny bundle."""
-    names = ["generator", "render_32", "content_features_32", "transfer_wasserstein_r1"]
-    export_bundle(tiny_config, tmp_path, verify_graphs=False, only=names, log=lambda *_: None)
+    """Re-export the whole tiny bundle (every graph; several minutes) and compare graphs,
+    weights, latent and the manifest with the committed files."""
+    export_bundle(tiny_config, tmp_path, verify_graphs=False, log=lambda *_: None)
     m = json.loads((tmp_path / "manifest.json").read_text())
     committed = json.loads((TINY_BUNDLE / "manifest.json").read_text())
     assert (tmp_path / "latent_init.bin").read_bytes() == (TINY_BUNDLE / "latent_init.bin").read_bytes()
-    assert m["weights"]["provenance"] == committed["weights"]["provenance"]
-    for key in ("maps", "latent", "generator", "vgg", "style_slots", "defaults"):
-        assert m[key] == committed[key], key
-    for name in names:
-        assert m["graphs"][name] == committed["graphs"][name], name
+    assert (tmp_path / "weights.bin").read_bytes() == (TINY_BUNDLE / "weights.bin").read_bytes()
+    skip = {"notes"}  # tool versions and timings of the exporting machine
+    assert {k: v for k, v in m.items() if k not in skip} == {k: v for k, v in committed.items() if k not in skip}
+    assert m["notes"]["weights_stored"] == committed["notes"]["weights_stored"]
+    assert sorted(m["graphs"]) == sorted(committed["graphs"])
+    for name in m["graphs"]:
         a = onnx.load(str(tmp_path / f"{name}.onnx"), load_external_data=False)
         b = onnx.load(str(TINY_BUNDLE / f"{name}.onnx"), load_external_data=False)
         assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node], name

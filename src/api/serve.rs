@@ -27,7 +27,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     let manifest = bundle.manifest.clone();
     let threads = args.engine.threads_per_worker(args.workers);
-    let factory = match crate::engine::runner_factory(Arc::new(bundle), threads, args.engine.decode_limits()) {
+    let factory = match crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(args.workers), args.engine.decode_limits()) {
         Ok(f) => f,
         Err(e) => {
             tracing::error!("the engine cannot run jobs: {e:#}");
@@ -59,7 +59,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     // The one line on stdout: scripts and tests read the address from it.
     println!("listening on http://{addr}");
     std::io::stdout().flush().ok();
-    tracing::info!(%addr, workers = args.workers, intra_threads = threads, data_dir = %args.data_dir.display(), "serving");
+    tracing::info!(%addr, workers = args.workers, intra_threads = threads, device = %args.engine.device, data_dir = %args.data_dir.display(), "serving");
 
     if args.job_ttl().is_some() {
         tokio::spawn(

@@ -13,13 +13,13 @@ use super::checkpoint::Checkpoint;
 use super::inputs::JobInputs;
 use super::outputs::{self, Outputs as JobOutputs};
 use super::sampling;
-use super::style::{RuleRegions, SlotFeatures, StyleProblem};
+use super::style::{RuleRegions, SlotFeatures, StyleProblem, WrapShift};
 use super::variables::Variables;
 use crate::jobs::runner::{JobContext, JobControl, JobRunner, Progress, RunOutcome};
 use crate::jobs::spec::{LightKind, LossKind, PriorKind, ResolvedSpec};
 use crate::jobs::state::Phase;
 use crate::material::{self, erosion_kernel, DecodeLimits};
-use crate::runtime::{Bundle, GraphSession, Input, Outputs, SlotInfo};
+use crate::runtime::{Bundle, GraphSession, Input, Outputs, SessionTuning, SlotInfo};
 
 /// Write a checkpoint every this many iterations (and when stopping).
 const CHECKPOINT_EVERY: u32 = 10;
@@ -33,7 +33,7 @@ const STAGE_NOISE_INIT: u64 = 99;
 /// its worker thread.
 pub struct EngineRunner {
     pub bundle: Arc<Bundle>,
-    intra_threads: usize,
+    tuning: SessionTuning,
     sessions: HashMap<String, GraphSession>,
     pub limits: DecodeLimits,
 }
@@ -79,8 +79,8 @@ pub fn to4(a: ArrayD<f32>) -> anyhow::Result<Array4<f32>> {
 }
 
 impl EngineRunner {
-    pub fn new(bundle: Arc<Bundle>, intra_threads: usize) -> anyhow::Result<EngineRunner> {
-        let mut r = EngineRunner { bundle, intra_threads, sessions: HashMap::new(), limits: DecodeLimits::default() };
+    pub fn new(bundle: Arc<Bundle>, tuning: SessionTuning) -> anyhow::Result<EngineRunner> {
+        let mut r = EngineRunner { bundle, tuning, sessions: HashMap::new(), limits: DecodeLimits::default() };
         // Open the generator now: a worker whose runtime does not work says so before any job.
         let g = r.checkout("generator")?;
         r.checkin(g);
@@ -90,7 +90,7 @@ impl EngineRunner {
     pub fn checkout(&mut self, name: &str) -> anyhow::Result<GraphSession> {
         match self.sessions.remove(name) {
             Some(s) => Ok(s),
-            None => GraphSession::open(&self.bundle, name, self.intra_threads),
+            None => GraphSession::open_tuned(&self.bundle, name, &self.tuning),
         }
     }
 
@@ -386,10 +386,14 @@ impl<'a> JobRun<'a> {
         let (sw, cw, rw, smw) = ([w.style], [w.content], [w.reference], [w.normal_smoothness]);
         let light = &self.light.clone();
         let seed = self.spec.seed;
+        let multiple = self.eng.bundle.info.sampling.pixel_shift_multiple;
         let shape = start.shape().to_vec();
         let vars = Variables::new(vec![("maps".into(), shape, start.into_raw_vec_and_offset().0)]);
         let result = self.optimise(name, phase, stage, vars, iterations, lr, betas, None, |vars, it| {
-            let step = style.step(seed, stage, it as u64);
+            // A new origin each step, so no pixel is always next to the rendering's border.
+            let shift = WrapShift::draw(seed, stage, it as u64, res, multiple);
+            let step = style.step_in_view(seed, stage, it as u64, Some(shift));
+            let shift = shift.input();
             let mut inputs = vars.inputs()?;
             inputs.push(("reference_maps", view4(reference)));
             inputs.extend(light.inputs());
@@ -398,6 +402,7 @@ impl<'a> JobRun<'a> {
             inputs.extend(loss_weight_inputs(&sw, &cw, &w.style_layers)?);
             inputs.push(("reference_weight", Input::f32(&rw, &[1])?));
             inputs.push(("smooth_weight", Input::f32(&smw, &[1])?));
+            inputs.push(("shift", Input::i64(&shift, &[2])?));
             session.run(&inputs)
         }, |x| {
             // Maps stay in their value range.

@@ -17,14 +17,14 @@ pub use job::EngineRunner;
 
 use crate::jobs::runner::{JobRunner, RunnerFactory};
 use crate::material::DecodeLimits;
-use crate::runtime::Bundle;
+use crate::runtime::{Bundle, SessionTuning};
 
 /// What each worker thread calls once to get its own runner (its own ORT sessions).
 /// `limits` are the decode limits the API validated uploads with, so a job it accepted decodes.
-pub fn runner_factory(bundle: Arc<Bundle>, intra_threads: usize, limits: DecodeLimits) -> anyhow::Result<RunnerFactory> {
+pub fn runner_factory(bundle: Arc<Bundle>, tuning: SessionTuning, limits: DecodeLimits) -> anyhow::Result<RunnerFactory> {
     crate::runtime::ort_env::init()?;
     Ok(Arc::new(move || {
-        let mut runner = EngineRunner::new(bundle.clone(), intra_threads)?;
+        let mut runner = EngineRunner::new(bundle.clone(), tuning.clone())?;
         runner.limits = limits;
         Ok(Box::new(runner) as Box<dyn JobRunner>)
     }))

@@ -65,6 +65,11 @@ pub fn write_all(eng: &mut EngineRunner, o: &Outputs) -> anyhow::Result<(Vec<Res
             "rendering": material::seam_ratio(&flat),
             "input_maps": material::seam_ratio(o.input_maps),
         },
+        "seam_z": {
+            "maps": material::seam_z(o.maps),
+            "rendering": material::seam_z(&flat),
+            "input_maps": material::seam_z(o.input_maps),
+        },
         "render_l1_input_vs_output": mean_abs_diff(&render_in, &render_out),
     });
     Ok((files, report))

@@ -4,6 +4,8 @@
 use ndarray::linalg::general_mat_mul;
 use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 
+use rand::Rng;
+
 use super::sampling;
 use crate::runtime::{Input, SlotInfo};
 
@@ -31,6 +33,39 @@ pub struct StyleProblem {
     pub graph_rules: usize,
     /// Sliced Wasserstein wants sorted target projections; Cramér merges and sorts itself.
     pub sort_targets: bool,
+}
+
+/// The origin of the wrapped view that a per-pixel step renders its style loss from: the view's
+/// pixel (y, x) is the material's ((y + rows) mod R, (x + cols) mod R).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WrapShift {
+    pub rows: usize,
+    pub cols: usize,
+    pub resolution: usize,
+}
+
+impl WrapShift {
+    /// Uniform over the multiples of `multiple` below `resolution`, from the step's own stream.
+    pub fn draw(seed: u64, stage: u64, iteration: u64, resolution: usize, multiple: usize) -> WrapShift {
+        let mut rng = sampling::rng(seed, stage * 64 + 63, iteration);
+        let cells = (resolution / multiple.max(1)).max(1);
+        let mut pick = || rng.random_range(0..cells) * multiple.max(1);
+        WrapShift { rows: pick(), cols: pick(), resolution }
+    }
+
+    /// The graph input `shift`.
+    pub fn input(&self) -> [i64; 2] {
+        [self.rows as i64, self.cols as i64]
+    }
+
+    /// A material position of an `h x w` slot -> the same point's position in the view. Exact
+    /// when the shift is a multiple of the slot's cell (`resolution / h`).
+    pub fn to_view(&self, q: i64, h: usize, w: usize) -> i64 {
+        let (fy, fx) = ((self.resolution / h).max(1), (self.resolution / w).max(1));
+        let (dy, dx) = ((self.rows / fy) % h, (self.cols / fx) % w);
+        let (y, x) = (q as usize / w, q as usize % w);
+        (((y + h - dy) % h) * w + (x + w - dx) % w) as i64
+    }
 }
 
 /// The inputs of one step for every slot.
@@ -62,6 +97,12 @@ impl StyleProblem {
     /// Draw this step's directions and samples from (seed, stage, iteration) and project the
     /// targets. The same three numbers always give the same step.
     pub fn step(&self, seed: u64, stage: u64, iteration: u64) -> StyleStep {
+        self.step_in_view(seed, stage, iteration, None)
+    }
+
+    /// `step`, with the material sample indices given as positions in the `shift`ed view of a
+    /// per-pixel graph.
+    pub fn step_in_view(&self, seed: u64, stage: u64, iteration: u64, shift: Option<WrapShift>) -> StyleStep {
         let r = self.graph_rules;
         let mut out = StyleStep { names: vec![], dirs: vec![], mat_idx: vec![], tgt_proj: vec![], rule_w: vec![], shapes: vec![] };
         for (k, slot) in self.slots.iter().enumerate() {
@@ -76,7 +117,13 @@ impl StyleProblem {
             for (ri, rule) in self.rules.iter().enumerate() {
                 let Some((mat_region, tgt_region)) = &rule.regions[k] else { continue };
                 let feats = &self.targets[rule.target][k];
-                mat_idx[ri * n..(ri + 1) * n].copy_from_slice(&sampling::resample(&mut rng, mat_region, n));
+                let dst_idx = &mut mat_idx[ri * n..(ri + 1) * n];
+                dst_idx.copy_from_slice(&sampling::resample(&mut rng, mat_region, n));
+                if let Some(view) = shift {
+                    for q in dst_idx.iter_mut() {
+                        *q = view.to_view(*q, slot.height, slot.width);
+                    }
+                }
                 let tgt_idx = sampling::resample(&mut rng, tgt_region, n);
                 let f = ArrayView2::from_shape((feats.channels, feats.positions), &feats.data).expect("target features");
                 let dst = &mut tgt_proj[ri * c * n..(ri + 1) * c * n];
@@ -196,6 +243,42 @@ mod tests {
         }
         assert!(a.tgt_proj[0][3 * 16..].iter().all(|&v| v == 0.0));
         assert_ne!(p.step(5, 1, 10).dirs, a.dirs);
+    }
+
+    #[test]
+    fn wrap_shift_maps_material_positions_into_the_view() {
+        // An 8x8 map viewed from origin (4, 6): material pixel (y, x) sits at (y - 4, x - 6) mod 8.
+        let v = WrapShift { rows: 4, cols: 6, resolution: 8 };
+        let material: Vec<usize> = (0..64).collect();
+        let view: Vec<usize> = (0..64).map(|p| material[((p / 8 + 4) % 8) * 8 + (p % 8 + 6) % 8]).collect();
+        for q in 0..64i64 {
+            assert_eq!(view[v.to_view(q, 8, 8) as usize], q as usize);
+        }
+        // At a 2x2 slot of the same map (cell 4), the shift is one cell down and one across.
+        assert_eq!(v.to_view(0, 2, 2), 3);
+        // Draws are multiples of the cell, reproducible, and not all the same.
+        let draws: Vec<WrapShift> = (0..20).map(|i| WrapShift::draw(7, 2, i, 64, 8)).collect();
+        assert!(draws.iter().all(|d| d.rows % 8 == 0 && d.cols % 8 == 0 && d.rows < 64 && d.cols < 64));
+        assert_eq!(draws[3], WrapShift::draw(7, 2, 3, 64, 8));
+        assert!(draws.iter().any(|d| *d != draws[0]));
+    }
+
+    #[test]
+    fn shifted_step_moves_only_the_material_indices() {
+        let full: Vec<i64> = (0..16).collect();
+        let p = StyleProblem {
+            slots: vec![slot(2, 4)],
+            targets: vec![vec![SlotFeatures { channels: 2, positions: 16, data: (0..32).map(|i| i as f32).collect() }]],
+            rules: vec![RuleRegions { target: 0, regions: vec![Some((vec![5, 6], full))] }],
+            graph_rules: 1,
+            sort_targets: true,
+        };
+        let view = WrapShift { rows: 4, cols: 0, resolution: 16 }; // one cell of the 4x4 slot
+        let (a, b) = (p.step(1, 2, 3), p.step_in_view(1, 2, 3, Some(view)));
+        assert_eq!(a.tgt_proj, b.tgt_proj);
+        assert_eq!(a.dirs, b.dirs);
+        let moved: Vec<i64> = a.mat_idx[0].iter().map(|&q| (q + 12) % 16).collect();
+        assert_eq!(b.mat_idx[0], moved);
     }
 
     #[test]

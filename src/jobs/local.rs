@@ -178,8 +178,7 @@ fn run_inner(args: &RunArgs) -> anyhow::Result<bool> {
     }
     std::fs::write(&spec_file, serde_json::to_vec_pretty(&job.spec)?)?;
 
-    let threads = args.engine.threads_per_worker(1);
-    let factory = crate::engine::runner_factory(Arc::new(bundle), threads, args.engine.decode_limits())?;
+    let factory = crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(1), args.engine.decode_limits())?;
     let mut runner = factory()?;
     let ctx = JobContext {
         id: "local".into(),

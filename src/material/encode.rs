@@ -352,6 +352,40 @@ pub fn seam_ratio(img: &Array4<f32>) -> f32 {
     ((seam / seam_n.max(1) as f64 + EPS) / (inner / inner_n.max(1) as f64 + EPS)) as f32
 }
 
+/// How unusual the wrap-around seam is among the image's pixel boundaries: for each axis, the
+/// mean absolute difference across every boundary between neighbouring columns (rows), and the
+/// z-score of the wrap-around one among the interior ones; the larger of the two.
+///
+/// Unlike [`seam_ratio`], structure that happens to lie on the border (a mortar line) does not
+/// count as a seam: a tileable image gives |z| below about 3, a seam gives much more.
+pub fn seam_z(img: &Array4<f32>) -> f32 {
+    let (n, c, h, w) = img.dim();
+    if h < 3 || w < 3 {
+        return 0.0;
+    }
+    let mut cols = vec![0f64; w]; // boundary x | x+1, the last one wraps
+    let mut rows = vec![0f64; h];
+    for b in 0..n {
+        for ch in 0..c {
+            let p = img.slice(ndarray::s![b, ch, .., ..]);
+            for y in 0..h {
+                for x in 0..w {
+                    cols[x] += (p[[y, (x + 1) % w]] - p[[y, x]]).abs() as f64;
+                    rows[y] += (p[[(y + 1) % h, x]] - p[[y, x]]).abs() as f64;
+                }
+            }
+        }
+    }
+    let z = |d: &[f64]| {
+        let (inner, seam) = d.split_at(d.len() - 1);
+        let mean = inner.iter().sum::<f64>() / inner.len() as f64;
+        let var = inner.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (inner.len() - 1) as f64;
+        // The epsilon makes a constant image count as seamless.
+        (seam[0] - mean) / (var.sqrt() + 1e-9 * (1.0 + mean))
+    };
+    z(&cols).max(z(&rows)) as f32
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -569,6 +603,22 @@ mod tests {
     }
 
     #[test]
+    fn seam_z_ignores_structure_on_the_border_but_sees_a_seam() {
+        let n = 64;
+        let tex = crate::material::convert::tests::tileable_texture(n, n);
+        let tileable = Array4::from_shape_vec((1, 1, n, n), tex).unwrap();
+        assert!(seam_z(&tileable).abs() < 3.0, "tileable: {}", seam_z(&tileable));
+        // Periodic stripes with an edge exactly on the border: a high ratio, an ordinary z.
+        let stripes = Array4::from_shape_fn((1, 1, n, n), |(_, _, y, x)| ((x / 4) % 2) as f32 + 0.01 * ((y * 7 + x * 3) % 5) as f32);
+        assert!(seam_ratio(&stripes) > 3.0);
+        assert!(seam_z(&stripes) < 3.0, "stripes: {}", seam_z(&stripes));
+        // A ramp jumps at the seam.
+        let ramp = Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
+        assert!(seam_z(&ramp) > 10.0);
+        assert_eq!(seam_z(&Array4::from_elem((1, 3, 8, 8), 0.4)), 0.0);
+    }
+
+    #[test]
     fn seam_ratio_of_real_photos() {
         // Crops of real photos (CC0, scikit-image) are not tileable.
         for (name, bytes) in [
@@ -585,6 +635,7 @@ mod tests {
             let t = crate::material::convert::image_tensor(&img, 128);
             let r = seam_ratio(&t);
             assert!(r > 1.3, "{name}: {r}");
+            assert!(seam_z(&t) > 3.0, "{name}: z {}", seam_z(&t));
             // Mirrored 2x2, the image becomes tileable: the seam joins identical pixels.
             let m = Array4::from_shape_fn((1, 3, 256, 256), |(_, c, y, x)| {
                 let (yy, xx) = (

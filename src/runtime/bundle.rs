@@ -7,7 +7,8 @@ use anyhow::{bail, Context};
 use serde::Deserialize;
 
 /// The manifest format this engine is written against.
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: the per-pixel graphs take a `shift` input (the origin of the view their style loss renders).
+pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone, Deserialize)]
 pub struct TensorInfo {
@@ -69,7 +70,15 @@ pub struct ManifestInfo {
     pub latent: LatentInfo,
     pub style_slots: Vec<SlotInfo>,
     pub refine_style_slots: Vec<SlotInfo>,
+    pub sampling: SamplingInfo,
     pub graphs: BTreeMap<String, GraphInfo>,
+}
+
+/// How the caller draws a step's randomness.
+#[derive(Debug, Clone, Deserialize)]
+pub struct SamplingInfo {
+    /// Per-pixel steps shift their style view by multiples of this (the coarsest slot's cell).
+    pub pixel_shift_multiple: usize,
 }
 
 #[derive(Debug, Clone)]

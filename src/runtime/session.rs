@@ -45,6 +45,40 @@ pub struct GraphSession {
     session: Session,
 }
 
+/// Where the graphs run. `Cuda` needs the `cuda` cargo feature and an ONNX Runtime library with
+/// the CUDA execution provider (`onnxruntime-gpu`, via `ORT_DYLIB_PATH`); nodes that provider
+/// lacks fall back to the CPU inside ORT.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Device {
+    #[default]
+    Cpu,
+    Cuda { device_id: i32 },
+}
+
+impl std::str::FromStr for Device {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Device, String> {
+        match s {
+            "cpu" => Ok(Device::Cpu),
+            "cuda" => Ok(Device::Cuda { device_id: 0 }),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(|device_id| Device::Cuda { device_id })
+                .ok_or_else(|| format!("`{s}` is not a device: use cpu, cuda or cuda:N")),
+        }
+    }
+}
+
+impl std::fmt::Display for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Device::Cpu => write!(f, "cpu"),
+            Device::Cuda { device_id } => write!(f, "cuda:{device_id}"),
+        }
+    }
+}
+
 /// ORT session settings. `SessionTuning::new(threads)` is what the engine uses; the benchmark
 /// (`benches/step.rs`) varies the rest to measure each one.
 #[derive(Debug, Clone, PartialEq)]
@@ -60,11 +94,37 @@ pub struct SessionTuning {
     pub memory_pattern: bool,
     /// Write an ORT profile (JSON) with this file prefix.
     pub profile: Option<std::path::PathBuf>,
+    pub device: Device,
 }
 
 impl SessionTuning {
     pub fn new(intra_threads: usize) -> SessionTuning {
-        SessionTuning { intra_threads: intra_threads.max(1), opt_level: 3, spinning: false, memory_pattern: true, profile: None }
+        SessionTuning {
+            intra_threads: intra_threads.max(1),
+            opt_level: 3,
+            spinning: false,
+            memory_pattern: true,
+            profile: None,
+            device: Device::Cpu,
+        }
+    }
+}
+
+#[cfg(feature = "cuda")]
+fn with_device(builder: ort::session::builder::SessionBuilder, device: Device) -> anyhow::Result<ort::session::builder::SessionBuilder> {
+    match device {
+        Device::Cpu => Ok(builder),
+        Device::Cuda { device_id } => builder
+            .with_execution_providers([ort::ep::CUDA::default().with_device_id(device_id).build().error_on_failure()])
+            .map_err(|x| anyhow!("the CUDA execution provider is not available: {x}")),
+    }
+}
+
+#[cfg(not(feature = "cuda"))]
+fn with_device(builder: ort::session::builder::SessionBuilder, device: Device) -> anyhow::Result<ort::session::builder::SessionBuilder> {
+    match device {
+        Device::Cpu => Ok(builder),
+        Device::Cuda { .. } => anyhow::bail!("device {device}: this build has no CUDA support (cargo build --features cuda)"),
     }
 }
 
@@ -98,6 +158,7 @@ impl GraphSession {
         if let Some(p) = &tuning.profile {
             builder = builder.with_profiling(p).map_err(|x| anyhow!(x.to_string()))?;
         }
+        builder = with_device(builder, tuning.device)?;
         let session = builder
             .commit_from_file(&path)
             .map_err(|x| anyhow!(x.to_string()))
