@@ -181,6 +181,7 @@ fn write_zip(dir: &FsPath, target: &FsPath) -> anyhow::Result<()> {
         };
         let opts = zip::write::SimpleFileOptions::default()
             .compression_method(method)
+            .last_modified_time(zip_time(&dir.join(rel)))
             .large_file(true);
         zip.start_file(rel.as_str(), opts)?;
         let mut f = std::fs::File::open(dir.join(rel))?;
@@ -189,6 +190,16 @@ fn write_zip(dir: &FsPath, target: &FsPath) -> anyhow::Result<()> {
     zip.finish()?.flush()?;
     std::fs::rename(&tmp, target)?;
     Ok(())
+}
+
+/// A file's modification time (UTC) as a ZIP timestamp; the ZIP default would be 1980-01-01.
+fn zip_time(path: &FsPath) -> zip::DateTime {
+    let t = std::fs::metadata(path)
+        .and_then(|m| m.modified())
+        .map(time::OffsetDateTime::from)
+        .unwrap_or_else(|_| time::OffsetDateTime::now_utc());
+    zip::DateTime::from_date_and_time(t.year() as u16, t.month() as u8, t.day(), t.hour(), t.minute(), t.second())
+        .unwrap_or_default()
 }
 
 fn collect_files(root: &FsPath, dir: &FsPath, out: &mut Vec<String>) -> std::io::Result<()> {
@@ -207,6 +218,18 @@ fn collect_files(root: &FsPath, dir: &FsPath, out: &mut Vec<String>) -> std::io:
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn zip_entries_carry_the_files_dates() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("report.json"), b"{}").unwrap();
+        let target = dir.path().join("out.zip");
+        write_zip(dir.path(), &target).unwrap();
+        let mut z = zip::ZipArchive::new(std::fs::File::open(&target).unwrap()).unwrap();
+        let entry = z.by_name("report.json").unwrap();
+        let year = time::OffsetDateTime::now_utc().year() as u16;
+        assert!(entry.last_modified().unwrap().year() + 1 >= year, "{:?}", entry.last_modified());
+    }
 
     #[test]
     fn only_plain_relative_names_are_served() {

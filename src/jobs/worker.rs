@@ -315,7 +315,8 @@ impl JobControl for Control<'_> {
         if phase_changed {
             c.phase = Some(p.phase);
             c.phase_start = (now, p.iteration);
-            c.seconds_per_iteration = None;
+            // Until the new phase has a rate of its own, the last phase's is the estimate
+            // (the steps of every phase cost about the same at one resolution).
         } else if p.iteration > c.phase_start.1 {
             let secs = now.duration_since(c.phase_start.0).as_secs_f64();
             c.seconds_per_iteration = Some(secs / (p.iteration - c.phase_start.1) as f64);
