@@ -12,9 +12,8 @@ Measures, for generated maps against procedural maps (the training distribution)
   * tileability of generated samples: wrap-around vs interior neighbour differences.
 Writes report.json, report.md, swd_curve.png and the sample sheets to --out (default <run>/report).
 
-Not measured here: projection and transfer quality on ../shared/samples (map/render L1 after
-projection, gan vs pixel transfer). They run through the ONNX engine of the service; see
-README/TRAINING.md for the state.
+Projection and transfer quality on ../shared/samples (map/render L1 after projection, gan vs
+pixel transfer) is `python -m mattransfer.quality`.
 """
 from __future__ import annotations
 
