@@ -32,17 +32,16 @@ WARMUP_512=${WARMUP_512:-1}
 # research topology at 512 px, and the default topology at 256 px.
 bench_bundle() { # config dir
   if [ -f "$2/manifest.json" ]; then
-    # A cache from an older exporter: rewrite its manifest (the two step graphs are unchanged).
-    (cd models && "$PY" -c 'import json,sys; from mattransfer.export import FORMAT_VERSION as v
-sys.exit(json.load(open(sys.argv[1]))["format_version"] != v)' "../$2/manifest.json") && return 0
-    echo "bench: rewriting the manifest of $2 for this exporter"
-    (cd models && "$PY" -m mattransfer.export --config "$1" --out "../$2" --only transfer_wasserstein_r1 projection \
-        --skip-verify --reuse-graphs) && return 0
+    # Fresh when it was exported from the graph code of this checkout (same source hash).
+    (cd models && "$PY" -c 'import json,sys; from mattransfer.export import graph_source_sha256 as h
+sys.exit(json.load(open(sys.argv[1]))["notes"].get("graph_source_sha256") != h())' "../$2/manifest.json") && return 0
+    echo "bench: $2 was exported from other graph code; exporting it again"
   fi
   echo "bench: exporting the bench bundle $1 into $2 (minutes, once)"
   rm -rf "$2.tmp"
   (cd models && "$PY" -m mattransfer.export --config "$1" --out "../$2.tmp" \
       --only transfer_wasserstein_r1 projection --skip-verify)
+  rm -rf "$2"
   mv "$2.tmp" "$2"
 }
 SCALE256=$CACHE/bench256
@@ -69,9 +68,10 @@ engine() { # label bundle step [extra args...]
     | sed -n 's/^BENCH_JSON //p' | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); d["kind"]="engine"; print(json.dumps(d))' >> "$RESULTS"
   tail -1 "$RESULTS" | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); g=d.get; print("  engine  %-40s median %9.1f ms  (run %.1f, style %.1f)  rss %.0f MiB" % (g("label"), 1e3*g("median_s"), 1e3*g("run_median_s"), 1e3*g("style_median_s"), g("peak_rss_kib")/1024))'
 }
-torchref() { # label config inputs step
-  (cd models && "$PY" -m mattransfer.bench torch --config "$2" --inputs "../$3" --step "$4" --runs "$RUNS" --warmup "$WARMUP" \
-     --threads "$THREADS" --label "$1" --json "../$RESULTS" | sed -n 's/^BENCH_JSON //p' \
+torchref() { # label config inputs step [extra args...]
+  local label=$1 cfg=$2 inputs=$3 step=$4; shift 4
+  (cd models && "$PY" -m mattransfer.bench torch --config "$cfg" --inputs "../$inputs" --step "$step" --runs "$RUNS" --warmup "$WARMUP" \
+     --threads "$THREADS" --label "$label" --json "../$RESULTS" "$@" | sed -n 's/^BENCH_JSON //p' \
      | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); g=d.get; print("  pytorch %-40s median %9.1f ms  loss %.5g (ORT %.5g)  rss %.0f MiB" % (g("label"), 1e3*g("median_s"), g("first_loss"), g("ort_loss"), g("peak_rss_kib")/1024))')
 }
 profile() { # label bundle graph inputs [runs]
@@ -101,7 +101,7 @@ CFG=configs/$DEFCFG.json
 echo "bench: default bundle ($BUNDLE)"
 for s in transfer projection; do
   engine "default:$s" "$BUNDLE" "$s" --dump "$OUT/in_default_$s"
-  torchref "default:$s" "$CFG" "$OUT/in_default_$s" "$s"
+  torchref "default:$s" "$CFG" "$OUT/in_default_$s" "$s" --torch-profile
 done
 
 echo "bench: ORT profiles"
@@ -121,10 +121,10 @@ if [ "${SKIP_OPT:-0}" != 1 ]; then
   engine "opt:engine defaults" "$BUNDLE" transfer
   engine "opt:graph optimisation level 1 (basic)" "$BUNDLE" transfer --opt-level 1
   engine "opt:graph optimisation level 2 (extended)" "$BUNDLE" transfer --opt-level 2
-  engine "opt:intra-op spinning on (ORT default, the engine's before issue 5)" "$BUNDLE" transfer --spin
+  engine "opt:intra-op spinning off (MT_INTRA_SPINNING=false, for shared hosts)" "$BUNDLE" transfer --no-spin
   engine "opt:memory pattern off" "$BUNDLE" transfer --no-mem-pattern
   engine "opt:pipelined style inputs" "$BUNDLE" transfer --pipeline
-  engine "opt:pipelined, spinning on" "$BUNDLE" transfer --pipeline --spin
+  engine "opt:pipelined, spinning off" "$BUNDLE" transfer --pipeline --no-spin
 fi
 
 if [ "${SKIP_WORKERS:-0}" != 1 ]; then

@@ -51,6 +51,9 @@ pub struct EngineArgs {
     /// with the CUDA execution provider, e.g. onnxruntime-gpu's library via ORT_DYLIB_PATH).
     #[arg(long, env = "MT_DEVICE", default_value = "cpu")]
     pub device: Device,
+    /// Let idle ONNX Runtime threads spin (faster on a dedicated host, slower on a shared one).
+    #[arg(long, env = "MT_INTRA_SPINNING", default_value_t = true, action = clap::ArgAction::Set)]
+    pub intra_spinning: bool,
 }
 
 impl EngineArgs {
@@ -63,7 +66,11 @@ impl EngineArgs {
 
     /// ORT session settings for one of `workers` workers.
     pub fn tuning(&self, workers: usize) -> SessionTuning {
-        SessionTuning { device: self.device, ..SessionTuning::new(self.threads_per_worker(workers)) }
+        SessionTuning {
+            device: self.device,
+            spinning: self.intra_spinning,
+            ..SessionTuning::new(self.threads_per_worker(workers))
+        }
     }
 
     /// Intra-op threads for one of `workers` workers.

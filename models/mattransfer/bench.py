@@ -75,8 +75,11 @@ def cmd_torch(args) -> dict:
     from . import ops
 
     if not args.onnx_ops:
-        # Native conv: autograd's own convolution_backward instead of the exportable formulation.
+        # What a PyTorch user would write: native conv, circular pad and max pool, with autograd's
+        # own backward kernels, instead of the exportable formulations.
         ops.conv2d = lambda x, w, b=None: F.conv2d(x, w, b)
+        ops.circular_pad = lambda x, p: F.pad(x, (p, p, p, p), mode="circular") if p else x
+        ops.maxpool2x2 = lambda x: F.max_pool2d(x, 2)
     from .export import build_modules
     from .graphs import LIGHT_INPUTS, GraphBuilder
     from .model import STYLE_SLOTS, StyleInputs
@@ -147,7 +150,16 @@ def cmd_torch(args) -> dict:
         t0 = time.perf_counter()
         step()
         times.append(time.perf_counter() - t0)
-    return {"kind": "torch", "label": args.label, "step": args.step, "config": config["name"],
+    torch_ops = None
+    if args.torch_profile:
+        # Where PyTorch spends the step, op by op (to set against the ORT profile).
+        from torch.profiler import ProfilerActivity, profile
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(2):
+                step()
+        ka = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+        torch_ops = [{"op": e.key, "ms_per_step": e.self_cpu_time_total / 2 / 1000} for e in ka[:20]]
+    return {"kind": "torch", "label": args.label, "step": args.step, "config": config["name"], "torch_ops": torch_ops,
             "resolution": g.cfg.resolution, "threads": int(_THREADS), "runs": args.runs, "warmup": args.warmup,
             "conv": "mattransfer.ops (ONNX formulation)" if args.onnx_ops else "F.conv2d",
             "times_s": times, "median_s": statistics.median(times), "min_s": min(times), "max_s": max(times),
@@ -285,6 +297,18 @@ def cmd_report(args) -> str:
             out.append("|---|---|---|")
             for o in p["ops"][:10]:
                 out.append(f"| {o['op']} | {o['ms_per_run']:.1f} | {100 * o['share']:.1f}% |")
+    profiled = [t for t in tor.values() if t.get("torch_ops")]
+    if profiled:
+        out.append("")
+        out.append("### PyTorch profile (self CPU time per step by op, torch.profiler over 2 steps)")
+        for t in profiled:
+            out.append("")
+            out.append(f"`{t['label']}` (eager median {fmt_s(t['median_s'])}):")
+            out.append("")
+            out.append("| op | ms / step |")
+            out.append("|---|---|")
+            for o in t["torch_ops"][:12]:
+                out.append(f"| {o['op']} | {o['ms_per_step']:.1f} |")
     text = "\n".join(out) + "\n"
     return text
 
@@ -305,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--lr", type=float, default=0.02)
     t.add_argument("--label", default="")
     t.add_argument("--onnx-ops", action="store_true", help="keep the exportable conv formulation (not native)")
+    t.add_argument("--torch-profile", action="store_true", help="also profile two steps op by op (torch.profiler)")
     f = sub.add_parser("profile")
     f.add_argument("--bundle", required=True)
     f.add_argument("--graph", required=True)

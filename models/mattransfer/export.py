@@ -43,6 +43,15 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def graph_source_sha256() -> str:
+    """Hash of the code the graphs are traced from: a cached bundle whose hash differs was
+    exported from other code (deploy/bench.sh re-exports it)."""
+    h = hashlib.sha256()
+    for name in ("ops", "generator", "render", "vgg", "losses", "model", "graphs"):
+        h.update((Path(__file__).parent / f"{name}.py").read_bytes())
+    return h.hexdigest()
+
+
 # -- modules and weights --------------------------------------------------------------------
 def build_modules(config: dict, generator_ckpt: str | None, vgg_ckpt: str | None
                   ) -> tuple[Generator, VGG19, dict]:
@@ -346,7 +355,8 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
     if only:
         graphs = [s for s in graphs if s.name in only]
     out_dir.mkdir(parents=True, exist_ok=True)
-    notes: dict = {"exporter": "mattransfer.export", "torch": torch.__version__, "onnx": onnx.__version__}
+    notes: dict = {"exporter": "mattransfer.export", "torch": torch.__version__, "onnx": onnx.__version__,
+                   "graph_source_sha256": graph_source_sha256()}
     examples = {spec.name: example_inputs(spec, g, config["defaults"]) for spec in graphs}
     if reuse_graphs:
         missing = [s.name for s in graphs if not (out_dir / f"{s.name}.onnx").exists()]

@@ -34,10 +34,23 @@ class _Conv2d(torch.autograd.Function):
             wt = w.flip(-1, -2).transpose(0, 1)
             gx = _Conv2d.apply(zero_pad(g, kh - 1, kw - 1), wt)
         if ctx.needs_input_grad[1]:
-            # Treat input channels as the batch and the output gradient as the kernel:
-            # gw[o, i] = sum_b,h,w x[b, i, h+dy, w+dx] * g[b, o, h, w].
-            gw = _Conv2d.apply(x.transpose(0, 1), g.transpose(0, 1)).transpose(0, 1)
+            gw = weight_grad(x, g, kh, kw)
         return gx, gw
+
+
+def weight_grad(x: Tensor, g: Tensor, kh: int, kw: int) -> Tensor:
+    """gw[o, i, dy, dx] = sum_{b,h,w} g[b, o, h, w] * x[b, i, h+dy, w+dx], as one matrix product
+    of the output gradient with the kh*kw shifted views of the input (im2col).
+
+    The same sum written as a convolution whose kernel is the output gradient (a kernel the size
+    of the image, 3x3 outputs) ran at a fraction of the GEMM rate in ONNX Runtime and needed three
+    transposes; this is one large, well-shaped GEMM."""
+    b, cin = x.shape[:2]
+    cout, h, w = g.shape[1:]
+    cols = torch.stack([x[:, :, dy:dy + h, dx:dx + w] for dy in range(kh) for dx in range(kw)], dim=2)
+    cols = cols.reshape(b, cin * kh * kw, h * w)
+    gw = torch.matmul(g.reshape(b, cout, h * w), cols.transpose(1, 2))  # [b, cout, cin*kh*kw]
+    return gw.sum(dim=0).reshape(cout, cin, kh, kw)
 
 
 def conv2d(x: Tensor, w: Tensor, b: Tensor | None = None) -> Tensor:
@@ -54,12 +67,47 @@ def zero_pad(x: Tensor, ph: int, pw: int) -> Tensor:
     return F.pad(x, (pw, pw, ph, ph))
 
 
+def _circular_pad(x: Tensor, p: int) -> Tensor:
+    x = torch.cat([x[..., -p:, :], x, x[..., :p, :]], dim=-2)
+    return torch.cat([x[..., :, -p:], x, x[..., :, :p]], dim=-1)
+
+
+def _circular_fold(g: Tensor, p: int) -> Tensor:
+    """Adjoint of `_circular_pad`: each pad strip's gradient goes back to the pixels it copied."""
+    for dim in (-2, -1):
+        n = g.shape[dim] - 2 * p
+        lead, core, trail = g.narrow(dim, 0, p), g.narrow(dim, p, n), g.narrow(dim, n + p, p)
+        if n >= 2 * p:
+            g = torch.cat([core.narrow(dim, 0, p) + trail, core.narrow(dim, p, n - 2 * p),
+                           core.narrow(dim, n - p, p) + lead], dim=dim)
+        else:  # tiny maps: the strips overlap
+            g = core + torch.cat([trail, torch.zeros_like(core.narrow(dim, 0, n - p))], dim=dim) + \
+                torch.cat([torch.zeros_like(core.narrow(dim, 0, n - p)), lead], dim=dim)
+    return g
+
+
+class _CircularPad(torch.autograd.Function):
+    """Wrap-around padding whose backward folds the strips back with slices and adds (autograd's
+    own backward of the slices is a scatter into zeros per slice, several full-size tensors)."""
+
+    @staticmethod
+    def forward(x: Tensor, p: int) -> Tensor:
+        return _circular_pad(x, p)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.p = inputs[1]
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        return _circular_fold(g, ctx.p), None
+
+
 def circular_pad(x: Tensor, p: int) -> Tensor:
     """Wrap-around padding of the last two dims, as a cat of slices (exportable)."""
     if p == 0:
         return x
-    x = torch.cat([x[..., -p:, :], x, x[..., :p, :]], dim=-2)
-    return torch.cat([x[..., :, -p:], x, x[..., :, :p]], dim=-1)
+    return _CircularPad.apply(x, p)
 
 
 def pad(x: Tensor, p: int, mode: str) -> Tensor:
@@ -70,14 +118,34 @@ def pad(x: Tensor, p: int, mode: str) -> Tensor:
     raise ValueError(f"unknown padding mode {mode!r}")
 
 
-def roll1(x: Tensor, shift: int, dim: int) -> Tensor:
-    """torch.roll by +-1 as a cat of slices (exportable, differentiable)."""
+def _roll1(x: Tensor, shift: int, dim: int) -> Tensor:
     n = x.shape[dim]
     if shift == 1:
         return torch.cat([x.narrow(dim, n - 1, 1), x.narrow(dim, 0, n - 1)], dim=dim)
     if shift == -1:
         return torch.cat([x.narrow(dim, 1, n - 1), x.narrow(dim, 0, 1)], dim=dim)
     raise ValueError("roll1 takes shift +-1")
+
+
+class _Roll1(torch.autograd.Function):
+    """A roll's backward is the opposite roll (not a scatter per slice)."""
+
+    @staticmethod
+    def forward(x: Tensor, shift: int, dim: int) -> Tensor:
+        return _roll1(x, shift, dim)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.shift, ctx.dim = inputs[1], inputs[2]
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        return _roll1(g, -ctx.shift, ctx.dim), None, None
+
+
+def roll1(x: Tensor, shift: int, dim: int) -> Tensor:
+    """torch.roll by +-1 as a cat of slices (exportable, differentiable)."""
+    return _Roll1.apply(x, shift, dim)
 
 
 def upsample2x_circular(x: Tensor) -> Tensor:
@@ -102,10 +170,35 @@ def _interleave(a: Tensor, b: Tensor, dim: int) -> Tensor:
     return stacked.reshape(shape)
 
 
+class _MaxPool2x2(torch.autograd.Function):
+    """2x2 max pooling as reshape + amax; the backward routes the gradient to the maxima with one
+    comparison and a product. (amax's own backward also counts ties and divides by the count.
+    A tie inside a window is an all-zero ReLU window, whose gradient the ReLU below discards
+    either way.)"""
+
+    @staticmethod
+    def forward(x: Tensor) -> Tensor:
+        n, c, h, w = x.shape
+        return x.reshape(n, c, h // 2, 2, w // 2, 2).amax(dim=(3, 5))
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0], output)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        x, y = ctx.saved_tensors
+        n, c, h, w = x.shape
+        x6 = x.reshape(n, c, h // 2, 2, w // 2, 2)
+        y6 = y.reshape(n, c, h // 2, 1, w // 2, 1)
+        g6 = g.reshape(n, c, h // 2, 1, w // 2, 1)
+        # A mask product: ORT's broadcasting Where ran 3x slower than Equal + Cast + Mul here.
+        return ((x6 == y6).to(g.dtype) * g6).reshape(n, c, h, w)
+
+
 def maxpool2x2(x: Tensor) -> Tensor:
-    """2x2 max pooling as reshape + amax (its gradient lowers to standard ops)."""
-    n, c, h, w = x.shape
-    return x.reshape(n, c, h // 2, 2, w // 2, 2).amax(dim=(3, 5))
+    """2x2 max pooling (exportable forward and backward)."""
+    return _MaxPool2x2.apply(x)
 
 
 def avgpool2x2(x: Tensor) -> Tensor:

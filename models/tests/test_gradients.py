@@ -49,7 +49,11 @@ def test_exportable_backward_matches_native_autograd(tiny_builder64, monkeypatch
     nv = len(spec.variables)
     got = spec.fn(*xs)[-nv:]
 
+    # Native ops with autograd's own backward kernels against the exportable ones.
     monkeypatch.setattr(ops, "conv2d", native_conv)
+    monkeypatch.setattr(ops, "circular_pad", lambda x, p: F.pad(x, (p, p, p, p), mode="circular") if p else x)
+    monkeypatch.setattr(ops, "maxpool2x2", lambda x: F.max_pool2d(x, 2))
+    monkeypatch.setattr(ops, "roll1", lambda x, shift, dim: torch.roll(x, shift, dims=dim))
     leaves = [x.clone().requires_grad_(True) for x in xs[:nv]]
     loss = _scalar_loss(tiny_builder64, spec, leaves + xs[nv:])
     want = torch.autograd.grad(loss, leaves)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -63,6 +64,32 @@ def test_exportable_conv_matches_native():
     b = torch.autograd.grad((F.conv2d(x, w) * gy).sum(), (x, w))
     for u, v in zip(a, b):
         assert torch.allclose(u, v, atol=1e-12)
+
+
+@pytest.mark.parametrize("size,p", [(6, 1), (4, 1), (3, 1), (2, 1), (1, 1), (5, 2), (3, 2)])
+def test_exportable_backwards_match_native(size, p):
+    """Circular pad, 2x2 max pool, roll and the conv weight gradient: the hand-written backward
+    passes against autograd's own, float64."""
+    x = torch.randn(2, 3, size, size, dtype=torch.float64, requires_grad=True)
+    g = torch.randn(2, 3, size + 2 * p, size + 2 * p, dtype=torch.float64)
+    a = torch.autograd.grad((ops.circular_pad(x, p) * g).sum(), x)[0]
+    b = torch.autograd.grad((F.pad(x, (p, p, p, p), mode="circular") * g).sum(), x)[0]
+    assert torch.allclose(a, b, atol=1e-12)
+    for dim, shift in ((-1, 1), (-2, -1)):
+        a = torch.autograd.grad((ops.roll1(x, shift, dim) * x.detach()).sum(), x)[0]
+        b = torch.autograd.grad((torch.roll(x, shift, dims=dim) * x.detach()).sum(), x)[0]
+        assert torch.allclose(a, b, atol=1e-12)
+    if size % 2 == 0:
+        gy = torch.randn(2, 3, size // 2, size // 2, dtype=torch.float64)
+        a = torch.autograd.grad((ops.maxpool2x2(x) * gy).sum(), x)[0]
+        b = torch.autograd.grad((F.max_pool2d(x, 2) * gy).sum(), x)[0]
+        assert torch.allclose(a, b, atol=1e-12)
+    w = torch.randn(4, 3, 2 * p + 1, 2 * p + 1, dtype=torch.float64)
+    xp = F.pad(x.detach(), (p, p, p, p))
+    gy = torch.randn(2, 4, size, size, dtype=torch.float64)
+    wl = w.clone().requires_grad_(True)
+    want = torch.autograd.grad((F.conv2d(xp, wl) * gy).sum(), wl)[0]
+    assert torch.allclose(ops.weight_grad(xp, gy, 2 * p + 1, 2 * p + 1), want, atol=1e-10)
 
 
 def test_circular_ops_match_torch():

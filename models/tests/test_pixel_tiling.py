@@ -39,9 +39,11 @@ def session(name: str) -> ort.InferenceSession:
     return ort.InferenceSession(str(TINY_BUNDLE / f"{name}.onnx"), opts)
 
 
-@pytest.fixture(scope="module")
-def problem():
-    rng = np.random.default_rng(3)
+SEEDS = (3, 4, 5)
+
+
+def problem(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
     # Rolled so that the wrap boundary crosses the material somewhere unremarkable.
     maps = np.roll(sample("plaster", RES, rng), (13, 29), axis=(1, 2))[None].astype(np.float32)
     target_maps = torch.from_numpy(sample("rust", RES, rng)[None])
@@ -68,9 +70,10 @@ def light_inputs() -> dict[str, np.ndarray]:
             "light_kind": np.array(p["kind"], np.float32)}
 
 
-@needs_tiny
-def test_refine_graph_keeps_the_seam_invisible(problem, tiny_builder):
-    maps, target = problem
+def refine_loop(maps: np.ndarray, target: np.ndarray, seed: int, shift_views: bool = True
+                ) -> tuple[np.ndarray, float, float]:
+    """STEPS Adam steps of the committed refine graph, as the engine runs them: the final maps,
+    the first and the last style loss."""
     feats = session(f"style_features_{RES}").run(None, {"image": target})
     content = session(f"content_features_circular_{RES}").run(None, {"maps": maps})[0]
     step = session("refine_wasserstein_r1")
@@ -78,30 +81,45 @@ def test_refine_graph_keeps_the_seam_invisible(problem, tiny_builder):
              "style_weight": np.ones(1, np.float32), "content_weight": np.ones(1, np.float32),
              "style_layer_weights": np.array(STYLE_SLOT_WEIGHTS, np.float32),
              "reference_weight": np.array([0.1], np.float32), "smooth_weight": np.array([0.1], np.float32)}
-    gen = np.random.default_rng(0)
-    x, state, first = maps.copy(), {}, None
+    gen = np.random.default_rng(seed)
+    x, state, first, loss = maps.copy(), {}, None, None
     for t in range(1, STEPS + 1):
         # A new origin for the style rendering each step, as the engine draws it.
-        shift = gen.integers(0, RES // SHIFT_MULTIPLE, 2) * SHIFT_MULTIPLE
+        shift = gen.integers(0, RES // SHIFT_MULTIPLE, 2) * SHIFT_MULTIPLE if shift_views else np.zeros(2)
         inputs = dict(fixed, maps=x, shift=shift.astype(np.int64))
         for k, (d, i, p, w) in enumerate(style_step(gen, feats)):
             inputs.update({f"dirs_{k}": d, f"mat_idx_{k}": i, f"tgt_proj_{k}": p, f"rule_weight_{k}": w})
         loss, grad = step.run(["loss_style", "grad_maps"], inputs)
         first = first if first is not None else float(loss)
         x = adam(x, grad, state, LR, t)
-    before = seam_stats(torch.from_numpy(maps))
-    after = seam_stats(torch.from_numpy(x))
-    assert float(loss) < 0.7 * first, "the style loss went down"
-    assert np.abs(x - maps).mean() > 0.02, "the maps changed"
-    # The wrap-around boundary is an ordinary one: its z-score among all boundaries stays small
-    # (measured: input -0.15, after 300 steps 1.45; without the shift 2.5).
-    assert after["max_seam_z"] < 3.0, (before, after)
-    assert after["seam_ratio"] < 1.3, (before, after)
+    return x, first, float(loss)
 
-    # Control: the same loop with zero-padded VGG grows a seam that this check sees (measured:
-    # ratio 1.66, z 8.6).
+
+@needs_tiny
+def test_refine_graph_keeps_the_seam_invisible(tiny_builder):
+    zs = []
+    for seed in SEEDS:
+        maps, target = problem(seed)
+        x, first, last = refine_loop(maps, target, seed)
+        before, after = seam_stats(torch.from_numpy(maps)), seam_stats(torch.from_numpy(x))
+        assert last < 0.7 * first, "the style loss went down"
+        assert np.abs(x - maps).mean() > 0.02, "the maps changed"
+        assert after["max_seam_z"] < 3.5 and after["seam_ratio"] < 1.3, (seed, before, after)
+        zs.append(after["max_seam_z"])
+    # The wrap-around boundary is an ordinary one: its z-score among all boundaries stays near
+    # 0-1. Measured in PyTorch on 5 seeds: mean z 1.2 with the shifted views, 2.6 with shift 0
+    # (max 3.9: the point light's jump at the border), 8-10 with zero-padded VGG.
+    assert np.mean(zs) < 2.0, zs
+    # Without the shifted views the same graph does worse: the shift is what keeps it seamless.
+    fixed_view = [seam_stats(torch.from_numpy(refine_loop(*problem(s), s, shift_views=False)[0]))["max_seam_z"]
+                  for s in SEEDS]
+    assert np.mean(fixed_view) > np.mean(zs) + 0.5, (zs, fixed_view)
+
+    # Control: the same loop with zero-padded VGG grows a seam that this check sees.
+    maps, target = problem(SEEDS[0])
+    feats = session(f"style_features_{RES}").run(None, {"image": target})
     control = zero_padded_loop(tiny_builder, maps, target, feats)
-    assert control["max_seam_z"] > 5.0 and control["seam_ratio"] > after["seam_ratio"] + 0.2, (after, control)
+    assert control["max_seam_z"] > 5.0, control
 
 
 def zero_padded_loop(builder, maps: np.ndarray, target: np.ndarray, feats: list[np.ndarray]) -> dict:

@@ -86,9 +86,10 @@ pub struct SessionTuning {
     pub intra_threads: usize,
     /// 0 = disable all, 1 = basic, 2 = extended, 3 = all (layout) optimisations.
     pub opt_level: u8,
-    /// Let idle intra-op threads spin between parallel sections (ORT's default; off here: the
-    /// benchmark measured it 20-40% slower per step on a 2-core machine shared with other work
-    /// or other workers, docs/benchmark.md).
+    /// Let idle intra-op threads spin between parallel sections (ORT's default). On a quiet
+    /// machine it was faster (default transfer step 1006 vs 1149 ms, docs/benchmark.md); on a
+    /// host shared with other work it was 20-40% slower, since spinning threads take the cores
+    /// the other work needs. `--intra-spinning false` for shared hosts.
     pub spinning: bool,
     /// ORT's memory pattern planner (default on).
     pub memory_pattern: bool,
@@ -102,7 +103,7 @@ impl SessionTuning {
         SessionTuning {
             intra_threads: intra_threads.max(1),
             opt_level: 3,
-            spinning: false,
+            spinning: true,
             memory_pattern: true,
             profile: None,
             device: Device::Cpu,
