@@ -133,13 +133,13 @@ def transfer_gan(method: Method, w: torch.Tensor, noises: list[torch.Tensor], ta
     for _ in range(steps):
         terms = method.transfer(w, noises, light, content, style_inputs(method, feats, gen), torch.ones(1),
                                 torch.ones(1), torch.tensor(STYLE_SLOT_WEIGHTS), "wasserstein")
-        first = first or {k: float(terms[k]) for k in ("loss", "loss_style", "loss_content")}
+        first = first or {k: float(terms[k].detach()) for k in ("loss", "loss_style", "loss_content")}
         opt.zero_grad()
         terms["loss"].backward()
         opt.step()
     with torch.no_grad():
         out = method.G.synthesize(w, noises)
-    return out, {"first": first, "last": {k: float(terms[k]) for k in ("loss", "loss_style", "loss_content")}}
+    return out, {"first": first, "last": {k: float(terms[k].detach()) for k in ("loss", "loss_style", "loss_content")}}
 
 
 def transfer_pixel(method: Method, maps: torch.Tensor, target: torch.Tensor, light: Light, steps: int,
@@ -158,13 +158,13 @@ def transfer_pixel(method: Method, maps: torch.Tensor, target: torch.Tensor, lig
         terms = method.pixel(x, maps, light, content, style_inputs(method, feats, gen), torch.ones(1), torch.ones(1),
                              torch.tensor(STYLE_SLOT_WEIGHTS), torch.tensor([0.1]), torch.tensor([smooth]), shift,
                              "wasserstein")
-        first = first or {k: float(terms[k]) for k in keys}
+        first = first or {k: float(terms[k].detach()) for k in keys}
         opt.zero_grad()
         terms["loss"].backward()
         opt.step()
         with torch.no_grad():
             x.clamp_(-1, 1)
-    return x.detach(), {"first": first, "last": {k: float(terms[k]) for k in keys}}
+    return x.detach(), {"first": first, "last": {k: float(terms[k].detach()) for k in keys}}
 
 
 # -- report ---------------------------------------------------------------------------------
