@@ -310,8 +310,7 @@ def markdown(r: dict[str, Any]) -> str:
                          f"{c['swd_roughness']:.1f} | {c['swd_specular']:.1f} |")
     lines += ["", "## Not in this report", "",
               "Projection quality (map and render L1 after projection on `../shared/samples`) and transfer",
-              "comparisons (`gan` vs `pixel` prior) need the ONNX engine of the service, which was not ready",
-              "when this script was written; they are left out.", "",
+              "comparisons (`gan` vs `pixel` prior): `python -m mattransfer.quality` (models/TRAINING.md).", "",
               "Sheets: `samples_trained.png`, `samples_random_init.png`, `samples_procedural.png`.", ""]
     return "\n".join(lines)
 
