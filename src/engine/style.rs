@@ -48,8 +48,9 @@ impl WrapShift {
     /// Uniform over the multiples of `multiple` below `resolution`, from the step's own stream.
     pub fn draw(seed: u64, stage: u64, iteration: u64, resolution: usize, multiple: usize) -> WrapShift {
         let mut rng = sampling::rng(seed, stage * 64 + 63, iteration);
-        let cells = (resolution / multiple.max(1)).max(1);
-        let mut pick = || rng.random_range(0..cells) * multiple.max(1);
+        let multiple = multiple.max(1);
+        let cells = (resolution / multiple).max(1);
+        let mut pick = || rng.random_range(0..cells) * multiple;
         WrapShift { rows: pick(), cols: pick(), resolution }
     }
 

@@ -130,10 +130,6 @@ fn with_device(builder: ort::session::builder::SessionBuilder, device: Device) -
 }
 
 impl GraphSession {
-    pub fn open(bundle: &Bundle, name: &str, intra_threads: usize) -> anyhow::Result<GraphSession> {
-        GraphSession::open_tuned(bundle, name, &SessionTuning::new(intra_threads))
-    }
-
     pub fn open_tuned(bundle: &Bundle, name: &str, tuning: &SessionTuning) -> anyhow::Result<GraphSession> {
         let info = bundle.graph(name)?.clone();
         let env = ort_env::environment()?;
