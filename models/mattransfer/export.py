@@ -31,6 +31,7 @@ FORMAT_VERSION = 2  # 2: per-pixel graphs take `shift`
 OPSET = 18
 WEIGHTS_FILE = "weights.bin"
 LATENT_FILE = "latent_init.bin"
+MODELS_DIR = Path(__file__).resolve().parents[1]
 # Initializers smaller than this stay inside the graph files.
 EXTERNAL_THRESHOLD = 1024
 
@@ -59,10 +60,17 @@ def build_modules(config: dict, generator_ckpt: str | None, vgg_ckpt: str | None
     torch.manual_seed(seed)
     gcfg = GeneratorConfig(**config["generator"])
     provenance: dict = {}
+    from_config = not generator_ckpt and config.get("generator_checkpoint")
+    if from_config:
+        # The bundle config names its trained prior (relative to models/); --generator overrides it.
+        generator_ckpt = str(MODELS_DIR / config["generator_checkpoint"])
     if generator_ckpt:
         ckpt = torch.load(generator_ckpt, map_location="cpu", weights_only=False)
         if isinstance(ckpt, dict) and "config" in ckpt:
             gcfg = GeneratorConfig(**ckpt["config"])
+            if from_config and ckpt["config"] != GeneratorConfig(**config["generator"]).to_dict():
+                raise ValueError(f"config {config['name']!r}: its generator block {config['generator']} differs from "
+                                 f"the checkpoint's {ckpt['config']}")
         g = Generator(gcfg)
         meta = load_rosinality(g, generator_ckpt)
         provenance["generator"] = {"source": "checkpoint", "file": Path(generator_ckpt).name,

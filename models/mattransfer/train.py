@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime as dt
+import hashlib
 import json
 import math
 import os
@@ -310,23 +311,37 @@ class Trainer:
             torch.cuda.set_rng_state_all(st["rng"]["cuda"])
 
     def init_generator_from(self, path: str | Path) -> None:
-        """Start a new run from a trained EMA generator (a committed checkpoint): G and G_ema get its
-        weights, the image and step counters continue from its metadata; D and the optimizers are
-        fresh."""
+        """Start a new run from a committed checkpoint. G_ema always comes from it; G and D too when
+        it carries them (`train export` writes both, so a session that lost `runs/` continues with a
+        trained discriminator). The image and step counters continue from its metadata; the Adam
+        moments are fresh (betas (0, 0.99): the second moments rebuild within ~100 steps)."""
         ck = torch.load(path, map_location=self.device, weights_only=False)
         if ck["config"] != self.cfg.gcfg.to_dict():
             raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {self.cfg.gcfg.to_dict()}")
-        self.g.load_state_dict(ck["g_ema"])
         self.g_ema.load_state_dict(ck["g_ema"])
+        self.g.load_state_dict(ck.get("g", ck["g_ema"]))
+        with_d = "d" in ck and ck.get("discriminator_config") == self.cfg.dcfg.to_dict()
+        if with_d:
+            self.d.load_state_dict(ck["d"])
+            self.mean_path_length = ck["mean_path_length"].to(self.device)
         meta = ck.get("training", {})
         self.images = int(meta.get("images_seen", 0))
         self.step_count = int(meta.get("steps", 0))
-        self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count}
+        self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count,
+                                 "sha256": _sha256(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"]}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""
         return {"g_ema": {k: v.detach().cpu() for k, v in self.g_ema.state_dict().items()},
                 "config": self.cfg.gcfg.to_dict(), "training": self.training_meta()}
+
+
+def _sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def atomic_save(obj: Any, path: Path) -> None:
@@ -464,9 +479,12 @@ class Run:
 
 
 def export_generator(run_dir: Path, out: Path) -> dict[str, Any]:
-    """Write the small committed checkpoint (g_ema, config, training) from a run's checkpoint."""
+    """Write the committed checkpoint from a run's checkpoint: the exporter's part (g_ema, config,
+    training) plus G, D and the mean path length, so that a new run can continue from it
+    (`--init-generator`). The Adam moments stay in runs/ (they would more than double the size)."""
     ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
-    small = {"g_ema": ck["g_ema"], "config": ck["config"], "training": ck["training"]}
+    small = {k: ck[k] for k in ("g_ema", "config", "training", "g", "d", "discriminator_config")}
+    small["mean_path_length"] = ck["state"]["mean_path_length"]
     atomic_save(small, out)
     return small["training"]
 

@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
+import pytest
 import torch
 
 from mattransfer.export import build_modules, export_bundle
@@ -115,3 +117,36 @@ def test_checkpoints_export(tmp_path, tiny_config):
     assert m["latent"]["w_plus"]["shape"] == [1, 15, 512]
     assert m["weights"]["provenance"]["vgg"]["format"] == "torchvision"
     assert json.loads((tmp_path / "bundle" / "manifest.json").read_text())["resolution"] == 512
+
+
+def test_config_names_its_generator_checkpoint(tmp_path, tiny_config, monkeypatch):
+    """A bundle config with `generator_checkpoint` loads it (provenance: file, sha256, training) and
+    refuses a generator block that disagrees with the checkpoint."""
+    import mattransfer.export as export
+
+    cfg = GeneratorConfig(**tiny_config["generator"])
+    g0 = Generator(cfg)
+    training = {"dataset": "procedural-v1", "images_seen": 8, "steps": 1, "date": "2026-12-15T00:00:00+00:00"}
+    (tmp_path / "checkpoints").mkdir()
+    torch.save({"g_ema": g0.state_dict(), "config": cfg.to_dict(), "training": training},
+               tmp_path / "checkpoints" / "g.pt")
+    monkeypatch.setattr(export, "MODELS_DIR", tmp_path)
+    config = dict(tiny_config, generator_checkpoint="checkpoints/g.pt")
+    g, _, prov = build_modules(config, None, None)
+    assert all(torch.equal(a, b) for a, b in zip(g.state_dict().values(), g0.state_dict().values()))
+    assert prov["generator"]["file"] == "g.pt" and prov["generator"]["training"] == training
+    assert len(prov["generator"]["sha256"]) == 64
+    wrong = dict(config, generator=dict(tiny_config["generator"], channel_max=16))
+    with pytest.raises(ValueError, match="differs from the checkpoint"):
+        build_modules(wrong, None, None)
+
+
+def test_shipped_bundle_configs_match_their_checkpoints():
+    """Every committed config that names a checkpoint agrees with it (the default bundle's prior)."""
+    models = Path(__file__).resolve().parents[1]
+    for path in sorted((models / "configs").glob("*.json")):
+        config = json.loads(path.read_text())
+        if "generator_checkpoint" in config:
+            ck = torch.load(models / config["generator_checkpoint"], map_location="cpu", weights_only=False)
+            assert ck["config"] == GeneratorConfig(**config["generator"]).to_dict(), path.name
+            assert ck["training"]["images_seen"] > 0, path.name

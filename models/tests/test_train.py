@@ -126,8 +126,31 @@ def test_new_run_from_committed_generator(tmp_path):
     cfg2 = tiny_config(tmp_path, run_dir=str(tmp_path / "run2"))
     r = Run(cfg2)
     r.run(max_images=12, init_generator=str(ckpt))
-    meta = torch.load(Path(cfg2.run_dir) / "checkpoint.pt", weights_only=False)["training"]
+    ck = torch.load(Path(cfg2.run_dir) / "checkpoint.pt", weights_only=False)
+    meta = ck["training"]
     assert meta["images_seen"] == 12 and meta["initialised_from"]["images_seen"] == 8
+    assert meta["initialised_from"]["parts"] == ["g_ema", "g", "d"]
+
+
+def test_committed_checkpoint_carries_g_and_d(tmp_path):
+    """A new run from the committed checkpoint starts from the trained D and G, not a fresh D."""
+    cfg = tiny_config(tmp_path)
+    Run(cfg).run(max_images=8)
+    ckpt = tmp_path / "g.pt"
+    export_generator(Path(cfg.run_dir), ckpt)
+    full = torch.load(Path(cfg.run_dir) / "checkpoint.pt", weights_only=False)
+    t = Trainer(tiny_config(tmp_path, run_dir=str(tmp_path / "run2"), seed=5))
+    t.init_generator_from(ckpt)
+    for name, module in (("g", t.g), ("d", t.d), ("g_ema", t.g_ema)):
+        assert all(torch.equal(v, full[name][k]) for k, v in module.state_dict().items()), name
+    assert torch.equal(t.mean_path_length, full["state"]["mean_path_length"])
+    # An exporter-only checkpoint (g_ema alone, e.g. a MaterialGAN one) still initialises G from g_ema.
+    small = tmp_path / "small.pt"
+    torch.save({k: full[k] for k in ("g_ema", "config", "training")}, small)
+    t2 = Trainer(tiny_config(tmp_path, run_dir=str(tmp_path / "run3"), seed=5))
+    t2.init_generator_from(small)
+    assert params_equal(t2.g, t2.g_ema) and t2.initialised_from["parts"] == ["g_ema"]
+    assert not all(torch.equal(v, full["d"][k]) for k, v in t2.d.state_dict().items())
 
 
 def test_report_metrics_separate_distributions():
