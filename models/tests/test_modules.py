@@ -49,6 +49,21 @@ def test_generator_output_tiles():
     assert 0.75 < ratio < 1.33, ratio
 
 
+def test_batched_generator_equals_the_exported_batch1_path():
+    """Training batches take the input-scaling modulated conv; the optimisation and the export
+    take the batch-1 weight-demodulation path. Same function, in value and in gradient."""
+    torch.manual_seed(0)
+    g = Generator(GeneratorConfig(resolution=32, style_dim=32, n_mlp=2, channel_base=512, channel_max=32)).double()
+    w = torch.randn(3, g.n_latent, g.style_dim, dtype=torch.float64, requires_grad=True)
+    noises = [torch.randn(3, *s[1:], dtype=torch.float64) for s in g.noise_shapes]
+    batched = g.synthesize(w, noises)
+    single = torch.cat([g.synthesize(w[i:i + 1], [n[i:i + 1] for n in noises]) for i in range(3)])
+    assert torch.allclose(batched, single, rtol=1e-10, atol=1e-12)
+    (gb,) = torch.autograd.grad(batched.pow(2).sum(), w)
+    (gs,) = torch.autograd.grad(single.pow(2).sum(), w)
+    assert torch.allclose(gb, gs, rtol=1e-9, atol=1e-12)
+
+
 def test_zero_padding_would_break_tiling():
     """The statistic above does detect seams: a non-periodic image fails it."""
     x = torch.linspace(0, 1, 64)
