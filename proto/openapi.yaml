@@ -510,7 +510,7 @@ components:
               resolution: {type: [integer, "null"]}
         weights: {description: "File, size, sha256 and provenance of the weights."}
         provenance: {description: Where the weights come from.}
-        defaults: {type: object}
+        defaults: {type: object, description: "The bundle's default spec values (`refine_by_default`: whether a spec without `refine` is refined)."}
 
     Stage:
       type: object
@@ -543,7 +543,10 @@ components:
         projection: {$ref: "#/components/schemas/Stage"}
         transfer: {$ref: "#/components/schemas/Stage"}
         refine:
-          description: Present (even `{}`) enables per-pixel refinement at the bundle's refine resolution.
+          description: >-
+            Present (even `{}`) enables per-pixel refinement at the bundle's refine resolution; null
+            disables it; absent takes the bundle's `defaults.refine_by_default` (true for the default
+            bundle, whose 64 px generator is refined to 256 px).
           oneOf:
             - type: "null"
             - $ref: "#/components/schemas/Stage"

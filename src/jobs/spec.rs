@@ -21,8 +21,10 @@ pub struct JobSpec {
     pub transfer: Option<StageSpec>,
     pub loss: Option<LossKind>,
     pub prior: Option<PriorKind>,
-    /// Present (even `{}`) = per-pixel refinement on; absent or null = off.
-    pub refine: Option<StageSpec>,
+    /// Present (even `{}`) = per-pixel refinement on; null = off; absent = the bundle's
+    /// `refine_by_default` (on for a bundle whose generator is below its output resolution).
+    #[serde(default, deserialize_with = "present_or_null")]
+    pub refine: Option<Option<StageSpec>>,
     /// A preset name or an object; parsed by hand for field-precise errors.
     pub light: Option<Value>,
     pub weights: Option<WeightsSpec>,
@@ -34,6 +36,15 @@ pub struct JobSpec {
     pub normals: Option<NormalsSpec>,
     pub outputs: Option<OutputsSpec>,
     pub preview_every: Option<u32>,
+}
+
+/// Keeps "null" apart from "absent": a present field (null included) becomes `Some(..)`.
+fn present_or_null<'de, D, T>(de: D) -> Result<Option<Option<T>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Deserialize<'de>,
+{
+    Option::<T>::deserialize(de).map(Some)
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -200,6 +211,9 @@ pub struct Defaults {
     pub transfer: TransferParams,
     pub pixel: Stage,
     pub refine: RefineParams,
+    /// Refinement for specs that do not mention `refine` (missing in older manifests: off).
+    #[serde(default)]
+    pub refine_by_default: bool,
     pub weights: Weights,
     /// Name of the default light preset.
     pub light: String,
@@ -413,7 +427,13 @@ pub fn resolve(
         betas: defaults.transfer.betas,
     };
 
+    let refine_default = StageSpec::default();
     let refine = match &spec.refine {
+        None if defaults.refine_by_default => Some(&refine_default),
+        None | Some(None) => None,
+        Some(Some(r)) => Some(r),
+    };
+    let refine = match refine {
         None => None,
         Some(r) => Some(RefineParams {
             iterations: iterations(
@@ -838,6 +858,18 @@ mod tests {
         assert_eq!(r.formats, vec![MapFormat::Png8]);
         assert!(r.rules.is_empty());
         assert_eq!(r.total_iterations(), 1500);
+    }
+
+    #[test]
+    fn refine_by_default_applies_only_when_the_spec_is_silent() {
+        let mut d = defaults();
+        d.refine_by_default = true;
+        let run = |json: &str| resolve(&parse(json.as_bytes()).unwrap(), &d, &one_target(), || 7).unwrap();
+        assert_eq!(run("{}").refine.map(|r| (r.iterations, r.resolution)), Some((100, 256)));
+        assert_eq!(run(r#"{"refine": null}"#).refine, None, "null turns it off");
+        assert_eq!(run(r#"{"refine": {"iterations": 3}}"#).refine.unwrap().iterations, 3);
+        // Without the flag, silence means off and null is accepted.
+        assert_eq!(resolve_json(r#"{"refine": null}"#, &one_target()).unwrap().refine, None);
     }
 
     #[test]
