@@ -44,9 +44,11 @@ sys.exit(json.load(open(sys.argv[1]))["notes"].get("graph_source_sha256") != h()
   rm -rf "$2"
   mv "$2.tmp" "$2"
 }
+SCALE128=$CACHE/bench128
 SCALE256=$CACHE/bench256
 if [ "${QUICK:-0}" != 1 ]; then
   [ "$ONLY" = default ] || bench_bundle configs/research_bench.json "$RESEARCH"
+  [ "$ONLY" = research ] || bench_bundle configs/bench128.json "$SCALE128"
   [ "$ONLY" = research ] || bench_bundle configs/bench256.json "$SCALE256"
 fi
 
@@ -109,6 +111,11 @@ profile "default transfer" "$BUNDLE" transfer_wasserstein_r1 "$OUT/in_default_tr
 profile "default projection" "$BUNDLE" projection "$OUT/in_default_projection"
 
 if [ "${QUICK:-0}" != 1 ]; then
+  echo "bench: default topology at 128 px, random init ($SCALE128)"
+  for s in transfer projection; do
+    engine "bench128:$s" "$SCALE128" "$s" --dump "$OUT/in_bench128_$s"
+    torchref "bench128:$s" configs/bench128.json "$OUT/in_bench128_$s" "$s"
+  done
   echo "bench: default topology at 256 px ($SCALE256)"
   for s in transfer projection; do
     engine "bench256:$s" "$SCALE256" "$s" --dump "$OUT/in_bench256_$s"
