@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime as dt
-import hashlib
 import json
 import math
 import os
@@ -315,6 +314,8 @@ class Trainer:
         it carries them (`train export` writes both, so a session that lost `runs/` continues with a
         trained discriminator). The image and step counters continue from its metadata; the Adam
         moments are fresh (betas (0, 0.99): the second moments rebuild within ~100 steps)."""
+        from .export import sha256_file  # the exporter's helper; onnx is imported only here
+
         ck = torch.load(path, map_location=self.device, weights_only=False)
         if ck["config"] != self.cfg.gcfg.to_dict():
             raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {self.cfg.gcfg.to_dict()}")
@@ -328,20 +329,12 @@ class Trainer:
         self.images = int(meta.get("images_seen", 0))
         self.step_count = int(meta.get("steps", 0))
         self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count,
-                                 "sha256": _sha256(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"]}
+                                 "sha256": sha256_file(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"]}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""
         return {"g_ema": {k: v.detach().cpu() for k, v in self.g_ema.state_dict().items()},
                 "config": self.cfg.gcfg.to_dict(), "training": self.training_meta()}
-
-
-def _sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def atomic_save(obj: Any, path: Path) -> None:
