@@ -142,11 +142,12 @@ def test_config_names_its_generator_checkpoint(tmp_path, tiny_config, monkeypatc
 
 
 def test_shipped_bundle_configs_match_their_checkpoints():
-    """Every committed config that names a checkpoint agrees with it (the default bundle's prior)."""
+    """Every committed config that names a checkpoint builds from it (the exporter's own check of
+    the generator block) and records a trained generator (the default bundle's prior)."""
     models = Path(__file__).resolve().parents[1]
     for path in sorted((models / "configs").glob("*.json")):
         config = json.loads(path.read_text())
         if "generator_checkpoint" in config:
-            ck = torch.load(models / config["generator_checkpoint"], map_location="cpu", weights_only=False)
-            assert ck["config"] == GeneratorConfig(**config["generator"]).to_dict(), path.name
-            assert ck["training"]["images_seen"] > 0, path.name
+            g, _, prov = build_modules(config, None, None)
+            assert g.cfg.to_dict() == GeneratorConfig(**config["generator"]).to_dict(), path.name
+            assert prov["generator"]["training"]["images_seen"] > 0, path.name
