@@ -392,7 +392,8 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
         worst = {}
         for spec in graphs:
             worst[spec.name] = verify(out_dir, spec, examples[spec.name], rtol=5e-3)
-        log(f"verified {len(graphs)} graphs against PyTorch; worst relative error {max(worst.values()):.2e}")
+        name = max(worst, key=worst.get)
+        log(f"verified {len(graphs)} graphs against PyTorch; worst relative error {worst[name]:.2e} ({name})")
     if time_steps:
         for name in ("transfer_wasserstein_r1", "projection", "refine_wasserstein_r1"):
             spec = next((s for s in graphs if s.name == name), None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -166,3 +167,18 @@ def test_report_metrics_separate_distributions():
     r = torch.linspace(-0.5, 0.5, 32)
     ramp = (r[:, None] + r[None, :]).expand(4, 9, 32, 32).contiguous()
     assert seam_stats(ramp)["seam_ratio"] > 10
+
+
+def test_dprobe_scores_every_family_and_the_generator(tmp_path):
+    from mattransfer.dprobe import family_scores, load_run
+
+    cfg = tiny_config(tmp_path)
+    Run(cfg).run(max_images=4)  # writes config.json and checkpoint.pt, as a real run does
+    t = load_run(Path(cfg.run_dir))
+    assert t.images == 4
+    s = family_scores(t, batches=20)
+    assert {"G_ema", "G"} <= set(s) and s["G"]["n"] == 10 * cfg.batch
+    fams = set(s) - {"G_ema", "G"}
+    assert fams <= set(t.data.families) and len(fams) >= 8  # 80 draws over 14 families
+    assert sum(s[f]["n"] for f in fams) == 20 * cfg.batch
+    assert all(np.isfinite(v["mean"]) and 0 <= v["p_real"] <= 1 for v in s.values())
