@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from .procedural import sample_batch
-from .train import Trainer, TrainConfig, tiled_crop
+from .train import Trainer, TrainConfig, sample_maps, tiled_crop
 
 
 @torch.no_grad()
@@ -27,7 +27,6 @@ def family_scores(t: Trainer, batches: int = 60, seed: int = 7) -> dict[str, dic
     cfg, d = t.cfg, t.d
     b, crop, res = cfg.batch, cfg.crop_size, cfg.gcfg.resolution
     rng = np.random.default_rng(seed)
-    gen = torch.Generator().manual_seed(seed)
     scores: dict[str, list[float]] = defaultdict(list)
     with t._autocast():
         for _ in range(batches):
@@ -36,10 +35,9 @@ def family_scores(t: Trainer, batches: int = 60, seed: int = 7) -> dict[str, dic
             for f, v in zip(fams, p):
                 scores[f].append(v)
         for name, g in (("G_ema", t.g_ema), ("G", t.g)):
-            for _ in range(max(1, batches // 2)):
-                z = torch.randn(b, g.style_dim, generator=gen).to(t.device)
-                fake = g.synthesize(g.mapping(z)[:, None].expand(-1, g.n_latent, -1))
-                scores[name] += d(tiled_crop(fake.float(), crop)).float().flatten().tolist()
+            for k in range(max(1, batches // 2)):
+                fake = sample_maps(g, b, seed + k, t.device).to(t.device)
+                scores[name] += d(tiled_crop(fake, crop)).float().flatten().tolist()
     return {k: {"n": len(v), "mean": float(np.mean(v)), "p_real": float(np.mean(np.array(v) > 0))}
             for k, v in scores.items()}
 
