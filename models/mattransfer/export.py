@@ -251,6 +251,13 @@ def check_ops(path: Path) -> list[str]:
     bad = [d for d in domains if d not in ("", "ai.onnx")]
     if bad:
         raise RuntimeError(f"{path.name} uses non-standard op domains {bad}")
+    racy = [n.name for n in model.graph.node if n.op_type == "ScatterND"
+            and any(a.name == "reduction" and a.s != b"none" for a in n.attribute)]
+    if racy:
+        # onnxruntime's CPU ScatterND accumulates duplicate indices from several threads without
+        # a guard: results change from run to run (see losses.gather_rules).
+        raise RuntimeError(f"{path.name}: ScatterND with a reduction ({racy[:3]}) is not deterministic in "
+                           "onnxruntime on more than one thread; gather with torch.gather instead")
     return sorted({n.op_type for n in model.graph.node})
 
 

@@ -11,11 +11,16 @@ from torch import Tensor
 
 
 def gather_rules(feat: Tensor, idx: Tensor) -> Tensor:
-    """feat [1, C, h, w], idx int64 [R, n] into the flattened h*w positions -> [R, C, n]."""
+    """feat [1, C, h, w], idx int64 [R, n] into the flattened h*w positions -> [R, C, n].
+
+    torch.gather, not index_select: its backward exports as ScatterElements(add), while
+    index_select's exports as ScatterND(add), which onnxruntime's CPU kernel runs in parallel
+    without guarding duplicate indices (onnxruntime#18048, #23396). Resampled regions repeat
+    positions, so that gradient lost updates at random on 2+ threads."""
     c = feat.shape[1]
     flat = feat.reshape(c, -1)
     r, n = idx.shape
-    g = torch.index_select(flat, 1, idx.reshape(-1))  # [C, R*n]
+    g = torch.gather(flat, 1, idx.reshape(1, -1).expand(c, -1))  # [C, R*n]
     return g.reshape(c, r, n).permute(1, 0, 2)
 
 

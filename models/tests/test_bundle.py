@@ -13,9 +13,11 @@ import torch
 from onnx import numpy_helper
 
 from conftest import MODELS, TINY_BUNDLE
-from mattransfer.export import FORMAT_VERSION, example_inputs, export_bundle
+from mattransfer.export import FORMAT_VERSION, build_modules, check_ops, example_inputs, export_bundle
+from mattransfer.graphs import GraphBuilder
 
 BUNDLES = [p for p in (MODELS / "bundles").iterdir() if (p / "manifest.json").exists()] if (MODELS / "bundles").exists() else []
+DEFAULT_BUNDLE = MODELS / "bundles" / "default"
 needs_tiny = pytest.mark.skipif(not (TINY_BUNDLE / "manifest.json").exists(), reason="tiny bundle not exported")
 
 
@@ -30,7 +32,7 @@ def test_manifest_contract(bundle: Path):
     seen = set()
     for name, g in m["graphs"].items():
         model = onnx.load(str(bundle / g["file"]), load_external_data=False)
-        assert {n.domain for n in model.graph.node} <= {"", "ai.onnx"}, name
+        check_ops(bundle / g["file"])  # standard domains, no racy ScatterND reduction
         assert [i.name for i in model.graph.input] == [t["name"] for t in g["inputs"]], name
         assert [o.name for o in model.graph.output] == [t["name"] for t in g["outputs"]], name
         for t in model.graph.initializer:
@@ -44,6 +46,40 @@ def test_manifest_contract(bundle: Path):
     assert stored <= size < stored + 64 * len(seen) + 64
     latent = np.fromfile(bundle / "latent_init.bin", dtype="<f4")
     assert latent.size == int(np.prod(m["latent"]["w_plus"]["shape"]))
+
+
+def test_check_ops_refuses_scatternd_with_a_reduction(tmp_path):
+    h, T = onnx.helper, onnx.TensorProto
+    node = h.make_node("ScatterND", ["data", "indices", "updates"], ["out"], reduction="add")
+    graph = h.make_graph([node], "g", [h.make_tensor_value_info("data", T.FLOAT, [4]),
+                                       h.make_tensor_value_info("indices", T.INT64, [3, 1]),
+                                       h.make_tensor_value_info("updates", T.FLOAT, [3])],
+                         [h.make_tensor_value_info("out", T.FLOAT, [4])])
+    onnx.save(h.make_model(graph, opset_imports=[h.make_opsetid("", 18)]), tmp_path / "racy.onnx")
+    with pytest.raises(RuntimeError, match="ScatterND"):
+        check_ops(tmp_path / "racy.onnx")
+
+
+@pytest.mark.skipif(not (DEFAULT_BUNDLE / "manifest.json").exists(), reason="default bundle not exported")
+def test_rule_gradients_are_bit_identical_across_sessions_on_two_threads():
+    """Resampled rule regions repeat positions. While the gather's backward was a ScatterND(add),
+    onnxruntime accumulated the repeats from two threads unguarded: on this graph 2 of 3 sessions
+    gave another gradient (up to 6e-3 relative L2 off, against 3e-4 single-threaded). Every
+    session must now give the same bits."""
+    config = json.loads((MODELS / "configs" / "default.json").read_text())
+    g, vgg, _ = build_modules(config, str(MODELS / config["generator_checkpoint"]), None)
+    builder = GraphBuilder(g, vgg, int(config["refine_resolution"]), list(config["rule_variants"]))
+    spec = next(s for s in builder.all() if s.name == "transfer_cramer_r4")
+    xs = example_inputs(spec, g, config["defaults"])
+    assert any(len(torch.unique(x)) < x.numel() for t, x in zip(spec.inputs, xs) if t.name.startswith("mat_idx_"))
+    feeds = {t.name: x.numpy() for t, x in zip(spec.inputs, xs)}
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 2
+    runs = [ort.InferenceSession(str(DEFAULT_BUNDLE / "transfer_cramer_r4.onnx"), opts,
+                                 providers=["CPUExecutionProvider"]).run(None, feeds) for _ in range(6)]
+    for i, out in enumerate(runs[1:], 1):
+        for t, a, b in zip(spec.outputs, runs[0], out):
+            assert np.array_equal(a, b), f"session {i}: {t.name} differs from session 0"
 
 
 def run_ort(bundle: Path, name: str, spec, xs):
