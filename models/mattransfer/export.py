@@ -245,8 +245,11 @@ def stored_weight_stats(out_dir: Path, names: list[str]) -> dict:
     return {"tensors": len(distinct), "shared_refs": refs - len(distinct), "filled": filled}
 
 
-def check_ops(path: Path) -> list[str]:
-    model = onnx.load(str(path), load_external_data=False)
+def check_ops(path: Path, model: onnx.ModelProto | None = None) -> list[str]:
+    """The op types of the graph at `path` (or of `model`, loaded from it already); raises on
+    non-standard domains and on ops that onnxruntime runs non-deterministically."""
+    if model is None:
+        model = onnx.load(str(path), load_external_data=False)
     domains = {n.domain for n in model.graph.node}
     bad = [d for d in domains if d not in ("", "ai.onnx")]
     if bad:

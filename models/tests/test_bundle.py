@@ -32,7 +32,7 @@ def test_manifest_contract(bundle: Path):
     seen = set()
     for name, g in m["graphs"].items():
         model = onnx.load(str(bundle / g["file"]), load_external_data=False)
-        check_ops(bundle / g["file"])  # standard domains, no racy ScatterND reduction
+        check_ops(bundle / g["file"], model)  # standard domains, no racy ScatterND reduction
         assert [i.name for i in model.graph.input] == [t["name"] for t in g["inputs"]], name
         assert [o.name for o in model.graph.output] == [t["name"] for t in g["outputs"]], name
         for t in model.graph.initializer:
