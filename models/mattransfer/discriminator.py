@@ -21,6 +21,7 @@ class DiscriminatorConfig:
     channel_base: int = 4096
     channel_max: int = 128
     mbstd_group: int = 4
+    n_classes: int = 0  # > 0: projection discriminator (Miyato & Koyama 2018) on the family
 
     def channels(self, res: int) -> int:
         return min(self.channel_max, self.channel_base // res)
@@ -110,8 +111,18 @@ class Discriminator(nn.Module):
         self.final_conv = EqualConv2d(in_ch + 1, in_ch, 3)
         self.final_linear = EqualLinear(in_ch * 16, in_ch)
         self.out = EqualLinear(in_ch, 1, activate=False)
+        if cfg.n_classes:
+            # Zero at the start: a trained unconditional D continues as it was, and learns per class.
+            self.class_embed = nn.Parameter(torch.zeros(cfg.n_classes, in_ch))
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, c: Tensor | None = None) -> Tensor:
+        """Logits [B, 1]; c [B] (class indices) is required by a conditional D."""
         y = self.blocks(self.from_rgb(x))
         y = self.final_conv(minibatch_stddev(y, self.cfg.mbstd_group))
-        return self.out(self.final_linear(y.flatten(1)))
+        h = self.final_linear(y.flatten(1))
+        out = self.out(h)
+        if self.cfg.n_classes:
+            if c is None:
+                raise ValueError("a class-conditional discriminator needs the class of every sample")
+            out = out + (h * self.class_embed[c].to(h.dtype)).sum(1, keepdim=True) / math.sqrt(h.shape[1])
+        return out

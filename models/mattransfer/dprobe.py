@@ -31,13 +31,16 @@ def family_scores(t: Trainer, batches: int = 60, seed: int = 7) -> dict[str, dic
     with t._autocast():
         for _ in range(batches):
             x, fams = sample_batch(rng, b, res, t.data.families, cfg.supersample)
-            p = d(tiled_crop(torch.from_numpy(x).to(t.device), crop)).float().flatten().tolist()
+            c = torch.tensor([t.data.families.index(f) for f in fams]) if t.g.cfg.n_classes else None
+            p = d(tiled_crop(torch.from_numpy(x).to(t.device), crop), c).float().flatten().tolist()
             for f, v in zip(fams, p):
                 scores[f].append(v)
         for name, g in (("G_ema", t.g_ema), ("G", t.g)):
             for k in range(max(1, batches // 2)):
                 fake = sample_maps(g, b, seed + k, t.device).to(t.device)
-                scores[name] += d(tiled_crop(fake, crop)).float().flatten().tolist()
+                k = g.cfg.n_classes  # sample_maps cycles the classes from 0
+                c = torch.arange(b) % k if k else None
+                scores[name] += d(tiled_crop(fake, crop), c).float().flatten().tolist()
     return {k: {"n": len(v), "mean": float(np.mean(v)), "p_real": float(np.mean(np.array(v) > 0))}
             for k, v in scores.items()}
 

@@ -8,7 +8,7 @@ upsampling styled conv, a styled conv and a to-RGB skip; no 4x4 conv. At 512 px 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -26,6 +26,9 @@ class GeneratorConfig:
     channel_max: int = 512
     out_channels: int = 9
     lr_mlp: float = 0.01
+    # Family names of a class-conditional prior (empty: unconditional). The class only enters the
+    # mapping network, so the synthesis network, its W+ and the exported graphs are the same.
+    classes: list[str] = field(default_factory=list)
 
     def channels(self, res: int) -> int:
         return min(self.channel_max, self.channel_base // res)
@@ -46,6 +49,10 @@ class GeneratorConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def n_classes(self) -> int:
+        return len(self.classes)
 
 
 class PixelNorm(nn.Module):
@@ -208,8 +215,14 @@ class Generator(nn.Module):
         self.n_latent = cfg.n_latent
         self.noise_shapes = cfg.noise_shapes()
         layers: list[nn.Module] = [PixelNorm()]
-        for _ in range(cfg.n_mlp):
-            layers.append(EqualLinear(cfg.style_dim, cfg.style_dim, lr_mul=cfg.lr_mlp, activation=True))
+        in_dim = cfg.style_dim
+        if cfg.n_classes:
+            # StyleGAN2-ADA's conditioning: a class embedding, normalised like z, concatenated to it.
+            self.embed = EqualLinear(cfg.n_classes, cfg.style_dim)
+            in_dim = 2 * cfg.style_dim
+        for i in range(cfg.n_mlp):
+            layers.append(EqualLinear(in_dim if i == 0 else cfg.style_dim, cfg.style_dim, lr_mul=cfg.lr_mlp,
+                                      activation=True))
         self.style = nn.Sequential(*layers)
         self.input = ConstantInput(cfg.channels(4))
         self.convs = nn.ModuleList()
@@ -226,8 +239,17 @@ class Generator(nn.Module):
         for i, shape in enumerate(self.noise_shapes):
             self.noises.register_buffer(f"noise_{i}", torch.randn(*shape))
 
-    def mapping(self, z: Tensor) -> Tensor:
-        return self.style(z)
+    def mapping(self, z: Tensor, c: Tensor | None = None) -> Tensor:
+        """z [B, style_dim] -> w. A conditional prior takes class indices c [B]; without them the
+        classes cycle through the batch (0, 1, ..., n-1, 0, ...), so means and sample sheets cover
+        every family equally."""
+        n = self.cfg.n_classes
+        if not n:
+            return self.style(z)
+        if c is None:
+            c = torch.arange(z.shape[0], device=z.device) % n
+        y = self.embed(F.one_hot(c, n).to(z.dtype))
+        return self.style[1:](torch.cat([self.style[0](z), self.style[0](y)], dim=1))
 
     @torch.no_grad()
     def mean_latent(self, n: int = 5000, seed: int = 0) -> Tensor:
@@ -251,6 +273,25 @@ class Generator(nn.Module):
     def forward(self, z: Tensor, noises: list[Tensor] | None = None) -> Tensor:
         w = self.mapping(z)
         return self.synthesize(w.unsqueeze(1).repeat(1, self.n_latent, 1), noises)
+
+
+def conditional_state(state: dict[str, Tensor], cfg: GeneratorConfig, seed: int = 0,
+                      embed_gain: float = 0.3) -> dict[str, Tensor]:
+    """An unconditional generator's state made conditional on `cfg.classes`, for continuing a trained
+    run with classes. The first mapping layer grows from style_dim to 2 * style_dim inputs: the
+    z columns are scaled by sqrt(2) (the equalised-lr scale 1/sqrt(in_dim) shrinks by that), the
+    class columns start small (`embed_gain` of a fresh layer's), so the start is the trained
+    generator with a mild per-class shift. Same seed -> same new weights (use it for G and G_ema)."""
+    gen = torch.Generator().manual_seed(seed)
+    out = dict(state)
+    old = state["style.1.weight"]
+    if old.shape[1] != cfg.style_dim:
+        raise ValueError(f"style.1.weight has {old.shape[1]} inputs, expected the unconditional {cfg.style_dim}")
+    new_cols = embed_gain * torch.randn(old.shape[0], cfg.style_dim, generator=gen) / cfg.lr_mlp
+    out["style.1.weight"] = torch.cat([old * math.sqrt(2.0), new_cols.to(old.dtype)], dim=1)
+    out["embed.weight"] = torch.randn(cfg.style_dim, cfg.n_classes, generator=gen).to(old.dtype)
+    out["embed.bias"] = torch.zeros(cfg.style_dim, dtype=old.dtype)
+    return out
 
 
 def load_rosinality(g: Generator, path: str) -> dict:

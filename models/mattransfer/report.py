@@ -159,7 +159,8 @@ def generate(g: Generator, n: int, seed: int, batch: int = 32) -> torch.Tensor:
         b = min(batch, n - i)
         z = torch.randn(b, g.style_dim, generator=gen)
         noises = [torch.randn(b, *s[1:], generator=gen) for s in g.noise_shapes]
-        w = g.mapping(z)
+        k = g.cfg.n_classes  # a conditional prior: the families in turn, uniform like the data
+        w = g.mapping(z, (i + torch.arange(b)) % k if k else None)
         out.append(g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float())
     return torch.cat(out)
 

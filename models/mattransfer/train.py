@@ -36,8 +36,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig
-from .generator import Generator, GeneratorConfig
-from .procedural import DATASET_VERSION, ProceduralStream
+from .generator import Generator, GeneratorConfig, conditional_state
+from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
 
 MODELS = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
@@ -63,6 +63,9 @@ class TrainConfig:
     ema_rampup: float | None = 0.05  # half-life at most this fraction of the images seen
     seed: int = 0
     families: list[str] | None = None
+    # Family-conditional G (class embedding into the mapping) and projection D: each family must
+    # be produced when asked for, the standard lever against dropped modes.
+    conditional: bool = False
     supersample: int = 2
     bf16: bool = False  # autocast the forward passes to bfloat16
     device: str = "auto"  # auto | cpu | cuda
@@ -84,8 +87,13 @@ class TrainConfig:
         return TrainConfig(**raw)
 
     @property
+    def family_names(self) -> list[str]:
+        return list(self.families) if self.families else list(FAMILIES)
+
+    @property
     def gcfg(self) -> GeneratorConfig:
-        return GeneratorConfig(**self.generator)
+        classes = self.family_names if self.conditional else []
+        return GeneratorConfig(**{**self.generator, "classes": classes})
 
     @property
     def crop_size(self) -> int:
@@ -94,7 +102,7 @@ class TrainConfig:
     @property
     def dcfg(self) -> DiscriminatorConfig:
         return DiscriminatorConfig(resolution=self.crop_size, in_channels=self.gcfg.out_channels,
-                                   **self.discriminator)
+                                   n_classes=self.gcfg.n_classes, **self.discriminator)
 
     @property
     def gamma(self) -> float:
@@ -121,16 +129,17 @@ def tiled_crop(x: Tensor, crop: int) -> Tensor:
     return x.permute(0, 2, 3, 1)[bi, iy[:, :, None], ix[:, None, :]].permute(0, 3, 1, 2)
 
 
-def make_wplus(g: Generator, batch: int, mixing: float, device: torch.device) -> Tensor:
+def make_wplus(g: Generator, batch: int, mixing: float, device: torch.device,
+               c: Tensor | None = None) -> Tensor:
     """W+ for a batch: one z per sample, or (with probability `mixing`) two z with a random
-    crossover layer (style mixing regularisation)."""
+    crossover layer (style mixing regularisation). A conditional G mixes within the class c."""
     n = g.n_latent
     if mixing > 0 and torch.rand(()).item() < mixing:
         z = torch.randn(2, batch, g.style_dim, device=device)
-        w1, w2 = g.mapping(z[0]), g.mapping(z[1])
+        w1, w2 = g.mapping(z[0], c), g.mapping(z[1], c)
         cross = int(torch.randint(1, n, ()).item())
         return torch.cat([w1[:, None].expand(-1, cross, -1), w2[:, None].expand(-1, n - cross, -1)], dim=1)
-    w = g.mapping(torch.randn(batch, g.style_dim, device=device))
+    w = g.mapping(torch.randn(batch, g.style_dim, device=device), c)
     return w[:, None].expand(-1, n, -1)
 
 
@@ -181,23 +190,31 @@ class Trainer:
     def _autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16)
 
-    def real_batch(self) -> Tensor:
-        return torch.from_numpy(self.data.next(self.cfg.batch)).to(self.device)
+    def real_batch(self) -> tuple[Tensor, Tensor | None]:
+        maps, labels = self.data.next_labeled(self.cfg.batch)
+        c = torch.from_numpy(labels).to(self.device) if self.g.cfg.n_classes else None
+        return torch.from_numpy(maps).to(self.device), c
+
+    def fake_classes(self, n: int) -> Tensor | None:
+        """Uniform, as the data's families are."""
+        k = self.g.cfg.n_classes
+        return torch.randint(0, k, (n,), device=self.device) if k else None
 
     def step(self) -> dict[str, float]:
         cfg, g, d = self.cfg, self.g, self.d
         b, crop = cfg.batch, cfg.crop_size
-        real = self.real_batch()
+        real, real_c = self.real_batch()
         logs: dict[str, float] = {}
 
         # Discriminator.
         requires_grad(g, False)
         requires_grad(d, True)
         with self._autocast():
+            fake_c = self.fake_classes(b)
             with torch.no_grad():
-                fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device))
-            fake_pred = d(tiled_crop(fake.float(), crop))
-            real_pred = d(tiled_crop(real, crop))
+                fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device, fake_c))
+            fake_pred = d(tiled_crop(fake.float(), crop), fake_c)
+            real_pred = d(tiled_crop(real, crop), real_c)
             d_loss = F.softplus(fake_pred.float()).mean() + F.softplus(-real_pred.float()).mean()
         d.zero_grad(set_to_none=True)
         d_loss.backward()
@@ -206,10 +223,10 @@ class Trainer:
                     fake_score=fake_pred.float().mean().item())
 
         if cfg.d_reg_every > 0 and self.step_count % cfg.d_reg_every == 0:
-            real_c = tiled_crop(real, crop).detach().requires_grad_(True)
+            real_crop = tiled_crop(real, crop).detach().requires_grad_(True)
             with self._autocast():
-                pred = d(real_c)
-            (grad,) = torch.autograd.grad(pred.float().sum(), real_c, create_graph=True)
+                pred = d(real_crop, real_c)
+            (grad,) = torch.autograd.grad(pred.float().sum(), real_crop, create_graph=True)
             r1 = grad.float().pow(2).reshape(b, -1).sum(1).mean()
             d.zero_grad(set_to_none=True)
             (cfg.gamma / 2 * r1 * cfg.d_reg_every + 0 * pred[0, 0].float()).backward()
@@ -220,8 +237,9 @@ class Trainer:
         requires_grad(g, True)
         requires_grad(d, False)
         with self._autocast():
-            fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device))
-            g_loss = F.softplus(-d(tiled_crop(fake.float(), crop)).float()).mean()
+            fake_c = self.fake_classes(b)
+            fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device, fake_c))
+            g_loss = F.softplus(-d(tiled_crop(fake.float(), crop), fake_c).float()).mean()
         g.zero_grad(set_to_none=True)
         g_loss.backward()
         self.g_opt.step()
@@ -230,7 +248,7 @@ class Trainer:
         if cfg.g_reg_every > 0 and cfg.path_weight > 0 and self.step_count % cfg.g_reg_every == 0:
             pb = max(1, b // cfg.path_batch_shrink)
             with self._autocast():
-                w_plus = make_wplus(g, pb, cfg.style_mixing, self.device)
+                w_plus = make_wplus(g, pb, cfg.style_mixing, self.device, self.fake_classes(pb))
                 img = g.synthesize(w_plus).float()
             noise = torch.randn_like(img) / math.sqrt(img.shape[2] * img.shape[3])
             (grad,) = torch.autograd.grad((img * noise).sum(), w_plus, create_graph=True)
@@ -317,19 +335,32 @@ class Trainer:
         from .export import sha256_file  # the exporter's helper; onnx is imported only here
 
         ck = torch.load(path, map_location=self.device, weights_only=False)
-        if ck["config"] != self.cfg.gcfg.to_dict():
-            raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {self.cfg.gcfg.to_dict()}")
-        self.g_ema.load_state_dict(ck["g_ema"])
-        self.g.load_state_dict(ck.get("g", ck["g_ema"]))
-        with_d = "d" in ck and ck.get("discriminator_config") == self.cfg.dcfg.to_dict()
+        gcfg = self.cfg.gcfg
+        ck_cfg = {"classes": [], **ck["config"]}
+        # An unconditional checkpoint may start a conditional run (`conditional_state`).
+        widen = gcfg.n_classes > 0 and not ck_cfg["classes"]
+        if {**ck_cfg, "classes": gcfg.classes if widen else ck_cfg["classes"]} != gcfg.to_dict():
+            raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {gcfg.to_dict()}")
+        g_state, ema_state = ck.get("g", ck["g_ema"]), ck["g_ema"]
+        if widen:
+            g_state, ema_state = conditional_state(g_state, gcfg), conditional_state(ema_state, gcfg)
+        self.g_ema.load_state_dict(ema_state)
+        self.g.load_state_dict(g_state)
+        dcfg = self.cfg.dcfg.to_dict()
+        ck_dcfg = {"n_classes": 0, **(ck.get("discriminator_config") or {})}
+        with_d = "d" in ck and {**ck_dcfg, "n_classes": dcfg["n_classes"] if widen else ck_dcfg["n_classes"]} == dcfg
         if with_d:
-            self.d.load_state_dict(ck["d"])
+            d_state = dict(ck["d"])
+            if widen:
+                d_state["class_embed"] = torch.zeros_like(self.d.class_embed)
+            self.d.load_state_dict(d_state)
             self.mean_path_length = ck["mean_path_length"].to(self.device)
         meta = ck.get("training", {})
         self.images = int(meta.get("images_seen", 0))
         self.step_count = int(meta.get("steps", 0))
         self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count,
-                                 "sha256": sha256_file(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"]}
+                                 "sha256": sha256_file(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"],
+                                 **({"made_conditional": gcfg.classes} if widen else {})}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""
@@ -350,7 +381,8 @@ def atomic_save(obj: Any, path: Path) -> None:
 
 @torch.no_grad()
 def sample_maps(g: Generator, n: int, seed: int, device: torch.device, truncation: float = 1.0) -> Tensor:
-    """n maps from fixed latents and noises (a local generator: the training RNG is untouched)."""
+    """n maps from fixed latents and noises (a local generator: the training RNG is untouched); a
+    conditional G cycles through its classes."""
     gen = torch.Generator().manual_seed(seed)
     z = torch.randn(n, g.style_dim, generator=gen).to(device)
     noises = [torch.randn(n, *s[1:], generator=gen).to(device) for s in g.noise_shapes]
@@ -364,10 +396,13 @@ def write_sample_sheet(g: Generator, path: Path, device: torch.device, n: int = 
                        title: str | None = None) -> None:
     from .procedural.preview import material_row, sheet, COLUMNS
 
+    classes = g.cfg.classes
+    n = max(n, len(classes))  # one row per family at least
     maps = sample_maps(g, n, seed, device).numpy()
-    rows = [(str(i) if title is None or i else title, material_row(m)) for i, m in enumerate(maps)]
+    rows = [(title if title is not None and not i else (classes[i % len(classes)] if classes else str(i)),
+             material_row(m)) for i, m in enumerate(maps)]
     path.parent.mkdir(parents=True, exist_ok=True)
-    sheet(rows, str(path), header=COLUMNS, label_width=40)
+    sheet(rows, str(path), header=COLUMNS, label_width=56 if classes else 40)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -388,8 +423,9 @@ class Run:
             return False
         ck = torch.load(self.ckpt_path, map_location=self.trainer.device, weights_only=False)
         saved = ck["train_config"]
-        for key in ("generator", "discriminator", "batch", "crop", "seed", "supersample", "families"):
-            if saved.get(key) != asdict(self.cfg).get(key):
+        defaults = asdict(TrainConfig())
+        for key in ("generator", "discriminator", "batch", "crop", "seed", "supersample", "families", "conditional"):
+            if saved.get(key, defaults[key]) != asdict(self.cfg).get(key):
                 raise SystemExit(f"{self.ckpt_path}: config key {key!r} differs from the checkpoint "
                                  f"({saved.get(key)!r} vs {asdict(self.cfg).get(key)!r}); use another run dir")
         self.trainer.load_state_dict(ck)

@@ -112,7 +112,7 @@ def test_discriminator_shapes():
     assert d(torch.randn(5, 9, 32, 32)).shape == (5, 1)
 
 
-@pytest.mark.parametrize("name", ["train_cpu64.json", "train_gpu128.json"])
+@pytest.mark.parametrize("name", ["train_cpu64.json", "train_cpu64_b16.json", "train_cpu64_cond.json", "train_gpu128.json"])
 def test_shipped_configs_parse(name):
     cfg = TrainConfig.load(MODELS / "configs" / name)
     assert cfg.gcfg.resolution in (64, 128) and cfg.crop_size <= cfg.gcfg.resolution
@@ -182,3 +182,64 @@ def test_dprobe_scores_every_family_and_the_generator(tmp_path):
     assert fams <= set(t.data.families) and len(fams) >= 8  # 80 draws over 14 families
     assert sum(s[f]["n"] for f in fams) == 20 * cfg.batch
     assert all(np.isfinite(v["mean"]) and 0 <= v["p_real"] <= 1 for v in s.values())
+
+
+def test_conditional_state_starts_as_the_unconditional_generator():
+    """With embed_gain 0 the widened mapping computes the same w for every class; the zero class
+    embedding of the projection D adds nothing: a trained run continues where it was."""
+    from mattransfer.generator import conditional_state
+
+    torch.manual_seed(0)
+    cfg = GeneratorConfig(resolution=16, style_dim=32, n_mlp=2, channel_base=256, channel_max=32)
+    g = Generator(cfg).eval()
+    ccfg = GeneratorConfig(**{**cfg.to_dict(), "classes": ["a", "b", "c"]})
+    gc = Generator(ccfg).eval()
+    gc.load_state_dict(conditional_state(g.state_dict(), ccfg, embed_gain=0.0))
+    z = torch.randn(6, 32)
+    with torch.no_grad():
+        w = g.mapping(z)
+        for k in range(3):
+            torch.testing.assert_close(gc.mapping(z, torch.full((6,), k)), w, rtol=1e-5, atol=1e-6)
+        gc.load_state_dict(conditional_state(g.state_dict(), ccfg))  # the default gain: classes differ
+        assert (gc.mapping(z, torch.zeros(6, dtype=torch.long)) - gc.mapping(z, torch.ones(6, dtype=torch.long))).abs().max() > 1e-3
+    d = Discriminator(DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32))
+    dc = Discriminator(DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32, n_classes=3))
+    dc.load_state_dict({**d.state_dict(), "class_embed": torch.zeros(3, 32)})
+    x = torch.randn(4, 9, 16, 16)
+    torch.testing.assert_close(dc(x, torch.tensor([0, 1, 2, 0])), d(x))
+    with pytest.raises(ValueError, match="class"):
+        dc(x)
+
+
+def test_conditional_run_from_an_unconditional_checkpoint(tmp_path):
+    """The committed unconditional prior starts a family-conditional run; its classes are the data's
+    families, G learns a class embedding, D a projection, and the run resumes bit-identically."""
+    cfg = tiny_config(tmp_path)
+    Run(cfg).run(max_images=8)
+    ckpt = tmp_path / "g.pt"
+    export_generator(Path(cfg.run_dir), ckpt)
+    ccfg = tiny_config(tmp_path, run_dir=str(tmp_path / "cond"), conditional=True)
+    r = Run(ccfg)
+    r.run(max_images=24, init_generator=str(ckpt))
+    t = r.trainer
+    assert t.g.cfg.classes == t.data.families and len(t.data.families) == 14
+    assert t.initialised_from["parts"] == ["g_ema", "g", "d"]
+    assert t.initialised_from["made_conditional"] == t.data.families
+    assert t.d.class_embed.abs().sum() > 0  # the projection learned from the labels
+    # Exact resume of the conditional run.
+    a = Run(ccfg)
+    assert a.resume_if_possible()
+    logs_a = [a.trainer.step() for _ in range(2)]
+    torch.manual_seed(999)
+    b = Run(ccfg)
+    assert b.resume_if_possible()
+    assert [b.trainer.step() for _ in range(2)] == logs_a
+    # The exported checkpoint is a conditional generator the bundle exporter loads.
+    out = tmp_path / "gc.pt"
+    export_generator(Path(ccfg.run_dir), out)
+    g = Generator(GeneratorConfig(**torch.load(out, weights_only=False)["config"]))
+    load_rosinality(g, str(out))
+    assert g.cfg.classes == t.data.families and g.mean_latent(100).shape == (1, 32)
+    # A conditional run refuses to resume as an unconditional one.
+    with pytest.raises(SystemExit, match="conditional"):
+        Run(tiny_config(tmp_path, run_dir=str(tmp_path / "cond"))).resume_if_possible()

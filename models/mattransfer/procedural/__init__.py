@@ -70,8 +70,12 @@ class ProceduralStream:
         self.rng = np.random.default_rng(seed)
 
     def next(self, n: int) -> np.ndarray:
-        maps, _ = sample_batch(self.rng, n, self.res, self.families, self.supersample)
-        return maps
+        return self.next_labeled(n)[0]
+
+    def next_labeled(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(maps [n, 9, res, res], family indices [n] into `self.families`); draws the same as `next`."""
+        maps, names = sample_batch(self.rng, n, self.res, self.families, self.supersample)
+        return maps, np.array([self.families.index(f) for f in names], np.int64)
 
     def state(self) -> dict[str, Any]:
         return {"bit_generator": self.rng.bit_generator.state, "version": DATASET_VERSION}
