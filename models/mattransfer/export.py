@@ -68,7 +68,7 @@ def build_modules(config: dict, generator_ckpt: str | None, vgg_ckpt: str | None
         ckpt = torch.load(generator_ckpt, map_location="cpu", weights_only=False)
         if isinstance(ckpt, dict) and "config" in ckpt:
             gcfg = GeneratorConfig(**ckpt["config"])
-            if from_config and ckpt["config"] != GeneratorConfig(**config["generator"]).to_dict():
+            if from_config and gcfg.to_dict() != GeneratorConfig(**config["generator"]).to_dict():
                 raise ValueError(f"config {config['name']!r}: its generator block {config['generator']} differs from "
                                  f"the checkpoint's {ckpt['config']}")
         g = Generator(gcfg)

@@ -152,7 +152,8 @@ def load_generator(path: Path) -> tuple[Generator, dict[str, Any]]:
 
 
 @torch.no_grad()
-def generate(g: Generator, n: int, seed: int, batch: int = 32) -> torch.Tensor:
+def generate(g: Generator, n: int, seed: int, batch: int = 32, cls: int | None = None) -> torch.Tensor:
+    """n maps; a conditional prior draws its families in turn, or only family index `cls`."""
     gen = torch.Generator().manual_seed(seed)
     out = []
     for i in range(0, n, batch):
@@ -160,13 +161,46 @@ def generate(g: Generator, n: int, seed: int, batch: int = 32) -> torch.Tensor:
         z = torch.randn(b, g.style_dim, generator=gen)
         noises = [torch.randn(b, *s[1:], generator=gen) for s in g.noise_shapes]
         k = g.cfg.n_classes  # a conditional prior: the families in turn, uniform like the data
-        w = g.mapping(z, (i + torch.arange(b)) % k if k else None)
+        c = None if not k else (torch.full((b,), cls) if cls is not None else (i + torch.arange(b)) % k)
+        w = g.mapping(z, c)
         out.append(g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float())
     return torch.cat(out)
 
 
 def procedural(n: int, res: int, seed: int, families=None) -> torch.Tensor:
     return torch.from_numpy(ProceduralStream(seed, res, families).next(n))
+
+
+def family_report(g: Generator, n: int, seed: int = 20_000) -> dict[str, Any]:
+    """For a conditional prior: SWD of each class's samples against every family's procedural
+    maps (n per set). A class that learned its family is nearest to it; the floor is the SWD
+    between two procedural sets of the same family."""
+    fams, res = g.cfg.classes, g.cfg.resolution
+    reals = [procedural(n, res, seed + k, [f]) for k, f in enumerate(fams)]
+    out: dict[str, Any] = {"n": n, "families": {}}
+    for k, fam in enumerate(fams):
+        fake = generate(g, n, seed=k, cls=k)
+        to = [swd_report(fake, r)["all"]["mean"] for r in reals]
+        floor = swd_report(procedural(n, res, seed + 1000 + k, [fam]), reals[k])["all"]["mean"]
+        nearest = fams[int(np.argmin(to))]
+        out["families"][fam] = {"swd_own": to[k], "floor": floor, "nearest": nearest,
+                                "swd_to": dict(zip(fams, to))}
+        print(f"[report] class {fam}: SWD to its family {to[k]:.1f} (floor {floor:.1f}), nearest {nearest}")
+    out["own_is_nearest"] = sum(v["nearest"] == f for f, v in out["families"].items())
+    return out
+
+
+def family_sheet(g: Generator, path: Path, n_fake: int = 5, seed: int = 3) -> None:
+    """One row per family: a procedural sample's render, then renders of the prior's samples of
+    that class (head-on point light)."""
+    from .procedural.preview import material_row, sheet
+
+    rows = []
+    for k, fam in enumerate(g.cfg.classes):
+        real = procedural(1, g.cfg.resolution, seed + k, [fam])[0].numpy()
+        fake = generate(g, n_fake, seed=seed + k, cls=k).numpy()
+        rows.append((fam, [material_row(m, tile_preview=False)[4] for m in (real, *fake)]))
+    sheet(rows, str(path), header=["procedural"] + [f"prior {i + 1}" for i in range(n_fake)], label_width=56)
 
 
 def _curve_png(points: list[tuple[int, float]], floor: float, path: Path) -> None:
@@ -207,6 +241,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--curve-n", type=int, default=128, help="maps per snapshot on the curve")
     ap.add_argument("--max-curve-points", type=int, default=12)
     ap.add_argument("--out", help="output folder (default: <run>/report)")
+    ap.add_argument("--family-n", type=int, default=32, help="maps per set in the per-family SWD (conditional prior)")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -243,6 +278,10 @@ def main(argv: list[str] | None = None) -> None:
         fake0 = generate(g0, a.n, seed=1)
         results["random_init"] = {"path": "fresh Generator(config), torch default seed",
                                   "swd": swd_report(fake0, real), "tiling": seam_stats(fake0)}
+
+    if g.cfg.n_classes:
+        results["per_family"] = family_report(g, a.family_n)
+        family_sheet(g, out / "samples_by_family.png")
 
     # Curve over the run's snapshots (evenly thinned).
     curve = []
@@ -309,6 +348,16 @@ def markdown(r: dict[str, Any]) -> str:
         for c in r["curve"]["points"]:
             lines.append(f"| {c['images']} | {c['swd_all']:.1f} | {c['swd_albedo']:.1f} | {c['swd_normal']:.1f} | "
                          f"{c['swd_roughness']:.1f} | {c['swd_specular']:.1f} |")
+    if r.get("per_family"):
+        pf = r["per_family"]
+        lines += ["", "## Per family (conditional prior)", "",
+                  f"SWD (all maps, x1e3) of {pf['n']} samples of each class against {pf['n']} procedural maps of each",
+                  "family; a class that learned its family is nearest to it. Floor: two procedural sets of the family.",
+                  f"Own family nearest for **{pf['own_is_nearest']} of {len(pf['families'])}** classes. "
+                  "Sheet: `samples_by_family.png`.", "",
+                  "| class | SWD to its family | floor | nearest family (SWD) |", "|---|---|---|---|"]
+        for f, v in pf["families"].items():
+            lines.append(f"| {f} | {v['swd_own']:.1f} | {v['floor']:.1f} | {v['nearest']} ({v['swd_to'][v['nearest']]:.1f}) |")
     lines += ["", "## Not in this report", "",
               "Projection quality (map and render L1 after projection on `../shared/samples`) and transfer",
               "comparisons (`gan` vs `pixel` prior): `python -m mattransfer.quality` (models/TRAINING.md).", "",

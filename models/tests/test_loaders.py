@@ -139,6 +139,15 @@ def test_config_names_its_generator_checkpoint(tmp_path, tiny_config, monkeypatc
     wrong = dict(config, generator=dict(tiny_config["generator"], channel_max=16))
     with pytest.raises(ValueError, match="differs from the checkpoint"):
         build_modules(wrong, None, None)
+    # A family-conditional checkpoint: the config's generator block names its classes too.
+    ccfg = GeneratorConfig(**{**tiny_config["generator"], "classes": ["bricks", "tiles"]})
+    torch.save({"g_ema": Generator(ccfg).state_dict(), "config": ccfg.to_dict(), "training": training},
+               tmp_path / "checkpoints" / "gc.pt")
+    cond = dict(config, generator_checkpoint="checkpoints/gc.pt")
+    with pytest.raises(ValueError, match="differs from the checkpoint"):
+        build_modules(cond, None, None)
+    g, _, _ = build_modules(dict(cond, generator=ccfg.to_dict()), None, None)
+    assert g.cfg.classes == ["bricks", "tiles"]
 
 
 def test_shipped_bundle_configs_match_their_checkpoints():

@@ -243,3 +243,19 @@ def test_conditional_run_from_an_unconditional_checkpoint(tmp_path):
     # A conditional run refuses to resume as an unconditional one.
     with pytest.raises(SystemExit, match="conditional"):
         Run(tiny_config(tmp_path, run_dir=str(tmp_path / "cond"))).resume_if_possible()
+
+
+def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
+    """The report's per-family section: every class against every family, and the sheet."""
+    from mattransfer import report
+
+    cfg = tiny_config(tmp_path, conditional=True, generator=dict(resolution=32, style_dim=32, n_mlp=2,
+                                                                  channel_base=256, channel_max=32))
+    Run(cfg).run(max_images=4)
+    out = tmp_path / "rep"
+    report.main(["--run", cfg.run_dir, "--n", "8", "--curve-n", "8", "--family-n", "4", "--out", str(out)])
+    r = json.loads((out / "report.json").read_text())
+    pf = r["per_family"]
+    assert len(pf["families"]) == 14 and 0 <= pf["own_is_nearest"] <= 14
+    assert all(set(v["swd_to"]) == set(pf["families"]) and v["floor"] > 0 for v in pf["families"].values())
+    assert (out / "samples_by_family.png").exists() and "Per family" in (out / "report.md").read_text()
