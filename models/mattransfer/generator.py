@@ -219,6 +219,9 @@ class Generator(nn.Module):
         if cfg.n_classes:
             # StyleGAN2-ADA's conditioning: a class embedding, normalised like z, concatenated to it.
             self.embed = EqualLinear(cfg.n_classes, cfg.style_dim)
+            # Plus a per-class offset of w at the full learning rate: the mapping learns at 1/100 of
+            # it, too slowly for a trained prior that is made conditional to separate its families.
+            self.class_offset = nn.Parameter(torch.zeros(cfg.n_classes, cfg.style_dim))
             in_dim = 2 * cfg.style_dim
         for i in range(cfg.n_mlp):
             layers.append(EqualLinear(in_dim if i == 0 else cfg.style_dim, cfg.style_dim, lr_mul=cfg.lr_mlp,
@@ -249,7 +252,8 @@ class Generator(nn.Module):
         if c is None:
             c = torch.arange(z.shape[0], device=z.device) % n
         y = self.embed(F.one_hot(c, n).to(z.dtype))
-        return self.style[1:](torch.cat([self.style[0](z), self.style[0](y)], dim=1))
+        w = self.style[1:](torch.cat([self.style[0](z), self.style[0](y)], dim=1))
+        return w + self.class_offset[c].to(w.dtype)
 
     @torch.no_grad()
     def mean_latent(self, n: int = 5000, seed: int = 0) -> Tensor:
@@ -291,7 +295,15 @@ def conditional_state(state: dict[str, Tensor], cfg: GeneratorConfig, seed: int 
     out["style.1.weight"] = torch.cat([old * math.sqrt(2.0), new_cols.to(old.dtype)], dim=1)
     out["embed.weight"] = torch.randn(cfg.style_dim, cfg.n_classes, generator=gen).to(old.dtype)
     out["embed.bias"] = torch.zeros(cfg.style_dim, dtype=old.dtype)
+    out["class_offset"] = torch.zeros(cfg.n_classes, cfg.style_dim, dtype=old.dtype)
     return out
+
+
+def with_class_offset(state: dict[str, Tensor], cfg: GeneratorConfig) -> dict[str, Tensor]:
+    """A conditional state from before `class_offset` existed (zero offset: the same function)."""
+    if not cfg.n_classes or "class_offset" in state:
+        return state
+    return {**state, "class_offset": torch.zeros(cfg.n_classes, cfg.style_dim, dtype=state["style.1.weight"].dtype)}
 
 
 def load_rosinality(g: Generator, path: str) -> dict:

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig
-from .generator import Generator, GeneratorConfig, conditional_state
+from .generator import Generator, GeneratorConfig, conditional_state, with_class_offset
 from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
 
 MODELS = Path(__file__).resolve().parents[1]
@@ -344,6 +344,7 @@ class Trainer:
         g_state, ema_state = ck.get("g", ck["g_ema"]), ck["g_ema"]
         if widen:
             g_state, ema_state = conditional_state(g_state, gcfg), conditional_state(ema_state, gcfg)
+        g_state, ema_state = with_class_offset(g_state, gcfg), with_class_offset(ema_state, gcfg)
         self.g_ema.load_state_dict(ema_state)
         self.g.load_state_dict(g_state)
         dcfg = self.cfg.dcfg.to_dict()

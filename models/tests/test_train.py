@@ -259,3 +259,20 @@ def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
     assert len(pf["families"]) == 14 and 0 <= pf["own_is_nearest"] <= 14
     assert all(set(v["swd_to"]) == set(pf["families"]) and v["floor"] > 0 for v in pf["families"].values())
     assert (out / "samples_by_family.png").exists() and "Per family" in (out / "report.md").read_text()
+
+
+def test_class_offset_separates_classes_fast(tmp_path):
+    """The per-class w offset learns at the full rate: after a few steps the classes' mean w differ
+    by more than the slow mapping alone moves them; an offset-less conditional state loads."""
+    from mattransfer.generator import with_class_offset
+
+    cfg = tiny_config(tmp_path, conditional=True, lr=0.01)
+    t = Trainer(cfg)
+    assert torch.equal(t.g.class_offset, torch.zeros_like(t.g.class_offset))
+    for _ in range(6):
+        t.step()
+    assert t.g.class_offset.abs().max() > 1e-2
+    state = {k: v for k, v in t.g.state_dict().items() if k != "class_offset"}
+    g = Generator(t.g.cfg)
+    g.load_state_dict(with_class_offset(state, t.g.cfg))
+    assert torch.equal(g.class_offset, torch.zeros_like(g.class_offset))
