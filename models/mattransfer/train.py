@@ -462,7 +462,7 @@ class Run:
                   "g_params": n_g, "d_params": n_d, "time": time.time()})
         if not resumed:
             self.snapshot()  # at 0 images: the random-init generator, for the report
-            write_sample_sheet(t.g_ema, self.dir / "samples" / f"step_{0:07d}.png", t.device)
+            write_sample_sheet(t.g_ema, self.dir / "samples" / f"step_{t.step_count:07d}.png", t.device)
         max_images = max_images if max_images is not None else cfg.max_images
         start = time.time()
         last_ckpt = time.time()
