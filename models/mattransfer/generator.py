@@ -48,7 +48,10 @@ class GeneratorConfig:
         return [(1, 1, 8 * 2 ** (i // 2), 8 * 2 ** (i // 2)) for i in range(2 * self.n_blocks)]
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not self.classes:  # unconditional: the same dict (manifests, checkpoints) as before classes
+            del d["classes"]
+        return d
 
     @property
     def n_classes(self) -> int:

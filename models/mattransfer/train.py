@@ -26,7 +26,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -336,10 +336,10 @@ class Trainer:
 
         ck = torch.load(path, map_location=self.device, weights_only=False)
         gcfg = self.cfg.gcfg
-        ck_cfg = {"classes": [], **ck["config"]}
+        ck_gcfg = GeneratorConfig(**ck["config"])
         # An unconditional checkpoint may start a conditional run (`conditional_state`).
-        widen = gcfg.n_classes > 0 and not ck_cfg["classes"]
-        if {**ck_cfg, "classes": gcfg.classes if widen else ck_cfg["classes"]} != gcfg.to_dict():
+        widen = gcfg.n_classes > 0 and not ck_gcfg.n_classes
+        if replace(ck_gcfg, classes=gcfg.classes if widen else ck_gcfg.classes) != gcfg:
             raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {gcfg.to_dict()}")
         g_state, ema_state = ck.get("g", ck["g_ema"]), ck["g_ema"]
         if widen:
@@ -347,9 +347,11 @@ class Trainer:
         g_state, ema_state = with_class_offset(g_state, gcfg), with_class_offset(ema_state, gcfg)
         self.g_ema.load_state_dict(ema_state)
         self.g.load_state_dict(g_state)
-        dcfg = self.cfg.dcfg.to_dict()
-        ck_dcfg = {"n_classes": 0, **(ck.get("discriminator_config") or {})}
-        with_d = "d" in ck and {**ck_dcfg, "n_classes": dcfg["n_classes"] if widen else ck_dcfg["n_classes"]} == dcfg
+        dcfg = self.cfg.dcfg
+        with_d = "d" in ck and "discriminator_config" in ck
+        if with_d:
+            ck_dcfg = DiscriminatorConfig(**ck["discriminator_config"])
+            with_d = replace(ck_dcfg, n_classes=dcfg.n_classes if widen else ck_dcfg.n_classes) == dcfg
         if with_d:
             d_state = dict(ck["d"])
             if widen:
