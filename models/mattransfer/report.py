@@ -94,25 +94,29 @@ def sliced_wasserstein(a: torch.Tensor, b: torch.Tensor, gen: torch.Generator, d
     return float(np.mean(dists))
 
 
-def swd_report(fake: torch.Tensor, real: torch.Tensor, seed: int = 0, per_image: int = 64
-               ) -> dict[str, Any]:
+def swd_report(fake: torch.Tensor, real: torch.Tensor, seed: int = 0, per_image: int = 64,
+               norm: torch.Tensor | None = None) -> dict[str, Any]:
     """SWD x 1e3 per pyramid level and averaged, for all channels and per map group.
 
     Descriptors of both sets are normalised per channel with the statistics of the *real* set
-    (so a shift of the mean colour counts, unlike ProGAN's per-set normalisation)."""
+    (so a shift of the mean colour counts, unlike ProGAN's per-set normalisation), or of `norm`
+    when given: a set of one family has near-constant channels (a dielectric's specular) whose
+    own statistics would blow any difference up."""
     out: dict[str, Any] = {}
     for name, sl in GROUPS.items():
         gen = torch.Generator().manual_seed(seed)
         lf = laplacian_pyramid(fake[:, sl].double())
         lr = laplacian_pyramid(real[:, sl].double())
+        ln = laplacian_pyramid(norm[:, sl].double()) if norm is not None else lr
         per_level = []
-        for a, b in zip(lf, lr):
+        for a, b, n in zip(lf, lr, ln):
             da = patch_descriptors(a, per_image, gen)
             db = patch_descriptors(b, per_image, gen)
             c = a.shape[1]
             db_ = db.view(db.shape[0], -1, c)
-            mu = db_.mean(dim=(0, 1))
-            sd = db_.std(dim=(0, 1)) + 1e-8
+            dn = db_ if norm is None else patch_descriptors(n, per_image, torch.Generator().manual_seed(seed + 1)).view(n.shape[0], -1, c)
+            mu = dn.mean(dim=(0, 1))
+            sd = dn.std(dim=(0, 1)) + 1e-8
             da = ((da.view(da.shape[0], -1, c) - mu) / sd).reshape(da.shape[0], -1)
             db = ((db_ - mu) / sd).reshape(db.shape[0], -1)
             per_level.append(1e3 * sliced_wasserstein(da, db, gen))
@@ -173,15 +177,16 @@ def procedural(n: int, res: int, seed: int, families=None) -> torch.Tensor:
 
 def family_report(g: Generator, n: int, seed: int = 20_000) -> dict[str, Any]:
     """For a conditional prior: SWD of each class's samples against every family's procedural
-    maps (n per set). A class that learned its family is nearest to it; the floor is the SWD
-    between two procedural sets of the same family."""
+    maps (n per set), normalised with the statistics of all families. A class that learned its
+    family is nearest to it; the floor is the SWD between two procedural sets of the same family."""
     fams, res = g.cfg.classes, g.cfg.resolution
     reals = [procedural(n, res, seed + k, [f]) for k, f in enumerate(fams)]
+    mixed = torch.cat(reals)
     out: dict[str, Any] = {"n": n, "families": {}}
     for k, fam in enumerate(fams):
         fake = generate(g, n, seed=k, cls=k)
-        to = [swd_report(fake, r)["all"]["mean"] for r in reals]
-        floor = swd_report(procedural(n, res, seed + 1000 + k, [fam]), reals[k])["all"]["mean"]
+        to = [swd_report(fake, r, norm=mixed)["all"]["mean"] for r in reals]
+        floor = swd_report(procedural(n, res, seed + 1000 + k, [fam]), reals[k], norm=mixed)["all"]["mean"]
         nearest = fams[int(np.argmin(to))]
         out["families"][fam] = {"swd_own": to[k], "floor": floor, "nearest": nearest,
                                 "swd_to": dict(zip(fams, to))}
@@ -352,7 +357,8 @@ def markdown(r: dict[str, Any]) -> str:
         pf = r["per_family"]
         lines += ["", "## Per family (conditional prior)", "",
                   f"SWD (all maps, x1e3) of {pf['n']} samples of each class against {pf['n']} procedural maps of each",
-                  "family; a class that learned its family is nearest to it. Floor: two procedural sets of the family.",
+                  "family, descriptors normalised with the statistics of all families' maps together; a class",
+                  "that learned its family is nearest to it. Floor: two procedural sets of the family.",
                   f"Own family nearest for **{pf['own_is_nearest']} of {len(pf['families'])}** classes. "
                   "Sheet: `samples_by_family.png`.", "",
                   "| class | SWD to its family | floor | nearest family (SWD) |", "|---|---|---|---|"]
