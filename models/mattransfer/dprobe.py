@@ -38,8 +38,8 @@ def family_scores(t: Trainer, batches: int = 60, seed: int = 7) -> dict[str, dic
         for name, g in (("G_ema", t.g_ema), ("G", t.g)):
             for k in range(max(1, batches // 2)):
                 fake = sample_maps(g, b, seed + k, t.device).to(t.device)
-                k = g.cfg.n_classes  # sample_maps cycles the classes from 0
-                c = torch.arange(b) % k if k else None
+                n_cls = g.cfg.n_classes  # sample_maps cycles the classes from 0
+                c = torch.arange(b) % n_cls if n_cls else None
                 scores[name] += d(tiled_crop(fake, crop), c).float().flatten().tolist()
     return {k: {"n": len(v), "mean": float(np.mean(v)), "p_real": float(np.mean(np.array(v) > 0))}
             for k, v in scores.items()}

@@ -169,10 +169,11 @@ def test_report_metrics_separate_distributions():
     assert seam_stats(ramp)["seam_ratio"] > 10
 
 
-def test_dprobe_scores_every_family_and_the_generator(tmp_path):
+@pytest.mark.parametrize("conditional", [False, True])
+def test_dprobe_scores_every_family_and_the_generator(tmp_path, conditional):
     from mattransfer.dprobe import family_scores, load_run
 
-    cfg = tiny_config(tmp_path)
+    cfg = tiny_config(tmp_path, conditional=conditional)
     Run(cfg).run(max_images=4)  # writes config.json and checkpoint.pt, as a real run does
     t = load_run(Path(cfg.run_dir))
     assert t.images == 4
