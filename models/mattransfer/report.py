@@ -94,29 +94,39 @@ def sliced_wasserstein(a: torch.Tensor, b: torch.Tensor, gen: torch.Generator, d
     return float(np.mean(dists))
 
 
+def descriptor_stats(x: torch.Tensor, seed: int = 1, per_image: int = 64) -> dict[str, list[tuple]]:
+    """Per map group and pyramid level, the per-channel mean and std of x's patch descriptors:
+    the normalisation `swd_report(norm=...)` takes, computed once for many comparisons."""
+    out: dict[str, list[tuple]] = {}
+    for name, sl in GROUPS.items():
+        gen = torch.Generator().manual_seed(seed)
+        out[name] = []
+        for lv in laplacian_pyramid(x[:, sl].double()):
+            d = patch_descriptors(lv, per_image, gen).view(x.shape[0], -1, lv.shape[1])
+            out[name].append((d.mean(dim=(0, 1)), d.std(dim=(0, 1)) + 1e-8))
+    return out
+
+
 def swd_report(fake: torch.Tensor, real: torch.Tensor, seed: int = 0, per_image: int = 64,
-               norm: torch.Tensor | None = None) -> dict[str, Any]:
+               norm: dict[str, list[tuple]] | None = None) -> dict[str, Any]:
     """SWD x 1e3 per pyramid level and averaged, for all channels and per map group.
 
     Descriptors of both sets are normalised per channel with the statistics of the *real* set
     (so a shift of the mean colour counts, unlike ProGAN's per-set normalisation), or of `norm`
-    when given: a set of one family has near-constant channels (a dielectric's specular) whose
+    (`descriptor_stats`) when given: a set of one family has near-constant channels (a dielectric's specular) whose
     own statistics would blow any difference up."""
     out: dict[str, Any] = {}
     for name, sl in GROUPS.items():
         gen = torch.Generator().manual_seed(seed)
         lf = laplacian_pyramid(fake[:, sl].double())
         lr = laplacian_pyramid(real[:, sl].double())
-        ln = laplacian_pyramid(norm[:, sl].double()) if norm is not None else lr
         per_level = []
-        for a, b, n in zip(lf, lr, ln):
+        for i, (a, b) in enumerate(zip(lf, lr)):
             da = patch_descriptors(a, per_image, gen)
             db = patch_descriptors(b, per_image, gen)
             c = a.shape[1]
             db_ = db.view(db.shape[0], -1, c)
-            dn = db_ if norm is None else patch_descriptors(n, per_image, torch.Generator().manual_seed(seed + 1)).view(n.shape[0], -1, c)
-            mu = dn.mean(dim=(0, 1))
-            sd = dn.std(dim=(0, 1)) + 1e-8
+            mu, sd = norm[name][i] if norm is not None else (db_.mean(dim=(0, 1)), db_.std(dim=(0, 1)) + 1e-8)
             da = ((da.view(da.shape[0], -1, c) - mu) / sd).reshape(da.shape[0], -1)
             db = ((db_ - mu) / sd).reshape(db.shape[0], -1)
             per_level.append(1e3 * sliced_wasserstein(da, db, gen))
@@ -181,7 +191,7 @@ def family_report(g: Generator, n: int, seed: int = 20_000) -> dict[str, Any]:
     family is nearest to it; the floor is the SWD between two procedural sets of the same family."""
     fams, res = g.cfg.classes, g.cfg.resolution
     reals = [procedural(n, res, seed + k, [f]) for k, f in enumerate(fams)]
-    mixed = torch.cat(reals)
+    mixed = descriptor_stats(torch.cat(reals))  # once, not per comparison
     out: dict[str, Any] = {"n": n, "families": {}}
     for k, fam in enumerate(fams):
         fake = generate(g, n, seed=k, cls=k)

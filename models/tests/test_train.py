@@ -283,13 +283,13 @@ def test_swd_of_one_family_needs_the_mixed_statistics():
     """A plaster set's fine specular is flat, so its own statistics make any other set
     astronomically far; normalised with the statistics of every family's maps, plaster vs metal is
     an ordinary distance and larger than plaster vs plaster."""
-    from mattransfer.report import procedural, swd_report
+    from mattransfer.report import descriptor_stats, procedural, swd_report
 
     plaster, plaster2 = procedural(8, 32, 1, ["plaster"]), procedural(8, 32, 2, ["plaster"])
     from mattransfer.procedural import FAMILIES
 
     metal = procedural(8, 32, 3, ["metal"])
-    mixed = torch.cat([procedural(2, 32, 4 + k, [f]) for k, f in enumerate(FAMILIES)])  # as family_report
+    mixed = descriptor_stats(torch.cat([procedural(2, 32, 4 + k, [f]) for k, f in enumerate(FAMILIES)]))
     own = swd_report(metal, plaster, per_image=16)["all"]["mean"]
     far = swd_report(metal, plaster, per_image=16, norm=mixed)["all"]["mean"]
     near = swd_report(plaster2, plaster, per_image=16, norm=mixed)["all"]["mean"]
