@@ -29,6 +29,13 @@ class GeneratorConfig:
     # Family names of a class-conditional prior (empty: unconditional). The class only enters the
     # mapping network, so the synthesis network, its W+ and the exported graphs are the same.
     classes: list[str] = field(default_factory=list)
+    # Periodic coordinate features: sin and cos of 2*pi*k*x/res and 2*pi*k*y/res, k = 1..K (capped
+    # below the grid's Nyquist), enter the second conv of every block up to `fourier_max_res`.
+    # Integer frequencies keep the output tileable, and a style can pick a frequency and phase by
+    # modulating them: regular layouts (rows of bricks, tile grids, weaves) that a conv stack from a
+    # 4x4 constant has to build from scratch. 0 (the research topology) adds nothing.
+    fourier_freqs: int = 0
+    fourier_max_res: int = 32
 
     def channels(self, res: int) -> int:
         return min(self.channel_max, self.channel_base // res)
@@ -47,10 +54,19 @@ class GeneratorConfig:
     def noise_shapes(self) -> list[tuple[int, int, int, int]]:
         return [(1, 1, 8 * 2 ** (i // 2), 8 * 2 ** (i // 2)) for i in range(2 * self.n_blocks)]
 
+    def fourier_channels(self, res: int) -> int:
+        if not self.fourier_freqs or res > self.fourier_max_res:
+            return 0
+        return 4 * min(self.fourier_freqs, res // 2 - 1)
+
     def to_dict(self) -> dict:
         d = asdict(self)
-        if not self.classes:  # unconditional: the same dict (manifests, checkpoints) as before classes
+        # Options left at their defaults are left out: manifests and checkpoints of generators
+        # without them stay the same dicts as before the options existed.
+        if not self.classes:
             del d["classes"]
+        if not self.fourier_freqs:
+            del d["fourier_freqs"], d["fourier_max_res"]
         return d
 
     @property
@@ -201,6 +217,17 @@ class ToRGB(nn.Module):
         return y
 
 
+def fourier_features(res: int, n_freq: int) -> Tensor:
+    """[1, 4 * n_freq, res, res]: sin, cos of 2*pi*k*x/res, then of y, for k = 1..n_freq. Periodic
+    over the tile, so anything computed from them tiles."""
+    t = torch.arange(res, dtype=torch.float64) / res
+    k = torch.arange(1, n_freq + 1, dtype=torch.float64)
+    ph = 2 * math.pi * k[:, None] * t[None]  # [K, res]
+    fx = torch.cat([ph.sin(), ph.cos()])[:, None, :].expand(-1, res, -1)
+    fy = torch.cat([ph.sin(), ph.cos()])[:, :, None].expand(-1, -1, res)
+    return torch.cat([fx, fy]).float()[None].contiguous()
+
+
 class ConstantInput(nn.Module):
     def __init__(self, channels: int, size: int = 4) -> None:
         super().__init__()
@@ -239,7 +266,10 @@ class Generator(nn.Module):
             res = 8 * 2 ** j
             out_ch = cfg.channels(res)
             self.convs.append(StyledConv(in_ch, out_ch, cfg.style_dim, upsample=True))
-            self.convs.append(StyledConv(out_ch, out_ch, cfg.style_dim))
+            n_four = cfg.fourier_channels(res)
+            self.convs.append(StyledConv(out_ch + n_four, out_ch, cfg.style_dim))
+            if n_four:  # not persistent: fixed by the config, so checkpoints hold only weights
+                self.register_buffer(f"fourier_{res}", fourier_features(res, n_four // 4), persistent=False)
             self.to_rgbs.append(ToRGB(out_ch, cfg.out_channels, cfg.style_dim))
             in_ch = out_ch
         for i, shape in enumerate(self.noise_shapes):
@@ -272,6 +302,9 @@ class Generator(nn.Module):
         skip: Tensor | None = None
         for j in range(self.cfg.n_blocks):
             x = self.convs[2 * j](x, w_plus[:, 2 * j], noises[2 * j])
+            four = getattr(self, f"fourier_{x.shape[-1]}", None)
+            if four is not None:
+                x = torch.cat([x, four.to(x.dtype).expand(b, -1, -1, -1)], dim=1)
             x = self.convs[2 * j + 1](x, w_plus[:, 2 * j + 1], noises[2 * j + 1])
             skip = self.to_rgbs[j](x, w_plus[:, 2 * j + 2], skip)
         assert skip is not None
@@ -299,6 +332,28 @@ def conditional_state(state: dict[str, Tensor], cfg: GeneratorConfig, seed: int 
     out["embed.weight"] = torch.randn(cfg.style_dim, cfg.n_classes, generator=gen).to(old.dtype)
     out["embed.bias"] = torch.zeros(cfg.style_dim, dtype=old.dtype)
     out["class_offset"] = torch.zeros(cfg.n_classes, cfg.style_dim, dtype=old.dtype)
+    return out
+
+
+def fourier_state(state: dict[str, Tensor], cfg: GeneratorConfig, seed: int = 1) -> dict[str, Tensor]:
+    """A generator's state without periodic features made one with `cfg.fourier_freqs`: the convs
+    that take them get zero weights for the new input channels, so the start is the same function
+    (demodulation ignores zero columns), and fresh modulation rows (bias 1) so each style can scale
+    them once the weights grow."""
+    gen = torch.Generator().manual_seed(seed)
+    out = dict(state)
+    for j in range(cfg.n_blocks):
+        n_four = cfg.fourier_channels(8 * 2 ** j)
+        if not n_four:
+            continue
+        key = f"convs.{2 * j + 1}.conv"
+        w, mw, mb = state[f"{key}.weight"], state[f"{key}.modulation.weight"], state[f"{key}.modulation.bias"]
+        if w.shape[2] != cfg.channels(8 * 2 ** j):
+            raise ValueError(f"{key}.weight has {w.shape[2]} inputs: it already takes periodic features")
+        out[f"{key}.weight"] = torch.cat([w, w.new_zeros(w.shape[0], w.shape[1], n_four, *w.shape[3:])], dim=2)
+        out[f"{key}.modulation.weight"] = torch.cat(
+            [mw, torch.randn(n_four, mw.shape[1], generator=gen).to(mw.dtype)])
+        out[f"{key}.modulation.bias"] = torch.cat([mb, mb.new_ones(n_four)])
     return out
 
 

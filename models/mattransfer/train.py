@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig
-from .generator import Generator, GeneratorConfig, conditional_state, with_class_offset
+from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
 from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
 
 MODELS = Path(__file__).resolve().parents[1]
@@ -339,11 +339,18 @@ class Trainer:
         ck_gcfg = GeneratorConfig(**ck["config"])
         # An unconditional checkpoint may start a conditional run (`conditional_state`).
         widen = gcfg.n_classes > 0 and not ck_gcfg.n_classes
-        if replace(ck_gcfg, classes=gcfg.classes if widen else ck_gcfg.classes) != gcfg:
+        # ... and one without periodic features a run with them (`fourier_state`).
+        add_fourier = gcfg.fourier_freqs > 0 and not ck_gcfg.fourier_freqs
+        grown = replace(ck_gcfg, classes=gcfg.classes if widen else ck_gcfg.classes)
+        if add_fourier:
+            grown = replace(grown, fourier_freqs=gcfg.fourier_freqs, fourier_max_res=gcfg.fourier_max_res)
+        if grown != gcfg:
             raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {gcfg.to_dict()}")
         g_state, ema_state = ck.get("g", ck["g_ema"]), ck["g_ema"]
         if widen:
             g_state, ema_state = conditional_state(g_state, gcfg), conditional_state(ema_state, gcfg)
+        if add_fourier:
+            g_state, ema_state = fourier_state(g_state, gcfg), fourier_state(ema_state, gcfg)
         g_state, ema_state = with_class_offset(g_state, gcfg), with_class_offset(ema_state, gcfg)
         self.g_ema.load_state_dict(ema_state)
         self.g.load_state_dict(g_state)
@@ -363,7 +370,8 @@ class Trainer:
         self.step_count = int(meta.get("steps", 0))
         self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count,
                                  "sha256": sha256_file(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"],
-                                 **({"made_conditional": gcfg.classes} if widen else {})}
+                                 **({"made_conditional": gcfg.classes} if widen else {}),
+                                 **({"added_fourier_features": gcfg.fourier_freqs} if add_fourier else {})}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""

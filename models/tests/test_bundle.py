@@ -139,3 +139,23 @@ def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
         b = onnx.load(str(TINY_BUNDLE / f"{name}.onnx"), load_external_data=False)
         assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node], name
         assert initializers(tmp_path / f"{name}.onnx") == initializers(TINY_BUNDLE / f"{name}.onnx"), name
+
+
+def test_generator_with_periodic_features_exports(tmp_path, tiny_modules, tiny_config):
+    """A generator with periodic coordinate features exports with standard ops and runs in ORT as in
+    PyTorch (the features become constants of the graph)."""
+    from mattransfer.export import export_graph
+    from mattransfer.generator import Generator, GeneratorConfig
+
+    g, vgg, _ = tiny_modules
+    torch.manual_seed(0)
+    gf = Generator(GeneratorConfig(**{**g.cfg.to_dict(), "fourier_freqs": 4})).eval()
+    assert gf.cfg.fourier_channels(gf.cfg.resolution // 2) > 0
+    builder = GraphBuilder(gf, vgg, tiny_config["refine_resolution"], tiny_config["rule_variants"])
+    spec = next(s for s in builder.all() if s.name == "generator")
+    xs = example_inputs(spec, gf, {})
+    export_graph(spec, xs, tmp_path / "generator.onnx")
+    check_ops(tmp_path / "generator.onnx")
+    (got,) = run_ort(tmp_path, "generator", spec, xs)
+    (want,) = [w.detach().numpy() for w in spec.fn(*xs)]
+    assert float(np.abs(got - want).max()) < 1e-4 * max(float(np.abs(want).max()), 1e-6)

@@ -29,13 +29,16 @@ def column_differences(img: torch.Tensor) -> torch.Tensor:
     return (tiled[..., :, 1:] - tiled[..., :, :-1]).abs().mean(dim=(0, 1, 2))[: img.shape[-1]]
 
 
-def test_generator_output_tiles():
+@pytest.mark.parametrize("fourier", [0, 8])
+def test_generator_output_tiles(fourier):
     """In a 2x2 tiling the wrap-around neighbour pairs look like interior pairs. Upsampling gives
     neighbour pairs a phase (period 2**blocks), so the seam is compared with interior pairs of
-    the same phase."""
+    the same phase. With periodic features too (random weights in a fresh generator)."""
     torch.manual_seed(0)
-    cfg = GeneratorConfig(resolution=64, style_dim=64, channel_base=2048, channel_max=64)
+    cfg = GeneratorConfig(resolution=64, style_dim=64, channel_base=2048, channel_max=64, fourier_freqs=fourier)
     g = Generator(cfg)
+    if fourier:
+        assert g.convs[3].conv.weight.shape[2] == 64 + 4 * 7 and g.convs[7].conv.weight.shape[2] == cfg.channels(64)
     period = 2 ** cfg.n_blocks
     seams, interiors = [], []
     for seed in range(8):
@@ -49,11 +52,13 @@ def test_generator_output_tiles():
     assert 0.75 < ratio < 1.33, ratio
 
 
-def test_batched_generator_equals_the_exported_batch1_path():
+@pytest.mark.parametrize("fourier", [0, 4])
+def test_batched_generator_equals_the_exported_batch1_path(fourier):
     """Training batches take the input-scaling modulated conv; the optimisation and the export
     take the batch-1 weight-demodulation path. Same function, in value and in gradient."""
     torch.manual_seed(0)
-    g = Generator(GeneratorConfig(resolution=32, style_dim=32, n_mlp=2, channel_base=512, channel_max=32)).double()
+    g = Generator(GeneratorConfig(resolution=32, style_dim=32, n_mlp=2, channel_base=512, channel_max=32,
+                                  fourier_freqs=fourier)).double()
     w = torch.randn(3, g.n_latent, g.style_dim, dtype=torch.float64, requires_grad=True)
     noises = [torch.randn(3, *s[1:], dtype=torch.float64) for s in g.noise_shapes]
     batched = g.synthesize(w, noises)
@@ -62,6 +67,35 @@ def test_batched_generator_equals_the_exported_batch1_path():
     (gb,) = torch.autograd.grad(batched.pow(2).sum(), w)
     (gs,) = torch.autograd.grad(single.pow(2).sum(), w)
     assert torch.allclose(gb, gs, rtol=1e-9, atol=1e-12)
+
+
+def test_fourier_state_starts_as_the_generator_without_features():
+    """Zero weights for the new input channels: the same function, so a trained prior continues as
+    itself. Once the weights move, the features shape the output; they are periodic over the tile."""
+    from mattransfer.generator import fourier_features, fourier_state
+
+    torch.manual_seed(0)
+    cfg = GeneratorConfig(resolution=32, style_dim=32, n_mlp=2, channel_base=512, channel_max=32)
+    fcfg = GeneratorConfig(**{**cfg.to_dict(), "fourier_freqs": 6})
+    assert "fourier_freqs" not in cfg.to_dict() and fcfg.to_dict()["fourier_freqs"] == 6
+    g, gf = Generator(cfg).double().eval(), Generator(fcfg).double().eval()
+    state = fourier_state(g.state_dict(), fcfg)
+    gf.load_state_dict(state)
+    assert set(state) == set(g.state_dict())  # the feature buffers are not checkpoint keys
+    w = torch.randn(2, g.n_latent, 32, dtype=torch.float64)
+    noises = [torch.randn(2, *s[1:], dtype=torch.float64) for s in g.noise_shapes]
+    with torch.no_grad():
+        # Not bit-equal: the equalised-lr scale of the wider conv moves demodulation's 1e-8 epsilon.
+        torch.testing.assert_close(gf.synthesize(w, noises), g.synthesize(w, noises), rtol=1e-6, atol=1e-7)
+        gf.convs[3].conv.weight[:, :, 32:] = torch.randn_like(gf.convs[3].conv.weight[:, :, 32:])
+        assert (gf.synthesize(w, noises) - g.synthesize(w, noises)).abs().max() > 1e-2
+    with pytest.raises(ValueError, match="already"):
+        fourier_state(state, fcfg)
+    f = fourier_features(16, 7)
+    assert f.shape == (1, 28, 16, 16)
+    # k = 1 has a period of the tile: its x-sine is 0 at x = 0 and 1 at x = res / 4.
+    assert abs(float(f[0, 0, 3, 0])) < 1e-6 and abs(float(f[0, 0, 5, 4]) - 1) < 1e-6
+    assert torch.equal(f[0, :14, 0], f[0, :14, 9]) and torch.equal(f[0, 14:, :, 0], f[0, 14:, :, 11])
 
 
 def test_zero_padding_would_break_tiling():

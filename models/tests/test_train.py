@@ -246,6 +246,35 @@ def test_conditional_run_from_an_unconditional_checkpoint(tmp_path):
         Run(tiny_config(tmp_path, run_dir=str(tmp_path / "cond"))).resume_if_possible()
 
 
+def test_run_with_periodic_features_from_a_checkpoint_without_them(tmp_path):
+    """A trained prior grows periodic coordinate features: the run starts as the checkpoint's
+    generator (zero weights on the features), the feature weights learn, and the exported
+    generator loads in the bundle exporter with the features in its config."""
+    cfg = tiny_config(tmp_path)
+    Run(cfg).run(max_images=8)
+    ckpt = tmp_path / "g.pt"
+    export_generator(Path(cfg.run_dir), ckpt)
+    gen = dict(cfg.generator, fourier_freqs=3)
+    fcfg = tiny_config(tmp_path, run_dir=str(tmp_path / "four"), generator=gen)
+    r = Run(fcfg)
+    r.run(max_images=0, init_generator=str(ckpt))
+    g0 = Generator(GeneratorConfig(**torch.load(ckpt, weights_only=False)["config"])).eval()
+    load_rosinality(g0, str(ckpt))
+    w = torch.randn(2, g0.n_latent, 32)
+    noises = [torch.randn(2, *s[1:]) for s in g0.noise_shapes]
+    with torch.no_grad():
+        torch.testing.assert_close(r.trainer.g_ema.synthesize(w, noises), g0.synthesize(w, noises), rtol=1e-4, atol=1e-5)
+    assert r.trainer.initialised_from["added_fourier_features"] == 3
+    r.run(max_images=16)
+    n_in = cfg.gcfg.channels(8)
+    assert r.trainer.g.convs[1].conv.weight[:, :, n_in:].abs().sum() > 0  # the feature weights learn
+    out = tmp_path / "gf.pt"
+    export_generator(Path(fcfg.run_dir), out)
+    gf = Generator(GeneratorConfig(**torch.load(out, weights_only=False)["config"]))
+    load_rosinality(gf, str(out))
+    assert gf.cfg.fourier_freqs == 3
+
+
 def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
     """The report's per-family section: every class against every family, and the sheet."""
     from mattransfer import report
