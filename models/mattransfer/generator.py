@@ -36,6 +36,10 @@ class GeneratorConfig:
     # 4x4 constant has to build from scratch. 0 (the research topology) adds nothing.
     fourier_freqs: int = 0
     fourier_max_res: int = 32
+    # Amplitude of the features. Their weights start at zero and Adam moves them by ~lr per step
+    # whatever the amplitude, so a small gain makes them grow slowly: at gain 1 G spread plaid
+    # stripes over every family within 2k steps, faster than D learned to reject them.
+    fourier_gain: float = 1.0
 
     def channels(self, res: int) -> int:
         return min(self.channel_max, self.channel_base // res)
@@ -66,7 +70,7 @@ class GeneratorConfig:
         if not self.classes:
             del d["classes"]
         if not self.fourier_freqs:
-            del d["fourier_freqs"], d["fourier_max_res"]
+            del d["fourier_freqs"], d["fourier_max_res"], d["fourier_gain"]
         return d
 
     @property
@@ -269,7 +273,8 @@ class Generator(nn.Module):
             n_four = cfg.fourier_channels(res)
             self.convs.append(StyledConv(out_ch + n_four, out_ch, cfg.style_dim))
             if n_four:  # not persistent: fixed by the config, so checkpoints hold only weights
-                self.register_buffer(f"fourier_{res}", fourier_features(res, n_four // 4), persistent=False)
+                self.register_buffer(f"fourier_{res}", cfg.fourier_gain * fourier_features(res, n_four // 4),
+                                     persistent=False)
             self.to_rgbs.append(ToRGB(out_ch, cfg.out_channels, cfg.style_dim))
             in_ch = out_ch
         for i, shape in enumerate(self.noise_shapes):

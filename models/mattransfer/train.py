@@ -343,7 +343,8 @@ class Trainer:
         add_fourier = gcfg.fourier_freqs > 0 and not ck_gcfg.fourier_freqs
         grown = replace(ck_gcfg, classes=gcfg.classes if widen else ck_gcfg.classes)
         if add_fourier:
-            grown = replace(grown, fourier_freqs=gcfg.fourier_freqs, fourier_max_res=gcfg.fourier_max_res)
+            grown = replace(grown, fourier_freqs=gcfg.fourier_freqs, fourier_max_res=gcfg.fourier_max_res,
+                            fourier_gain=gcfg.fourier_gain)
         if grown != gcfg:
             raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {gcfg.to_dict()}")
         g_state, ema_state = ck.get("g", ck["g_ema"]), ck["g_ema"]
