@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, ImageDraw
 
-from .generator import Generator, GeneratorConfig
+from .generator import Generator, GeneratorConfig, with_class_offset
 from .procedural import DATASET_VERSION, ProceduralStream
 
 MODELS = Path(__file__).resolve().parents[1]
@@ -160,8 +160,10 @@ def seam_stats(maps: torch.Tensor) -> dict[str, float]:
 
 def load_generator(path: Path) -> tuple[Generator, dict[str, Any]]:
     ck = torch.load(path, map_location="cpu", weights_only=False)
-    g = Generator(GeneratorConfig(**ck["config"]))
-    g.load_state_dict(ck["g_ema"])
+    cfg = GeneratorConfig(**ck["config"])
+    g = Generator(cfg)
+    # Snapshots of a conditional run from before the class offset existed (zero offset) load too.
+    g.load_state_dict(with_class_offset(ck["g_ema"], cfg))
     return g.eval(), ck.get("training", {})
 
 

@@ -306,6 +306,11 @@ def test_class_offset_separates_classes_fast(tmp_path):
     g = Generator(t.g.cfg)
     g.load_state_dict(with_class_offset(state, t.g.cfg))
     assert torch.equal(g.class_offset, torch.zeros_like(g.class_offset))
+    # The report's curve loads such snapshots (the sixth session's first 17k conditional images).
+    from mattransfer.report import load_generator
+
+    torch.save({"g_ema": state, "config": t.g.cfg.to_dict()}, tmp_path / "old.pt")
+    assert torch.equal(load_generator(tmp_path / "old.pt")[0].class_offset, g.class_offset)
 
 
 def test_swd_of_one_family_needs_the_mixed_statistics():
