@@ -315,6 +315,24 @@ class Generator(nn.Module):
         assert skip is not None
         return torch.tanh(skip)
 
+    def feature_styles(self, w_plus: Tensor, through_w_only: bool = False) -> Tensor:
+        """[B, F]: the modulation scales of the periodic-feature input channels of every conv that
+        takes them, from the W+ rows that style those convs. A style with these at zero ignores the
+        features (demodulation normalises over the other channels). `through_w_only`: gradients
+        reach w but not the modulation weights, which every class shares."""
+        parts = []
+        for j in range(self.cfg.n_blocks):
+            n_four = self.cfg.fourier_channels(8 * 2 ** j)
+            if n_four:
+                mod = self.convs[2 * j + 1].conv.modulation
+                weight, bias = mod.weight[-n_four:] * mod.scale, mod.bias[-n_four:] * mod.lr_mul
+                if through_w_only:
+                    weight, bias = weight.detach(), bias.detach()
+                parts.append(F.linear(w_plus[:, 2 * j + 1], weight, bias))
+        if not parts:
+            raise ValueError("this generator has no periodic features")
+        return torch.cat(parts, dim=1)
+
     def forward(self, z: Tensor, noises: list[Tensor] | None = None) -> Tensor:
         w = self.mapping(z)
         return self.synthesize(w.unsqueeze(1).repeat(1, self.n_latent, 1), noises)

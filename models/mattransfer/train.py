@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
-from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
+from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 
 MODELS = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
@@ -66,6 +66,13 @@ class TrainConfig:
     # Family-conditional G (class embedding into the mapping) and projection D: each family must
     # be produced when asked for, the standard lever against dropped modes.
     conditional: bool = False
+    # Periodic features per family (conditional G only): the mean square of the feature channels'
+    # modulation, times `feature_penalty`, is added to G's loss for the classes not in
+    # `feature_families` (default: the procedural layout families), so those styles learn to turn
+    # the features off instead of drawing plaid that a weak D lets pass (the penalty moves their
+    # w, not the shared feature weights). 0: no penalty.
+    feature_penalty: float = 0.0
+    feature_families: list[str] | None = None
     supersample: int = 2
     bf16: bool = False  # autocast the forward passes to bfloat16
     device: str = "auto"  # auto | cpu | cuda
@@ -179,6 +186,14 @@ class Trainer:
         self.d_opt = torch.optim.Adam(self.d.parameters(), lr=cfg.lr * d_ratio,
                                       betas=(cfg.betas[0] ** d_ratio, cfg.betas[1] ** d_ratio))
         self.data = ProceduralStream(cfg.seed + 1, cfg.gcfg.resolution, cfg.families, cfg.supersample)
+        if cfg.feature_penalty > 0:
+            if not (cfg.conditional and cfg.gcfg.fourier_freqs):
+                raise ValueError("feature_penalty needs a conditional generator with periodic features")
+            allowed = LAYOUT_FAMILIES if cfg.feature_families is None else cfg.feature_families
+            unknown = set(allowed) - set(cfg.family_names)
+            if unknown:
+                raise ValueError(f"feature_families {sorted(unknown)} are not families of this run")
+            self.feature_allowed = torch.tensor([f in allowed for f in cfg.family_names], device=device)
         self.step_count = 0
         self.images = 0
         self.mean_path_length = torch.zeros((), device=device)
@@ -238,10 +253,22 @@ class Trainer:
         requires_grad(d, False)
         with self._autocast():
             fake_c = self.fake_classes(b)
-            fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device, fake_c))
+            w_plus = make_wplus(g, b, cfg.style_mixing, self.device, fake_c)
+            fake = g.synthesize(w_plus)
             g_loss = F.softplus(-d(tiled_crop(fake.float(), crop), fake_c).float()).mean()
+        loss = g_loss
+        if cfg.feature_penalty > 0:
+            # Through w only: the irregular classes' styles move off the features, while the
+            # shared feature weights stay D's to shape for the layout families.
+            use = g.feature_styles(w_plus.float(), through_w_only=True).pow(2).mean(1)  # per sample
+            off = ~self.feature_allowed[fake_c]
+            if off.any():
+                loss = loss + cfg.feature_penalty * use[off].mean()
+                logs["feature_use_off"] = use[off].mean().item()
+            if (~off).any():
+                logs["feature_use_on"] = use[~off].mean().item()
         g.zero_grad(set_to_none=True)
-        g_loss.backward()
+        loss.backward()
         self.g_opt.step()
         logs["g_loss"] = g_loss.item()
 

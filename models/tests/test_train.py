@@ -328,3 +328,34 @@ def test_swd_of_one_family_needs_the_mixed_statistics():
     far = swd_report(metal, plaster, per_image=16, norm=mixed)["all"]["mean"]
     near = swd_report(plaster2, plaster, per_image=16, norm=mixed)["all"]["mean"]
     assert own > 1e5 and near < far < 1e5
+
+
+def test_feature_penalty_turns_periodic_features_off_for_irregular_families(tmp_path):
+    """With the penalty, the feature modulation of the families without a regular layout falls
+    far below where the same run without the penalty leaves it, and below the layout families'
+    (which only share parameters with them); the synthesis network, and so the exported graphs,
+    is unchanged."""
+    gen = dict(resolution=16, style_dim=32, n_mlp=2, channel_base=256, channel_max=32, fourier_freqs=3)
+    names = TrainConfig().family_names
+    c = torch.arange(len(names))
+    on = torch.tensor([n in ("bricks", "tiles") for n in names])
+
+    def use(g: Generator) -> torch.Tensor:
+        with torch.no_grad():
+            w = g.mapping(torch.randn(len(names), 32, generator=torch.Generator().manual_seed(0)), c)
+            return g.feature_styles(w[:, None].expand(-1, g.n_latent, -1)).pow(2).mean(1)
+
+    ends, logs = [], {}
+    for penalty in (0.0, 10.0):
+        t = Trainer(tiny_config(tmp_path, conditional=True, generator=gen, lr=0.02, feature_penalty=penalty,
+                                feature_families=["bricks", "tiles"]))
+        for _ in range(120):
+            logs.update(t.step())
+        ends.append(use(t.g))
+    free, pen = ends
+    assert {"feature_use_off", "feature_use_on"} <= set(logs)
+    assert pen[~on].mean() < 0.5 * free[~on].mean()  # measured: 0.39
+    assert pen[on].mean() > 1.5 * pen[~on].mean()  # measured: 2.0
+    with pytest.raises(ValueError, match="not families"):
+        Trainer(tiny_config(tmp_path, conditional=True, generator=gen, feature_penalty=1.0,
+                            feature_families=["bricks", "chalk"]))

@@ -14,12 +14,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .families import FAMILIES
+from .families import FAMILIES, LAYOUT_FAMILIES
 from .maps import augment, pack
 
 DATASET_VERSION = "procedural-v1"
 
-__all__ = ["DATASET_VERSION", "FAMILIES", "ProceduralStream", "sample", "sample_batch"]
+__all__ = ["DATASET_VERSION", "FAMILIES", "LAYOUT_FAMILIES", "ProceduralStream", "sample", "sample_batch"]
 
 
 def sample(family: str, res: int, rng: np.random.Generator, supersample: int = 2) -> np.ndarray:

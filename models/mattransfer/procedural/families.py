@@ -758,3 +758,8 @@ FAMILIES: dict[str, Callable[[np.random.Generator, int], Fields]] = {
     "concrete": concrete,
     "sand": sand,
 }
+
+# Families whose structure is a regular layout with an integer count per tile (courses, grids,
+# planks, weaves, tufting, panels). Only these have a use for a generator's periodic coordinate
+# features; on the others (cells, veins, noise) periodic features show as plaid.
+LAYOUT_FAMILIES: tuple[str, ...] = ("bricks", "tiles", "wood", "leather", "fabric", "metal")
