@@ -314,6 +314,7 @@ class Trainer:
             "bf16": self.cfg.bf16,
             "device": self.device.type,
             **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
+            **feature_gate_meta(asdict(self.cfg)),
         }
 
     def state_dict(self) -> dict[str, Any]:
@@ -546,12 +547,23 @@ class Run:
               flush=True)
 
 
+def feature_gate_meta(train_config: dict[str, Any]) -> dict[str, Any]:
+    """What a manifest should say about the per-family gate on the periodic features."""
+    penalty = train_config.get("feature_penalty", 0.0)
+    if not penalty:
+        return {}
+    fams = train_config.get("feature_families")
+    return {"feature_penalty": penalty, "feature_families": list(LAYOUT_FAMILIES if fams is None else fams)}
+
+
 def export_generator(run_dir: Path, out: Path) -> dict[str, Any]:
     """Write the committed checkpoint from a run's checkpoint: the exporter's part (g_ema, config,
     training) plus G, D and the mean path length, so that a new run can continue from it
     (`--init-generator`). The Adam moments stay in runs/ (they would more than double the size)."""
     ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
     small = {k: ck[k] for k in ("g_ema", "config", "training", "g", "d", "discriminator_config")}
+    # From the run's config, so checkpoints saved before the meta named the gate say it too.
+    small["training"] = {**small["training"], **feature_gate_meta(ck["train_config"])}
     small["mean_path_length"] = ck["state"]["mean_path_length"]
     atomic_save(small, out)
     return small["training"]

@@ -354,6 +354,7 @@ def test_feature_penalty_turns_periodic_features_off_for_irregular_families(tmp_
         ends.append(use(t.g))
     free, pen = ends
     assert {"feature_use_off", "feature_use_on"} <= set(logs)
+    assert t.training_meta()["feature_families"] == ["bricks", "tiles"]  # the manifest says so
     assert pen[~on].mean() < 0.5 * free[~on].mean()  # measured: 0.39
     assert pen[on].mean() > 1.5 * pen[~on].mean()  # measured: 2.0
     with pytest.raises(ValueError, match="not families"):
