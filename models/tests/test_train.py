@@ -333,8 +333,7 @@ def test_swd_of_one_family_needs_the_mixed_statistics():
 def test_feature_penalty_turns_periodic_features_off_for_irregular_families(tmp_path):
     """With the penalty, the feature modulation of the families without a regular layout falls
     far below where the same run without the penalty leaves it, and below the layout families'
-    (which only share parameters with them); the synthesis network, and so the exported graphs,
-    is unchanged."""
+    (which only share parameters with them); the training meta names the gated families."""
     gen = dict(resolution=16, style_dim=32, n_mlp=2, channel_base=256, channel_max=32, fourier_freqs=3)
     names = TrainConfig().family_names
     c = torch.arange(len(names))
