@@ -40,6 +40,15 @@ class GeneratorConfig:
     # whatever the amplitude, so a small gain makes them grow slowly: at gain 1 G spread plaid
     # stripes over every family within 2k steps, faster than D learned to reject them.
     fourier_gain: float = 1.0
+    # Diagonal periodic features: sin and cos of 2*pi*(kx*x + ky*y)/res and 2*pi*(kx*x - ky*y)/res
+    # for kx, ky = 1..D (capped below Nyquist), appended to the axis features in the blocks up to
+    # `fourier_diag_max_res`. Products of an x- and a y-period are sums of these: a running bond
+    # (every other row shifted by half a brick) is cos(ncols*x) times a square wave of period two
+    # rows, a plain weave a checker. The convs could build products only through their
+    # nonlinearities, and 400k images did not teach them to. Blocks at 16 px carry frequencies up
+    # to 7 per tile, which the upsampling convs pass on at a small fraction of the cost at 32 px.
+    fourier_diag: int = 0
+    fourier_diag_max_res: int = 16
 
     def channels(self, res: int) -> int:
         return min(self.channel_max, self.channel_base // res)
@@ -59,9 +68,14 @@ class GeneratorConfig:
         return [(1, 1, 8 * 2 ** (i // 2), 8 * 2 ** (i // 2)) for i in range(2 * self.n_blocks)]
 
     def fourier_channels(self, res: int) -> int:
-        if not self.fourier_freqs or res > self.fourier_max_res:
-            return 0
-        return 4 * min(self.fourier_freqs, res // 2 - 1)
+        """Periodic-feature input channels of the second conv at `res`: axis, then diagonal."""
+        return 4 * self._axis_freqs(res) + 4 * self._diag_freqs(res) ** 2
+
+    def _axis_freqs(self, res: int) -> int:
+        return min(self.fourier_freqs, res // 2 - 1) if res <= self.fourier_max_res else 0
+
+    def _diag_freqs(self, res: int) -> int:
+        return min(self.fourier_diag, res // 2 - 1) if res <= self.fourier_diag_max_res else 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -71,6 +85,8 @@ class GeneratorConfig:
             del d["classes"]
         if not self.fourier_freqs:
             del d["fourier_freqs"], d["fourier_max_res"], d["fourier_gain"]
+        if not self.fourier_diag:
+            del d["fourier_diag"], d["fourier_diag_max_res"]
         return d
 
     @property
@@ -221,15 +237,25 @@ class ToRGB(nn.Module):
         return y
 
 
-def fourier_features(res: int, n_freq: int) -> Tensor:
-    """[1, 4 * n_freq, res, res]: sin, cos of 2*pi*k*x/res, then of y, for k = 1..n_freq. Periodic
-    over the tile, so anything computed from them tiles."""
+def fourier_features(res: int, n_freq: int, n_diag: int = 0) -> Tensor:
+    """[1, 4 * n_freq + 4 * n_diag^2, res, res]: sin, cos of 2*pi*k*x/res, then of y, for
+    k = 1..n_freq; then sin, cos of 2*pi*(kx*x + ky*y)/res, then of (kx*x - ky*y), for
+    kx, ky = 1..n_diag (kx-major). Integer frequencies: periodic over the tile, so anything
+    computed from them tiles."""
     t = torch.arange(res, dtype=torch.float64) / res
     k = torch.arange(1, n_freq + 1, dtype=torch.float64)
     ph = 2 * math.pi * k[:, None] * t[None]  # [K, res]
     fx = torch.cat([ph.sin(), ph.cos()])[:, None, :].expand(-1, res, -1)
     fy = torch.cat([ph.sin(), ph.cos()])[:, :, None].expand(-1, -1, res)
-    return torch.cat([fx, fy]).float()[None].contiguous()
+    parts = [fx, fy]
+    if n_diag:
+        kd = torch.arange(1, n_diag + 1, dtype=torch.float64)
+        px = (2 * math.pi * kd[:, None] * t[None])[:, None, None, :]  # [kx, 1, 1, x]
+        py = (2 * math.pi * kd[:, None] * t[None])[None, :, :, None]  # [1, ky, y, 1]
+        for ph2 in (px + py, px - py):  # [kx, ky, y, x]
+            ph2 = ph2.reshape(n_diag * n_diag, res, res)
+            parts += [ph2.sin(), ph2.cos()]
+    return torch.cat(parts).float()[None].contiguous()
 
 
 class ConstantInput(nn.Module):
@@ -273,8 +299,8 @@ class Generator(nn.Module):
             n_four = cfg.fourier_channels(res)
             self.convs.append(StyledConv(out_ch + n_four, out_ch, cfg.style_dim))
             if n_four:  # not persistent: fixed by the config, so checkpoints hold only weights
-                self.register_buffer(f"fourier_{res}", cfg.fourier_gain * fourier_features(res, n_four // 4),
-                                     persistent=False)
+                feats = fourier_features(res, cfg._axis_freqs(res), cfg._diag_freqs(res))
+                self.register_buffer(f"fourier_{res}", cfg.fourier_gain * feats, persistent=False)
             self.to_rgbs.append(ToRGB(out_ch, cfg.out_channels, cfg.style_dim))
             in_ch = out_ch
         for i, shape in enumerate(self.noise_shapes):
@@ -359,24 +385,32 @@ def conditional_state(state: dict[str, Tensor], cfg: GeneratorConfig, seed: int 
 
 
 def fourier_state(state: dict[str, Tensor], cfg: GeneratorConfig, seed: int = 1) -> dict[str, Tensor]:
-    """A generator's state without periodic features made one with `cfg.fourier_freqs`: the convs
-    that take them get zero weights for the new input channels, so the start is the same function
-    (demodulation ignores zero columns), and fresh modulation rows (bias 1) so each style can scale
-    them once the weights grow."""
+    """A generator's state made one with more periodic features (`cfg.fourier_freqs` on a state
+    without any, or `cfg.fourier_diag` on one with axis features only). New feature channels come
+    after the existing ones, as in `fourier_features`. The convs that take them get zero weights for
+    the new input channels, so the start is the same function (demodulation ignores zero columns),
+    and fresh modulation rows (bias 1) so each style can scale them once the weights grow."""
     gen = torch.Generator().manual_seed(seed)
     out = dict(state)
+    grown = False
     for j in range(cfg.n_blocks):
-        n_four = cfg.fourier_channels(8 * 2 ** j)
-        if not n_four:
-            continue
+        res = 8 * 2 ** j
+        n_four = cfg.fourier_channels(res)
         key = f"convs.{2 * j + 1}.conv"
         w, mw, mb = state[f"{key}.weight"], state[f"{key}.modulation.weight"], state[f"{key}.modulation.bias"]
-        if w.shape[2] != cfg.channels(8 * 2 ** j):
-            raise ValueError(f"{key}.weight has {w.shape[2]} inputs: it already takes periodic features")
-        out[f"{key}.weight"] = torch.cat([w, w.new_zeros(w.shape[0], w.shape[1], n_four, *w.shape[3:])], dim=2)
+        n_new = cfg.channels(res) + n_four - w.shape[2]
+        if n_new < 0:
+            raise ValueError(f"{key}.weight has {w.shape[2]} inputs, more than the config's "
+                             f"{cfg.channels(res) + n_four}")
+        if not n_new:
+            continue
+        grown = True
+        out[f"{key}.weight"] = torch.cat([w, w.new_zeros(w.shape[0], w.shape[1], n_new, *w.shape[3:])], dim=2)
         out[f"{key}.modulation.weight"] = torch.cat(
-            [mw, torch.randn(n_four, mw.shape[1], generator=gen).to(mw.dtype)])
-        out[f"{key}.modulation.bias"] = torch.cat([mb, mb.new_ones(n_four)])
+            [mw, torch.randn(n_new, mw.shape[1], generator=gen).to(mw.dtype)])
+        out[f"{key}.modulation.bias"] = torch.cat([mb, mb.new_ones(n_new)])
+    if not grown:
+        raise ValueError("the state already takes every periodic feature of the config")
     return out
 
 

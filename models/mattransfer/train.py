@@ -369,16 +369,20 @@ class Trainer:
         widen = gcfg.n_classes > 0 and not ck_gcfg.n_classes
         # ... and one without periodic features a run with them (`fourier_state`).
         add_fourier = gcfg.fourier_freqs > 0 and not ck_gcfg.fourier_freqs
+        # ... and either one without diagonal features a run with them.
+        add_diag = gcfg.fourier_diag > 0 and not ck_gcfg.fourier_diag
         grown = replace(ck_gcfg, classes=gcfg.classes if widen else ck_gcfg.classes)
         if add_fourier:
             grown = replace(grown, fourier_freqs=gcfg.fourier_freqs, fourier_max_res=gcfg.fourier_max_res,
                             fourier_gain=gcfg.fourier_gain)
+        if add_diag:
+            grown = replace(grown, fourier_diag=gcfg.fourier_diag, fourier_diag_max_res=gcfg.fourier_diag_max_res)
         if grown != gcfg:
             raise SystemExit(f"{path}: generator config {ck['config']} differs from the run's {gcfg.to_dict()}")
         g_state, ema_state = ck.get("g", ck["g_ema"]), ck["g_ema"]
         if widen:
             g_state, ema_state = conditional_state(g_state, gcfg), conditional_state(ema_state, gcfg)
-        if add_fourier:
+        if add_fourier or add_diag:
             g_state, ema_state = fourier_state(g_state, gcfg), fourier_state(ema_state, gcfg)
         g_state, ema_state = with_class_offset(g_state, gcfg), with_class_offset(ema_state, gcfg)
         self.g_ema.load_state_dict(ema_state)
@@ -400,7 +404,8 @@ class Trainer:
         self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count,
                                  "sha256": sha256_file(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"],
                                  **({"made_conditional": gcfg.classes} if widen else {}),
-                                 **({"added_fourier_features": gcfg.fourier_freqs} if add_fourier else {})}
+                                 **({"added_fourier_features": gcfg.fourier_freqs} if add_fourier else {}),
+                                 **({"added_diagonal_features": gcfg.fourier_diag} if add_diag else {})}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""

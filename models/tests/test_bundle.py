@@ -142,15 +142,16 @@ def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
 
 
 def test_generator_with_periodic_features_exports(tmp_path, tiny_modules, tiny_config):
-    """A generator with periodic coordinate features exports with standard ops and runs in ORT as in
+    """A generator with periodic coordinate features (axis and diagonal) exports with standard ops and runs in ORT as in
     PyTorch (the features become constants of the graph)."""
     from mattransfer.export import export_graph
     from mattransfer.generator import Generator, GeneratorConfig
 
     g, vgg, _ = tiny_modules
     torch.manual_seed(0)
-    gf = Generator(GeneratorConfig(**{**g.cfg.to_dict(), "fourier_freqs": 4})).eval()
-    assert gf.cfg.fourier_channels(gf.cfg.resolution // 2) > 0
+    gf = Generator(GeneratorConfig(**{**g.cfg.to_dict(), "fourier_freqs": 4, "fourier_diag": 3,
+                                      "fourier_diag_max_res": g.cfg.resolution // 2})).eval()
+    assert gf.cfg.fourier_channels(gf.cfg.resolution // 2) > 4 * 3 ** 2
     builder = GraphBuilder(gf, vgg, tiny_config["refine_resolution"], tiny_config["rule_variants"])
     spec = next(s for s in builder.all() if s.name == "generator")
     xs = example_inputs(spec, gf, {})

@@ -98,6 +98,51 @@ def test_fourier_state_starts_as_the_generator_without_features():
     assert torch.equal(f[0, :14, 0], f[0, :14, 9]) and torch.equal(f[0, 14:, :, 0], f[0, 14:, :, 11])
 
 
+def test_diagonal_features_hold_the_running_bond_and_grow_a_trained_state():
+    """Diagonal features: cos(kx*x) * cos(ky*y), the fundamental of a running bond (ncols across,
+    every other row shifted, so a period of two rows), is half the sum of two of them; the buffers
+    tile; a state with axis features only grows them with the same function."""
+    from mattransfer.generator import fourier_features, fourier_state
+
+    res, n_axis, n_diag = 16, 3, 5
+    f = fourier_features(res, n_axis, n_diag).double()
+    assert f.shape == (1, 4 * n_axis + 4 * n_diag ** 2, res, res)
+    d = f[0, 4 * n_axis:].reshape(4, n_diag, n_diag, res, res)  # (sin+, cos+, sin-, cos-), kx, ky
+    t = torch.arange(res, dtype=torch.float64) / res
+    kx, ky = 4, 2  # 4 bricks per row, 4 rows of 4 px (a period of two rows)
+    product = torch.cos(2 * math.pi * ky * t)[:, None] * torch.cos(2 * math.pi * kx * t)[None, :]
+    torch.testing.assert_close(0.5 * (d[1, kx - 1, ky - 1] + d[3, kx - 1, ky - 1]), product, rtol=0, atol=1e-6)
+    # The next row is this row shifted by half a brick (2 px): the running bond.
+    torch.testing.assert_close(product.roll(4, 0), product.roll(2, 1), rtol=0, atol=1e-12)
+    seam, interior = neighbour_stats(f[:, 4 * n_axis:])
+    assert seam / interior < 1.05  # the diagonal features tile
+
+    cfg = GeneratorConfig(resolution=32, style_dim=32, n_mlp=2, channel_base=512, channel_max=32,
+                          fourier_freqs=4)
+    dcfg = GeneratorConfig(**{**cfg.to_dict(), "fourier_diag": 5, "fourier_diag_max_res": 16})
+    assert "fourier_diag" not in cfg.to_dict() and dcfg.to_dict()["fourier_diag"] == 5
+    # 8 px: frequencies below Nyquist only (3); 16 px: all 5; 32 px: axis features only.
+    assert [dcfg.fourier_channels(r) for r in (8, 16, 32)] == [12 + 36, 16 + 100, 16]
+    torch.manual_seed(0)
+    g, gd = Generator(cfg).double().eval(), Generator(dcfg).double().eval()
+    state = fourier_state(g.state_dict(), dcfg)
+    gd.load_state_dict(state)
+    w = torch.randn(2, g.n_latent, 32, dtype=torch.float64)
+    noises = [torch.randn(2, *s[1:], dtype=torch.float64) for s in g.noise_shapes]
+    with torch.no_grad():
+        torch.testing.assert_close(gd.synthesize(w, noises), g.synthesize(w, noises), rtol=1e-6, atol=1e-7)
+        # The axis-feature weights are kept, in place: only the columns after them are new.
+        assert torch.equal(gd.convs[3].conv.weight[:, :, :32 + 16], g.convs[3].conv.weight)
+        gd.convs[3].conv.weight[:, :, 32 + 16:] = torch.randn_like(gd.convs[3].conv.weight[:, :, 32 + 16:])
+        out = gd.synthesize(w, noises)
+        assert (out - g.synthesize(w, noises)).abs().max() > 1e-2
+        seam, interior = neighbour_stats(out)
+        assert seam / interior < 1.5
+    assert gd.feature_styles(w).shape == (2, 48 + 116 + 16)
+    with pytest.raises(ValueError, match="already"):
+        fourier_state(state, dcfg)
+
+
 def test_zero_padding_would_break_tiling():
     """The statistic above does detect seams: a non-periodic image fails it."""
     x = torch.linspace(0, 1, 64)

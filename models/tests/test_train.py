@@ -273,6 +273,14 @@ def test_run_with_periodic_features_from_a_checkpoint_without_them(tmp_path):
     gf = Generator(GeneratorConfig(**torch.load(out, weights_only=False)["config"]))
     load_rosinality(gf, str(out))
     assert gf.cfg.fourier_freqs == 3
+    # ... and a prior with axis features grows diagonal ones, again as the same function.
+    dcfg = tiny_config(tmp_path, run_dir=str(tmp_path / "diag"), generator=dict(gen, fourier_diag=2))
+    rd = Run(dcfg)
+    rd.run(max_images=0, init_generator=str(out))
+    assert rd.trainer.initialised_from["added_diagonal_features"] == 2
+    with torch.no_grad():
+        torch.testing.assert_close(rd.trainer.g_ema.synthesize(w, noises), gf.eval().synthesize(w, noises),
+                                   rtol=1e-4, atol=1e-5)
 
 
 def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
