@@ -69,12 +69,14 @@ class GeneratorConfig:
 
     def fourier_channels(self, res: int) -> int:
         """Periodic-feature input channels of the second conv at `res`: axis, then diagonal."""
-        return 4 * self._axis_freqs(res) + 4 * self._diag_freqs(res) ** 2
+        return 4 * self.axis_freqs(res) + 4 * self.diag_freqs(res) ** 2
 
-    def _axis_freqs(self, res: int) -> int:
+    def axis_freqs(self, res: int) -> int:
+        """Axis frequencies at `res`: up to K, below the block's Nyquist, 0 above fourier_max_res."""
         return min(self.fourier_freqs, res // 2 - 1) if res <= self.fourier_max_res else 0
 
-    def _diag_freqs(self, res: int) -> int:
+    def diag_freqs(self, res: int) -> int:
+        """Diagonal frequencies per axis at `res` (their channels grow with its square)."""
         return min(self.fourier_diag, res // 2 - 1) if res <= self.fourier_diag_max_res else 0
 
     def to_dict(self) -> dict:
@@ -299,7 +301,7 @@ class Generator(nn.Module):
             n_four = cfg.fourier_channels(res)
             self.convs.append(StyledConv(out_ch + n_four, out_ch, cfg.style_dim))
             if n_four:  # not persistent: fixed by the config, so checkpoints hold only weights
-                feats = fourier_features(res, cfg._axis_freqs(res), cfg._diag_freqs(res))
+                feats = fourier_features(res, cfg.axis_freqs(res), cfg.diag_freqs(res))
                 self.register_buffer(f"fourier_{res}", cfg.fourier_gain * feats, persistent=False)
             self.to_rgbs.append(ToRGB(out_ch, cfg.out_channels, cfg.style_dim))
             in_ch = out_ch

@@ -369,7 +369,7 @@ class Trainer:
         widen = gcfg.n_classes > 0 and not ck_gcfg.n_classes
         # ... and one without periodic features a run with them (`fourier_state`).
         add_fourier = gcfg.fourier_freqs > 0 and not ck_gcfg.fourier_freqs
-        # ... and either one without diagonal features a run with them.
+        # ... and one without diagonal features (with or without axis ones) a run with them.
         add_diag = gcfg.fourier_diag > 0 and not ck_gcfg.fourier_diag
         grown = replace(ck_gcfg, classes=gcfg.classes if widen else ck_gcfg.classes)
         if add_fourier:

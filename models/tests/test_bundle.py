@@ -142,8 +142,8 @@ def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
 
 
 def test_generator_with_periodic_features_exports(tmp_path, tiny_modules, tiny_config):
-    """A generator with periodic coordinate features (axis and diagonal) exports with standard ops and runs in ORT as in
-    PyTorch (the features become constants of the graph)."""
+    """A generator with periodic coordinate features (axis and diagonal) exports with standard ops
+    and runs in ORT as in PyTorch (the features become constants of the graph)."""
     from mattransfer.export import export_graph
     from mattransfer.generator import Generator, GeneratorConfig
 
