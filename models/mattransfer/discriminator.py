@@ -7,7 +7,7 @@ strided conv of the original is replaced by 2x2 average pooling + conv (no custo
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -22,9 +22,19 @@ class DiscriminatorConfig:
     channel_max: int = 128
     mbstd_group: int = 4
     n_classes: int = 0  # > 0: projection discriminator (Miyato & Koyama 2018) on the family
+    # Per-resolution widths over the base/max rule, e.g. {"16": 256, "8": 256}: capacity where a
+    # layout (courses, bonds, weaves) is judged, at a fraction of the cost of widening every block.
+    channels_at: dict[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.channels_at = {str(k): int(v) for k, v in self.channels_at.items()}  # JSON keys are strings
 
     def channels(self, res: int) -> int:
-        return min(self.channel_max, self.channel_base // res)
+        return int(self.channels_at.get(str(res), min(self.channel_max, self.channel_base // res)))
+
+    def widths(self) -> list[int]:
+        """Channels at 4, 8, ... px up to the input resolution."""
+        return [self.channels(2 ** i) for i in range(2, int(math.log2(self.resolution)) + 1)]
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -126,3 +136,42 @@ class Discriminator(nn.Module):
                 raise ValueError("a class-conditional discriminator needs the class of every sample")
             out = out + (h * self.class_embed[c].to(h.dtype)).sum(1, keepdim=True) / math.sqrt(h.shape[1])
         return out
+
+
+def widen_state(state: dict[str, Tensor], old: DiscriminatorConfig, new: DiscriminatorConfig,
+                seed: int = 0) -> dict[str, Tensor]:
+    """A trained D's state for a wider D that computes the same function (Net2Net-style).
+
+    Every layer keeps its trained weights in its leading block. New input columns are zero, so
+    new channels do not reach the old outputs; new output rows are drawn as a fresh layer's, so
+    the new channels carry features whose outgoing (zero) weights get gradients at once. With the
+    equalised learning rate a layer's runtime scale is 1/sqrt(fan_in): the kept weights are
+    multiplied by sqrt(new fan_in / old fan_in) so that weight * scale is unchanged. The 4x4
+    width must stay: the minibatch-stddev channel averages over it."""
+    for f in ("resolution", "in_channels", "n_classes", "mbstd_group"):
+        if getattr(old, f) != getattr(new, f):
+            raise ValueError(f"widen_state changes widths only; {f} differs ({getattr(old, f)} vs {getattr(new, f)})")
+    if any(n < o for n, o in zip(new.widths(), old.widths())):
+        raise ValueError(f"widen_state cannot narrow: widths {old.widths()} -> {new.widths()} (4 px up)")
+    if new.channels(4) != old.channels(4):
+        raise ValueError("widen_state keeps the 4x4 width (the minibatch-stddev channel averages over it)")
+    target = Discriminator(new).state_dict()
+    gen = torch.Generator().manual_seed(seed)
+    out: dict[str, Tensor] = {}
+    for key, ref in target.items():
+        t = state[key]
+        if t.shape == ref.shape:
+            out[key] = t.clone()
+            continue
+        if key.endswith(".bias"):
+            w = torch.zeros(ref.shape, dtype=t.dtype)
+            w[: t.shape[0]] = t
+        elif key.endswith(".weight"):
+            o, i = t.shape[:2]
+            w = torch.randn(ref.shape, generator=gen, dtype=t.dtype)  # new rows: a fresh layer's init
+            w[:o] = 0.0  # old rows: zero on the new input columns
+            w[:o, :i] = t * math.sqrt(ref.shape[1] / i)
+        else:
+            raise ValueError(f"widen_state does not know how to widen {key} {tuple(t.shape)} -> {tuple(ref.shape)}")
+        out[key] = w.to(t.device)
+    return out

@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .discriminator import Discriminator, DiscriminatorConfig
+from .discriminator import Discriminator, DiscriminatorConfig, widen_state
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 
@@ -73,6 +73,11 @@ class TrainConfig:
     # w, not the shared feature weights). 0: no penalty.
     feature_penalty: float = 0.0
     feature_families: list[str] | None = None
+    # Relative frequency of the families in the real and the fake batches (missing: 1). More of
+    # the signal for the hard families (layouts) without changing what G learns for each: the
+    # conditional G and D model each family on its own, and unconditional sampling still cycles
+    # the classes evenly. None: uniform.
+    family_weights: dict[str, float] | None = None
     supersample: int = 2
     bf16: bool = False  # autocast the forward passes to bfloat16
     device: str = "auto"  # auto | cpu | cuda
@@ -96,6 +101,18 @@ class TrainConfig:
     @property
     def family_names(self) -> list[str]:
         return list(self.families) if self.families else list(FAMILIES)
+
+    @property
+    def family_probs(self) -> list[float] | None:
+        if not self.family_weights:
+            return None
+        unknown = set(self.family_weights) - set(self.family_names)
+        if unknown:
+            raise ValueError(f"family_weights names {sorted(unknown)}, not families of this run")
+        w = [float(self.family_weights.get(f, 1.0)) for f in self.family_names]
+        if min(w) <= 0:
+            raise ValueError("family_weights must be positive")
+        return [x / sum(w) for x in w]
 
     @property
     def gcfg(self) -> GeneratorConfig:
@@ -185,7 +202,12 @@ class Trainer:
                                       betas=(cfg.betas[0] ** g_ratio, cfg.betas[1] ** g_ratio))
         self.d_opt = torch.optim.Adam(self.d.parameters(), lr=cfg.lr * d_ratio,
                                       betas=(cfg.betas[0] ** d_ratio, cfg.betas[1] ** d_ratio))
-        self.data = ProceduralStream(cfg.seed + 1, cfg.gcfg.resolution, cfg.families, cfg.supersample)
+        self.data = ProceduralStream(cfg.seed + 1, cfg.gcfg.resolution, cfg.families, cfg.supersample,
+                                     cfg.family_probs)
+        probs = cfg.family_probs
+        if probs is not None and not cfg.conditional:
+            raise ValueError("family_weights needs a conditional run (fakes of a chosen family)")
+        self.fake_probs = None if probs is None else torch.tensor(probs, device=device)
         if cfg.feature_penalty > 0:
             if not (cfg.conditional and cfg.gcfg.fourier_freqs):
                 raise ValueError("feature_penalty needs a conditional generator with periodic features")
@@ -211,9 +233,13 @@ class Trainer:
         return torch.from_numpy(maps).to(self.device), c
 
     def fake_classes(self, n: int) -> Tensor | None:
-        """Uniform, as the data's families are."""
+        """Drawn as the data's families are (uniform, or `family_weights`)."""
         k = self.g.cfg.n_classes
-        return torch.randint(0, k, (n,), device=self.device) if k else None
+        if not k:
+            return None
+        if self.fake_probs is not None:
+            return torch.multinomial(self.fake_probs, n, replacement=True)
+        return torch.randint(0, k, (n,), device=self.device)
 
     def step(self) -> dict[str, float]:
         cfg, g, d = self.cfg, self.g, self.d
@@ -314,6 +340,7 @@ class Trainer:
             "bf16": self.cfg.bf16,
             "device": self.device.type,
             **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
+            **({"family_weights": self.cfg.family_weights} if self.cfg.family_weights else {}),
             **feature_gate_meta(asdict(self.cfg)),
         }
 
@@ -389,13 +416,22 @@ class Trainer:
         self.g.load_state_dict(g_state)
         dcfg = self.cfg.dcfg
         with_d = "d" in ck and "discriminator_config" in ck
+        widen_d = False
         if with_d:
             ck_dcfg = DiscriminatorConfig(**ck["discriminator_config"])
-            with_d = replace(ck_dcfg, n_classes=dcfg.n_classes if widen else ck_dcfg.n_classes) == dcfg
-        if with_d:
-            d_state = dict(ck["d"])
             if widen:
-                d_state["class_embed"] = torch.zeros_like(self.d.class_embed)
+                ck_dcfg = replace(ck_dcfg, n_classes=dcfg.n_classes)
+            # A wider D (more channels at some resolutions) starts as the trained one (`widen_state`).
+            same_but_width = replace(ck_dcfg, channel_base=dcfg.channel_base, channel_max=dcfg.channel_max,
+                                     channels_at=dcfg.channels_at) == dcfg
+            widen_d = same_but_width and ck_dcfg.widths() != dcfg.widths()
+            with_d = same_but_width
+        if with_d:
+            d_state = {k: v.cpu() for k, v in ck["d"].items()}
+            if widen:
+                d_state["class_embed"] = torch.zeros_like(self.d.class_embed).cpu()
+            if widen_d:
+                d_state = widen_state(d_state, ck_dcfg, dcfg, seed=self.cfg.seed)
             self.d.load_state_dict(d_state)
             self.mean_path_length = ck["mean_path_length"].to(self.device)
         meta = ck.get("training", {})
@@ -405,7 +441,9 @@ class Trainer:
                                  "sha256": sha256_file(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"],
                                  **({"made_conditional": gcfg.classes} if widen else {}),
                                  **({"added_fourier_features": gcfg.fourier_freqs} if add_fourier else {}),
-                                 **({"added_diagonal_features": gcfg.fourier_diag} if add_diag else {})}
+                                 **({"added_diagonal_features": gcfg.fourier_diag} if add_diag else {}),
+                                 **({"widened_discriminator": {"from": ck_dcfg.widths(), "to": dcfg.widths()}}
+                                    if widen_d else {})}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""

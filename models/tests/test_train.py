@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from mattransfer.discriminator import Discriminator, DiscriminatorConfig
+from mattransfer.discriminator import Discriminator, DiscriminatorConfig, widen_state
 from mattransfer.generator import Generator, GeneratorConfig, load_rosinality
 from mattransfer.train import Run, TrainConfig, Trainer, export_generator, tiled_crop
 
@@ -367,3 +367,71 @@ def test_feature_penalty_turns_periodic_features_off_for_irregular_families(tmp_
     with pytest.raises(ValueError, match="not families"):
         Trainer(tiny_config(tmp_path, conditional=True, generator=gen, feature_penalty=1.0,
                             feature_families=["bricks", "chalk"]))
+
+
+def _perturbed(d: Discriminator, seed: int) -> Discriminator:
+    """A D with non-trivial biases and class vectors, as a trained one has."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in d.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=gen))
+    return d
+
+
+def test_widened_discriminator_is_the_same_function():
+    """`widen_state` gives a wider D the trained D's function; the new channels then learn."""
+    old = DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32, n_classes=3)
+    new = DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32, n_classes=3,
+                              channels_at={"8": 48, "16": 40})
+    assert old.widths() == [32, 32, 16] and new.widths() == [32, 48, 40]
+    d0 = _perturbed(Discriminator(old), 0).eval()
+    d1 = Discriminator(new)
+    d1.load_state_dict(widen_state(d0.state_dict(), old, new))
+    x, c = torch.randn(8, 9, 16, 16), torch.tensor([0, 1, 2, 0, 1, 2, 0, 1])
+    with torch.no_grad():
+        torch.testing.assert_close(d1(x, c), d0(x, c), rtol=1e-5, atol=1e-5)
+    # The new channels are live: they carry features, and their outgoing weights get gradients.
+    d1(x, c).sum().backward()
+    new_cols = d1.blocks[1].conv1.weight.grad[:, 32:]
+    assert new_cols.abs().sum() > 0
+    assert d1.blocks[0].conv2.weight[32:].abs().sum() > 0  # new rows drawn as a fresh layer's
+    with pytest.raises(ValueError, match="narrow"):
+        widen_state(d1.state_dict(), new, old)
+    with pytest.raises(ValueError, match="4x4"):
+        widen_state(d0.state_dict(), old, DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32,
+                                                              n_classes=3, channels_at={"4": 40}))
+
+
+def test_run_with_a_wider_discriminator_from_a_checkpoint(tmp_path):
+    """A new run with a wider D continues the committed checkpoint's trained D as the same function."""
+    cfg = tiny_config(tmp_path, conditional=True)
+    Run(cfg).run(max_images=8)
+    ckpt = tmp_path / "g.pt"
+    export_generator(Path(cfg.run_dir), ckpt)
+    wide = tiny_config(tmp_path, conditional=True, run_dir=str(tmp_path / "wide"),
+                       discriminator=dict(cfg.discriminator, channels_at={"8": 48}))
+    t = Trainer(wide)
+    t.init_generator_from(ckpt)
+    assert t.initialised_from["parts"] == ["g_ema", "g", "d"]
+    assert t.initialised_from["widened_discriminator"] == {"from": [32, 32, 16], "to": [32, 48, 16]}
+    full = torch.load(ckpt, weights_only=False)
+    d0 = Discriminator(DiscriminatorConfig(**full["discriminator_config"]))
+    d0.load_state_dict(full["d"])
+    x, c = torch.randn(4, 9, 16, 16), torch.tensor([0, 3, 7, 13])
+    with torch.no_grad():
+        torch.testing.assert_close(t.d(x, c), d0(x, c), rtol=1e-5, atol=1e-5)
+    logs = t.step()
+    assert np.isfinite(logs["d_loss"]) and np.isfinite(logs["g_loss"])
+
+
+def test_family_weights_shift_real_and_fake_batches(tmp_path):
+    """`family_weights` draws the weighted families more often, in the data and in the fakes alike."""
+    t = Trainer(tiny_config(tmp_path, conditional=True, family_weights={"bricks": 13.0}))
+    assert t.data.families[0] == "bricks" and abs(t.cfg.family_probs[0] - 0.5) < 1e-9
+    fake = torch.cat([t.fake_classes(4) for _ in range(100)])
+    assert 0.4 < (fake == 0).float().mean() < 0.6
+    _, labels = t.data.next_labeled(120)
+    assert 0.35 < (labels == 0).mean() < 0.65
+    assert t.training_meta()["family_weights"] == {"bricks": 13.0}
+    with pytest.raises(ValueError, match="not families"):
+        _ = tiny_config(tmp_path, family_weights={"lava": 2.0}).family_probs

@@ -41,15 +41,17 @@ def sample_batch(
     families: Sequence[str] | None = None,
     supersample: int = 2,
     augment_maps: bool = True,
+    probs: Sequence[float] | None = None,
 ) -> tuple[np.ndarray, list[str]]:
-    """n materials with families drawn uniformly from `families` (all by default), randomly
+    """n materials with families drawn uniformly (or with `probs`) from `families` (all by default), randomly
     rotated by multiples of 90 degrees, mirrored and circularly shifted (exact symmetries of a
     tileable material; the normals are transformed with the pixels). Returns (maps, family names)."""
     names = list(families) if families else list(FAMILIES)
     out = np.empty((n, 9, res, res), np.float32)
     picked = []
     for i in range(n):
-        fam = names[int(rng.integers(len(names)))]
+        # The uniform draw stays `integers`, so unweighted streams (and their resumes) are unchanged.
+        fam = names[int(rng.integers(len(names)) if probs is None else rng.choice(len(names), p=probs))]
         m = sample(fam, res, rng, supersample)
         if augment_maps:
             m = augment(m, int(rng.integers(4)), bool(rng.integers(2)))
@@ -63,10 +65,12 @@ class ProceduralStream:
     """Endless batches of procedural materials from one seeded generator; `state()` and
     `load_state()` make a restarted training run draw exactly the same batches."""
 
-    def __init__(self, seed: int, res: int, families: Sequence[str] | None = None, supersample: int = 2):
+    def __init__(self, seed: int, res: int, families: Sequence[str] | None = None, supersample: int = 2,
+                 probs: Sequence[float] | None = None):
         self.res = res
         self.families = list(families) if families else list(FAMILIES)
         self.supersample = supersample
+        self.probs = probs
         self.rng = np.random.default_rng(seed)
 
     def next(self, n: int) -> np.ndarray:
@@ -74,7 +78,7 @@ class ProceduralStream:
 
     def next_labeled(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(maps [n, 9, res, res], family indices [n] into `self.families`); draws the same as `next`."""
-        maps, names = sample_batch(self.rng, n, self.res, self.families, self.supersample)
+        maps, names = sample_batch(self.rng, n, self.res, self.families, self.supersample, probs=self.probs)
         return maps, np.array([self.families.index(f) for f in names], np.int64)
 
     def state(self) -> dict[str, Any]:
