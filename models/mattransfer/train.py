@@ -37,7 +37,7 @@ from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
-from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
+from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream, sample_batch
 
 MODELS = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
@@ -78,6 +78,13 @@ class TrainConfig:
     # conditional G and D model each family on its own, and unconditional sampling still cycles
     # the classes evenly. None: uniform.
     family_weights: dict[str, float] | None = None
+    # Per-family power-spectrum matching (conditional runs): G's loss adds `spectrum_weight` times
+    # the L1 distance between the mean log power spectrum (`log_spectra`) of each family's fakes in
+    # the batch and that family's data mean (from `spectrum_samples` procedural maps per family,
+    # drawn once from their own stream). A grid of stripes has power on the axes only, a running
+    # bond, a weave or veins off them: a direct signal for the layouts that D lets pass. 0: off.
+    spectrum_weight: float = 0.0
+    spectrum_samples: int = 64
     supersample: int = 2
     bf16: bool = False  # autocast the forward passes to bfloat16
     device: str = "auto"  # auto | cpu | cuda
@@ -153,6 +160,47 @@ def tiled_crop(x: Tensor, crop: int) -> Tensor:
     return x.permute(0, 2, 3, 1)[bi, iy[:, :, None], ix[:, None, :]].permute(0, 3, 1, 2)
 
 
+SPECTRUM_EPS = 1e-5  # power floor of the log spectra (maps in [-1, 1], orthonormal FFT)
+
+
+def log_spectra(maps: Tensor) -> Tensor:
+    """Log power spectra [B, 4, H, W] of maps [B, 9, H, W]: albedo luminance, the normal (the
+    powers of x and y summed, so that a quarter turn, which swaps them, keeps it), roughness and
+    specular luminance; means removed. Symmetrised over the quarter turns and mirrors (the data's
+    augmentations) and smoothed over 3x3 bins, which cuts the variance of one sample's spectrum.
+    The maps tile, so the FFT needs no window."""
+    x = maps.float()
+    x = x - x.mean((2, 3), keepdim=True)
+    power = torch.fft.fft2(x, norm="ortho").abs().pow(2)
+    p = torch.stack([power[:, 0:3].mean(1), power[:, 3:5].sum(1), power[:, 5], power[:, 6:9].mean(1)], 1)
+    mirrored = torch.roll(torch.flip(p, (3,)), 1, 3)  # k_x -> -k_x on the FFT grid
+    p = (p + p.transpose(2, 3) + mirrored + mirrored.transpose(2, 3)) / 4
+    p = F.avg_pool2d(F.pad(p, (1, 1, 1, 1), mode="circular"), 3, stride=1)
+    return torch.log(p + SPECTRUM_EPS)
+
+
+def family_spectra(stream: ProceduralStream, n_classes: int, per_family: int) -> Tensor:
+    """The data's mean log spectrum of each family [n_classes, 4, H, W]."""
+    out = []
+    for k in range(n_classes):
+        fam = stream.families[k]
+        maps, _ = sample_batch(stream.rng, per_family, stream.res, [fam], stream.supersample)
+        out.append(log_spectra(torch.from_numpy(maps)).mean(0))
+    return torch.stack(out)
+
+
+def spectrum_distance(fake: Tensor, classes: Tensor, table: Tensor) -> Tensor:
+    """Mean over the batch's families (weighted by their counts) of the L1 distance between the
+    fakes' mean log spectrum and the family's data mean: compares means, so it does not pull each
+    sample to the average layout."""
+    spec = log_spectra(fake)
+    total = spec.new_zeros(())
+    for k in classes.unique():
+        sel = classes == k
+        total = total + sel.float().mean() * (spec[sel].mean(0) - table[k]).abs().mean()
+    return total
+
+
 def make_wplus(g: Generator, batch: int, mixing: float, device: torch.device,
                c: Tensor | None = None) -> Tensor:
     """W+ for a batch: one z per sample, or (with probability `mixing`) two z with a random
@@ -208,6 +256,13 @@ class Trainer:
         if probs is not None and not cfg.conditional:
             raise ValueError("family_weights needs a conditional run (fakes of a chosen family)")
         self.fake_probs = None if probs is None else torch.tensor(probs, device=device)
+        self.spectra = None
+        if cfg.spectrum_weight > 0:
+            if not cfg.conditional:
+                raise ValueError("spectrum_weight needs a conditional run (the spectra are per family)")
+            # Its own stream: the training batches (and an exact resume) are untouched.
+            ref = ProceduralStream(cfg.seed + 2, cfg.gcfg.resolution, cfg.families, cfg.supersample)
+            self.spectra = family_spectra(ref, cfg.gcfg.n_classes, cfg.spectrum_samples).to(device)
         if cfg.feature_penalty > 0:
             if not (cfg.conditional and cfg.gcfg.fourier_freqs):
                 raise ValueError("feature_penalty needs a conditional generator with periodic features")
@@ -293,6 +348,10 @@ class Trainer:
                 logs["feature_use_off"] = use[off].mean().item()
             if (~off).any():
                 logs["feature_use_on"] = use[~off].mean().item()
+        if self.spectra is not None:
+            spectrum = spectrum_distance(fake.float(), fake_c, self.spectra)
+            loss = loss + cfg.spectrum_weight * spectrum
+            logs["spectrum"] = spectrum.item()
         g.zero_grad(set_to_none=True)
         loss.backward()
         self.g_opt.step()
@@ -341,6 +400,7 @@ class Trainer:
             "device": self.device.type,
             **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
             **({"family_weights": self.cfg.family_weights} if self.cfg.family_weights else {}),
+            **({"spectrum_weight": self.cfg.spectrum_weight} if self.cfg.spectrum_weight else {}),
             **feature_gate_meta(asdict(self.cfg)),
         }
 
