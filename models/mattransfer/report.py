@@ -30,6 +30,7 @@ from PIL import Image, ImageDraw
 
 from .generator import Generator, GeneratorConfig, with_class_offset
 from .procedural import DATASET_VERSION, ProceduralStream
+from .spectra import log_spectra
 
 MODELS = Path(__file__).resolve().parents[1]
 GROUPS = {"all": slice(0, 9), "albedo": slice(0, 3), "normal": slice(3, 5), "roughness": slice(5, 6),
@@ -198,11 +199,18 @@ def family_report(g: Generator, n: int, seed: int = 20_000) -> dict[str, Any]:
     for k, fam in enumerate(fams):
         fake = generate(g, n, seed=k, cls=k)
         to = [swd_report(fake, r, norm=mixed)["all"]["mean"] for r in reals]
-        floor = swd_report(procedural(n, res, seed + 1000 + k, [fam]), reals[k], norm=mixed)["all"]["mean"]
+        real2 = procedural(n, res, seed + 1000 + k, [fam])
+        floor = swd_report(real2, reals[k], norm=mixed)["all"]["mean"]
         nearest = fams[int(np.argmin(to))]
+        # Layout: L1 between mean log power spectra (power off the axes for bonds, weaves, veins).
+        spec_real = log_spectra(reals[k]).mean(0)
+        spectrum = float((log_spectra(fake).mean(0) - spec_real).abs().mean())
+        spectrum_floor = float((log_spectra(real2).mean(0) - spec_real).abs().mean())
         out["families"][fam] = {"swd_own": to[k], "floor": floor, "nearest": nearest,
-                                "swd_to": dict(zip(fams, to))}
-        print(f"[report] class {fam}: SWD to its family {to[k]:.1f} (floor {floor:.1f}), nearest {nearest}")
+                                "swd_to": dict(zip(fams, to)), "spectrum": spectrum,
+                                "spectrum_floor": spectrum_floor}
+        print(f"[report] class {fam}: SWD to its family {to[k]:.1f} (floor {floor:.1f}), nearest {nearest}; "
+              f"spectrum L1 {spectrum:.3f} (floor {spectrum_floor:.3f})")
     out["own_is_nearest"] = sum(v["nearest"] == f for f, v in out["families"].items())
     return out
 
@@ -372,10 +380,16 @@ def markdown(r: dict[str, Any]) -> str:
                   "family, descriptors normalised with the statistics of all families' maps together; a class",
                   "that learned its family is nearest to it. Floor: two procedural sets of the family.",
                   f"Own family nearest for **{pf['own_is_nearest']} of {len(pf['families'])}** classes. "
-                  "Sheet: `samples_by_family.png`.", "",
-                  "| class | SWD to its family | floor | nearest family (SWD) |", "|---|---|---|---|"]
+                  "Sheet: `samples_by_family.png`.",
+                  "Spectrum: L1 between the mean log power spectra (albedo, normal, roughness, specular;",
+                  "`mattransfer/spectra.py`) of the class's samples and of its family's maps: the layout",
+                  "(power off the frequency axes for bonds, weaves and veins, on them for grids of stripes).", "",
+                  "| class | SWD to its family | floor | nearest family (SWD) | spectrum L1 | floor |",
+                  "|---|---|---|---|---|---|"]
         for f, v in pf["families"].items():
-            lines.append(f"| {f} | {v['swd_own']:.1f} | {v['floor']:.1f} | {v['nearest']} ({v['swd_to'][v['nearest']]:.1f}) |")
+            spec = (f"{v['spectrum']:.3f} | {v['spectrum_floor']:.3f}" if "spectrum" in v else "- | -")
+            lines.append(f"| {f} | {v['swd_own']:.1f} | {v['floor']:.1f} | {v['nearest']} "
+                         f"({v['swd_to'][v['nearest']]:.1f}) | {spec} |")
     lines += ["", "## Not in this report", "",
               "Projection quality (map and render L1 after projection on `../shared/samples`) and transfer",
               "comparisons (`gan` vs `pixel` prior): `python -m mattransfer.quality` (models/TRAINING.md).", "",

@@ -298,6 +298,9 @@ def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
     pf = r["per_family"]
     assert len(pf["families"]) == 14 and 0 <= pf["own_is_nearest"] <= 14
     assert all(set(v["swd_to"]) == set(pf["families"]) and v["floor"] > 0 for v in pf["families"].values())
+    # A generator of 4 images has not learned the families' layouts: its spectra are further from
+    # the data's than a second procedural set is.
+    assert sum(v["spectrum"] > v["spectrum_floor"] > 0 for v in pf["families"].values()) >= 12
     assert (out / "samples_by_family.png").exists() and "Per family" in (out / "report.md").read_text()
 
 
@@ -444,7 +447,7 @@ def test_log_spectra_separate_stripes_from_products_and_respect_the_augmentation
     bond or a checker (products) off them. The spectra do not change under the data's quarter
     turns and mirrors."""
     from mattransfer.procedural.maps import augment
-    from mattransfer.train import SPECTRUM_EPS, log_spectra
+    from mattransfer.spectra import SPECTRUM_EPS, log_spectra
 
     n = 32
     y, x = torch.meshgrid(torch.arange(n) / n, torch.arange(n) / n, indexing="ij")
@@ -472,7 +475,7 @@ def test_log_spectra_separate_stripes_from_products_and_respect_the_augmentation
 def test_spectrum_matching_scores_data_near_and_a_random_generator_far(tmp_path):
     """The data's own batches are near the per-family table, a random generator far; the term
     enters G's loss and is logged."""
-    from mattransfer.train import spectrum_distance
+    from mattransfer.spectra import spectrum_distance
 
     t = Trainer(tiny_config(tmp_path, conditional=True, spectrum_weight=0.5, spectrum_samples=8))
     assert t.spectra.shape == (14, 4, 16, 16)
