@@ -463,7 +463,9 @@ class Trainer:
                                  **({"added_fourier_features": gcfg.fourier_freqs} if add_fourier else {}),
                                  **({"added_diagonal_features": gcfg.fourier_diag} if add_diag else {}),
                                  **({"widened_discriminator": {"from": ck_dcfg.widths(), "to": dcfg.widths()}}
-                                    if widen_d else {})}
+                                    if widen_d else {}),
+                                 # The checkpoint's own origin, so the chain of runs stays on record.
+                                 **({"parent": meta["initialised_from"]} if meta.get("initialised_from") else {})}
 
     def generator_checkpoint(self) -> dict[str, Any]:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""

@@ -133,6 +133,12 @@ def test_new_run_from_committed_generator(tmp_path):
     meta = ck["training"]
     assert meta["images_seen"] == 12 and meta["initialised_from"]["images_seen"] == 8
     assert meta["initialised_from"]["parts"] == ["g_ema", "g", "d"]
+    # A run from that run's export keeps the chain on record.
+    ckpt2 = tmp_path / "g2.pt"
+    export_generator(Path(cfg2.run_dir), ckpt2)
+    t = Trainer(tiny_config(tmp_path, run_dir=str(tmp_path / "run3")))
+    t.init_generator_from(ckpt2)
+    assert t.initialised_from["images_seen"] == 12 and t.initialised_from["parent"]["images_seen"] == 8
 
 
 def test_committed_checkpoint_carries_g_and_d(tmp_path):
