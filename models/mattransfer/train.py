@@ -210,11 +210,10 @@ class Trainer:
                                       betas=(cfg.betas[0] ** g_ratio, cfg.betas[1] ** g_ratio))
         self.d_opt = torch.optim.Adam(self.d.parameters(), lr=cfg.lr * d_ratio,
                                       betas=(cfg.betas[0] ** d_ratio, cfg.betas[1] ** d_ratio))
-        self.data = ProceduralStream(cfg.seed + 1, cfg.gcfg.resolution, cfg.families, cfg.supersample,
-                                     cfg.family_probs)
         probs = cfg.family_probs
         if probs is not None and not cfg.conditional:
             raise ValueError("family_weights needs a conditional run (fakes of a chosen family)")
+        self.data = ProceduralStream(cfg.seed + 1, cfg.gcfg.resolution, cfg.families, cfg.supersample, probs)
         self.fake_probs = None if probs is None else torch.tensor(probs, device=device)
         self.spectra = None
         if cfg.spectrum_weight > 0:
