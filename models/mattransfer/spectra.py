@@ -31,11 +31,10 @@ def log_spectra(maps: Tensor) -> Tensor:
     return torch.log(p + SPECTRUM_EPS)
 
 
-def family_spectra(stream: ProceduralStream, n_classes: int, per_family: int) -> Tensor:
-    """The data's mean log spectrum of each family [n_classes, 4, H, W]."""
+def family_spectra(stream: ProceduralStream, per_family: int) -> Tensor:
+    """The data's mean log spectrum of each of the stream's families [families, 4, H, W]."""
     out = []
-    for k in range(n_classes):
-        fam = stream.families[k]
+    for fam in stream.families:
         maps, _ = sample_batch(stream.rng, per_family, stream.res, [fam], stream.supersample)
         out.append(log_spectra(torch.from_numpy(maps)).mean(0))
     return torch.stack(out)

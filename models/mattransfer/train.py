@@ -221,7 +221,7 @@ class Trainer:
                 raise ValueError("spectrum_weight needs a conditional run (the spectra are per family)")
             # Its own stream: the training batches (and an exact resume) are untouched.
             ref = ProceduralStream(cfg.seed + 2, cfg.gcfg.resolution, cfg.families, cfg.supersample)
-            self.spectra = family_spectra(ref, cfg.gcfg.n_classes, cfg.spectrum_samples).to(device)
+            self.spectra = family_spectra(ref, cfg.spectrum_samples).to(device)
         if cfg.feature_penalty > 0:
             if not (cfg.conditional and cfg.gcfg.fourier_freqs):
                 raise ValueError("feature_penalty needs a conditional generator with periodic features")
