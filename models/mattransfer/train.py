@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
+from .encoder import Encoder, align_to, kl_normal
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 from .spectra import family_spectra, spectrum_distance
@@ -86,6 +87,16 @@ class TrainConfig:
     # bond, a weave or veins off them: a direct signal for the layouts that D lets pass. 0: off.
     spectrum_weight: float = 0.0
     spectrum_samples: int = 64
+    # Reconstruction (VAE-GAN, `encoder.py`): an encoder E gives each data tile a posterior over z,
+    # and G's loss adds `recon_weight` times the L1 distance between G(mapping(z ~ E(x), c)) and x
+    # (x moved to its best-matching offset and orientation, `align_to`) plus `recon_kl` times the
+    # KL to N(0, I). D judges what random z draw; this asks for the data's layouts directly. The
+    # first `recon_warmup_images` images after E is created train E alone, through a frozen G, so
+    # a fresh E's random codes do not pull a trained G towards the mean. 0: off.
+    recon_weight: float = 0.0
+    recon_kl: float = 0.01
+    recon_batch: int | None = None  # data tiles per step for the term; default batch // 2
+    recon_warmup_images: int = 0
     supersample: int = 2
     bf16: bool = False  # autocast the forward passes to bfloat16
     device: str = "auto"  # auto | cpu | cuda
@@ -230,6 +241,12 @@ class Trainer:
             if unknown:
                 raise ValueError(f"feature_families {sorted(unknown)} are not families of this run")
             self.feature_allowed = torch.tensor([f in allowed for f in cfg.family_names], device=device)
+        self.encoder = None
+        if cfg.recon_weight > 0:
+            self.encoder = Encoder(replace(cfg.dcfg, resolution=cfg.gcfg.resolution, n_classes=0),
+                                   cfg.gcfg.style_dim).to(device)
+            self.e_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.lr, betas=(0.9, 0.99))
+        self.encoder_images = 0  # images the encoder has seen (its warm-up counts from its creation)
         self.step_count = 0
         self.images = 0
         self.mean_path_length = torch.zeros((), device=device)
@@ -316,6 +333,9 @@ class Trainer:
         self.g_opt.step()
         logs["g_loss"] = g_loss.item()
 
+        if self.encoder is not None:
+            self._recon_step(real, real_c, logs)
+
         if cfg.g_reg_every > 0 and cfg.path_weight > 0 and self.step_count % cfg.g_reg_every == 0:
             pb = max(1, b // cfg.path_batch_shrink)
             with self._autocast():
@@ -342,6 +362,33 @@ class Trainer:
         self.last = logs
         return logs
 
+    def _recon_step(self, real: Tensor, real_c: Tensor | None, logs: dict[str, float]) -> None:
+        """The reconstruction term: its own backward and optimiser steps (E always, G after the
+        warm-up), like the lazy regularisers."""
+        cfg, g, e = self.cfg, self.g, self.encoder
+        assert e is not None
+        n = min(cfg.recon_batch or max(1, cfg.batch // 2), real.shape[0])
+        x = real[:n]
+        c = real_c[:n] if real_c is not None else None
+        train_g = self.encoder_images >= cfg.recon_warmup_images
+        requires_grad(g, train_g)
+        with self._autocast():
+            mu, logvar = e(x)
+            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
+            w = g.mapping(z, c)
+            rec = g.synthesize(w[:, None].expand(-1, g.n_latent, -1)).float()
+        l1 = (rec - align_to(x, rec)).abs().mean()
+        kl = kl_normal(mu, logvar)
+        e.zero_grad(set_to_none=True)
+        g.zero_grad(set_to_none=True)
+        (cfg.recon_weight * (l1 + cfg.recon_kl * kl)).backward()
+        self.e_opt.step()
+        if train_g:
+            self.g_opt.step()
+        requires_grad(g, True)
+        self.encoder_images += n
+        logs.update(recon_l1=l1.item(), recon_kl=kl.item())
+
     # -- state ----------------------------------------------------------------------------
     def training_meta(self) -> dict[str, Any]:
         return {
@@ -360,6 +407,8 @@ class Trainer:
             **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
             **({"family_weights": self.cfg.family_weights} if self.cfg.family_weights else {}),
             **({"spectrum_weight": self.cfg.spectrum_weight} if self.cfg.spectrum_weight else {}),
+            **({"reconstruction": {"weight": self.cfg.recon_weight, "kl": self.cfg.recon_kl,
+                                   "encoder_images": self.encoder_images}} if self.encoder is not None else {}),
             **feature_gate_meta(asdict(self.cfg)),
         }
 
@@ -367,7 +416,11 @@ class Trainer:
         rng = {"torch": torch.get_rng_state()}
         if self.device.type == "cuda":
             rng["cuda"] = torch.cuda.get_rng_state_all()
+        extra = {}
+        if self.encoder is not None:
+            extra = {"encoder": self.encoder.state_dict(), "e_optim": self.e_opt.state_dict()}
         return {
+            **extra,
             "format": FORMAT_VERSION,
             "g": self.g.state_dict(),
             "d": self.d.state_dict(),
@@ -381,7 +434,7 @@ class Trainer:
             "state": {"step": self.step_count, "images": self.images,
                       "mean_path_length": self.mean_path_length.cpu(), "rng": rng,
                       "data": self.data.state(), "started": self.started,
-                      "initialised_from": self.initialised_from},
+                      "initialised_from": self.initialised_from, "encoder_images": self.encoder_images},
         }
 
     def load_state_dict(self, ck: dict[str, Any]) -> None:
@@ -390,7 +443,11 @@ class Trainer:
         self.g_ema.load_state_dict(ck["g_ema"])
         self.g_opt.load_state_dict(ck["g_optim"])
         self.d_opt.load_state_dict(ck["d_optim"])
+        if self.encoder is not None and "encoder" in ck:
+            self.encoder.load_state_dict(ck["encoder"])
+            self.e_opt.load_state_dict(ck["e_optim"])
         st = ck["state"]
+        self.encoder_images = int(st.get("encoder_images", 0))
         self.step_count = int(st["step"])
         self.images = int(st["images"])
         self.mean_path_length = st["mean_path_length"].to(self.device)
@@ -453,11 +510,16 @@ class Trainer:
                 d_state = widen_state(d_state, ck_dcfg, dcfg, seed=self.cfg.seed)
             self.d.load_state_dict(d_state)
             self.mean_path_length = ck["mean_path_length"].to(self.device)
+        with_e = self.encoder is not None and "encoder" in ck
+        if with_e:  # a run exported with its encoder continues with it (its warm-up is over)
+            self.encoder.load_state_dict(ck["encoder"])
+            self.encoder_images = int(ck.get("encoder_images", 0))
         meta = ck.get("training", {})
         self.images = int(meta.get("images_seen", 0))
         self.step_count = int(meta.get("steps", 0))
         self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count,
-                                 "sha256": sha256_file(path), "parts": ["g_ema", "g", "d"] if with_d else ["g_ema"],
+                                 "sha256": sha256_file(path),
+                                 "parts": ["g_ema"] + (["g", "d"] if with_d else []) + (["encoder"] if with_e else []),
                                  **({"made_conditional": gcfg.classes} if widen else {}),
                                  **({"added_fourier_features": gcfg.fourier_freqs} if add_fourier else {}),
                                  **({"added_diagonal_features": gcfg.fourier_diag} if add_diag else {}),
@@ -629,6 +691,9 @@ def export_generator(run_dir: Path, out: Path) -> dict[str, Any]:
     # From the run's config, so checkpoints saved before the meta named the gate say it too.
     small["training"] = {**small["training"], **feature_gate_meta(ck["train_config"])}
     small["mean_path_length"] = ck["state"]["mean_path_length"]
+    if "encoder" in ck:
+        small["encoder"] = ck["encoder"]
+        small["encoder_images"] = ck["state"].get("encoder_images", 0)
     atomic_save(small, out)
     return small["training"]
 

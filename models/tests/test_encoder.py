@@ -1,0 +1,105 @@
+"""The reconstruction term: the symmetries it forgives are the data's, the alignment finds them,
+and a run with it trains, warms up its encoder alone, resumes exactly and exports the encoder."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mattransfer.encoder import Encoder, align_to, d4_maps, kl_normal
+from mattransfer.discriminator import DiscriminatorConfig
+from mattransfer.procedural import sample
+from mattransfer.procedural.maps import augment
+from mattransfer.train import Run, Trainer, export_generator
+
+from test_train import params_equal, tiny_config
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_d4_maps_are_the_data_augmentations():
+    m = sample("bricks", 16, np.random.default_rng(0), supersample=1)
+    ours = [t[0].numpy() for t in d4_maps(torch.from_numpy(m)[None])]
+    theirs = [augment(m, k, flip) for flip in (False, True) for k in range(4)]
+    for a, b in zip(ours, theirs):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_align_to_undoes_a_symmetry_and_a_shift():
+    rng = np.random.default_rng(1)
+    x = torch.from_numpy(np.stack([sample(f, 32, rng, supersample=1) for f in ("bricks", "tiles", "wood")]))
+    moved = []
+    for i, (k, flip, sy, sx) in enumerate([(1, False, 5, 9), (2, True, 0, 17), (0, True, 30, 1)]):
+        m = torch.from_numpy(augment(x[i].numpy(), k, flip))
+        moved.append(torch.roll(m, (sy, sx), dims=(1, 2)))
+    pred = torch.stack(moved)
+    aligned = align_to(x, pred)
+    torch.testing.assert_close(aligned, pred)
+    # The distance it leaves is the floor of every candidate's.
+    noisy = pred + 0.3 * torch.randn_like(pred)
+    assert (align_to(x, noisy) - noisy).abs().mean() < (x - noisy).abs().mean()
+
+
+def test_encoder_shapes_and_kl():
+    e = Encoder(DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32), style_dim=24)
+    mu, logvar = e(torch.randn(3, 9, 16, 16))
+    assert mu.shape == logvar.shape == (3, 24)
+    assert kl_normal(torch.zeros(2, 4), torch.zeros(2, 4)).item() == 0.0
+    assert kl_normal(torch.ones(2, 4), torch.zeros(2, 4)).item() == pytest.approx(0.5)
+
+
+def test_reconstruction_warms_up_the_encoder_alone_then_trains_g(tmp_path):
+    t = Trainer(tiny_config(tmp_path, recon_weight=1.0, recon_warmup_images=4))
+    logs = t.step()
+    assert {"recon_l1", "recon_kl"} <= set(logs) and np.isfinite(logs["recon_l1"])
+    real, c = t.real_batch()
+
+    def moves(module: torch.nn.Module) -> bool:
+        before = [p.detach().clone() for p in module.parameters()]
+        t._recon_step(real, c, {})
+        return any(not torch.equal(a, b) for a, b in zip(before, module.parameters()))
+
+    assert t.encoder_images == 2
+    assert not moves(t.g)  # still warming up: G is frozen, E learns through it
+    assert t.encoder_images == 4 and moves(t.encoder)
+    assert moves(t.g)  # warm-up over: the term trains G too
+
+
+def test_reconstruction_lowers_its_l1_on_one_batch(tmp_path):
+    t = Trainer(tiny_config(tmp_path, recon_weight=1.0, recon_kl=0.001, lr=0.005))
+    real, c = t.real_batch()
+    first = []
+    for _ in range(40):
+        logs = {}
+        t._recon_step(real, c, logs)
+        first.append(logs["recon_l1"])
+    assert np.mean(first[-5:]) < 0.8 * np.mean(first[:5])
+
+
+def test_reconstruction_run_resumes_exactly_and_exports_the_encoder(tmp_path):
+    cfg = tiny_config(tmp_path, recon_weight=1.0)
+    a = Run(cfg)
+    a.dir.mkdir(parents=True)
+    for _ in range(2):
+        a.trainer.step()
+    a.save()
+    for _ in range(2):
+        a.trainer.step()
+    b = Run(cfg)
+    assert b.resume_if_possible()
+    for _ in range(2):
+        b.trainer.step()
+    assert params_equal(a.trainer.encoder, b.trainer.encoder) and params_equal(a.trainer.g, b.trainer.g)
+    b.save()
+    meta = export_generator(b.dir, tmp_path / "export.pt")
+    assert meta["reconstruction"]["encoder_images"] == 8
+    c = Trainer(tiny_config(tmp_path / "c", recon_weight=1.0))
+    c.init_generator_from(tmp_path / "export.pt")
+    assert params_equal(c.encoder, b.trainer.encoder) and c.encoder_images == 8
+    assert c.initialised_from["parts"] == ["g_ema", "g", "d", "encoder"]
