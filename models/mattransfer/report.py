@@ -228,6 +228,47 @@ def family_sheet(g: Generator, path: Path, n_fake: int = 5, seed: int = 3) -> No
     sheet(rows, str(path), header=["procedural"] + [f"prior {i + 1}" for i in range(n_fake)], label_width=56)
 
 
+def load_encoder(path: Path) -> "Encoder | None":
+    """The encoder of a checkpoint trained with the reconstruction term (`encoder.py`), else None."""
+    from .discriminator import DiscriminatorConfig
+    from .encoder import Encoder
+
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if "encoder" not in ck:
+        return None
+    gcfg = GeneratorConfig(**ck["config"])
+    dcfg = DiscriminatorConfig(**{**ck["discriminator_config"], "resolution": gcfg.resolution, "n_classes": 0})
+    e = Encoder(dcfg, gcfg.style_dim)
+    e.load_state_dict(ck["encoder"])
+    return e.eval()
+
+
+@torch.no_grad()
+def reconstruction_report(g: Generator, e: "Encoder", path: Path, n: int = 16, seed: int = 30_000) -> dict[str, Any]:
+    """Per family: L1 between procedural maps and G(mapping(mu(x), family)), x moved to its best
+    offset and orientation (what the training term measures, without the sampling noise), and a
+    sheet: the procedural map's render, then its reconstruction's, for two maps per family."""
+    from .encoder import align_to
+    from .procedural.preview import material_row, sheet
+
+    out: dict[str, Any] = {"n": n, "families": {}}
+    rows = []
+    for k, fam in enumerate(g.cfg.classes):
+        x = procedural(n, g.cfg.resolution, seed + k, [fam])
+        mu, _ = e(x)
+        gen = torch.Generator().manual_seed(seed + k)
+        noises = [torch.randn(n, *s[1:], generator=gen) for s in g.noise_shapes]
+        w = g.mapping(mu, torch.full((n,), k))
+        rec = g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float()
+        aligned = align_to(x, rec)
+        out["families"][fam] = float((rec - aligned).abs().mean())
+        rows.append((fam, [material_row(m, tile_preview=False)[4] for i in range(2)
+                           for m in (aligned[i].numpy(), rec[i].numpy())]))
+    out["mean"] = float(np.mean(list(out["families"].values())))
+    sheet(rows, str(path), header=["procedural", "reconstructed"] * 2, label_width=56)
+    return out
+
+
 def _curve_png(points: list[tuple[int, float]], floor: float, path: Path) -> None:
     w, h, m = 640, 320, 50
     im = Image.new("RGB", (w, h), (255, 255, 255))
@@ -307,6 +348,9 @@ def main(argv: list[str] | None = None) -> None:
     if g.cfg.n_classes:
         results["per_family"] = family_report(g, a.family_n)
         family_sheet(g, out / "samples_by_family.png")
+        e = load_encoder(trained_path)
+        if e is not None:
+            results["reconstruction"] = reconstruction_report(g, e, out / "reconstructions.png")
 
     # Curve over the run's snapshots (evenly thinned).
     curve = []
@@ -390,6 +434,14 @@ def markdown(r: dict[str, Any]) -> str:
             spec = (f"{v['spectrum']:.3f} | {v['spectrum_floor']:.3f}" if "spectrum" in v else "- | -")
             lines.append(f"| {f} | {v['swd_own']:.1f} | {v['floor']:.1f} | {v['nearest']} "
                          f"({v['swd_to'][v['nearest']]:.1f}) | {spec} |")
+    if r.get("reconstruction"):
+        rc = r["reconstruction"]
+        lines += ["", "## Reconstruction (the training term's encoder)", "",
+                  f"L1 (maps in [-1, 1]) between {rc['n']} procedural maps per family and G(mapping(mu(x), family)),",
+                  "the map moved to its best-matching offset and orientation. Sheet: `reconstructions.png`.",
+                  f"Mean over the families: **{rc['mean']:.4f}**.", "",
+                  "| family | L1 |", "|---|---|"]
+        lines += [f"| {f} | {v:.4f} |" for f, v in rc["families"].items()]
     lines += ["", "## Not in this report", "",
               "Projection quality (map and render L1 after projection on `../shared/samples`) and transfer",
               "comparisons (`gan` vs `pixel` prior): `python -m mattransfer.quality` (models/TRAINING.md).", "",

@@ -103,3 +103,19 @@ def test_reconstruction_run_resumes_exactly_and_exports_the_encoder(tmp_path):
     c.init_generator_from(tmp_path / "export.pt")
     assert params_equal(c.encoder, b.trainer.encoder) and c.encoder_images == 8
     assert c.initialised_from["parts"] == ["g_ema", "g", "d", "encoder"]
+
+
+def test_report_of_a_reconstruction_run_measures_every_family(tmp_path):
+    import json
+
+    from mattransfer import report
+
+    cfg = tiny_config(tmp_path, conditional=True, recon_weight=1.0)
+    Run(cfg).run(max_images=4)
+    export_generator(cfg.path(), tmp_path / "export.pt")
+    out = tmp_path / "rep"
+    report.main(["--run", cfg.run_dir, "--checkpoint", str(tmp_path / "export.pt"), "--n", "8", "--curve-n", "8",
+                 "--family-n", "4", "--out", str(out)])
+    rc = json.loads((out / "report.json").read_text())["reconstruction"]
+    assert len(rc["families"]) == 14 and all(0 < v < 2 for v in rc["families"].values())
+    assert (out / "reconstructions.png").exists() and "Reconstruction" in (out / "report.md").read_text()
