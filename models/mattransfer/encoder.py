@@ -1,9 +1,14 @@
-"""Encoder of the reconstruction term: maps [B, 9, R, R] -> a Gaussian posterior over G's z.
+"""Encoder of the reconstruction term: maps [B, 9, R, R] -> a code w in G's W space.
 
 Why: an adversarial loss alone says only "more like the data" through D, and at the images a CPU
 can afford D let grids of stripes pass for running bonds, weaves and veins. Decoding encoded data
-(G(mapping(E(x))) ~ x, a VAE-GAN) asks G for the layout pixel by pixel; the KL term keeps the
-codes spread like z ~ N(0, I), so random samples come from the same region of G.
+(G.synthesize(E(x)) ~ x) asks G for the layout pixel by pixel.
+
+The code is w, not z: through the mapping (z normalised to the sphere, 8 layers at 1/100 of the
+learning rate) a fresh encoder of the 447k prior did not get below the mean image's L1 (0.17 after
+120 steps), while straight into W it reached 0.10 in 40. E outputs standardised coordinates u and
+w = mean_c + std_c * u with the per-family mean and spread of mapping(z, c) (`w_stats`); the
+penalty on u^2 keeps the codes where sampling's w lie.
 
 The body is the discriminator's (residual blocks, equalised learning rate) without the
 minibatch-stddev channel: the code of one image must not depend on the others in its batch.
@@ -35,19 +40,35 @@ class Encoder(nn.Module):
         self.blocks = nn.Sequential(*blocks)
         self.final_conv = EqualConv2d(in_ch, in_ch, 3)
         self.final_linear = EqualLinear(in_ch * 16, in_ch * 2)
-        self.out = EqualLinear(in_ch * 2, 2 * style_dim, activate=False)
+        self.out = EqualLinear(in_ch * 2, style_dim, activate=False)
 
-    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """(mu, logvar), each [B, style_dim]."""
+    def forward(self, x: Tensor) -> Tensor:
+        """Standardised W coordinates u [B, style_dim] (`decode_w` turns them into w)."""
         y = self.final_conv(self.blocks(self.from_rgb(x)))
-        h = self.out(self.final_linear(y.flatten(1))).float()
-        mu, logvar = h.chunk(2, dim=1)
-        return mu, logvar.clamp(-12.0, 4.0)
+        return self.out(self.final_linear(y.flatten(1))).float()
 
 
-def kl_normal(mu: Tensor, logvar: Tensor) -> Tensor:
-    """KL(N(mu, exp(logvar)) || N(0, I)), mean over the batch and the latent dimensions (nats)."""
-    return 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).mean()
+@torch.no_grad()
+def w_stats(g, n_per_class: int = 64, seed: int = 0) -> tuple[Tensor, Tensor]:
+    """Mean and std [K, style_dim] of mapping(z, c) per class c (K = 1 for an unconditional G),
+    from fixed z (a local generator: the training RNG is untouched)."""
+    gen = torch.Generator().manual_seed(seed)
+    k = max(1, g.cfg.n_classes)
+    z = torch.randn(k * n_per_class, g.style_dim, generator=gen).to(g.input.input.device)
+    c = torch.arange(k, device=z.device).repeat_interleave(n_per_class) if g.cfg.n_classes else None
+    w = g.mapping(z, c).float().view(k, n_per_class, -1)
+    return w.mean(1), w.std(1) + 1e-4
+
+
+def decode_w(u: Tensor, c: Tensor | None, stats: tuple[Tensor, Tensor]) -> Tensor:
+    mean, std = stats
+    idx = c if c is not None else torch.zeros(u.shape[0], dtype=torch.long, device=u.device)
+    return mean[idx] + std[idx] * u
+
+
+def latent_penalty(u: Tensor) -> Tensor:
+    """0.5 * mean u^2: the negative log density of u under N(0, I), per dimension."""
+    return 0.5 * u.pow(2).mean()
 
 
 def d4_maps(x: Tensor) -> list[Tensor]:

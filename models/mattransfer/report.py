@@ -245,20 +245,20 @@ def load_encoder(path: Path) -> "Encoder | None":
 
 @torch.no_grad()
 def reconstruction_report(g: Generator, e: "Encoder", path: Path, n: int = 16, seed: int = 30_000) -> dict[str, Any]:
-    """Per family: L1 between procedural maps and G(mapping(mu(x), family)), x moved to its best
-    offset and orientation (what the training term measures, without the sampling noise), and a
+    """Per family: L1 between procedural maps and G.synthesize(E(x)), x moved to its best
+    offset and orientation (what the training term measures), and a
     sheet: the procedural map's render, then its reconstruction's, for two maps per family."""
-    from .encoder import align_to
+    from .encoder import align_to, decode_w, w_stats
     from .procedural.preview import material_row, sheet
 
     out: dict[str, Any] = {"n": n, "families": {}}
     rows = []
+    stats = w_stats(g)
     for k, fam in enumerate(g.cfg.classes):
         x = procedural(n, g.cfg.resolution, seed + k, [fam])
-        mu, _ = e(x)
         gen = torch.Generator().manual_seed(seed + k)
         noises = [torch.randn(n, *s[1:], generator=gen) for s in g.noise_shapes]
-        w = g.mapping(mu, torch.full((n,), k))
+        w = decode_w(e(x), torch.full((n,), k), stats)
         rec = g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float()
         aligned = align_to(x, rec)
         out["families"][fam] = float((rec - aligned).abs().mean())
@@ -437,7 +437,7 @@ def markdown(r: dict[str, Any]) -> str:
     if r.get("reconstruction"):
         rc = r["reconstruction"]
         lines += ["", "## Reconstruction (the training term's encoder)", "",
-                  f"L1 (maps in [-1, 1]) between {rc['n']} procedural maps per family and G(mapping(mu(x), family)),",
+                  f"L1 (maps in [-1, 1]) between {rc['n']} procedural maps per family and G_ema.synthesize(E(x)),",
                   "the map moved to its best-matching offset and orientation. Sheet: `reconstructions.png`.",
                   f"Mean over the families: **{rc['mean']:.4f}**.", "",
                   "| family | L1 |", "|---|---|"]

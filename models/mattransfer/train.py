@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
-from .encoder import Encoder, align_to, kl_normal
+from .encoder import Encoder, align_to, decode_w, latent_penalty, w_stats
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 from .spectra import family_spectra, spectrum_distance
@@ -87,14 +87,15 @@ class TrainConfig:
     # bond, a weave or veins off them: a direct signal for the layouts that D lets pass. 0: off.
     spectrum_weight: float = 0.0
     spectrum_samples: int = 64
-    # Reconstruction (VAE-GAN, `encoder.py`): an encoder E gives each data tile a posterior over z,
-    # and G's loss adds `recon_weight` times the L1 distance between G(mapping(z ~ E(x), c)) and x
-    # (x moved to its best-matching offset and orientation, `align_to`) plus `recon_kl` times the
-    # KL to N(0, I). D judges what random z draw; this asks for the data's layouts directly. The
-    # first `recon_warmup_images` images after E is created train E alone, through a frozen G, so
-    # a fresh E's random codes do not pull a trained G towards the mean. 0: off.
+    # Reconstruction (`encoder.py`): an encoder E gives each data tile a code w in W (standardised
+    # by the family's mapping statistics), and G's loss adds `recon_weight` times the L1 distance
+    # between G.synthesize(w) and x (x moved to its best-matching offset and orientation,
+    # `align_to`) plus `recon_latent` times the code's penalty (0.5 u^2). D judges what random z
+    # draw; this asks for the data's layouts directly. The first `recon_warmup_images` images after
+    # E is created train E alone, through a frozen G, so a fresh E's random codes do not pull a
+    # trained G towards the mean. 0: off.
     recon_weight: float = 0.0
-    recon_kl: float = 0.01
+    recon_latent: float = 0.01
     recon_batch: int | None = None  # data tiles per step for the term; default batch // 2
     recon_warmup_images: int = 0
     supersample: int = 2
@@ -247,6 +248,7 @@ class Trainer:
                                    cfg.gcfg.style_dim).to(device)
             self.e_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.lr, betas=(0.9, 0.99))
         self.encoder_images = 0  # images the encoder has seen (its warm-up counts from its creation)
+        self._w_stats: tuple[Tensor, Tensor] | None = None  # per-family W statistics, refreshed
         self.step_count = 0
         self.images = 0
         self.mean_path_length = torch.zeros((), device=device)
@@ -372,22 +374,25 @@ class Trainer:
         c = real_c[:n] if real_c is not None else None
         train_g = self.encoder_images >= cfg.recon_warmup_images
         requires_grad(g, train_g)
+        # The mapping moves slowly (1/100 of the learning rate): its statistics every 100 steps,
+        # from fixed z, so a resumed run recomputes the same ones.
+        if self._w_stats is None or self.step_count % 100 == 0:
+            self._w_stats = w_stats(g)
         with self._autocast():
-            mu, logvar = e(x)
-            z = mu + torch.randn_like(mu) * (0.5 * logvar).exp()
-            w = g.mapping(z, c)
+            u = e(x)
+            w = decode_w(u, c, self._w_stats)
             rec = g.synthesize(w[:, None].expand(-1, g.n_latent, -1)).float()
         l1 = (rec - align_to(x, rec)).abs().mean()
-        kl = kl_normal(mu, logvar)
+        prior = latent_penalty(u)
         e.zero_grad(set_to_none=True)
         g.zero_grad(set_to_none=True)
-        (cfg.recon_weight * (l1 + cfg.recon_kl * kl)).backward()
+        (cfg.recon_weight * (l1 + cfg.recon_latent * prior)).backward()
         self.e_opt.step()
         if train_g:
             self.g_opt.step()
         requires_grad(g, True)
         self.encoder_images += n
-        logs.update(recon_l1=l1.item(), recon_kl=kl.item())
+        logs.update(recon_l1=l1.item(), recon_latent=prior.item())
 
     # -- state ----------------------------------------------------------------------------
     def training_meta(self) -> dict[str, Any]:
@@ -407,7 +412,7 @@ class Trainer:
             **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
             **({"family_weights": self.cfg.family_weights} if self.cfg.family_weights else {}),
             **({"spectrum_weight": self.cfg.spectrum_weight} if self.cfg.spectrum_weight else {}),
-            **({"reconstruction": {"weight": self.cfg.recon_weight, "kl": self.cfg.recon_kl,
+            **({"reconstruction": {"weight": self.cfg.recon_weight, "latent": self.cfg.recon_latent,
                                    "encoder_images": self.encoder_images}} if self.encoder is not None else {}),
             **feature_gate_meta(asdict(self.cfg)),
         }
@@ -418,7 +423,8 @@ class Trainer:
             rng["cuda"] = torch.cuda.get_rng_state_all()
         extra = {}
         if self.encoder is not None:
-            extra = {"encoder": self.encoder.state_dict(), "e_optim": self.e_opt.state_dict()}
+            extra = {"encoder": self.encoder.state_dict(), "e_optim": self.e_opt.state_dict(),
+                     "w_stats": self._w_stats}
         return {
             **extra,
             "format": FORMAT_VERSION,
@@ -446,6 +452,7 @@ class Trainer:
         if self.encoder is not None and "encoder" in ck:
             self.encoder.load_state_dict(ck["encoder"])
             self.e_opt.load_state_dict(ck["e_optim"])
+            self._w_stats = ck.get("w_stats")
         st = ck["state"]
         self.encoder_images = int(st.get("encoder_images", 0))
         self.step_count = int(st["step"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from mattransfer.encoder import Encoder, align_to, d4_maps, kl_normal
+from mattransfer.encoder import Encoder, align_to, d4_maps, decode_w, latent_penalty, w_stats
 from mattransfer.discriminator import DiscriminatorConfig
 from mattransfer.procedural import sample
 from mattransfer.procedural.maps import augment
@@ -46,18 +46,28 @@ def test_align_to_undoes_a_symmetry_and_a_shift():
     assert (align_to(x, noisy) - noisy).abs().mean() < (x - noisy).abs().mean()
 
 
-def test_encoder_shapes_and_kl():
-    e = Encoder(DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32), style_dim=24)
-    mu, logvar = e(torch.randn(3, 9, 16, 16))
-    assert mu.shape == logvar.shape == (3, 24)
-    assert kl_normal(torch.zeros(2, 4), torch.zeros(2, 4)).item() == 0.0
-    assert kl_normal(torch.ones(2, 4), torch.zeros(2, 4)).item() == pytest.approx(0.5)
+def test_encoder_codes_decode_with_the_family_statistics(tmp_path):
+    e = Encoder(DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32), style_dim=32)
+    u = e(torch.randn(3, 9, 16, 16))
+    assert u.shape == (3, 32)
+    assert latent_penalty(torch.ones(2, 4)).item() == pytest.approx(0.5)
+    g = Trainer(tiny_config(tmp_path, conditional=True)).g
+    mean, std = w_stats(g, n_per_class=256)
+    assert mean.shape == std.shape == (14, 32)
+    # u = 0 decodes to the family's mean w, and codes drawn as N(0, I) spread like its samples.
+    c = torch.tensor([0, 5])
+    torch.testing.assert_close(decode_w(torch.zeros(2, 32), c, (mean, std)), mean[c])
+    with torch.no_grad():
+        w = g.mapping(torch.randn(4000, 32), torch.full((4000,), 5))
+    # (256 z per class: the mean's standard error is std / 16, so 0.3 std is about 5 of them.)
+    assert ((w.mean(0) - mean[5]).abs() < 0.3 * std[5]).all()
+    assert ((w.std(0) / std[5] - 1).abs() < 0.2).all()
 
 
 def test_reconstruction_warms_up_the_encoder_alone_then_trains_g(tmp_path):
     t = Trainer(tiny_config(tmp_path, recon_weight=1.0, recon_warmup_images=4))
     logs = t.step()
-    assert {"recon_l1", "recon_kl"} <= set(logs) and np.isfinite(logs["recon_l1"])
+    assert {"recon_l1", "recon_latent"} <= set(logs) and np.isfinite(logs["recon_l1"])
     real, c = t.real_batch()
 
     def moves(module: torch.nn.Module) -> bool:
@@ -72,7 +82,7 @@ def test_reconstruction_warms_up_the_encoder_alone_then_trains_g(tmp_path):
 
 
 def test_reconstruction_lowers_its_l1_on_one_batch(tmp_path):
-    t = Trainer(tiny_config(tmp_path, recon_weight=1.0, recon_kl=0.001, lr=0.005))
+    t = Trainer(tiny_config(tmp_path, recon_weight=1.0, lr=0.005))
     real, c = t.real_batch()
     first = []
     for _ in range(40):
