@@ -12,15 +12,7 @@ from mattransfer.procedural import sample
 from mattransfer.procedural.maps import augment
 from mattransfer.train import Run, Trainer, export_generator
 
-from test_train import params_equal, tiny_config
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from test_train import one_thread, params_equal, tiny_config  # noqa: F401 (one_thread: autouse fixture)
 
 
 def test_d4_maps_are_the_data_augmentations():
