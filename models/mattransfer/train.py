@@ -375,7 +375,7 @@ class Trainer:
         train_g = self.encoder_images >= cfg.recon_warmup_images
         requires_grad(g, train_g)
         # The mapping moves slowly (1/100 of the learning rate): its statistics every 100 steps,
-        # from fixed z, so a resumed run recomputes the same ones.
+        # from fixed z; they are in the checkpoint, so a resumed run decodes with the same ones.
         if self._w_stats is None or self.step_count % 100 == 0:
             self._w_stats = w_stats(g)
         with self._autocast():
