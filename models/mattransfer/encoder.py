@@ -21,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from .discriminator import DiscriminatorConfig, EqualConv2d, EqualLinear, ResBlock
+from .ops import wrapped_window
 
 
 class Encoder(nn.Module):
@@ -96,7 +97,7 @@ def align_to(target: Tensor, pred: Tensor) -> Tensor:
     p = pred.float() - pred.float().mean((2, 3), keepdim=True)
     fp = torch.fft.rfft2(p)
     best_score = torch.full((target.shape[0],), -math.inf, device=target.device)
-    best = target.clone()
+    best = target
     h, w = target.shape[2:]
     for cand in d4_maps(target.float()):
         t = cand - cand.mean((2, 3), keepdim=True)
@@ -104,9 +105,8 @@ def align_to(target: Tensor, pred: Tensor) -> Tensor:
         corr = torch.fft.irfft2(fp * torch.conj(torch.fft.rfft2(t)), s=(h, w)).sum(1)  # [B, H, W]
         score, idx = corr.flatten(1).max(1)
         better = score > best_score
-        if better.any():
-            sy, sx = idx // w, idx % w
-            for i in torch.nonzero(better).flatten().tolist():
-                best[i] = torch.roll(cand[i], (int(sy[i]), int(sx[i])), dims=(1, 2)).to(best.dtype)
-            best_score = torch.where(better, score, best_score)
+        # Rolling by (sy, sx) is the wrapped window that starts at (-sy, -sx).
+        rolled = wrapped_window(cand, (-(idx // w)) % h, (-(idx % w)) % w, h)
+        best = torch.where(better[:, None, None, None], rolled.to(best.dtype), best)
+        best_score = torch.where(better, score, best_score)
     return best

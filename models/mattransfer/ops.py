@@ -206,6 +206,17 @@ def avgpool2x2(x: Tensor) -> Tensor:
     return x.reshape(n, c, h // 2, 2, w // 2, 2).mean(dim=(3, 5))
 
 
+def wrapped_window(x: Tensor, oy: Tensor, ox: Tensor, size: int) -> Tensor:
+    """Per-sample window [B, C, size, size] of the wrapped (tiled) image x [B, C, H, W], starting
+    at rows oy [B] and columns ox [B]; size = H is a per-sample circular shift. Differentiable."""
+    b, _, h, w = x.shape
+    ar = torch.arange(size, device=x.device)
+    iy = (oy[:, None] + ar[None]) % h
+    ix = (ox[:, None] + ar[None]) % w
+    bi = torch.arange(b, device=x.device)[:, None, None]
+    return x.permute(0, 2, 3, 1)[bi, iy[:, :, None], ix[:, None, :]].permute(0, 3, 1, 2)
+
+
 def _wrap_rows(n: int, offset: Tensor) -> Tensor:
     return torch.remainder(torch.arange(n, dtype=torch.int64) + offset, n)
 

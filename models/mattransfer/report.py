@@ -159,8 +159,9 @@ def seam_stats(maps: torch.Tensor) -> dict[str, float]:
 # ---------------------------------------------------------------------------------------------
 
 
-def load_generator(path: Path) -> tuple[Generator, dict[str, Any]]:
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+def load_generator(path: Path | dict[str, Any]) -> tuple[Generator, dict[str, Any]]:
+    """G_ema and the training metadata of a checkpoint file (or of one already loaded)."""
+    ck = path if isinstance(path, dict) else torch.load(path, map_location="cpu", weights_only=False)
     cfg = GeneratorConfig(**ck["config"])
     g = Generator(cfg)
     # Snapshots of a conditional run from before the class offset existed (zero offset) load too.
@@ -228,12 +229,11 @@ def family_sheet(g: Generator, path: Path, n_fake: int = 5, seed: int = 3) -> No
     sheet(rows, str(path), header=["procedural"] + [f"prior {i + 1}" for i in range(n_fake)], label_width=56)
 
 
-def load_encoder(path: Path) -> "Encoder | None":
-    """The encoder of a checkpoint trained with the reconstruction term (`encoder.py`), else None."""
+def load_encoder(ck: dict[str, Any]) -> "Encoder | None":
+    """The encoder of a loaded checkpoint trained with the reconstruction term (`encoder.py`), else None."""
     from .discriminator import DiscriminatorConfig
     from .encoder import Encoder
 
-    ck = torch.load(path, map_location="cpu", weights_only=False)
     if "encoder" not in ck:
         return None
     gcfg = GeneratorConfig(**ck["config"])
@@ -321,7 +321,8 @@ def main(argv: list[str] | None = None) -> None:
     init_path = Path(a.random_init) if a.random_init else (snaps[0] if snaps and images_of(snaps[0]) == 0 else None)
     if trained_path is None:
         raise SystemExit("no generator: pass --checkpoint or a --run with snapshots/")
-    g, meta = load_generator(trained_path)
+    trained_ck = torch.load(trained_path, map_location="cpu", weights_only=False)  # once: G_ema and E
+    g, meta = load_generator(trained_ck)
     res = g.cfg.resolution
     families = meta.get("families")
     print(f"[report] trained {trained_path} ({meta.get('images_seen')} images), {res} px, n={a.n}")
@@ -348,7 +349,7 @@ def main(argv: list[str] | None = None) -> None:
     if g.cfg.n_classes:
         results["per_family"] = family_report(g, a.family_n)
         family_sheet(g, out / "samples_by_family.png")
-        e = load_encoder(trained_path)
+        e = load_encoder(trained_ck)
         if e is not None:
             results["reconstruction"] = reconstruction_report(g, e, out / "reconstructions.png")
 

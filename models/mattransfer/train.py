@@ -38,6 +38,7 @@ from torch import Tensor, nn
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
 from .encoder import Encoder, align_to, decode_w, latent_penalty, w_stats
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
+from .ops import wrapped_window
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 from .spectra import family_spectra, spectrum_distance
 
@@ -166,11 +167,7 @@ def tiled_crop(x: Tensor, crop: int) -> Tensor:
     b, _, h, w = x.shape
     oy = torch.randint(0, h, (b,), device=x.device)
     ox = torch.randint(0, w, (b,), device=x.device)
-    ar = torch.arange(crop, device=x.device)
-    iy = (oy[:, None] + ar[None]) % h
-    ix = (ox[:, None] + ar[None]) % w
-    bi = torch.arange(b, device=x.device)[:, None, None]
-    return x.permute(0, 2, 3, 1)[bi, iy[:, :, None], ix[:, None, :]].permute(0, 3, 1, 2)
+    return wrapped_window(x, oy, ox, crop)
 
 
 def make_wplus(g: Generator, batch: int, mixing: float, device: torch.device,
