@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, ImageDraw
 
+from .diversity import GROUP_NAMES, pair_distance
 from .generator import Generator, GeneratorConfig, with_class_offset
 from .procedural import DATASET_VERSION, ProceduralStream
 from .spectra import log_spectra
@@ -207,11 +208,16 @@ def family_report(g: Generator, n: int, seed: int = 20_000) -> dict[str, Any]:
         spec_real = log_spectra(reals[k]).mean(0)
         spectrum = float((log_spectra(fake).mean(0) - spec_real).abs().mean())
         spectrum_floor = float((log_spectra(real2).mean(0) - spec_real).abs().mean())
+        # Diversity: mean aligned pair distance of the samples over the data's (1 = as varied).
+        div_real = pair_distance(reals[k][0::2], reals[k][1::2]).mean(0)
+        div_fake = pair_distance(fake[0::2], fake[1::2]).mean(0)
+        diversity = {g_name: float(f / r) for g_name, f, r in zip(GROUP_NAMES, div_fake, div_real)}
         out["families"][fam] = {"swd_own": to[k], "floor": floor, "nearest": nearest,
                                 "swd_to": dict(zip(fams, to)), "spectrum": spectrum,
-                                "spectrum_floor": spectrum_floor}
+                                "spectrum_floor": spectrum_floor, "diversity": diversity}
         print(f"[report] class {fam}: SWD to its family {to[k]:.1f} (floor {floor:.1f}), nearest {nearest}; "
-              f"spectrum L1 {spectrum:.3f} (floor {spectrum_floor:.3f})")
+              f"spectrum L1 {spectrum:.3f} (floor {spectrum_floor:.3f}); diversity "
+              + ", ".join(f"{g_name} {v:.2f}" for g_name, v in diversity.items()))
     out["own_is_nearest"] = sum(v["nearest"] == f for f, v in out["families"].items())
     return out
 
@@ -428,13 +434,17 @@ def markdown(r: dict[str, Any]) -> str:
                   "Sheet: `samples_by_family.png`.",
                   "Spectrum: L1 between the mean log power spectra (albedo, normal, roughness, specular;",
                   "`mattransfer/spectra.py`) of the class's samples and of its family's maps: the layout",
-                  "(power off the frequency axes for bonds, weaves and veins, on them for grids of stripes).", "",
-                  "| class | SWD to its family | floor | nearest family (SWD) | spectrum L1 | floor |",
-                  "|---|---|---|---|---|---|"]
+                  "(power off the frequency axes for bonds, weaves and veins, on them for grids of stripes).",
+                  "Diversity: the samples' mean pair distance over the family's maps' (`mattransfer/diversity.py`:",
+                  "L1 after the best offset and orientation, 2x2-pooled; albedo / normal / roughness + specular;",
+                  "1 = as varied as the data, well below 1 = one layout recoloured).", "",
+                  "| class | SWD to its family | floor | nearest family (SWD) | spectrum L1 | floor | diversity |",
+                  "|---|---|---|---|---|---|---|"]
         for f, v in pf["families"].items():
             spec = (f"{v['spectrum']:.3f} | {v['spectrum_floor']:.3f}" if "spectrum" in v else "- | -")
+            div = " / ".join(f"{x:.2f}" for x in v["diversity"].values()) if "diversity" in v else "-"
             lines.append(f"| {f} | {v['swd_own']:.1f} | {v['floor']:.1f} | {v['nearest']} "
-                         f"({v['swd_to'][v['nearest']]:.1f}) | {spec} |")
+                         f"({v['swd_to'][v['nearest']]:.1f}) | {spec} | {div} |")
     if r.get("reconstruction"):
         rc = r["reconstruction"]
         lines += ["", "## Reconstruction (the training term's encoder)", "",

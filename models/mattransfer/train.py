@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
+from .diversity import diversity_shortfall, family_diversity, pair_distance
 from .encoder import Encoder, align_to, decode_w, latent_penalty, w_stats
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
 from .ops import wrapped_window
@@ -99,6 +100,17 @@ class TrainConfig:
     recon_latent: float = 0.01
     recon_batch: int | None = None  # data tiles per step for the term; default batch // 2
     recon_warmup_images: int = 0
+    # Layout diversity (`diversity.py`, conditional runs): every `diversity_every` steps, pairs of
+    # fakes of one family (two z, shared noise) are pushed apart until their aligned, pooled
+    # distance reaches the data's mean for that family (from `diversity_samples` procedural pairs
+    # per family, drawn once from their own stream): G's loss gets `diversity_weight` times the
+    # mean of relu(1 - d / d_data) over pairs and map groups. Against styles that recolour one
+    # fixed layout. 0: off.
+    diversity_weight: float = 0.0
+    diversity_pairs: int = 4
+    diversity_samples: int = 32
+    diversity_pool: int = 2
+    diversity_every: int = 1
     supersample: int = 2
     bf16: bool = False  # autocast the forward passes to bfloat16
     device: str = "auto"  # auto | cpu | cuda
@@ -239,6 +251,12 @@ class Trainer:
             if unknown:
                 raise ValueError(f"feature_families {sorted(unknown)} are not families of this run")
             self.feature_allowed = torch.tensor([f in allowed for f in cfg.family_names], device=device)
+        self.diversity = None
+        if cfg.diversity_weight > 0:
+            if not cfg.conditional:
+                raise ValueError("diversity_weight needs a conditional run (pairs of one family)")
+            ref = ProceduralStream(cfg.seed + 3, cfg.gcfg.resolution, cfg.families, cfg.supersample)
+            self.diversity = family_diversity(ref, cfg.diversity_samples, cfg.diversity_pool).to(device)
         self.encoder = None
         if cfg.recon_weight > 0:
             self.encoder = Encoder(replace(cfg.dcfg, resolution=cfg.gcfg.resolution, n_classes=0),
@@ -334,6 +352,8 @@ class Trainer:
 
         if self.encoder is not None:
             self._recon_step(real, real_c, logs)
+        if self.diversity is not None and self.step_count % max(1, cfg.diversity_every) == 0:
+            self._diversity_step(logs)
 
         if cfg.g_reg_every > 0 and cfg.path_weight > 0 and self.step_count % cfg.g_reg_every == 0:
             pb = max(1, b // cfg.path_batch_shrink)
@@ -391,6 +411,26 @@ class Trainer:
         self.encoder_images += n
         logs.update(recon_l1=l1.item(), recon_latent=prior.item())
 
+    def _diversity_step(self, logs: dict[str, float]) -> None:
+        """The diversity term (`diversity.py`): its own backward and optimiser step on G."""
+        cfg, g = self.cfg, self.g
+        assert self.diversity is not None
+        p = cfg.diversity_pairs
+        c = self.fake_classes(p)
+        z = torch.randn(2 * p, g.style_dim, device=self.device)
+        # One noise per pair: the distance must come from the styles, not from the noise maps.
+        noises = [torch.randn(p, *s[1:], device=self.device).repeat(2, 1, 1, 1) for s in g.noise_shapes]
+        with self._autocast():
+            w = g.mapping(z, torch.cat([c, c]))
+            img = g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float()
+        dist = pair_distance(img[:p], img[p:], cfg.diversity_pool)
+        shortfall = diversity_shortfall(dist, c, self.diversity)
+        g.zero_grad(set_to_none=True)
+        (cfg.diversity_weight * shortfall).backward()
+        self.g_opt.step()
+        logs.update(diversity_shortfall=shortfall.item(),
+                    diversity_ratio=(dist / self.diversity[c]).mean().item())
+
     # -- state ----------------------------------------------------------------------------
     def training_meta(self) -> dict[str, Any]:
         return {
@@ -409,6 +449,9 @@ class Trainer:
             **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
             **({"family_weights": self.cfg.family_weights} if self.cfg.family_weights else {}),
             **({"spectrum_weight": self.cfg.spectrum_weight} if self.cfg.spectrum_weight else {}),
+            **({"diversity": {"weight": self.cfg.diversity_weight, "pairs": self.cfg.diversity_pairs,
+                              "every": self.cfg.diversity_every, "pool": self.cfg.diversity_pool}}
+               if self.cfg.diversity_weight else {}),
             **({"reconstruction": {"weight": self.cfg.recon_weight, "latent": self.cfg.recon_latent,
                                    "encoder_images": self.encoder_images}} if self.encoder is not None else {}),
             **feature_gate_meta(asdict(self.cfg)),

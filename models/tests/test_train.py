@@ -307,6 +307,8 @@ def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
     # A generator of 4 images has not learned the families' layouts: its spectra are further from
     # the data's than a second procedural set is.
     assert sum(v["spectrum"] > v["spectrum_floor"] > 0 for v in pf["families"].values()) >= 12
+    assert all(set(v["diversity"]) == {"albedo", "normal", "rough_spec"} and
+               all(np.isfinite(x) and x >= 0 for x in v["diversity"].values()) for v in pf["families"].values())
     assert (out / "samples_by_family.png").exists() and "Per family" in (out / "report.md").read_text()
 
 
