@@ -220,6 +220,11 @@ class Trainer:
             if want == "cuda" and device.type != "cuda":
                 raise RuntimeError("config asks for CUDA but torch.cuda.is_available() is False")
         self.device = device
+        if cfg.bf16 and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            # Emulated bf16 is not a little slower: on a 2-core AMD EPYC (AVX2 only) a 64 px step took
+            # minutes instead of 6 s in fp32. The config stays as asked (a resume must match it).
+            print(f"[train] warning: this CPU has no bf16 units (torch: {torch.backends.cpu.get_cpu_capability()}); "
+                  "bf16 autocast is emulated and far slower than fp32: set \"bf16\": false", flush=True)
         torch.manual_seed(cfg.seed)
         self.g = Generator(cfg.gcfg).to(device)
         self.d = Discriminator(cfg.dcfg).to(device)
