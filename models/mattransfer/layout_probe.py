@@ -1,0 +1,96 @@
+"""Can the generator draw a family's layouts at all? Project procedural maps into its latent space.
+
+    python -m mattransfer.layout_probe --checkpoint checkpoints/cpu64.pt --families bricks tiles
+
+For each family, `n` procedural maps are fitted by Adam on one w (W) and on one w per layer (W+),
+from the family's mean w, with the noise maps at zero, on the L1 at the best offset and
+orientation (`align_to`, as the reconstruction term). The generator's weights stay fixed. If even
+W+ does not reach a running bond, no mapping network or sampling trick will draw one: the
+synthesis weights are what must learn it. Writes `layout_probe.json` and `layout_probe.png`
+(each map, its W fit, its W+ fit: albedo, roughness, render).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .encoder import align_to
+from .generator import Generator
+from .procedural import ProceduralStream
+
+
+def project(g: Generator, x: torch.Tensor, cls: int, plus: bool, steps: int, lr: float = 0.02,
+            seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """Fit maps x [N, 9, R, R] in W (plus=False) or W+; returns (fit, x aligned to it, final L1)."""
+    gen = torch.Generator().manual_seed(seed)
+    n = x.shape[0]
+    with torch.no_grad():
+        z = torch.randn(1000, g.style_dim, generator=gen)
+        c = torch.full((1000,), cls) if g.cfg.n_classes else None
+        mean = g.mapping(z, c).mean(0)
+    w = (mean[None, None].repeat(n, g.n_latent, 1) if plus else mean[None].repeat(n, 1)).clone().requires_grad_(True)
+    noises = [torch.zeros(n, *s[1:]) for s in g.noise_shapes]
+    opt = torch.optim.Adam([w], lr=lr)
+    for _ in range(steps):
+        y = g.synthesize(w if plus else w[:, None].expand(-1, g.n_latent, -1), noises)
+        loss = (y - align_to(x, y.detach())).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        y = g.synthesize(w if plus else w[:, None].expand(-1, g.n_latent, -1), noises)
+        target = align_to(x, y)
+    return y, target, float((y - target).abs().mean())
+
+
+def probe(g: Generator, families: list[str], n: int, steps: int, seed: int = 4242) -> tuple[dict[str, Any], list]:
+    for p in g.parameters():
+        p.requires_grad_(False)
+    out: dict[str, Any] = {"n": n, "steps": steps, "families": {}}
+    rows = []
+    for fam in families:
+        cls = g.cfg.classes.index(fam) if g.cfg.n_classes else 0
+        x = torch.from_numpy(ProceduralStream(seed, g.cfg.resolution, [fam]).next(n))
+        fit_w, tgt, l1_w = project(g, x, cls, plus=False, steps=steps)
+        fit_p, _, l1_p = project(g, x, cls, plus=True, steps=steps)
+        out["families"][fam] = {"w": l1_w, "w_plus": l1_p}
+        print(f"[layout_probe] {fam}: L1 after {steps} steps, W {l1_w:.4f}, W+ {l1_p:.4f}", flush=True)
+        rows.append((fam, tgt, fit_w, align_to(fit_p, tgt)))
+    return out, rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    from .procedural.preview import material_row, sheet
+    from .report import load_generator
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--families", nargs="+", default=["bricks", "tiles", "fabric", "marble"])
+    ap.add_argument("--n", type=int, default=3, help="procedural maps per family")
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", default=None, help="folder (default: runs/layout_probe/<checkpoint name>)")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    g, _ = load_generator(Path(a.checkpoint))
+    result, rows = probe(g, a.families, a.n, a.steps)
+    out = Path(a.out) if a.out else Path(__file__).resolve().parents[1] / "runs" / "layout_probe" / Path(a.checkpoint).stem
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "layout_probe.json").write_text(json.dumps({"checkpoint": str(a.checkpoint), **result}, indent=2))
+    picks = (0, 2, 4)  # albedo, roughness, render
+    sheet_rows = []
+    for fam, tgt, fit_w, fit_p in rows:
+        for i in range(tgt.shape[0]):
+            for label, m in ((f"{fam} map", tgt[i]), ("W fit", fit_w[i]), ("W+ fit", fit_p[i])):
+                row = material_row(m.numpy(), tile_preview=False)
+                sheet_rows.append((label, [row[j] for j in picks]))
+    sheet(sheet_rows, str(out / "layout_probe.png"), header=["albedo", "roughness", "render"], label_width=64)
+    print(f"[layout_probe] wrote {out}/layout_probe.json and layout_probe.png")
+
+
+if __name__ == "__main__":
+    main()
