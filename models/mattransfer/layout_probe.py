@@ -8,6 +8,14 @@ orientation (`align_to`, as the reconstruction term). The generator's weights st
 W+ does not reach a running bond, no mapping network or sampling trick will draw one: the
 synthesis weights are what must learn it. Writes `layout_probe.json` and `layout_probe.png`
 (each map, its W fit, its W+ fit: albedo, roughness, render).
+
+    python -m mattransfer.layout_probe --checkpoint checkpoints/cpu64.pt --families bricks \
+        --train-synthesis 1500 --n 32
+
+asks the next question: can the synthesis weights learn it? A copy of G's synthesis network is
+trained together with free codes for the `n` maps (GLO: Bojanowski et al. 2018), on the same L1,
+8 maps per step, no discriminator. Measured on the 473k prior (thirteenth session): after 300
+steps the bricks had courses without joints, after 1500 their running bonds were drawn (L1 0.048).
 """
 from __future__ import annotations
 
@@ -47,6 +55,56 @@ def project(g: Generator, x: torch.Tensor, cls: int, plus: bool, steps: int, lr:
     return y, target, float((y - target).abs().mean())
 
 
+def fit_synthesis(g: Generator, x: torch.Tensor, cls: int, plus: bool, steps: int, batch: int = 8,
+                  lr: float = 0.002, code_lr: float = 0.01, seed: int = 0,
+                  log_every: int = 100) -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, float]]]:
+    """Train a copy of G's synthesis weights and one code per map (W or W+) to redraw x
+    [N, 9, R, R] (noise random, as in training). Returns (fits, x aligned to them, [(step, L1 of all maps)])."""
+    import copy
+
+    torch.manual_seed(seed)
+    g = copy.deepcopy(g).train()
+    n = x.shape[0]
+    with torch.no_grad():
+        z = torch.randn(1000, g.style_dim)
+        mean = g.mapping(z, torch.full((1000,), cls) if g.cfg.n_classes else None).mean(0)
+    codes = (mean[None, None].repeat(n, g.n_latent, 1) if plus else mean[None].repeat(n, 1)).clone().requires_grad_(True)
+    synthesis = []
+    for name, p in g.named_parameters():
+        train = not name.startswith(("style.", "embed.", "class_offset"))
+        p.requires_grad_(train)
+        if train:
+            synthesis.append(p)
+    opt_g = torch.optim.Adam(synthesis, lr=lr, betas=(0.0, 0.99))  # the trainer's G betas
+    opt_c = torch.optim.Adam([codes], lr=code_lr)
+
+    def draw(idx: torch.Tensor) -> torch.Tensor:
+        c = codes[idx]
+        return g.synthesize(c if plus else c[:, None].expand(-1, g.n_latent, -1))
+
+    def full_l1() -> float:
+        with torch.no_grad():
+            y = draw(torch.arange(n))
+            return float((y - align_to(x, y)).abs().mean())
+
+    curve = [(0, full_l1())]
+    for step in range(1, steps + 1):
+        idx = torch.randperm(n)[:batch]
+        y = draw(idx)
+        loss = (y - align_to(x[idx], y.detach())).abs().mean()
+        opt_g.zero_grad(set_to_none=True)
+        opt_c.zero_grad(set_to_none=True)
+        loss.backward()
+        opt_g.step()
+        opt_c.step()
+        if step % log_every == 0 or step == steps:
+            curve.append((step, full_l1()))
+            print(f"[layout_probe] synthesis fit step {step}: L1 {curve[-1][1]:.4f}", flush=True)
+    with torch.no_grad():
+        y = draw(torch.arange(n))
+    return y, align_to(x, y), curve
+
+
 def probe(g: Generator, families: list[str], n: int, steps: int, seed: int = 4242) -> tuple[dict[str, Any], list]:
     for p in g.parameters():
         p.requires_grad_(False)
@@ -72,14 +130,20 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--families", nargs="+", default=["bricks", "tiles", "fabric", "marble"])
     ap.add_argument("--n", type=int, default=3, help="procedural maps per family")
     ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--train-synthesis", type=int, default=0, metavar="STEPS",
+                    help="instead: train the synthesis weights with free codes (GLO) for STEPS steps")
+    ap.add_argument("--codes", choices=["w", "w_plus"], default="w_plus", help="codes of --train-synthesis")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", default=None, help="folder (default: runs/layout_probe/<checkpoint name>)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     g, _ = load_generator(Path(a.checkpoint))
-    result, rows = probe(g, a.families, a.n, a.steps)
     out = Path(a.out) if a.out else Path(__file__).resolve().parents[1] / "runs" / "layout_probe" / Path(a.checkpoint).stem
     out.mkdir(parents=True, exist_ok=True)
+    if a.train_synthesis:
+        synthesis_fit(g, a, out)
+        return
+    result, rows = probe(g, a.families, a.n, a.steps)
     (out / "layout_probe.json").write_text(json.dumps({"checkpoint": str(a.checkpoint), **result}, indent=2))
     picks = (0, 2, 4)  # albedo, roughness, render
     sheet_rows = []
@@ -90,6 +154,26 @@ def main(argv: list[str] | None = None) -> None:
                 sheet_rows.append((label, [row[j] for j in picks]))
     sheet(sheet_rows, str(out / "layout_probe.png"), header=["albedo", "roughness", "render"], label_width=64)
     print(f"[layout_probe] wrote {out}/layout_probe.json and layout_probe.png")
+
+
+def synthesis_fit(g: Generator, a: argparse.Namespace, out: Path) -> None:
+    from .procedural.preview import material_row, sheet
+
+    result: dict[str, Any] = {"checkpoint": str(a.checkpoint), "n": a.n, "steps": a.train_synthesis,
+                              "codes": a.codes, "families": {}}
+    rows = []
+    for fam in a.families:
+        cls = g.cfg.classes.index(fam) if g.cfg.n_classes else 0
+        x = torch.from_numpy(ProceduralStream(4242, g.cfg.resolution, [fam]).next(a.n))
+        fit, tgt, curve = fit_synthesis(g, x, cls, a.codes == "w_plus", a.train_synthesis)
+        result["families"][fam] = {"curve": curve, "l1": curve[-1][1]}
+        for i in range(min(6, a.n)):
+            for label, m in ((f"{fam} map", tgt[i]), ("fit", fit[i])):
+                row = material_row(m.numpy(), tile_preview=False)
+                rows.append((label, [row[j] for j in (0, 1, 2, 4)]))
+    (out / "synthesis_fit.json").write_text(json.dumps(result, indent=2))
+    sheet(rows, str(out / "synthesis_fit.png"), header=["albedo", "normal", "roughness", "render"], label_width=64)
+    print(f"[layout_probe] wrote {out}/synthesis_fit.json and synthesis_fit.png")
 
 
 if __name__ == "__main__":

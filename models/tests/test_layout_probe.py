@@ -38,3 +38,23 @@ def test_cli_writes_table_and_sheet(tmp_path):
     assert set(r["families"]) == {"bricks", "tiles"}
     assert all(v["w"] > 0 and v["w_plus"] > 0 for v in r["families"].values())
     assert (out / "layout_probe.png").exists()
+
+
+def test_synthesis_fit_lowers_the_l1_and_leaves_the_generator_alone(tmp_path):
+    cfg = tiny_config(tmp_path, conditional=True)
+    g = Trainer(cfg).g
+    before = {k: v.clone() for k, v in g.state_dict().items()}
+    from mattransfer.procedural import ProceduralStream
+
+    x = torch.from_numpy(ProceduralStream(0, 16, ["bricks"], supersample=1).next(4))
+    fit, tgt, curve = layout_probe.fit_synthesis(g, x, 0, plus=True, steps=30, batch=4, log_every=30)
+    assert fit.shape == tgt.shape == x.shape
+    assert curve[-1][1] < 0.8 * curve[0][1]
+    assert all(torch.equal(before[k], v) for k, v in g.state_dict().items())
+    export = tmp_path / "g.pt"
+    Run(cfg).run(max_images=4)
+    export_generator(tmp_path / "run", export)
+    layout_probe.main(["--checkpoint", str(export), "--families", "tiles", "--n", "2", "--train-synthesis", "2",
+                       "--codes", "w", "--threads", "1", "--out", str(tmp_path / "fit")])
+    r = json.loads((tmp_path / "fit" / "synthesis_fit.json").read_text())
+    assert r["codes"] == "w" and r["families"]["tiles"]["l1"] > 0
