@@ -100,6 +100,12 @@ class TrainConfig:
     recon_latent: float = 0.01
     recon_batch: int | None = None  # data tiles per step for the term; default batch // 2
     recon_warmup_images: int = 0
+    # False: a reconstruction-only phase (needs recon_weight > 0): no D, no adversarial loss, no
+    # path-length regularisation; each step trains E and G's synthesis on `recon_batch` tiles. A
+    # GLO fit (`layout_probe --train-synthesis`) showed the 473k prior's synthesis weights learn the
+    # bricks' running bond in ~1500 such steps, which the adversarial signal had not taught them in
+    # 470k images; the phase costs a tenth of a GAN step.
+    adversarial: bool = True
     # Layout diversity (`diversity.py`, conditional runs): every `diversity_every` steps, pairs of
     # fakes of one family (two z, shared noise) are pushed apart until their aligned, pooled
     # distance reaches the data's mean for that family (from `diversity_samples` procedural pairs
@@ -262,6 +268,8 @@ class Trainer:
                 raise ValueError("diversity_weight needs a conditional run (pairs of one family)")
             ref = ProceduralStream(cfg.seed + 3, cfg.gcfg.resolution, cfg.families, cfg.supersample)
             self.diversity = family_diversity(ref, cfg.diversity_samples, cfg.diversity_pool).to(device)
+        if not cfg.adversarial and cfg.recon_weight <= 0:
+            raise ValueError("adversarial: false trains the reconstruction only; it needs recon_weight > 0")
         self.encoder = None
         if cfg.recon_weight > 0:
             self.encoder = Encoder(replace(cfg.dcfg, resolution=cfg.gcfg.resolution, n_classes=0),
@@ -299,6 +307,9 @@ class Trainer:
         b, crop = cfg.batch, cfg.crop_size
         real, real_c = self.real_batch()
         logs: dict[str, float] = {}
+        if not cfg.adversarial:
+            self._recon_step(real, real_c, logs)
+            return self._finish_step(logs)
 
         # Discriminator.
         requires_grad(g, False)
@@ -376,11 +387,15 @@ class Trainer:
             self.mean_path_length = mean_pl.detach()
             logs.update(path_penalty=penalty.item(), path_length=lengths.mean().item())
 
+        return self._finish_step(logs)
+
+    def _finish_step(self, logs: dict[str, float]) -> dict[str, float]:
+        """EMA of G and the counters (a step counts its batch of data images)."""
+        cfg, b = self.cfg, self.cfg.batch
         ema_nimg = cfg.ema_kimg * 1000.0
         if cfg.ema_rampup is not None:
             ema_nimg = min(ema_nimg, (self.images + b) * cfg.ema_rampup)
-        ema_update(self.g_ema, g, 0.5 ** (b / max(ema_nimg, 1e-8)))
-
+        ema_update(self.g_ema, self.g, 0.5 ** (b / max(ema_nimg, 1e-8)))
         self.step_count += 1
         self.images += b
         self.last = logs
@@ -459,6 +474,7 @@ class Trainer:
                if self.cfg.diversity_weight else {}),
             **({"reconstruction": {"weight": self.cfg.recon_weight, "latent": self.cfg.recon_latent,
                                    "encoder_images": self.encoder_images}} if self.encoder is not None else {}),
+            **({"adversarial": False} if not self.cfg.adversarial else {}),
             **feature_gate_meta(asdict(self.cfg)),
         }
 

@@ -121,3 +121,16 @@ def test_report_of_a_reconstruction_run_measures_every_family(tmp_path):
     rc = json.loads((out / "report.json").read_text())["reconstruction"]
     assert len(rc["families"]) == 14 and all(0 < v < 2 for v in rc["families"].values())
     assert (out / "reconstructions.png").exists() and "Reconstruction" in (out / "report.md").read_text()
+
+
+def test_reconstruction_only_phase_trains_e_and_g_and_leaves_d(tmp_path):
+    t = Trainer(tiny_config(tmp_path, recon_weight=1.0, adversarial=False, recon_batch=4))
+    d_before = {k: v.clone() for k, v in t.d.state_dict().items()}
+    g_before = [p.detach().clone() for p in t.g.parameters()]
+    logs = t.step()
+    assert set(logs) == {"recon_l1", "recon_latent"} and t.images == 4 and t.step_count == 1
+    assert all(torch.equal(d_before[k], v) for k, v in t.d.state_dict().items())
+    assert any(not torch.equal(a, b) for a, b in zip(g_before, t.g.parameters()))
+    assert t.training_meta()["adversarial"] is False
+    with pytest.raises(ValueError, match="recon_weight"):
+        Trainer(tiny_config(tmp_path, adversarial=False))
