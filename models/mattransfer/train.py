@@ -102,9 +102,10 @@ class TrainConfig:
     recon_warmup_images: int = 0
     # False: a reconstruction-only phase (needs recon_weight > 0): no D, no adversarial loss, no
     # path-length regularisation; each step trains E and G's synthesis on `recon_batch` tiles. A
-    # GLO fit (`layout_probe --train-synthesis`) showed the 473k prior's synthesis weights learn the
-    # bricks' running bond in ~1500 such steps, which the adversarial signal had not taught them in
-    # 470k images; the phase costs a tenth of a GAN step.
+    # GLO fit (`layout_probe --train-synthesis`: free codes per tile) showed the 473k prior's
+    # synthesis weights learn the bricks' running bond in ~1500 steps of reconstruction alone,
+    # which 470k images of adversarial training had not taught them; this asks the same through
+    # the encoder, at about a fifth of a GAN step's time.
     adversarial: bool = True
     # Layout diversity (`diversity.py`, conditional runs): every `diversity_every` steps, pairs of
     # fakes of one family (two z, shared noise) are pushed apart until their aligned, pooled
