@@ -10,9 +10,9 @@ import torch
 from mattransfer.diversity import diversity_shortfall, family_diversity, pair_distance
 from mattransfer.procedural import ProceduralStream, sample
 from mattransfer.procedural.maps import augment
-from mattransfer.train import Run, Trainer
+from mattransfer.train import Trainer
 
-from test_train import one_thread, params_equal, tiny_config  # noqa: F401 (one_thread: autouse fixture)
+from test_train import one_thread, params_equal, run_and_resume, tiny_config  # noqa: F401 (one_thread: autouse fixture)
 
 
 def test_pair_distance_forgives_symmetries_and_shifts_only():
@@ -49,18 +49,10 @@ def test_one_layout_for_every_z_is_short_by_all_of_the_data_diversity():
 
 def test_diversity_run_logs_records_and_resumes_exactly(tmp_path):
     cfg = tiny_config(tmp_path, conditional=True, diversity_weight=1.0, diversity_pairs=2, diversity_samples=2)
-    a = Run(cfg)
-    a.dir.mkdir(parents=True)
-    logs = a.trainer.step()
+    a, b = run_and_resume(cfg, before=1)
+    logs = a.trainer.last
     assert 0 < logs["diversity_shortfall"] <= 1 and logs["diversity_ratio"] > 0
     assert a.trainer.training_meta()["diversity"]["weight"] == 1.0
-    a.save()
-    for _ in range(2):
-        a.trainer.step()
-    b = Run(cfg)
-    assert b.resume_if_possible()
-    for _ in range(2):
-        b.trainer.step()
     assert params_equal(a.trainer.g, b.trainer.g)
     with pytest.raises(ValueError, match="conditional"):
         Trainer(tiny_config(tmp_path, diversity_weight=1.0))

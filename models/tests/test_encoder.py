@@ -12,7 +12,7 @@ from mattransfer.procedural import sample
 from mattransfer.procedural.maps import augment
 from mattransfer.train import Run, Trainer, export_generator
 
-from test_train import one_thread, params_equal, tiny_config  # noqa: F401 (one_thread: autouse fixture)
+from test_train import one_thread, params_equal, run_and_resume, tiny_config  # noqa: F401 (one_thread: autouse fixture)
 
 
 def test_d4_maps_are_the_data_augmentations():
@@ -85,18 +85,7 @@ def test_reconstruction_lowers_its_l1_on_one_batch(tmp_path):
 
 
 def test_reconstruction_run_resumes_exactly_and_exports_the_encoder(tmp_path):
-    cfg = tiny_config(tmp_path, recon_weight=1.0)
-    a = Run(cfg)
-    a.dir.mkdir(parents=True)
-    for _ in range(2):
-        a.trainer.step()
-    a.save()
-    for _ in range(2):
-        a.trainer.step()
-    b = Run(cfg)
-    assert b.resume_if_possible()
-    for _ in range(2):
-        b.trainer.step()
+    a, b = run_and_resume(tiny_config(tmp_path, recon_weight=1.0))
     assert params_equal(a.trainer.encoder, b.trainer.encoder) and params_equal(a.trainer.g, b.trainer.g)
     b.save()
     meta = export_generator(b.dir, tmp_path / "export.pt")

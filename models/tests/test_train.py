@@ -32,6 +32,23 @@ def params_equal(a: torch.nn.Module, b: torch.nn.Module) -> bool:
     return all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
 
 
+def run_and_resume(cfg: TrainConfig, before: int = 2, after: int = 2) -> tuple["Run", "Run"]:
+    """Run a: `before` steps, a checkpoint, `after` more. Run b: resumed from that checkpoint,
+    the same `after` steps. An exact resume leaves a and b equal."""
+    a = Run(cfg)
+    a.dir.mkdir(parents=True)
+    for _ in range(before):
+        a.trainer.step()
+    a.save()
+    for _ in range(after):
+        a.trainer.step()
+    b = Run(cfg)
+    assert b.resume_if_possible()
+    for _ in range(after):
+        b.trainer.step()
+    return a, b
+
+
 @pytest.fixture(autouse=True)
 def one_thread():
     n = torch.get_num_threads()
