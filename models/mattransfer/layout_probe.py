@@ -14,8 +14,9 @@ synthesis weights are what must learn it. Writes `layout_probe.json` and `layout
 
 asks the next question: can the synthesis weights learn it? A copy of G's synthesis network is
 trained together with free codes for the `n` maps (GLO: Bojanowski et al. 2018), on the same L1,
-8 maps per step, no discriminator. Measured on the 473k prior (thirteenth session): after 300
-steps the bricks had courses without joints, after 1500 their running bonds were drawn (L1 0.048).
+8 maps per step, no discriminator. Measured on the 473k prior's G (thirteenth session, a scratch
+version of this fit): after 300 steps the bricks had courses without joints, after 1500 their
+running bonds were drawn (L1 0.048 with W+ codes, 0.052 with one w per tile).
 """
 from __future__ import annotations
 
