@@ -60,49 +60,23 @@ def fit_synthesis(g: Generator, x: torch.Tensor, cls: int, plus: bool, steps: in
                   lr: float = 0.002, code_lr: float = 0.01, seed: int = 0,
                   log_every: int = 100) -> tuple[torch.Tensor, torch.Tensor, list[tuple[int, float]]]:
     """Train a copy of G's synthesis weights and one code per map (W or W+) to redraw x
-    [N, 9, R, R] (noise random, as in training). Returns (fits, x aligned to them, [(step, L1 of all maps)])."""
-    import copy
+    [N, 9, R, R] of class `cls` (`glo.SynthesisFit`; noise random in training, zero when measured).
+    Returns (fits, x aligned to them, [(step, L1 of all maps)]); G itself is left as it was."""
+    from .glo import SynthesisFit
 
     torch.manual_seed(seed)
-    g = copy.deepcopy(g).train()
     n = x.shape[0]
-    with torch.no_grad():
-        z = torch.randn(1000, g.style_dim)
-        mean = g.mapping(z, torch.full((1000,), cls) if g.cfg.n_classes else None).mean(0)
-    codes = (mean[None, None].repeat(n, g.n_latent, 1) if plus else mean[None].repeat(n, 1)).clone().requires_grad_(True)
-    synthesis = []
-    for name, p in g.named_parameters():
-        train = not name.startswith(("style.", "embed.", "class_offset"))
-        p.requires_grad_(train)
-        if train:
-            synthesis.append(p)
-    opt_g = torch.optim.Adam(synthesis, lr=lr, betas=(0.0, 0.99))  # the trainer's G betas
-    opt_c = torch.optim.Adam([codes], lr=code_lr)
-
-    def draw(idx: torch.Tensor) -> torch.Tensor:
-        c = codes[idx]
-        return g.synthesize(c if plus else c[:, None].expand(-1, g.n_latent, -1))
-
-    def full_l1() -> float:
-        with torch.no_grad():
-            y = draw(torch.arange(n))
-            return float((y - align_to(x, y)).abs().mean())
-
-    curve = [(0, full_l1())]
+    c = torch.full((n,), cls) if g.cfg.n_classes else None
+    fit = SynthesisFit(g, x, c, plus, lr=lr, code_lr=code_lr, seed=seed)
+    every = torch.arange(n)
+    curve = [(0, fit.l1(every))]
     for step in range(1, steps + 1):
-        idx = torch.randperm(n)[:batch]
-        y = draw(idx)
-        loss = (y - align_to(x[idx], y.detach())).abs().mean()
-        opt_g.zero_grad(set_to_none=True)
-        opt_c.zero_grad(set_to_none=True)
-        loss.backward()
-        opt_g.step()
-        opt_c.step()
+        fit.step(torch.randperm(n)[:batch])
         if step % log_every == 0 or step == steps:
-            curve.append((step, full_l1()))
+            curve.append((step, fit.l1(every)))
             print(f"[layout_probe] synthesis fit step {step}: L1 {curve[-1][1]:.4f}", flush=True)
     with torch.no_grad():
-        y = draw(torch.arange(n))
+        y = fit.draw(every, [torch.zeros(n, *s[1:]) for s in g.noise_shapes])
     return y, align_to(x, y), curve
 
 

@@ -1,0 +1,300 @@
+"""GLO training of the synthesis network: free codes for a fixed procedural set, no discriminator.
+
+    python -m mattransfer.glo --config configs/glo_cpu64.json                 # start or resume
+    python -m mattransfer.glo --config configs/glo_cpu64.json --max-minutes 60
+    python -m mattransfer.glo export --run runs/glo64 --out runs/glo64/export.pt
+
+Why (thirteenth session, `layout_probe`): the 473k prior's synthesis network could not draw a
+running bond from any w or W+, 470k images of adversarial training had not taught it one, and an
+encoder-driven reconstruction phase did not either, but a copy of the synthesis network trained
+with one free code per tile (Bojanowski et al. 2018, "Optimizing the latent space of generative
+networks") drew the bonds of 32 brick tiles within 1500 steps. This is that fit as a resumable run
+over a set of every family: `per_family` procedural tiles per family, drawn once from `seed` (so a
+restart redraws the same set instead of storing it), one code per tile started at its family's
+mean w, the L1 at the best offset and orientation (`encoder.align_to`), `batch` tiles per step.
+The mapping network is untouched: fitting the sampling path to the learned codes is the next step.
+
+A run lives in runs/<name>/: checkpoint.pt (G, the codes, both optimisers, RNG, step: an exact
+resume), log.jsonl, sheets/step_*.png (tiles and their fits, two per family). `export` writes a
+generator checkpoint (`g_ema` = the fitted G, so the report, `layout_probe` and `--init-generator`
+read it) with the codes and their families added (`glo_codes`, `glo_classes`).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .encoder import align_to
+from .generator import Generator
+from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
+
+MODELS = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class GloConfig:
+    name: str = "glo"
+    init: str = "checkpoints/cpu64.pt"  # generator to start from (its G when it has one, else g_ema)
+    families: list[str] | None = None  # default: the generator's classes (all families)
+    per_family: int = 128
+    codes: str = "w"  # "w": one w per tile (what sampling draws) | "w_plus": one per layer
+    batch: int = 8
+    lr: float = 0.002
+    betas: tuple[float, float] = (0.0, 0.99)  # the GAN trainer's G betas
+    code_lr: float = 0.01
+    seed: int = 0
+    supersample: int = 2
+    threads: int = 2
+    checkpoint_every_minutes: float = 5.0
+    sheet_every_steps: int = 250
+    log_every_steps: int = 25
+    run_dir: str | None = None
+    description: str = field(default="", repr=False)
+
+    @staticmethod
+    def load(path: str | Path) -> "GloConfig":
+        raw = json.loads(Path(path).read_text())
+        if "betas" in raw:
+            raw["betas"] = tuple(raw["betas"])
+        return GloConfig(**raw)
+
+    def path(self) -> Path:
+        return Path(self.run_dir) if self.run_dir else MODELS / "runs" / self.name
+
+
+class SynthesisFit:
+    """A copy of G whose synthesis weights and per-tile codes are fitted to tiles x [N, 9, R, R]
+    with classes c [N] (None: unconditional); `step(idx)` is one Adam step on tiles idx."""
+
+    def __init__(self, g: Generator, x: Tensor, c: Tensor | None, plus: bool, lr: float = 0.002,
+                 betas: tuple[float, float] = (0.0, 0.99), code_lr: float = 0.01, seed: int = 0) -> None:
+        self.g = copy.deepcopy(g).train()
+        self.x, self.c, self.plus = x, c, plus
+        gen = torch.Generator().manual_seed(seed)
+        with torch.no_grad():
+            z = torch.randn(1000, g.style_dim, generator=gen)
+            k = max(1, g.cfg.n_classes)
+            means = torch.stack([self.g.mapping(z, torch.full((1000,), i) if g.cfg.n_classes else None).mean(0)
+                                 for i in range(k)])
+        w = means[c if c is not None else torch.zeros(x.shape[0], dtype=torch.long)]
+        self.codes = (w[:, None].repeat(1, g.n_latent, 1) if plus else w).clone().requires_grad_(True)
+        synthesis = []
+        for name, p in self.g.named_parameters():
+            train = not name.startswith(("style.", "embed.", "class_offset"))
+            p.requires_grad_(train)
+            if train:
+                synthesis.append(p)
+        self.opt_g = torch.optim.Adam(synthesis, lr=lr, betas=betas)
+        self.opt_c = torch.optim.Adam([self.codes], lr=code_lr)
+
+    def draw(self, idx: Tensor, noises: list[Tensor] | None = None) -> Tensor:
+        code = self.codes[idx]
+        return self.g.synthesize(code if self.plus else code[:, None].expand(-1, self.g.n_latent, -1), noises)
+
+    def step(self, idx: Tensor) -> float:
+        y = self.draw(idx)
+        loss = (y - align_to(self.x[idx], y.detach())).abs().mean()
+        self.opt_g.zero_grad(set_to_none=True)
+        self.opt_c.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_g.step()
+        self.opt_c.step()
+        return float(loss)
+
+    @torch.no_grad()
+    def l1(self, idx: Tensor, batch: int = 64) -> float:
+        """Mean L1 of tiles idx and their fits (noise at zero: the fit's own layout)."""
+        total = 0.0
+        for i in range(0, len(idx), batch):
+            part = idx[i:i + batch]
+            y = self.draw(part, [torch.zeros(len(part), *s[1:]) for s in self.g.noise_shapes])
+            total += float((y - align_to(self.x[part], y)).abs().mean()) * len(part)
+        return total / max(1, len(idx))
+
+
+def glo_set(families: list[str], per_family: int, res: int, seed: int, supersample: int,
+            classes: list[str]) -> tuple[Tensor, Tensor]:
+    """The fixed set: `per_family` tiles of each family (augmented like the training data), and
+    their class indices in the generator's `classes`."""
+    maps, labels = [], []
+    for k, fam in enumerate(families):
+        stream = ProceduralStream(seed + 1000 * k, res, [fam], supersample)
+        maps.append(torch.from_numpy(stream.next(per_family)))
+        labels += [classes.index(fam) if classes else 0] * per_family
+    return torch.cat(maps), torch.tensor(labels, dtype=torch.long)
+
+
+class GloRun:
+    def __init__(self, cfg: GloConfig) -> None:
+        from .report import load_generator
+
+        self.cfg = cfg
+        self.dir = cfg.path()
+        torch.manual_seed(cfg.seed)
+        ck = torch.load(MODELS / cfg.init if not Path(cfg.init).is_absolute() else cfg.init,
+                        map_location="cpu", weights_only=False)
+        g, _ = load_generator({**ck, "g_ema": ck.get("g", ck["g_ema"])})
+        self.init_meta = {"file": cfg.init, "images_seen": ck.get("training", {}).get("images_seen")}
+        self.gen_config = ck["config"]
+        families = cfg.families or g.cfg.classes or list(FAMILIES)
+        x, c = glo_set(families, cfg.per_family, g.cfg.resolution, cfg.seed, cfg.supersample, g.cfg.classes)
+        self.families = families
+        self.fit = SynthesisFit(g, x, c if g.cfg.n_classes else None, cfg.codes == "w_plus",
+                                cfg.lr, cfg.betas, cfg.code_lr, cfg.seed)
+        self.step_count = 0
+        self.stop = False
+
+    @property
+    def ckpt_path(self) -> Path:
+        return self.dir / "checkpoint.pt"
+
+    def state_dict(self) -> dict[str, Any]:
+        f = self.fit
+        return {"config": asdict(self.cfg), "g": f.g.state_dict(), "codes": f.codes.detach().clone(),
+                "opt_g": f.opt_g.state_dict(), "opt_c": f.opt_c.state_dict(), "step": self.step_count,
+                "rng": torch.get_rng_state()}
+
+    def resume_if_possible(self) -> bool:
+        if not self.ckpt_path.exists():
+            return False
+        ck = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+        for key in ("init", "families", "per_family", "codes", "seed", "supersample"):
+            if ck["config"].get(key) != asdict(self.cfg).get(key):
+                raise SystemExit(f"{self.ckpt_path}: config key {key!r} differs from the checkpoint; use another run dir")
+        f = self.fit
+        f.g.load_state_dict(ck["g"])
+        with torch.no_grad():
+            f.codes.copy_(ck["codes"])
+        f.opt_g.load_state_dict(ck["opt_g"])
+        f.opt_c.load_state_dict(ck["opt_c"])
+        self.step_count = int(ck["step"])
+        torch.set_rng_state(ck["rng"])
+        return True
+
+    def save(self) -> None:
+        from .train import atomic_save
+
+        atomic_save(self.state_dict(), self.ckpt_path)
+
+    def log(self, rec: dict[str, Any]) -> None:
+        with open(self.dir / "log.jsonl", "a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+
+    def one_step(self) -> float:
+        n = self.fit.x.shape[0]
+        idx = torch.randperm(n)[:self.cfg.batch]
+        self.step_count += 1
+        return self.fit.step(idx)
+
+    def write_sheet(self) -> None:
+        from .procedural.preview import material_row, sheet
+
+        per = self.cfg.per_family
+        idx = torch.tensor([k * per + i for k in range(len(self.families)) for i in range(min(2, per))])
+        with torch.no_grad():
+            y = self.fit.draw(idx, [torch.zeros(len(idx), *s[1:]) for s in self.fit.g.noise_shapes])
+            t = align_to(self.fit.x[idx], y)
+        rows = []
+        for j, i in enumerate(idx.tolist()):
+            fam = self.families[i // per]
+            rows.append((f"{fam}", [material_row(t[j].numpy(), tile_preview=False)[k] for k in (0, 1, 2, 4)]
+                         + [material_row(y[j].numpy(), tile_preview=False)[k] for k in (0, 1, 2, 4)]))
+        path = self.dir / "sheets" / f"step_{self.step_count:07d}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        sheet(rows, str(path), header=["albedo", "normal", "rough", "render"] + ["fit " + h for h in
+                                                                              ("albedo", "normal", "rough", "render")],
+              label_width=56)
+
+    def run(self, max_minutes: float | None = None, max_steps: int | None = None) -> None:
+        cfg = self.cfg
+        self.dir.mkdir(parents=True, exist_ok=True)
+        resumed = self.resume_if_possible()
+        print(f"[glo] run {self.dir} {'resumed at' if resumed else 'new,'} step {self.step_count}; "
+              f"{self.fit.x.shape[0]} tiles of {len(self.families)} families, codes {cfg.codes}", flush=True)
+        self.log({"event": "resume" if resumed else "start", "step": self.step_count, "time": time.time()})
+        start = last_ckpt = time.time()
+        losses: list[float] = []
+        while not self.stop:
+            if max_steps is not None and self.step_count >= max_steps:
+                break
+            if max_minutes is not None and time.time() - start > max_minutes * 60:
+                break
+            loss = self.one_step()
+            if not math.isfinite(loss):
+                raise FloatingPointError(f"non-finite loss at step {self.step_count}")
+            losses.append(loss)
+            if self.step_count % cfg.log_every_steps == 0:
+                self.log({"step": self.step_count, "l1": float(np.mean(losses)), "time": time.time()})
+                print(f"[glo] step {self.step_count} l1 {np.mean(losses):.4f}", flush=True)
+                losses = []
+            if cfg.sheet_every_steps and self.step_count % cfg.sheet_every_steps == 0:
+                self.write_sheet()
+            if time.time() - last_ckpt > cfg.checkpoint_every_minutes * 60:
+                self.save()
+                last_ckpt = time.time()
+        self.save()
+        self.write_sheet()
+        self.log({"event": "stop", "step": self.step_count, "time": time.time()})
+        print(f"[glo] stopped at step {self.step_count}; checkpoint {self.ckpt_path}", flush=True)
+
+    def export(self, out: Path) -> dict[str, Any]:
+        from .train import atomic_save
+
+        f = self.fit
+        meta = {"dataset": DATASET_VERSION, "glo": {"steps": self.step_count, "tiles": int(f.x.shape[0]),
+                                                    "per_family": self.cfg.per_family, "codes": self.cfg.codes,
+                                                    "initialised_from": self.init_meta}}
+        g_state = {k: v.detach().cpu() for k, v in f.g.state_dict().items()}
+        atomic_save({"g_ema": g_state, "g": g_state, "config": self.gen_config, "training": meta,
+                     "glo_codes": f.codes.detach().cpu(), "glo_classes": f.c}, out)
+        return meta
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("command", nargs="?", default="train", choices=["train", "export"])
+    ap.add_argument("--config")
+    ap.add_argument("--run", help="export: the run directory (its config.json is used)")
+    ap.add_argument("--out")
+    ap.add_argument("--max-minutes", type=float)
+    ap.add_argument("--max-steps", type=int)
+    a = ap.parse_args(argv)
+    if a.command == "export":
+        if not (a.run and a.out):
+            raise SystemExit("export needs --run and --out")
+        cfg = GloConfig.load(Path(a.run) / "config.json")
+        cfg.run_dir = a.run
+        r = GloRun(cfg)
+        if not r.resume_if_possible():
+            raise SystemExit(f"{a.run}: no checkpoint.pt")
+        print(f"[glo] wrote {a.out}: {json.dumps(r.export(Path(a.out)))}")
+        return
+    if not a.config:
+        raise SystemExit("train needs --config")
+    cfg = GloConfig.load(a.config)
+    torch.set_num_threads(cfg.threads)
+    r = GloRun(cfg)
+    r.dir.mkdir(parents=True, exist_ok=True)
+    (r.dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+
+    def stop(*_: Any) -> None:
+        r.stop = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    r.run(a.max_minutes, a.max_steps)
+
+
+if __name__ == "__main__":
+    main()
