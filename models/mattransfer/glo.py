@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .encoder import align_to
+from .encoder import align_to, w_stats
 from .generator import Generator
 from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
 
@@ -81,12 +81,7 @@ class SynthesisFit:
                  betas: tuple[float, float] = (0.0, 0.99), code_lr: float = 0.01, seed: int = 0) -> None:
         self.g = copy.deepcopy(g).train()
         self.x, self.c, self.plus = x, c, plus
-        gen = torch.Generator().manual_seed(seed)
-        with torch.no_grad():
-            z = torch.randn(1000, g.style_dim, generator=gen)
-            k = max(1, g.cfg.n_classes)
-            means = torch.stack([self.g.mapping(z, torch.full((1000,), i) if g.cfg.n_classes else None).mean(0)
-                                 for i in range(k)])
+        means = w_stats(g, n_per_class=1000, seed=seed)[0]  # each family's mean w
         w = means[c if c is not None else torch.zeros(x.shape[0], dtype=torch.long)]
         self.codes = (w[:, None].repeat(1, g.n_latent, 1) if plus else w).clone().requires_grad_(True)
         synthesis = []

@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-from .encoder import align_to
+from .encoder import align_to, w_stats
 from .generator import Generator
 from .procedural import ProceduralStream
 
@@ -35,12 +35,8 @@ from .procedural import ProceduralStream
 def project(g: Generator, x: torch.Tensor, cls: int, plus: bool, steps: int, lr: float = 0.02,
             seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, float]:
     """Fit maps x [N, 9, R, R] in W (plus=False) or W+; returns (fit, x aligned to it, final L1)."""
-    gen = torch.Generator().manual_seed(seed)
     n = x.shape[0]
-    with torch.no_grad():
-        z = torch.randn(1000, g.style_dim, generator=gen)
-        c = torch.full((1000,), cls) if g.cfg.n_classes else None
-        mean = g.mapping(z, c).mean(0)
+    mean = w_stats(g, n_per_class=1000, seed=seed)[0][cls if g.cfg.n_classes else 0]
     w = (mean[None, None].repeat(n, g.n_latent, 1) if plus else mean[None].repeat(n, 1)).clone().requires_grad_(True)
     noises = [torch.zeros(n, *s[1:]) for s in g.noise_shapes]
     opt = torch.optim.Adam([w], lr=lr)
