@@ -203,8 +203,9 @@ class GloRun:
         rows = []
         for j, i in enumerate(idx.tolist()):
             fam = self.families[i // per]
-            rows.append((f"{fam}", [material_row(t[j].numpy(), tile_preview=False)[k] for k in (0, 1, 2, 4)]
-                         + [material_row(y[j].numpy(), tile_preview=False)[k] for k in (0, 1, 2, 4)]))
+            # One render per map: material_row draws every column, the sheet keeps four.
+            tile, fit = (material_row(m[j].numpy(), tile_preview=False) for m in (t, y))
+            rows.append((fam, [tile[k] for k in (0, 1, 2, 4)] + [fit[k] for k in (0, 1, 2, 4)]))
         path = self.dir / "sheets" / f"step_{self.step_count:07d}.png"
         path.parent.mkdir(parents=True, exist_ok=True)
         sheet(rows, str(path), header=["albedo", "normal", "rough", "render"] + ["fit " + h for h in
