@@ -12,17 +12,25 @@ networks") drew the bonds of 32 brick tiles within 1500 steps. This is that fit 
 over a set of every family: `per_family` procedural tiles per family, drawn once from `seed` (so a
 restart redraws the same set instead of storing it), one code per tile started at its family's
 mean w, the L1 at the best offset and orientation (`encoder.align_to`), `batch` tiles per step.
-The mapping network is untouched: fitting the sampling path to the learned codes is the next step.
+The mapping network is untouched while the synthesis is fitted.
+
+`export` then fits the sampling path to the learned codes (`fit_mapping`): G's mapping (z, c) -> w
+is trained so that each family's w are distributed as that family's codes (the sliced
+Wasserstein distance in W; no images, so a few minutes), because free codes that only the fit
+knows are not a generator one can sample.
 
 A run lives in runs/<name>/: checkpoint.pt (G, the codes, both optimisers, RNG, step: an exact
 resume), log.jsonl, sheets/step_*.png (tiles and their fits, two per family). `export` writes a
-generator checkpoint (`g_ema` = the fitted G, so the report, `layout_probe` and `--init-generator`
-read it) with the codes and their families added (`glo_codes`, `glo_classes`).
+generator checkpoint (`g_ema` = the fitted G with the fitted mapping, so the report, `layout_probe`
+and `--init-generator` read it; the init's discriminator is carried for an adversarial fine-tune)
+with the codes and their families added (`glo_codes`, `glo_classes`).
 """
 from __future__ import annotations
 
 import argparse
 import copy
+import datetime
+import hashlib
 import json
 import math
 import signal
@@ -118,6 +126,73 @@ class SynthesisFit:
         return total / max(1, len(idx))
 
 
+MAPPING_PREFIXES = ("style.", "embed.", "class_offset")
+
+
+def class_swd(w: Tensor, wc: Tensor, codes: Tensor, cc: Tensor, dirs: Tensor) -> Tensor:
+    """Mean over the classes of the squared sliced Wasserstein distance between the w of class k
+    (rows of w with wc == k) and the codes of class k, along unit directions dirs [D, P]. Each class
+    has r times as many w as codes (r an integer): the 1-D optimal transport then pairs the sorted
+    w with each sorted code repeated r times."""
+    total = w.new_zeros(())
+    ks = torch.unique(cc)
+    for k in ks.tolist():
+        pw = (w[wc == k] @ dirs).sort(0).values
+        pt = (codes[cc == k] @ dirs).sort(0).values
+        r = pw.shape[0] // pt.shape[0]
+        if r * pt.shape[0] != pw.shape[0]:
+            raise ValueError("class_swd: each class needs an integer multiple of its codes' count")
+        total = total + (pw - pt.repeat_interleave(r, 0)).pow(2).mean()
+    return total / len(ks)
+
+
+def fit_mapping(g: Generator, codes: Tensor, classes: Tensor | None, steps: int, lr: float = 0.002,
+                repeats: int = 4, n_dirs: int = 128, seed: int = 0) -> dict[str, Any]:
+    """Trains g's mapping in place so that mapping(z, c), z ~ N(0, I), is distributed as the codes
+    [N, D] of class c (sliced Wasserstein distance, fresh directions and z each step; the synthesis
+    is frozen). Layers with an equalised learning-rate multiplier get lr / multiplier, so that their
+    effective weights move at lr like the class offsets. Returns the distance before and after on
+    fixed directions and z, as a root mean square over the codes' spread along those directions."""
+    if codes.dim() != 2:
+        raise ValueError("fit_mapping: the mapping draws one w per sample; W+ codes cannot be its target")
+    gen = torch.Generator().manual_seed(seed)
+    cc = classes if classes is not None else torch.zeros(codes.shape[0], dtype=torch.long)
+    wc = cc.repeat_interleave(repeats)
+    cond = classes is not None
+    codes = codes.detach()
+    slow, fast = [], []
+    for name, p in g.named_parameters():
+        train = name.startswith(MAPPING_PREFIXES)
+        p.requires_grad_(train)
+        if train:
+            (fast if name.startswith("class_offset") else slow).append(p)
+    opt = torch.optim.Adam([{"params": slow, "lr": lr / g.cfg.lr_mlp}, {"params": fast, "lr": lr}],
+                           betas=(0.9, 0.99))
+
+    def unit(n: int) -> Tensor:
+        d = torch.randn(codes.shape[1], n, generator=gen)
+        return d / d.norm(dim=0, keepdim=True)
+
+    eval_dirs, eval_z = unit(n_dirs), torch.randn(len(wc), codes.shape[1], generator=gen)
+    spread = float((codes @ eval_dirs).var(0).mean())
+
+    def measure() -> float:
+        with torch.no_grad():
+            return math.sqrt(float(class_swd(g.mapping(eval_z, wc if cond else None), wc, codes, cc, eval_dirs)) / spread)
+
+    before = measure()
+    for _ in range(steps):
+        z = torch.randn(len(wc), codes.shape[1], generator=gen)
+        loss = class_swd(g.mapping(z, wc if cond else None), wc, codes, cc, unit(n_dirs))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    for p in g.parameters():
+        p.requires_grad_(True)
+    return {"steps": steps, "lr": lr, "repeats": repeats, "directions": n_dirs,
+            "swd_relative_before": before, "swd_relative_after": measure()}
+
+
 def glo_set(families: list[str], per_family: int, res: int, seed: int, supersample: int,
             classes: list[str]) -> tuple[Tensor, Tensor]:
     """The fixed set: `per_family` tiles of each family (augmented like the training data), and
@@ -140,7 +215,11 @@ class GloRun:
         ck = torch.load(MODELS / cfg.init if not Path(cfg.init).is_absolute() else cfg.init,
                         map_location="cpu", weights_only=False)
         g, _ = load_generator({**ck, "g_ema": ck.get("g", ck["g_ema"])})
-        self.init_meta = {"file": cfg.init, "images_seen": ck.get("training", {}).get("images_seen")}
+        self.init_training = ck.get("training", {})
+        self.init_meta = {"file": cfg.init, "images_seen": self.init_training.get("images_seen"),
+                          "sha256": hashlib.sha256(Path(MODELS / cfg.init).read_bytes()).hexdigest()}
+        # Carried into the export, so that an adversarial fine-tune can start from it (--init-generator).
+        self.init_extra = {k: ck[k] for k in ("d", "discriminator_config", "mean_path_length") if k in ck}
         self.gen_config = ck["config"]
         families = cfg.families or g.cfg.classes or list(FAMILIES)
         x, c = glo_set(families, cfg.per_family, g.cfg.resolution, cfg.seed, cfg.supersample, g.cfg.classes)
@@ -244,16 +323,28 @@ class GloRun:
         self.log({"event": "stop", "step": self.step_count, "time": time.time()})
         print(f"[glo] stopped at step {self.step_count}; checkpoint {self.ckpt_path}", flush=True)
 
-    def export(self, out: Path) -> dict[str, Any]:
+    def export(self, out: Path, mapping_steps: int = 0, mapping_lr: float = 0.002) -> dict[str, Any]:
+        """The generator checkpoint: the fitted G (its mapping first fitted to the codes for
+        `mapping_steps` steps, on a copy: the run is untouched), the init's D, and the meta of
+        both stages; `images_seen` stays the adversarial count of the init."""
         from .train import atomic_save
 
         f = self.fit
-        meta = {"dataset": DATASET_VERSION, "glo": {"steps": self.step_count, "tiles": int(f.x.shape[0]),
-                                                    "per_family": self.cfg.per_family, "codes": self.cfg.codes,
-                                                    "initialised_from": self.init_meta}}
-        g_state = {k: v.detach().cpu() for k, v in f.g.state_dict().items()}
+        g = copy.deepcopy(f.g)
+        init = self.init_training
+        glo_meta = {"steps": self.step_count, "tile_draws": self.step_count * self.cfg.batch,
+                    "tiles": int(f.x.shape[0]), "per_family": self.cfg.per_family, "codes": self.cfg.codes,
+                    "code_lr": self.cfg.code_lr, "run": self.cfg.name}
+        if mapping_steps:
+            glo_meta["mapping_fit"] = fit_mapping(g, f.codes, f.c, mapping_steps, mapping_lr, seed=self.cfg.seed)
+        meta = {"dataset": DATASET_VERSION, "families": init.get("families"),
+                "images_seen": init.get("images_seen"), "steps": init.get("steps"),
+                "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                "run": self.cfg.name, "glo": glo_meta,
+                "initialised_from": {**self.init_meta, "training": init}}
+        g_state = {k: v.detach().cpu() for k, v in g.state_dict().items()}
         atomic_save({"g_ema": g_state, "g": g_state, "config": self.gen_config, "training": meta,
-                     "glo_codes": f.codes.detach().cpu(), "glo_classes": f.c}, out)
+                     **self.init_extra, "glo_codes": f.codes.detach().cpu(), "glo_classes": f.c}, out)
         return meta
 
 
@@ -265,6 +356,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out")
     ap.add_argument("--max-minutes", type=float)
     ap.add_argument("--max-steps", type=int)
+    ap.add_argument("--mapping-steps", type=int, default=3000,
+                    help="export: steps of the mapping fit to the codes (0: the mapping as it was)")
+    ap.add_argument("--mapping-lr", type=float, default=0.002)
     a = ap.parse_args(argv)
     if a.command == "export":
         if not (a.run and a.out):
@@ -274,7 +368,9 @@ def main(argv: list[str] | None = None) -> None:
         r = GloRun(cfg)
         if not r.resume_if_possible():
             raise SystemExit(f"{a.run}: no checkpoint.pt")
-        print(f"[glo] wrote {a.out}: {json.dumps(r.export(Path(a.out)))}")
+        steps = a.mapping_steps if cfg.codes == "w" else 0  # W+ codes: the mapping cannot draw them
+        meta = r.export(Path(a.out), steps, a.mapping_lr)
+        print(f"[glo] wrote {a.out}: {json.dumps({k: v for k, v in meta.items() if k != 'initialised_from'})}")
         return
     if not a.config:
         raise SystemExit("train needs --config")

@@ -50,11 +50,58 @@ def test_run_lowers_l1_resumes_exactly_and_exports(tmp_path):
     assert params_equal(r.fit.g, b.fit.g) and torch.equal(r.fit.codes, b.fit.codes)
     out = tmp_path / "glo.pt"
     meta = b.export(out)
-    assert meta["glo"]["steps"] == 43 and meta["glo"]["tiles"] == 8
+    assert meta["glo"]["steps"] == 43 and meta["glo"]["tiles"] == 8 and meta["glo"]["tile_draws"] == 43 * 4
     g, training = load_generator(out)
     assert params_equal(g, b.fit.g) and training["glo"]["codes"] == "w"
     saved = torch.load(out, weights_only=False)
     assert saved["glo_codes"].shape == (8, 32) and saved["glo_classes"].tolist()[:4] == [0, 0, 0, 0]
+    # The init's adversarial count and discriminator are carried (an adversarial fine-tune starts from them).
+    init = torch.load(cfg.init, weights_only=False)
+    assert training["images_seen"] == init["training"]["images_seen"]
+    assert training["initialised_from"]["file"] == cfg.init and "mapping_fit" not in training["glo"]
+    assert all(torch.equal(saved["d"][k], init["d"][k]) for k in init["d"])
+    # With the mapping fit: only the mapping moved, the run's own G did not.
+    fitted = b.export(tmp_path / "glo_m.pt", mapping_steps=20)
+    gm, _ = load_generator(tmp_path / "glo_m.pt")
+    moved = {k for k, v in gm.state_dict().items() if not torch.equal(v, g.state_dict()[k])}
+    assert moved and all(k.startswith(glo.MAPPING_PREFIXES) for k in moved)
+    assert params_equal(g, b.fit.g) and fitted["glo"]["mapping_fit"]["steps"] == 20
+
+
+def test_class_swd_is_zero_on_the_codes_and_pairs_repeats():
+    codes = torch.randn(6, 5)
+    cc = torch.tensor([0, 0, 0, 1, 1, 1])
+    dirs = torch.nn.functional.normalize(torch.randn(5, 16), dim=0)
+    # Each code twice, shuffled within its class: the same distribution.
+    w = torch.cat([codes[:3][torch.randperm(3)].repeat(2, 1), codes[3:][torch.randperm(3)].repeat(2, 1)])
+    wc = torch.tensor([0] * 6 + [1] * 6)
+    assert float(glo.class_swd(w, wc, codes, cc, dirs)) < 1e-10
+    assert float(glo.class_swd(w + 1.0, wc, codes, cc, dirs)) > 0.1
+    # Swapping the classes' codes is a distance too: each class is matched to its own codes.
+    assert float(glo.class_swd(w, 1 - wc, codes, cc, dirs)) > 0.1
+
+
+def test_fit_mapping_moves_each_family_to_its_codes_and_only_the_mapping(tmp_path):
+    cfg = tiny_glo(tmp_path)
+    g, _ = load_generator(cfg.init)
+    before = {k: v.clone() for k, v in g.state_dict().items()}
+    gen = torch.Generator().manual_seed(0)
+    # Two tight clusters far from where the mapping draws: family 0 at +2, family 1 at -2.
+    codes = torch.cat([2 + 0.1 * torch.randn(8, 32, generator=gen), -2 + 0.1 * torch.randn(8, 32, generator=gen)])
+    cc = torch.tensor([0] * 8 + [1] * 8)
+    out = glo.fit_mapping(g, codes, cc, steps=300, lr=0.01)
+    assert out["swd_relative_after"] < 0.3 * out["swd_relative_before"]
+    moved = {k for k, v in g.state_dict().items() if not torch.equal(v, before[k])}
+    assert moved and all(k.startswith(glo.MAPPING_PREFIXES) for k in moved)
+    with torch.no_grad():
+        w = g.mapping(torch.randn(64, 32), torch.tensor([0] * 32 + [1] * 32))
+    assert float(w[:32].mean()) > 1.0 and float(w[32:].mean()) < -1.0
+    try:
+        glo.fit_mapping(g, codes[:, None].repeat(1, 3, 1), cc, steps=1)
+    except ValueError as e:
+        assert "W+" in str(e)
+    else:
+        raise AssertionError("W+ codes must be refused")
 
 
 def test_cli_trains_stops_and_exports(tmp_path):
@@ -65,6 +112,7 @@ def test_cli_trains_stops_and_exports(tmp_path):
 
     path.write_text(json.dumps(asdict(cfg)))
     glo.main(["--config", str(path), "--max-steps", "3"])
-    glo.main(["export", "--run", cfg.run_dir, "--out", str(tmp_path / "e.pt")])
+    glo.main(["export", "--run", cfg.run_dir, "--out", str(tmp_path / "e.pt"), "--mapping-steps", "5"])
     saved = torch.load(tmp_path / "e.pt", weights_only=False)
     assert saved["training"]["glo"]["steps"] == 3 and saved["glo_codes"].dim() == 3
+    assert "mapping_fit" not in saved["training"]["glo"]  # W+ codes: the mapping cannot draw them
