@@ -61,6 +61,12 @@ class GloConfig:
     lr: float = 0.002
     betas: tuple[float, float] = (0.0, 0.99)  # the GAN trainer's G betas
     code_lr: float = 0.01
+    # "random": fresh noise maps each step (the first runs): L1 against random noise taught the fit
+    # to switch the noise strengths off (the 32 and 64 px ones fell from ~0.08 to ~0.001 in
+    # 3k steps), and with them the GAN's fine grain. "zero": the fit sees zero noise and the noise
+    # strengths are frozen, so a sample keeps the grain they add (export --noise-from restores
+    # strengths an earlier "random" stage lowered).
+    noise: str = "random"
     seed: int = 0
     supersample: int = 2
     threads: int = 2
@@ -81,21 +87,27 @@ class GloConfig:
         return Path(self.run_dir) if self.run_dir else MODELS / "runs" / self.name
 
 
+MAPPING_PREFIXES = ("style.", "embed.", "class_offset")  # G's mapping: what the synthesis fit leaves alone
+
+
 class SynthesisFit:
     """A copy of G whose synthesis weights and per-tile codes are fitted to tiles x [N, 9, R, R]
     with classes c [N] (None: unconditional); `step(idx)` is one Adam step on tiles idx."""
 
     def __init__(self, g: Generator, x: Tensor, c: Tensor | None, plus: bool, lr: float = 0.002,
-                 betas: tuple[float, float] = (0.0, 0.99), code_lr: float = 0.01, seed: int = 0) -> None:
+                 betas: tuple[float, float] = (0.0, 0.99), code_lr: float = 0.01, seed: int = 0,
+                 zero_noise: bool = False) -> None:
         self.g = copy.deepcopy(g).train()
-        self.x, self.c, self.plus = x, c, plus
+        self.x, self.c, self.plus, self.zero_noise = x, c, plus, zero_noise
         means = w_stats(g, n_per_class=1000, seed=seed)[0]  # each family's mean w
         w = means[c if c is not None else torch.zeros(x.shape[0], dtype=torch.long)]
         self.codes = (w[:, None].repeat(1, g.n_latent, 1) if plus else w).clone().requires_grad_(True)
         synthesis = []
         for name, p in self.g.named_parameters():
-            train = not name.startswith(("style.", "embed.", "class_offset"))
-            p.requires_grad_(train)
+            train = not name.startswith(MAPPING_PREFIXES)
+            # Frozen noise strengths stay in the optimiser (so a run can switch `noise` and resume);
+            # without a gradient Adam leaves them as they are.
+            p.requires_grad_(train and not (zero_noise and name.endswith("noise.weight")))
             if train:
                 synthesis.append(p)
         self.opt_g = torch.optim.Adam(synthesis, lr=lr, betas=betas)
@@ -105,15 +117,18 @@ class SynthesisFit:
         code = self.codes[idx]
         return self.g.synthesize(code if self.plus else code[:, None].expand(-1, self.g.n_latent, -1), noises)
 
+    def zeros(self, n: int) -> list[Tensor]:
+        return [torch.zeros(n, *s[1:]) for s in self.g.noise_shapes]
+
     def step(self, idx: Tensor) -> float:
-        y = self.draw(idx)
+        y = self.draw(idx, self.zeros(len(idx)) if self.zero_noise else None)
         loss = (y - align_to(self.x[idx], y.detach())).abs().mean()
         self.opt_g.zero_grad(set_to_none=True)
         self.opt_c.zero_grad(set_to_none=True)
         loss.backward()
         self.opt_g.step()
         self.opt_c.step()
-        return float(loss)
+        return float(loss.detach())
 
     @torch.no_grad()
     def l1(self, idx: Tensor, batch: int = 64) -> float:
@@ -121,12 +136,9 @@ class SynthesisFit:
         total = 0.0
         for i in range(0, len(idx), batch):
             part = idx[i:i + batch]
-            y = self.draw(part, [torch.zeros(len(part), *s[1:]) for s in self.g.noise_shapes])
+            y = self.draw(part, self.zeros(len(part)))
             total += float((y - align_to(self.x[part], y)).abs().mean()) * len(part)
         return total / max(1, len(idx))
-
-
-MAPPING_PREFIXES = ("style.", "embed.", "class_offset")
 
 
 def class_swd(w: Tensor, wc: Tensor, codes: Tensor, cc: Tensor, dirs: Tensor) -> Tensor:
@@ -225,7 +237,7 @@ class GloRun:
         x, c = glo_set(families, cfg.per_family, g.cfg.resolution, cfg.seed, cfg.supersample, g.cfg.classes)
         self.families = families
         self.fit = SynthesisFit(g, x, c if g.cfg.n_classes else None, cfg.codes == "w_plus",
-                                cfg.lr, cfg.betas, cfg.code_lr, cfg.seed)
+                                cfg.lr, cfg.betas, cfg.code_lr, cfg.seed, zero_noise=cfg.noise == "zero")
         self.step_count = 0
         self.stop = False
 
@@ -277,7 +289,7 @@ class GloRun:
         per = self.cfg.per_family
         idx = torch.tensor([k * per + i for k in range(len(self.families)) for i in range(min(2, per))])
         with torch.no_grad():
-            y = self.fit.draw(idx, [torch.zeros(len(idx), *s[1:]) for s in self.fit.g.noise_shapes])
+            y = self.fit.draw(idx, self.fit.zeros(len(idx)))
             t = align_to(self.fit.x[idx], y)
         rows = []
         for j, i in enumerate(idx.tolist()):
@@ -323,18 +335,27 @@ class GloRun:
         self.log({"event": "stop", "step": self.step_count, "time": time.time()})
         print(f"[glo] stopped at step {self.step_count}; checkpoint {self.ckpt_path}", flush=True)
 
-    def export(self, out: Path, mapping_steps: int = 0, mapping_lr: float = 0.002) -> dict[str, Any]:
+    def export(self, out: Path, mapping_steps: int = 0, mapping_lr: float = 0.002,
+               noise_from: str | None = None) -> dict[str, Any]:
         """The generator checkpoint: the fitted G (its mapping first fitted to the codes for
-        `mapping_steps` steps, on a copy: the run is untouched), the init's D, and the meta of
-        both stages; `images_seen` stays the adversarial count of the init."""
+        `mapping_steps` steps, on a copy: the run is untouched; its noise strengths taken from
+        `noise_from`'s g_ema when given), the init's D, and the meta of both stages;
+        `images_seen` stays the adversarial count of the init."""
         from .train import atomic_save
 
         f = self.fit
         g = copy.deepcopy(f.g)
+        if noise_from:
+            src = torch.load(noise_from, map_location="cpu", weights_only=False)["g_ema"]
+            with torch.no_grad():
+                for name, p in g.named_parameters():
+                    if name.endswith("noise.weight"):
+                        p.copy_(src[name])
         init = self.init_training
         glo_meta = {"steps": self.step_count, "tile_draws": self.step_count * self.cfg.batch,
                     "tiles": int(f.x.shape[0]), "per_family": self.cfg.per_family, "codes": self.cfg.codes,
-                    "code_lr": self.cfg.code_lr, "run": self.cfg.name}
+                    "code_lr": self.cfg.code_lr, "noise": self.cfg.noise, "run": self.cfg.name,
+                    "noise_strengths_from": noise_from}
         if mapping_steps:
             glo_meta["mapping_fit"] = fit_mapping(g, f.codes, f.c, mapping_steps, mapping_lr, seed=self.cfg.seed)
         meta = {"dataset": DATASET_VERSION, "families": init.get("families"),
@@ -359,6 +380,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--mapping-steps", type=int, default=3000,
                     help="export: steps of the mapping fit to the codes (0: the mapping as it was)")
     ap.add_argument("--mapping-lr", type=float, default=0.002)
+    ap.add_argument("--noise-from", help="export: take the noise strengths from this checkpoint's g_ema")
     a = ap.parse_args(argv)
     if a.command == "export":
         if not (a.run and a.out):
@@ -369,7 +391,7 @@ def main(argv: list[str] | None = None) -> None:
         if not r.resume_if_possible():
             raise SystemExit(f"{a.run}: no checkpoint.pt")
         steps = a.mapping_steps if cfg.codes == "w" else 0  # W+ codes: the mapping cannot draw them
-        meta = r.export(Path(a.out), steps, a.mapping_lr)
+        meta = r.export(Path(a.out), steps, a.mapping_lr, a.noise_from)
         print(f"[glo] wrote {a.out}: {json.dumps({k: v for k, v in meta.items() if k != 'initialised_from'})}")
         return
     if not a.config:

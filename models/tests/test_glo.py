@@ -116,3 +116,25 @@ def test_cli_trains_stops_and_exports(tmp_path):
     saved = torch.load(tmp_path / "e.pt", weights_only=False)
     assert saved["training"]["glo"]["steps"] == 3 and saved["glo_codes"].dim() == 3
     assert "mapping_fit" not in saved["training"]["glo"]  # W+ codes: the mapping cannot draw them
+
+
+def test_zero_noise_freezes_the_noise_strengths_and_export_can_restore_them(tmp_path):
+    cfg = tiny_glo(tmp_path, noise="zero")
+    r = glo.GloRun(cfg)
+    noise = lambda g: {k: v.clone() for k, v in g.state_dict().items() if k.endswith("noise.weight")}  # noqa: E731
+    start, start_all = noise(r.fit.g), {k: v.clone() for k, v in r.fit.g.state_dict().items()}
+    r.run(max_steps=5)
+    assert all(torch.equal(v, start[k]) for k, v in noise(r.fit.g).items())
+    assert any(not torch.equal(v, start_all[k]) for k, v in r.fit.g.state_dict().items() if k.startswith("convs."))
+    # A "random" run (the default) does train them; export --noise-from puts the source's back.
+    cfg_r = tiny_glo(tmp_path, run_dir=str(tmp_path / "glo_r"))
+    rr = glo.GloRun(cfg_r)
+    with torch.no_grad():
+        for name, p in rr.fit.g.named_parameters():
+            if name.endswith("noise.weight"):
+                p.fill_(0.5)
+    meta = rr.export(tmp_path / "n.pt", noise_from=cfg.init)
+    g, _ = load_generator(tmp_path / "n.pt")
+    src = torch.load(cfg.init, weights_only=False)["g_ema"]
+    assert all(torch.equal(v, src[k]) for k, v in noise(g).items())
+    assert meta["glo"]["noise_strengths_from"] == cfg.init
