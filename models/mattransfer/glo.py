@@ -238,8 +238,21 @@ class GloRun:
         self.families = families
         self.fit = SynthesisFit(g, x, c if g.cfg.n_classes else None, cfg.codes == "w_plus",
                                 cfg.lr, cfg.betas, cfg.code_lr, cfg.seed, zero_noise=cfg.noise == "zero")
+        # An export of a fit of this same set hands its codes on: a checkout without runs/
+        # continues the fit from the committed file instead of restarting the codes.
+        self.codes_from = None
+        if ck.get("training", {}).get("glo", {}).get("set") == self.set_key() and \
+                ck["glo_codes"].shape == self.fit.codes.shape:
+            with torch.no_grad():
+                self.fit.codes.copy_(ck["glo_codes"])
+            self.codes_from = cfg.init
         self.step_count = 0
         self.stop = False
+
+    def set_key(self) -> dict[str, Any]:
+        """What fixes the tile set (and so which code belongs to which tile)."""
+        return {"families": self.families, "per_family": self.cfg.per_family, "seed": self.cfg.seed,
+                "supersample": self.cfg.supersample, "resolution": self.fit.x.shape[-1], "codes": self.cfg.codes}
 
     @property
     def ckpt_path(self) -> Path:
@@ -355,7 +368,7 @@ class GloRun:
         glo_meta = {"steps": self.step_count, "tile_draws": self.step_count * self.cfg.batch,
                     "tiles": int(f.x.shape[0]), "per_family": self.cfg.per_family, "codes": self.cfg.codes,
                     "code_lr": self.cfg.code_lr, "noise": self.cfg.noise, "run": self.cfg.name,
-                    "noise_strengths_from": noise_from}
+                    "noise_strengths_from": noise_from, "set": self.set_key(), "codes_from": self.codes_from}
         if mapping_steps:
             glo_meta["mapping_fit"] = fit_mapping(g, f.codes, f.c, mapping_steps, mapping_lr, seed=self.cfg.seed)
         meta = {"dataset": DATASET_VERSION, "families": init.get("families"),

@@ -66,6 +66,11 @@ def test_run_lowers_l1_resumes_exactly_and_exports(tmp_path):
     moved = {k for k, v in gm.state_dict().items() if not torch.equal(v, g.state_dict()[k])}
     assert moved and all(k.startswith(glo.MAPPING_PREFIXES) for k in moved)
     assert params_equal(g, b.fit.g) and fitted["glo"]["mapping_fit"]["steps"] == 20
+    # A new fit of the same set from that export starts from its codes; another set does not.
+    again = glo.GloRun(tiny_glo(tmp_path, init=str(out), run_dir=str(tmp_path / "again")))
+    assert again.codes_from == str(out) and torch.equal(again.fit.codes, b.fit.codes)
+    other = glo.GloRun(tiny_glo(tmp_path, init=str(out), seed=1, run_dir=str(tmp_path / "other")))
+    assert other.codes_from is None and not torch.equal(other.fit.codes, b.fit.codes)
 
 
 def test_class_swd_is_zero_on_the_codes_and_pairs_repeats():
