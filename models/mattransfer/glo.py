@@ -277,6 +277,11 @@ class GloRun:
             f.codes.copy_(ck["codes"])
         f.opt_g.load_state_dict(ck["opt_g"])
         f.opt_c.load_state_dict(ck["opt_c"])
+        # The config's step sizes win over the saved ones: a stage can change them and resume.
+        for group in f.opt_g.param_groups:
+            group["lr"], group["betas"] = self.cfg.lr, tuple(self.cfg.betas)
+        for group in f.opt_c.param_groups:
+            group["lr"] = self.cfg.code_lr
         self.step_count = int(ck["step"])
         torch.set_rng_state(ck["rng"])
         return True

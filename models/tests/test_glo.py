@@ -48,6 +48,11 @@ def test_run_lowers_l1_resumes_exactly_and_exports(tmp_path):
     for _ in range(3):
         b.one_step()
     assert params_equal(r.fit.g, b.fit.g) and torch.equal(r.fit.codes, b.fit.codes)
+    # A resume with other step sizes uses them (Adam's state_dict would restore the saved ones).
+    c = glo.GloRun(glo.GloConfig(**{**cfg.__dict__, "lr": 0.001, "betas": (0.9, 0.99), "code_lr": 0.05}))
+    assert c.resume_if_possible()
+    assert c.fit.opt_g.param_groups[0]["lr"] == 0.001 and c.fit.opt_g.param_groups[0]["betas"] == (0.9, 0.99)
+    assert c.fit.opt_c.param_groups[0]["lr"] == 0.05
     out = tmp_path / "glo.pt"
     meta = b.export(out)
     assert meta["glo"]["steps"] == 43 and meta["glo"]["tiles"] == 8 and meta["glo"]["tile_draws"] == 43 * 4
