@@ -76,6 +76,12 @@ class GloConfig:
     run_dir: str | None = None
     description: str = field(default="", repr=False)
 
+    def __post_init__(self) -> None:
+        if self.noise not in ("random", "zero"):
+            raise ValueError(f"noise must be \"random\" or \"zero\", got {self.noise!r}")
+        if self.codes not in ("w", "w_plus"):
+            raise ValueError(f"codes must be \"w\" or \"w_plus\", got {self.codes!r}")
+
     @staticmethod
     def load(path: str | Path) -> "GloConfig":
         raw = json.loads(Path(path).read_text())

@@ -148,3 +148,18 @@ def test_zero_noise_freezes_the_noise_strengths_and_export_can_restore_them(tmp_
     src = torch.load(cfg.init, weights_only=False)["g_ema"]
     assert all(torch.equal(v, src[k]) for k, v in noise(g).items())
     assert meta["glo"]["noise_strengths_from"] == cfg.init
+
+
+def test_committed_glo_configs_load():
+    from pathlib import Path
+
+    paths = sorted((Path(__file__).resolve().parents[1] / "configs").glob("glo_*.json"))
+    assert paths
+    for path in paths:
+        assert glo.GloConfig.load(path).per_family > 0, path.name
+    for bad in ({"noise": "fresh"}, {"codes": "z"}):
+        try:
+            glo.GloConfig(**bad)
+        except ValueError:
+            continue
+        raise AssertionError(f"{bad} must be refused")
