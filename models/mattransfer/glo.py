@@ -164,13 +164,27 @@ def class_swd(w: Tensor, wc: Tensor, codes: Tensor, cc: Tensor, dirs: Tensor) ->
     return total / len(ks)
 
 
+def nearest_code(w: Tensor, wc: Tensor, codes: Tensor, cc: Tensor) -> Tensor:
+    """Mean over the classes of the squared distance (per dimension, the SWD's units) from each w
+    of class k to the nearest code of class k: zero only when every sample is on a code."""
+    ks = torch.unique(wc)
+    total = w.new_zeros(())
+    for k in ks.tolist():
+        # Squared distances directly: cdist's gradient is NaN where a sample sits on a code.
+        d2 = (w[wc == k][:, None] - codes[cc == k][None]).pow(2).sum(-1)
+        total = total + d2.min(1).values.mean() / w.shape[1]
+    return total / len(ks)
+
+
 def fit_mapping(g: Generator, codes: Tensor, classes: Tensor | None, steps: int, lr: float = 0.002,
-                repeats: int = 4, n_dirs: int = 128, seed: int = 0) -> dict[str, Any]:
+                repeats: int = 4, n_dirs: int = 128, seed: int = 0, nearest_weight: float = 0.0) -> dict[str, Any]:
     """Trains g's mapping in place so that mapping(z, c), z ~ N(0, I), is distributed as the codes
     [N, D] of class c (sliced Wasserstein distance, fresh directions and z each step; the synthesis
     is frozen). Layers with an equalised learning-rate multiplier get lr / multiplier, so that their
     effective weights move at lr like the class offsets. Returns the distance before and after on
-    fixed directions and z, as a root mean square over the codes' spread along those directions."""
+    fixed directions and z, as a root mean square over the codes' spread along those directions.
+    `nearest_weight` adds `nearest_code`: the SWD alone leaves samples between the codes, where
+    the synthesis was never fitted (fourteenth session), and the SWD keeps every code covered."""
     if codes.dim() != 2:
         raise ValueError("fit_mapping: the mapping draws one w per sample; W+ codes cannot be its target")
     gen = torch.Generator().manual_seed(seed)
@@ -194,21 +208,28 @@ def fit_mapping(g: Generator, codes: Tensor, classes: Tensor | None, steps: int,
     eval_dirs, eval_z = unit(n_dirs), torch.randn(len(wc), codes.shape[1], generator=gen)
     spread = float((codes @ eval_dirs).var(0).mean())
 
-    def measure() -> float:
+    def measure() -> tuple[float, float]:
         with torch.no_grad():
-            return math.sqrt(float(class_swd(g.mapping(eval_z, wc if cond else None), wc, codes, cc, eval_dirs)) / spread)
+            w = g.mapping(eval_z, wc if cond else None)
+            return (math.sqrt(float(class_swd(w, wc, codes, cc, eval_dirs)) / spread),
+                    math.sqrt(float(nearest_code(w, wc, codes, cc)) / spread))
 
     before = measure()
     for _ in range(steps):
         z = torch.randn(len(wc), codes.shape[1], generator=gen)
-        loss = class_swd(g.mapping(z, wc if cond else None), wc, codes, cc, unit(n_dirs))
+        w = g.mapping(z, wc if cond else None)
+        loss = class_swd(w, wc, codes, cc, unit(n_dirs))
+        if nearest_weight:
+            loss = loss + nearest_weight * nearest_code(w, wc, codes, cc)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
     for p in g.parameters():
         p.requires_grad_(True)
-    return {"steps": steps, "lr": lr, "repeats": repeats, "directions": n_dirs,
-            "swd_relative_before": before, "swd_relative_after": measure()}
+    after = measure()
+    return {"steps": steps, "lr": lr, "repeats": repeats, "directions": n_dirs, "nearest_weight": nearest_weight,
+            "swd_relative_before": before[0], "swd_relative_after": after[0],
+            "nearest_relative_before": before[1], "nearest_relative_after": after[1]}
 
 
 def glo_set(families: list[str], per_family: int, res: int, seed: int, supersample: int,
@@ -360,7 +381,7 @@ class GloRun:
         print(f"[glo] stopped at step {self.step_count}; checkpoint {self.ckpt_path}", flush=True)
 
     def export(self, out: Path, mapping_steps: int = 0, mapping_lr: float = 0.002,
-               noise_from: str | None = None) -> dict[str, Any]:
+               noise_from: str | None = None, nearest_weight: float = 0.0) -> dict[str, Any]:
         """The generator checkpoint: the fitted G (its mapping first fitted to the codes for
         `mapping_steps` steps, on a copy: the run is untouched; its noise strengths taken from
         `noise_from`'s g_ema when given), the init's D, and the meta of both stages;
@@ -381,7 +402,8 @@ class GloRun:
                     "code_lr": self.cfg.code_lr, "noise": self.cfg.noise, "run": self.cfg.name,
                     "noise_strengths_from": noise_from, "set": self.set_key(), "codes_from": self.codes_from}
         if mapping_steps:
-            glo_meta["mapping_fit"] = fit_mapping(g, f.codes, f.c, mapping_steps, mapping_lr, seed=self.cfg.seed)
+            glo_meta["mapping_fit"] = fit_mapping(g, f.codes, f.c, mapping_steps, mapping_lr, seed=self.cfg.seed,
+                                                  nearest_weight=nearest_weight)
         meta = {"dataset": DATASET_VERSION, "families": init.get("families"),
                 "images_seen": init.get("images_seen"), "steps": init.get("steps"),
                 "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
@@ -405,6 +427,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="export: steps of the mapping fit to the codes (0: the mapping as it was)")
     ap.add_argument("--mapping-lr", type=float, default=0.002)
     ap.add_argument("--noise-from", help="export: take the noise strengths from this checkpoint's g_ema")
+    ap.add_argument("--nearest-weight", type=float, default=0.0,
+                    help="export: weight of the nearest-code term in the mapping fit (0: the SWD alone)")
     a = ap.parse_args(argv)
     if a.command == "export":
         if not (a.run and a.out):
@@ -415,7 +439,7 @@ def main(argv: list[str] | None = None) -> None:
         if not r.resume_if_possible():
             raise SystemExit(f"{a.run}: no checkpoint.pt")
         steps = a.mapping_steps if cfg.codes == "w" else 0  # W+ codes: the mapping cannot draw them
-        meta = r.export(Path(a.out), steps, a.mapping_lr, a.noise_from)
+        meta = r.export(Path(a.out), steps, a.mapping_lr, a.noise_from, a.nearest_weight)
         print(f"[glo] wrote {a.out}: {json.dumps({k: v for k, v in meta.items() if k != 'initialised_from'})}")
         return
     if not a.config:

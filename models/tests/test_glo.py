@@ -163,3 +163,21 @@ def test_committed_glo_configs_load():
         except ValueError:
             continue
         raise AssertionError(f"{bad} must be refused")
+
+
+def test_nearest_code_is_zero_on_codes_and_pulls_the_mapping_onto_them(tmp_path):
+    codes = torch.randn(6, 5)
+    cc = torch.tensor([0, 0, 0, 1, 1, 1])
+    assert float(glo.nearest_code(codes[[2, 0, 1, 5, 3, 4]], torch.tensor([0, 0, 0, 1, 1, 1]), codes, cc)) < 1e-10
+    # A midpoint of two codes is off the set; each class is measured against its own codes only.
+    mid = 0.5 * (codes[0] + codes[1])[None]
+    assert float(glo.nearest_code(mid, torch.tensor([0]), codes, cc)) > 0
+    assert float(glo.nearest_code(codes[3:4], torch.tensor([0]), codes, cc)) > 0
+    cfg = tiny_glo(tmp_path)
+    gen = torch.Generator().manual_seed(0)
+    targets = torch.cat([2 + torch.randn(4, 32, generator=gen), -2 + torch.randn(4, 32, generator=gen)])
+    tc = torch.tensor([0] * 4 + [1] * 4)
+    plain, pulled = (load_generator(cfg.init)[0] for _ in range(2))
+    a = glo.fit_mapping(plain, targets, tc, steps=150, lr=0.01)
+    b = glo.fit_mapping(pulled, targets, tc, steps=150, lr=0.01, nearest_weight=4.0)
+    assert b["nearest_relative_after"] < a["nearest_relative_after"]
