@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import copy
 import datetime
-import hashlib
 import json
 import math
 import signal
@@ -251,12 +250,14 @@ class GloRun:
         self.cfg = cfg
         self.dir = cfg.path()
         torch.manual_seed(cfg.seed)
-        ck = torch.load(MODELS / cfg.init if not Path(cfg.init).is_absolute() else cfg.init,
-                        map_location="cpu", weights_only=False)
+        from .export import sha256_file  # the exporter's helper, as train.py uses it
+
+        init_path = MODELS / cfg.init  # an absolute init stays absolute
+        ck = torch.load(init_path, map_location="cpu", weights_only=False)
         g, _ = load_generator({**ck, "g_ema": ck.get("g", ck["g_ema"])})
         self.init_training = ck.get("training", {})
         self.init_meta = {"file": cfg.init, "images_seen": self.init_training.get("images_seen"),
-                          "sha256": hashlib.sha256(Path(MODELS / cfg.init).read_bytes()).hexdigest()}
+                          "sha256": sha256_file(init_path)}
         # Carried into the export, so that an adversarial fine-tune can start from it (--init-generator).
         self.init_extra = {k: ck[k] for k in ("d", "discriminator_config", "mean_path_length") if k in ck}
         self.gen_config = ck["config"]
