@@ -384,7 +384,7 @@ class GloRun:
     def export(self, out: Path, mapping_steps: int = 0, mapping_lr: float = 0.002,
                noise_from: str | None = None, nearest_weight: float = 0.0) -> dict[str, Any]:
         """The generator checkpoint: the fitted G (its mapping first fitted to the codes for
-        `mapping_steps` steps, on a copy: the run is untouched; its noise strengths taken from
+        `mapping_steps` steps unless the codes are W+, on a copy: the run is untouched; its noise strengths taken from
         `noise_from`'s g_ema when given), the init's D, and the meta of both stages;
         `images_seen` stays the adversarial count of the init."""
         from .train import atomic_save
@@ -402,7 +402,7 @@ class GloRun:
                     "tiles": int(f.x.shape[0]), "per_family": self.cfg.per_family, "codes": self.cfg.codes,
                     "code_lr": self.cfg.code_lr, "noise": self.cfg.noise, "run": self.cfg.name,
                     "noise_strengths_from": noise_from, "set": self.set_key(), "codes_from": self.codes_from}
-        if mapping_steps:
+        if mapping_steps and not f.plus:  # W+ codes: the mapping draws one w, it cannot draw them
             glo_meta["mapping_fit"] = fit_mapping(g, f.codes, f.c, mapping_steps, mapping_lr, seed=self.cfg.seed,
                                                   nearest_weight=nearest_weight)
         meta = {"dataset": DATASET_VERSION, "families": init.get("families"),
@@ -439,8 +439,7 @@ def main(argv: list[str] | None = None) -> None:
         r = GloRun(cfg)
         if not r.resume_if_possible():
             raise SystemExit(f"{a.run}: no checkpoint.pt")
-        steps = a.mapping_steps if cfg.codes == "w" else 0  # W+ codes: the mapping cannot draw them
-        meta = r.export(Path(a.out), steps, a.mapping_lr, a.noise_from, a.nearest_weight)
+        meta = r.export(Path(a.out), a.mapping_steps, a.mapping_lr, a.noise_from, a.nearest_weight)
         print(f"[glo] wrote {a.out}: {json.dumps({k: v for k, v in meta.items() if k != 'initialised_from'})}")
         return
     if not a.config:

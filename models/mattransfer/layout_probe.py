@@ -72,7 +72,7 @@ def fit_synthesis(g: Generator, x: torch.Tensor, cls: int, plus: bool, steps: in
             curve.append((step, fit.l1(every)))
             print(f"[layout_probe] synthesis fit step {step}: L1 {curve[-1][1]:.4f}", flush=True)
     with torch.no_grad():
-        y = fit.draw(every, [torch.zeros(n, *s[1:]) for s in g.noise_shapes])
+        y = fit.draw(every, fit.zeros(n))
     return y, align_to(x, y), curve
 
 
