@@ -77,7 +77,7 @@ def build_modules(config: dict, generator_ckpt: str | None, vgg_ckpt: str | None
                                    "sha256": sha256_file(generator_ckpt),
                                    "training": meta.get("training") if isinstance(meta, dict) else None}
     else:
-        g = Generator(gcfg)  # parameters drawn from torch.manual_seed(seed) above
+        g = Generator(gcfg.untrained())  # parameters drawn from torch.manual_seed(seed) above
         provenance["generator"] = {"source": "random init", "seed": seed,
                                    "note": "untrained: not a material prior"}
     vcfg = VGGConfig(**{**config["vgg"], "widths": tuple(config["vgg"]["widths"])})

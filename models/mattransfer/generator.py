@@ -8,7 +8,7 @@ upsampling styled conv, a styled conv and a to-RGB skip; no 4x4 conv. At 512 px 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 import torch.nn.functional as F
@@ -49,6 +49,14 @@ class GeneratorConfig:
     # to 7 per tile, which the upsampling convs pass on at a small fraction of the cost at 32 px.
     fourier_diag: int = 0
     fourier_diag_max_res: int = 16
+    # Sampling from a codebook of w (a GLO fit's per-tile codes, `glo.py`) instead of the mapping
+    # MLP: `codebook` codes are stored with their classes, and a sample is a code of its class moved
+    # a fraction t ~ U(0, codebook_mix) of the way to another code of the class. An MLP fitted to the
+    # codes' distribution left its samples between the codes, where the synthesis renders blends
+    # (fourteenth session); along a segment between two codes of a family it renders one layout.
+    # 0: the mapping MLP. Only sampling changes: the synthesis, W+ and the graphs are the same.
+    codebook: int = 0
+    codebook_mix: float = 0.5
 
     def channels(self, res: int) -> int:
         return min(self.channel_max, self.channel_base // res)
@@ -89,11 +97,18 @@ class GeneratorConfig:
             del d["fourier_freqs"], d["fourier_max_res"], d["fourier_gain"]
         if not self.fourier_diag:
             del d["fourier_diag"], d["fourier_diag_max_res"]
+        if not self.codebook:
+            del d["codebook"], d["codebook_mix"]
         return d
 
     @property
     def n_classes(self) -> int:
         return len(self.classes)
+
+    def untrained(self) -> "GeneratorConfig":
+        """The config of a fresh generator of this architecture: a codebook holds trained codes,
+        so a random init samples with the mapping MLP."""
+        return replace(self, codebook=0)
 
 
 class PixelNorm(nn.Module):
@@ -307,19 +322,42 @@ class Generator(nn.Module):
             in_ch = out_ch
         for i, shape in enumerate(self.noise_shapes):
             self.noises.register_buffer(f"noise_{i}", torch.randn(*shape))
+        if cfg.codebook:
+            self.register_buffer("codebook_w", torch.zeros(cfg.codebook, cfg.style_dim))
+            self.register_buffer("codebook_class", torch.zeros(cfg.codebook, dtype=torch.long))
 
     def mapping(self, z: Tensor, c: Tensor | None = None) -> Tensor:
         """z [B, style_dim] -> w. A conditional prior takes class indices c [B]; without them the
         classes cycle through the batch (0, 1, ..., n-1, 0, ...), so means and sample sheets cover
         every family equally."""
         n = self.cfg.n_classes
+        if c is None and n:
+            c = torch.arange(z.shape[0], device=z.device) % n
+        if self.cfg.codebook:
+            return self.codebook_sample(z, c)
         if not n:
             return self.style(z)
-        if c is None:
-            c = torch.arange(z.shape[0], device=z.device) % n
         y = self.embed(F.one_hot(c, n).to(z.dtype))
         w = self.style[1:](torch.cat([self.style[0](z), self.style[0](y)], dim=1))
         return w + self.class_offset[c].to(w.dtype)
+
+    def codebook_sample(self, z: Tensor, c: Tensor | None) -> Tensor:
+        """w from the codebook: z's first three coordinates, through the normal CDF, pick a code
+        of class c, a second one, and t in [0, codebook_mix); w = lerp(first, second, t). So z
+        fixes the sample, and z ~ N(0, I) draws the codes of a class uniformly."""
+        u = (0.5 * (1 + torch.erf(z[:, :3].float() / math.sqrt(2.0)))).clamp(0.0, 1.0 - 1e-6)
+        c = c if c is not None else torch.zeros(z.shape[0], dtype=torch.long, device=z.device)
+        w = z.new_empty(z.shape[0], self.style_dim)
+        for k in c.unique().tolist():
+            rows = (c == k).nonzero().squeeze(1)
+            members = (self.codebook_class == k).nonzero().squeeze(1)
+            if not len(members):
+                raise ValueError(f"the codebook holds no code of class {k}")
+            first = members[(u[rows, 0] * len(members)).long()]
+            second = members[(u[rows, 1] * len(members)).long()]
+            t = self.cfg.codebook_mix * u[rows, 2:3]
+            w[rows] = torch.lerp(self.codebook_w[first], self.codebook_w[second], t).to(w.dtype)
+        return w
 
     @torch.no_grad()
     def mean_latent(self, n: int = 5000, seed: int = 0) -> Tensor:

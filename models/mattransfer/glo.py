@@ -43,7 +43,7 @@ import torch
 from torch import Tensor
 
 from .encoder import align_to, w_stats
-from .generator import Generator
+from .generator import Generator, GeneratorConfig
 from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
 
 MODELS = Path(__file__).resolve().parents[1]
@@ -382,27 +382,43 @@ class GloRun:
         print(f"[glo] stopped at step {self.step_count}; checkpoint {self.ckpt_path}", flush=True)
 
     def export(self, out: Path, mapping_steps: int = 0, mapping_lr: float = 0.002,
-               noise_from: str | None = None, nearest_weight: float = 0.0) -> dict[str, Any]:
-        """The generator checkpoint: the fitted G (its mapping first fitted to the codes for
-        `mapping_steps` steps unless the codes are W+, on a copy: the run is untouched; its noise strengths taken from
-        `noise_from`'s g_ema when given), the init's D, and the meta of both stages;
-        `images_seen` stays the adversarial count of the init."""
+               noise_from: str | None = None, nearest_weight: float = 0.0, sampler: str = "mapping",
+               codebook_mix: float = 0.5, noise_scale: float = 1.0) -> dict[str, Any]:
+        """The generator checkpoint: the fitted G (the run is untouched) with its noise
+        strengths taken from `noise_from`'s g_ema when given, times `noise_scale`; the init's D;
+        the meta of both stages (`images_seen` stays the adversarial count of the init). Sampling:
+        `sampler` "mapping" fits the mapping MLP to the codes for `mapping_steps` steps (not for W+
+        codes: the mapping draws one w); "codebook" stores the codes in G (`GeneratorConfig.codebook`)."""
         from .train import atomic_save
 
+        if sampler not in ("mapping", "codebook"):
+            raise ValueError(f"sampler must be \"mapping\" or \"codebook\", got {sampler!r}")
         f = self.fit
-        g = copy.deepcopy(f.g)
-        if noise_from:
-            src = torch.load(noise_from, map_location="cpu", weights_only=False)["g_ema"]
-            with torch.no_grad():
-                for name, p in g.named_parameters():
-                    if name.endswith("noise.weight"):
-                        p.copy_(src[name])
+        gen_config = dict(self.gen_config)
+        # A clone of the fitted state (the run is untouched); the noise strengths are edited in it.
+        state = {k: v.detach().clone() for k, v in f.g.state_dict().items() if not k.startswith("codebook_")}
+        src = torch.load(noise_from, map_location="cpu", weights_only=False)["g_ema"] if noise_from else None
+        for name in state:
+            if name.endswith("noise.weight"):
+                state[name] = (src[name].clone() if src is not None else state[name]) * noise_scale
         init = self.init_training
         glo_meta = {"steps": self.step_count, "tile_draws": self.step_count * self.cfg.batch,
                     "tiles": int(f.x.shape[0]), "per_family": self.cfg.per_family, "codes": self.cfg.codes,
                     "code_lr": self.cfg.code_lr, "noise": self.cfg.noise, "run": self.cfg.name,
-                    "noise_strengths_from": noise_from, "set": self.set_key(), "codes_from": self.codes_from}
-        if mapping_steps and not f.plus:  # W+ codes: the mapping draws one w, it cannot draw them
+                    "noise_strengths_from": noise_from, "noise_scale": noise_scale, "sampler": sampler,
+                    "set": self.set_key(), "codes_from": self.codes_from}
+        # G is rebuilt from its config with this sampler (an init that sampled a codebook may be fitted on).
+        for key in ("codebook", "codebook_mix"):
+            gen_config.pop(key, None)
+        if sampler == "codebook":
+            if f.plus:
+                raise ValueError("the codebook sampler draws one w per sample; W+ codes cannot be its codes")
+            gen_config.update(codebook=int(f.codes.shape[0]), codebook_mix=codebook_mix)
+            classes = f.c if f.c is not None else torch.zeros(f.codes.shape[0], dtype=torch.long)
+            state.update(codebook_w=f.codes.detach().clone(), codebook_class=classes.clone())
+        g = Generator(GeneratorConfig(**gen_config))
+        g.load_state_dict(state)
+        if sampler == "mapping" and mapping_steps and not f.plus:
             glo_meta["mapping_fit"] = fit_mapping(g, f.codes, f.c, mapping_steps, mapping_lr, seed=self.cfg.seed,
                                                   nearest_weight=nearest_weight)
         meta = {"dataset": DATASET_VERSION, "families": init.get("families"),
@@ -411,7 +427,7 @@ class GloRun:
                 "run": self.cfg.name, "glo": glo_meta,
                 "initialised_from": {**self.init_meta, "training": init}}
         g_state = {k: v.detach().cpu() for k, v in g.state_dict().items()}
-        atomic_save({"g_ema": g_state, "g": g_state, "config": self.gen_config, "training": meta,
+        atomic_save({"g_ema": g_state, "g": g_state, "config": gen_config, "training": meta,
                      **self.init_extra, "glo_codes": f.codes.detach().cpu(), "glo_classes": f.c}, out)
         return meta
 
@@ -430,6 +446,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--noise-from", help="export: take the noise strengths from this checkpoint's g_ema")
     ap.add_argument("--nearest-weight", type=float, default=0.0,
                     help="export: weight of the nearest-code term in the mapping fit (0: the SWD alone)")
+    ap.add_argument("--sampler", choices=["mapping", "codebook"], default="mapping",
+                    help="export: how samples draw w: the mapping MLP fitted to the codes, or the codes themselves")
+    ap.add_argument("--codebook-mix", type=float, default=0.5,
+                    help="export, codebook: a sample moves up to this fraction of the way to a second code")
+    ap.add_argument("--noise-scale", type=float, default=1.0, help="export: factor on every noise strength")
     a = ap.parse_args(argv)
     if a.command == "export":
         if not (a.run and a.out):
@@ -439,7 +460,8 @@ def main(argv: list[str] | None = None) -> None:
         r = GloRun(cfg)
         if not r.resume_if_possible():
             raise SystemExit(f"{a.run}: no checkpoint.pt")
-        meta = r.export(Path(a.out), a.mapping_steps, a.mapping_lr, a.noise_from, a.nearest_weight)
+        meta = r.export(Path(a.out), a.mapping_steps, a.mapping_lr, a.noise_from, a.nearest_weight, a.sampler,
+                        a.codebook_mix, a.noise_scale)
         print(f"[glo] wrote {a.out}: {json.dumps({k: v for k, v in meta.items() if k != 'initialised_from'})}")
         return
     if not a.config:

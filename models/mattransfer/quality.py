@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> None:
         random_init, _ = load_generator(Path(a.random_init))
     else:
         torch.manual_seed(0)
-        random_init = Generator(trained.cfg).eval()
+        random_init = Generator(trained.cfg.untrained()).eval()
     cfg = json.loads(Path(a.vgg_config).read_text())
     vgg = VGG19(VGGConfig(**{**cfg["vgg"], "widths": tuple(cfg["vgg"]["widths"])}))
     vgg.random_init(int(cfg["seed"]) + 1)  # the default bundle's VGG (same seed as the exporter)

@@ -347,7 +347,7 @@ def main(argv: list[str] | None = None) -> None:
         results["random_init"] = {"path": str(init_path), "swd": swd_report(fake0, real),
                                   "tiling": seam_stats(fake0)}
     else:
-        g0 = Generator(g.cfg).eval()
+        g0 = Generator(g.cfg.untrained()).eval()
         fake0 = generate(g0, a.n, seed=1)
         results["random_init"] = {"path": "fresh Generator(config), torch default seed",
                                   "swd": swd_report(fake0, real), "tiling": seam_stats(fake0)}

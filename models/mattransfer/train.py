@@ -376,6 +376,8 @@ class Trainer:
             pb = max(1, b // cfg.path_batch_shrink)
             with self._autocast():
                 w_plus = make_wplus(g, pb, cfg.style_mixing, self.device, self.fake_classes(pb))
+                if not w_plus.requires_grad:  # a codebook's w: the penalty is on the synthesis alone
+                    w_plus = w_plus.detach().requires_grad_(True)
                 img = g.synthesize(w_plus).float()
             noise = torch.randn_like(img) / math.sqrt(img.shape[2] * img.shape[3])
             (grad,) = torch.autograd.grad((img * noise).sum(), w_plus, create_graph=True)

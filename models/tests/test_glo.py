@@ -181,3 +181,64 @@ def test_nearest_code_is_zero_on_codes_and_pulls_the_mapping_onto_them(tmp_path)
     a = glo.fit_mapping(plain, targets, tc, steps=150, lr=0.01)
     b = glo.fit_mapping(pulled, targets, tc, steps=150, lr=0.01, nearest_weight=4.0)
     assert b["nearest_relative_after"] < a["nearest_relative_after"]
+
+
+def test_codebook_export_samples_on_segments_between_codes_of_the_class(tmp_path):
+    from mattransfer.generator import GeneratorConfig
+    from mattransfer.report import generate
+
+    cfg = tiny_glo(tmp_path)
+    r = glo.GloRun(cfg)
+    r.run(max_steps=2)
+    fitted = {k: v.clone() for k, v in r.fit.g.state_dict().items() if k.endswith("noise.weight")}
+    with torch.no_grad():  # distinct codes (two steps leave most at their family's mean)
+        r.fit.codes.copy_(torch.randn(r.fit.codes.shape, generator=torch.Generator().manual_seed(2)))
+    meta = r.export(tmp_path / "cb.pt", sampler="codebook", codebook_mix=0.5, noise_scale=0.5)
+    assert meta["glo"]["sampler"] == "codebook" and "mapping_fit" not in meta["glo"]
+    g, _ = load_generator(tmp_path / "cb.pt")
+    assert g.cfg.codebook == 8 and torch.equal(g.codebook_w, r.fit.codes.detach())
+    assert all(torch.allclose(g.state_dict()[k], 0.5 * v) for k, v in fitted.items())
+    codes, cc = r.fit.codes.detach(), r.fit.c
+    z = torch.randn(300, g.style_dim, generator=torch.Generator().manual_seed(1))
+    for k in (0, 1):
+        c = torch.full((300,), int(cc[cc == cc.unique()[k]][0]))
+        w = g.mapping(z, c)
+        assert torch.equal(w, g.mapping(z, c))  # z fixes the sample
+        own = codes[cc == c[0]]
+        # Each w is on a segment from a code of its class toward another, at most half way.
+        best = torch.full((300,), float("inf"))
+        for a in own:
+            for b in own:
+                d = b - a
+                t = ((w - a) @ d / d.dot(d).clamp_min(1e-12)).clamp(0, 0.5)
+                best = torch.minimum(best, (w - a - t[:, None] * d).norm(dim=1))
+        assert float(best.max()) < 1e-4
+        # Every code of the class is drawn as a first code (mix 0: exactly the codes).
+        g0 = glo.Generator(GeneratorConfig(**{**g.cfg.__dict__, "codebook_mix": 0.0}))
+        g0.load_state_dict(g.state_dict())
+        on_code = (g0.mapping(z, c)[:, None] == own[None]).all(-1)
+        assert bool(on_code.any(1).all()) and bool(on_code.any(0).all())
+    maps = generate(g, 4, seed=0, cls=int(cc[0]))  # the tiny prior has classes the set leaves out
+    assert maps.shape == (4, 9, g.cfg.resolution, g.cfg.resolution) and bool(torch.isfinite(maps).all())
+    assert "codebook" not in GeneratorConfig().to_dict() and g.cfg.to_dict()["codebook"] == 8
+    # A random init of the architecture (report, quality, export without a checkpoint) has no codes.
+    fresh = glo.Generator(g.cfg.untrained())
+    assert fresh.cfg.codebook == 0 and fresh.mean_latent(8).shape == (1, g.style_dim)
+
+
+def test_a_codebook_prior_trains_adversarially_from_its_export(tmp_path):
+    """train --init-generator on a codebook export: G draws w from the stored codes (no gradient
+    reaches them), the path-length penalty is taken on the synthesis, the codes stay as exported."""
+    cfg = tiny_glo(tmp_path, families=None, per_family=1)  # every class of the tiny prior has a code
+    r = glo.GloRun(cfg)
+    r.run(max_steps=1)
+    r.export(tmp_path / "cb.pt", sampler="codebook")
+    exported = torch.load(tmp_path / "cb.pt", weights_only=False)
+    gen = {**tiny_config(tmp_path).generator, "codebook": exported["config"]["codebook"], "codebook_mix": 0.5}
+    tcfg = tiny_config(tmp_path, conditional=True, generator=gen, style_mixing=0.0, run_dir=str(tmp_path / "ft"))
+    start = exported["training"]["images_seen"] or 0
+    Run(tcfg).run(max_images=start + 8, init_generator=str(tmp_path / "cb.pt"))
+    ck = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)
+    g_state = ck["g"]
+    assert torch.equal(g_state["codebook_w"], exported["g_ema"]["codebook_w"])
+    assert any(not torch.equal(g_state[k], v) for k, v in exported["g"].items() if k.startswith("convs."))
