@@ -3,6 +3,7 @@ reference, and re-export reproducing the committed files."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -121,20 +122,34 @@ def initializers(path: Path) -> list[tuple[str, bytes]]:
     return [(t.name, numpy_helper.to_array(t).tobytes()) for t in model.graph.initializer]
 
 
+# The loss-and-gradient graphs take ~100 s each to export here (the onnxscript optimiser), the whole
+# tiny bundle ~25 min, most of the suite. The re-export takes every light graph and one of each
+# heavy kind, chosen so that with test_onnx_matches_pytorch's graphs every kind is checked with
+# both losses and both rule variants; MT_FULL_REEXPORT=1 re-exports all of them.
+REEXPORT_HEAVY = ["projection", "transfer_cramer_r4", "pixel_cramer_r1", "refine_wasserstein_r1"]
+
+
 @needs_tiny
 def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
-    """Re-export the whole tiny bundle (every graph; several minutes) and compare graphs,
-    weights, latent and the manifest with the committed files."""
-    export_bundle(tiny_config, tmp_path, verify_graphs=False, log=lambda *_: None)
-    m = json.loads((tmp_path / "manifest.json").read_text())
+    """Re-export the tiny bundle (see REEXPORT_HEAVY) and compare graphs, weights, latent and
+    the manifest with the committed files."""
     committed = json.loads((TINY_BUNDLE / "manifest.json").read_text())
+    full = os.environ.get("MT_FULL_REEXPORT") == "1"
+    heavy = {"projection"} | {n for n in committed["graphs"] if n.startswith(("transfer_", "pixel_", "refine_"))}
+    only = None if full else [n for n in committed["graphs"] if n not in heavy or n in REEXPORT_HEAVY]
+    assert full or set(REEXPORT_HEAVY) <= set(only)
+    export_bundle(tiny_config, tmp_path, verify_graphs=False, only=only, log=lambda *_: None)
+    m = json.loads((tmp_path / "manifest.json").read_text())
     assert (tmp_path / "latent_init.bin").read_bytes() == (TINY_BUNDLE / "latent_init.bin").read_bytes()
-    assert (tmp_path / "weights.bin").read_bytes() == (TINY_BUNDLE / "weights.bin").read_bytes()
-    skip = {"notes"}  # tool versions and timings of the exporting machine
+    if full:  # a subset stores only its own tensors; its graphs' initializers are compared below
+        assert (tmp_path / "weights.bin").read_bytes() == (TINY_BUNDLE / "weights.bin").read_bytes()
+        assert m["notes"]["weights_stored"] == committed["notes"]["weights_stored"]
+    skip = {"notes", "graphs", "weights"}  # notes: tool versions and timings of the exporting machine
     assert {k: v for k, v in m.items() if k not in skip} == {k: v for k, v in committed.items() if k not in skip}
-    assert m["notes"]["weights_stored"] == committed["notes"]["weights_stored"]
-    assert sorted(m["graphs"]) == sorted(committed["graphs"])
+    assert m["weights"]["provenance"] == committed["weights"]["provenance"]
+    assert sorted(m["graphs"]) == sorted(only or committed["graphs"])
     for name in m["graphs"]:
+        assert m["graphs"][name] == committed["graphs"][name], name
         a = onnx.load(str(tmp_path / f"{name}.onnx"), load_external_data=False)
         b = onnx.load(str(TINY_BUNDLE / f"{name}.onnx"), load_external_data=False)
         assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node], name
