@@ -12,9 +12,10 @@ import torch
 from torch import Tensor
 
 from .generator import Generator
-from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, SHIFT_MULTIPLE, STYLE_SLOTS, Method, StyleInputs
+from .model import (CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, SHIFT_MULTIPLE, STYLE_SLOTS, Method, StyleInputs,
+                    layout_factor)
 from .render import LIGHT_PRESETS, Light, render
-from .vgg import VGG19, layer_channels, layer_downscale
+from .vgg import VGG, layer_channels, layer_downscale
 
 
 @dataclass
@@ -73,7 +74,7 @@ def maps_spec(name: str, res: int, meaning: str) -> TensorSpec:
     return TensorSpec(name, [1, 9, res, res], "float32", meaning)
 
 
-def style_slot_shapes(vgg: VGG19, res: int) -> list[dict]:
+def style_slot_shapes(vgg: VGG, res: int) -> list[dict]:
     slots = []
     for k, (scale, layer) in enumerate(STYLE_SLOTS):
         size = res // scale // layer_downscale(layer)
@@ -85,7 +86,7 @@ def style_slot_shapes(vgg: VGG19, res: int) -> list[dict]:
 class GraphBuilder:
     """Builds every graph of a bundle from the generator and the VGG."""
 
-    def __init__(self, generator: Generator, vgg: VGG19, refine_resolution: int, rule_variants: list[int]):
+    def __init__(self, generator: Generator, vgg: VGG, refine_resolution: int, rule_variants: list[int]):
         self.G = generator
         self.vgg = vgg
         self.method = Method(generator, vgg)
@@ -256,7 +257,8 @@ class GraphBuilder:
                              "content features of the input maps (content_features_circular graph)")
         inputs = var + [maps_spec("reference_maps", res, "maps the result is regularised towards")] + LIGHT_INPUTS + [
             content] + self.style_inputs(res, rules, loss) + self.weight_inputs() + [
-            TensorSpec("reference_weight", [1], "float32", "weight of the L1 towards reference_maps"),
+            TensorSpec("reference_weight", [1], "float32", "weight of the L1 towards reference_maps, both averaged over "
+                       f"layout cells of {layout_factor(res)}x{layout_factor(res)} px"),
             TensorSpec("smooth_weight", [1], "float32", "weight of the normal smoothness term"),
             TensorSpec("shift", [2], "int64", f"origin (rows, columns) of the wrapped view the style loss renders, "
                        f"drawn anew each step; a multiple of {SHIFT_MULTIPLE} keeps the style sample indices, "
@@ -270,7 +272,7 @@ class GraphBuilder:
             return self.method.pixel(maps, ref, light, ct, st, *weights, args[-3], args[-2], args[-1], loss)
 
         specs = self._material_term_specs() + [
-            TensorSpec("loss_reference", [], "float32", "L1 towards the reference maps"),
+            TensorSpec("loss_reference", [], "float32", "L1 towards the reference maps' layout (cell averages)"),
             TensorSpec("loss_smoothness", [], "float32", "wrap-around total variation of the normals")]
         purpose = ("per-pixel step at the generator resolution (the per-pixel prior)" if kind == "pixel"
                    else "per-pixel refinement at the refinement resolution")

@@ -11,7 +11,7 @@ from torch import Tensor
 from . import losses, ops
 from .generator import Generator
 from .render import Light, map_images, render
-from .vgg import VGG19, layer_downscale
+from .vgg import VGG, layer_downscale
 
 # Style slots: (scale divisor, layer), research layers and weights (REFERENCE.md).
 STYLE_SLOTS: list[tuple[int, str]] = [
@@ -26,6 +26,18 @@ PROJECTION_LAYERS = ["relu1_2", "relu2_2", "relu3_2", "relu4_2"]
 PROJECTION_SCALES = (1, 2)
 # Per-pixel shifts in multiples of the coarsest style slot's cell keep sample indices exact.
 SHIFT_MULTIPLE = max(scale * layer_downscale(layer) for scale, layer in STYLE_SLOTS)
+# The per-pixel paths hold the maps to the reference's layout on a grid of this many cells per
+# side: averaged over a cell, so finer detail is left to the style loss.
+LAYOUT_CELLS = 32
+
+
+def layout_factor(res: int) -> int:
+    """Side in pixels of one layout cell at resolution `res`: the largest power of two with at
+    least LAYOUT_CELLS cells per side (1 below that)."""
+    f = 1
+    while res % (2 * f) == 0 and res // (2 * f) >= LAYOUT_CELLS:
+        f *= 2
+    return f
 
 
 def downscale(img: Tensor, factor: int) -> Tensor:
@@ -47,13 +59,13 @@ class StyleInputs:
 
 
 class Method:
-    def __init__(self, generator: Generator, vgg: VGG19) -> None:
+    def __init__(self, generator: Generator, vgg: VGG) -> None:
         self.G = generator
         self.vgg = vgg
         self.vgg_circular = vgg.with_padding("circular")
 
     # -- constant features (outside the gradient graphs) -------------------------------------
-    def style_features(self, img: Tensor, vgg: VGG19 | None = None) -> list[Tensor]:
+    def style_features(self, img: Tensor, vgg: VGG | None = None) -> list[Tensor]:
         vgg = vgg or self.vgg
         out: list[Tensor] = []
         for scale in STYLE_SCALES:
@@ -62,7 +74,7 @@ class Method:
             out.extend(feats[l] for l in layers)
         return out
 
-    def content_features(self, maps: Tensor, vgg: VGG19 | None = None) -> Tensor:
+    def content_features(self, maps: Tensor, vgg: VGG | None = None) -> Tensor:
         vgg = vgg or self.vgg
         return vgg(map_images(maps), [CONTENT_LAYER])[CONTENT_LAYER]
 
@@ -81,7 +93,7 @@ class Method:
         return out
 
     # -- loss terms ------------------------------------------------------------------------
-    def style_terms(self, img: Tensor, style: StyleInputs, loss: str, vgg: VGG19) -> Tensor:
+    def style_terms(self, img: Tensor, style: StyleInputs, loss: str, vgg: VGG) -> Tensor:
         feats = self.style_features(img, vgg)
         slot_losses = []
         for k, f in enumerate(feats):
@@ -95,7 +107,7 @@ class Method:
 
     def material_terms(self, maps: Tensor, light: Light, content_tgt: Tensor, style: StyleInputs,
                        style_weight: Tensor, content_weight: Tensor, layer_weights: Tensor,
-                       loss: str, vgg: VGG19, shift: Tensor | None = None) -> dict[str, Tensor]:
+                       loss: str, vgg: VGG, shift: Tensor | None = None) -> dict[str, Tensor]:
         img = render(maps if shift is None else ops.wrap_shift(maps, shift), light)
         slots = self.style_terms(img, style, loss, vgg)
         # Scales are averaged: each scale's weighted layer sum, divided by the number of scales.
@@ -121,11 +133,17 @@ class Method:
         style rendering is of the maps seen from a random origin `shift` (a new one each step).
         A point-light rendering is not periodic, so without the shift the pixels next to the
         wrap boundary would always get the gradients of that one lighting jump and grow a seam.
-        Style sample indices are positions in the shifted frame."""
+        Style sample indices are positions in the shifted frame.
+
+        The reference term compares the maps with `reference` averaged over layout cells
+        (`layout_factor`): it keeps the input's layout (where the bricks and the grout are) while the
+        style loss alone decides the texture inside a cell. A per-pixel L1 would pull the fine
+        detail back towards the input's and fight the style loss."""
         maps = torch.clamp(maps, -1.0, 1.0)
         terms = self.material_terms(maps, light, content_tgt, style, style_weight, content_weight,
                                     layer_weights, loss, self.vgg_circular, shift)
-        ref = losses.l1(maps, reference)
+        f = layout_factor(maps.shape[-1])
+        ref = losses.l1(downscale(maps, f), downscale(reference, f))
         smooth = losses.normal_smoothness(maps)
         terms["loss_reference"] = ref
         terms["loss_smoothness"] = smooth

@@ -10,7 +10,7 @@ import torch
 
 from mattransfer.export import build_modules, export_bundle
 from mattransfer.generator import Generator, GeneratorConfig
-from mattransfer.vgg import TORCHVISION_INDEX, VGG19, VGGConfig
+from mattransfer.vgg import VGG, VGGConfig, torchvision_index
 
 VGG19_CFG = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M", 512, 512, 512, 512, "M"]
 
@@ -86,11 +86,11 @@ def test_research_generator_topology_and_keys():
 
 
 def test_vgg_loads_torchvision_and_gatys():
-    v = VGG19(VGGConfig(normalisation="torchvision"))
+    v = VGG(VGGConfig(normalisation="torchvision"))
     sd = torchvision_vgg19_state()
     v.load_torchvision(sd)
-    assert torch.equal(v.weights["4_2"], sd[f"features.{TORCHVISION_INDEX[9]}.weight"])
-    v2 = VGG19(VGGConfig(blocks=4))
+    assert torch.equal(v.weights["4_2"], sd[f"features.{torchvision_index("vgg19")[9]}.weight"])
+    v2 = VGG(VGGConfig(blocks=4))
     gs = gatys_vgg_state()
     v2.load_gatys(gs)
     assert torch.equal(v2.weights["3_4"], gs["conv3_4.weight"])
