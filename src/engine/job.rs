@@ -191,7 +191,7 @@ impl<'a> JobRun<'a> {
 
     fn run(mut self) -> anyhow::Result<RunOutcome> {
         std::fs::create_dir_all(self.ctx.output_dir.join("previews"))?;
-        let input_maps = self.inputs.maps(self.res, self.spec.normals.input);
+        let input_maps = self.prepared_maps(self.res);
         let resume_stage = self.resume.as_ref().map_or(0, |r| r.stage);
 
         // Stage 1 and 2: the result at the generator resolution.
@@ -219,7 +219,8 @@ impl<'a> JobRun<'a> {
             }
             PriorKind::Pixel => {
                 if resume_stage <= STAGE_TRANSFER {
-                    let r = self.pixel_stage(&input_maps, input_maps.clone(), STAGE_TRANSFER)?;
+                    let start = self.pixel_start(&input_maps)?;
+                    let r = self.pixel_stage(&start, start.clone(), STAGE_TRANSFER)?;
                     if r.canceled {
                         return Ok(RunOutcome::Canceled);
                     }
@@ -241,7 +242,7 @@ impl<'a> JobRun<'a> {
                 start = material::upsample2x_circular(&start);
             }
             anyhow::ensure!(start.shape()[3] == rres, "refine resolution {rres} is not a power-of-two multiple of {}", self.res);
-            let reference = self.inputs.maps(rres, self.spec.normals.input);
+            let reference = self.pixel_start(&self.prepared_maps(rres))?;
             let r = self.pixel_stage(&reference, start, STAGE_REFINE)?;
             if r.canceled {
                 return Ok(RunOutcome::Canceled);
@@ -269,6 +270,68 @@ impl<'a> JobRun<'a> {
         files.push(crate::jobs::runner::ResultFile { name: "report.json".into(), media_type: "application/json".into(), kind: "report".into() });
         let _ = std::fs::remove_file(&self.ctx.checkpoint_path);
         Ok(RunOutcome::Completed { files, summary: report })
+    }
+
+    // -- inputs as the optimisation sees them ------------------------------------------------
+    /// The input maps at `res`, replaced by their periodic component when the spec asks for
+    /// tileable inputs (the result then tiles even when the input does not).
+    fn prepared_maps(&self, res: usize) -> Array4<f32> {
+        let mut maps = self.inputs.maps(res, self.spec.normals.input);
+        if self.spec.prepare.tileable {
+            maps = material::periodic_component(&maps);
+            maps.mapv_inplace(|v| v.clamp(-1.0, 1.0));
+            material::renormalize_normals(&mut maps);
+        }
+        maps
+    }
+
+    /// Target photo `t` at `res` as the style loss sees it: with `even_lighting`, its own
+    /// large-scale lighting replaced by the falloff the renderer gives a uniform material.
+    fn target_image(&mut self, t: usize, res: usize) -> anyhow::Result<Array4<f32>> {
+        let img = material::image_tensor(&self.inputs.targets[t], res);
+        if !self.spec.prepare.even_lighting {
+            return Ok(img);
+        }
+        // A uniform material with the input's mean albedo, roughness and specular, flat normal.
+        let maps = self.prepared_maps(res);
+        let mut flat = Array4::<f32>::zeros((1, 9, res, res));
+        for c in [0, 1, 2, 5, 6, 7, 8] {
+            let mean = maps.slice(ndarray::s![0, c, .., ..]).mean().unwrap_or(0.0);
+            flat.slice_mut(ndarray::s![0, c, .., ..]).fill(mean);
+        }
+        let flat_render = self.eng.render(&flat, &self.light)?;
+        Ok(material::relight_photo(&img, &flat_render))
+    }
+
+    /// Where a per-pixel stage starts and what it is held to: the prepared input, with its albedo
+    /// moved to each rule's target colours when the spec asks (`match_colour`).
+    fn pixel_start(&mut self, maps: &Array4<f32>) -> anyhow::Result<Array4<f32>> {
+        let mut out = maps.clone();
+        if !self.spec.prepare.match_colour {
+            return Ok(out);
+        }
+        let res = maps.dim().3;
+        let pixels = |img: &Array4<f32>, region: &[bool]| -> Vec<[f32; 3]> {
+            (0..res * res).filter(|&i| region[i]).map(|i| [0, 1, 2].map(|c| img[[0, c, i / res, i % res]])).collect()
+        };
+        if self.spec.rules.is_empty() {
+            let photo = self.target_image(0, res)?;
+            let all = vec![true; res * res];
+            material::match_albedo(&mut out, &all, material::lab_stats(pixels(&photo, &all).into_iter()));
+            return Ok(out);
+        }
+        let mat = self.inputs.material_mask.clone().context("rules need a material_mask")?;
+        for rule in self.spec.rules.clone() {
+            let t = rule.target as usize;
+            let tmask = self.inputs.target_masks.get(&t).with_context(|| format!("rule needs target_mask{t}"))?;
+            let target_region = tmask.resize_nearest(res as u32, res as u32).erode(rule.target_label, 1);
+            let material_region = mat.resize_nearest(res as u32, res as u32).erode(rule.material_label, 1);
+            if target_region.iter().any(|&b| b) && material_region.iter().any(|&b| b) {
+                let photo = self.target_image(t, res)?;
+                material::match_albedo(&mut out, &material_region, material::lab_stats(pixels(&photo, &target_region).into_iter()));
+            }
+        }
+        Ok(out)
     }
 
     /// A latent with the bundle's shapes; values come from a checkpoint.
@@ -388,6 +451,10 @@ impl<'a> JobRun<'a> {
         let seed = self.spec.seed;
         let multiple = self.eng.bundle.info.sampling.pixel_shift_multiple;
         let shape = start.shape().to_vec();
+        let plane = res * res;
+        // The specular map is not optimised per pixel: under one light a photo cannot tell F0
+        // from albedo, and a free per-channel F0 paints coloured highlights.
+        let specular: Vec<f32> = start.slice(ndarray::s![0, 6..9, .., ..]).iter().copied().collect();
         let vars = Variables::new(vec![("maps".into(), shape, start.into_raw_vec_and_offset().0)]);
         let result = self.optimise(name, phase, stage, vars, iterations, lr, betas, None, |vars, it| {
             // A new origin each step, so no pixel is always next to the rendering's border.
@@ -409,6 +476,7 @@ impl<'a> JobRun<'a> {
             for v in x.iter_mut() {
                 *v = v.clamp(-1.0, 1.0);
             }
+            x[6 * plane..9 * plane].copy_from_slice(&specular);
         });
         self.eng.checkin(session);
         result
@@ -417,8 +485,8 @@ impl<'a> JobRun<'a> {
     /// Target features per slot and the rules' regions at every slot.
     fn style_problem(&mut self, res: usize, slots: &[SlotInfo]) -> anyhow::Result<StyleProblem> {
         let mut targets = Vec::new();
-        for t in &self.inputs.targets {
-            let img = material::image_tensor(t, res);
+        for t in 0..self.inputs.targets.len() {
+            let img = self.target_image(t, res)?;
             let mut out = self.eng.forward(&format!("style_features_{res}"), &[("image", view4(&img))])?;
             let mut per_slot = Vec::new();
             for s in slots {

@@ -36,6 +36,16 @@ pub struct JobSpec {
     pub normals: Option<NormalsSpec>,
     pub outputs: Option<OutputsSpec>,
     pub preview_every: Option<u32>,
+    pub prepare: Option<PrepareSpec>,
+}
+
+/// How the inputs are prepared before optimising (each defaults to the bundle's choice).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrepareSpec {
+    pub tileable: Option<bool>,
+    pub even_lighting: Option<bool>,
+    pub match_colour: Option<bool>,
 }
 
 /// Keeps "null" apart from "absent": a present field (null included) becomes `Some(..)`.
@@ -204,6 +214,22 @@ pub struct RefineParams {
     pub resolution: u32,
 }
 
+/// How a job prepares its inputs. Absent (older manifests, specs stored by older servers): all
+/// off, which is how those ran.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Prepare {
+    /// Input maps replaced by their periodic component, so the result tiles even when they do not.
+    #[serde(default)]
+    pub tileable: bool,
+    /// The photos' own large-scale lighting (a flash's bright centre) replaced by the renderer's.
+    #[serde(default)]
+    pub even_lighting: bool,
+    /// Per-pixel stages start from (and are held to) the input with its albedo moved to the
+    /// photo's CIELab mean and spread.
+    #[serde(default)]
+    pub match_colour: bool,
+}
+
 /// The manifest's `defaults`. Unknown keys are ignored so newer bundles still load.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Defaults {
@@ -222,6 +248,8 @@ pub struct Defaults {
     pub preview_every: u32,
     pub max_rules: u32,
     pub light_presets: BTreeMap<String, Light>,
+    #[serde(default)]
+    pub prepare: Prepare,
 }
 
 impl Defaults {
@@ -267,6 +295,8 @@ pub struct ResolvedSpec {
     pub formats: Vec<MapFormat>,
     /// Write a preview every N iterations (0 = never).
     pub preview_every: u32,
+    #[serde(default)]
+    pub prepare: Prepare,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -506,7 +536,17 @@ pub fn resolve(
         normals,
         formats,
         preview_every,
+        prepare: resolve_prepare(spec.prepare.as_ref(), defaults.prepare),
     })
+}
+
+fn resolve_prepare(spec: Option<&PrepareSpec>, d: Prepare) -> Prepare {
+    let s = spec.cloned().unwrap_or_default();
+    Prepare {
+        tileable: s.tileable.unwrap_or(d.tileable),
+        even_lighting: s.even_lighting.unwrap_or(d.even_lighting),
+        match_colour: s.match_colour.unwrap_or(d.match_colour),
+    }
 }
 
 fn iterations(field: &str, given: Option<u32>, default: u32) -> Result<u32, SpecError> {

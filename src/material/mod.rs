@@ -1,5 +1,6 @@
 //! Material maps and photos: decoding, conversion to and from the model's tensors, encoding, label maps, tiling and seam metrics.
 
+pub mod appearance;
 pub mod convert;
 pub mod decode;
 pub mod encode;
@@ -9,6 +10,7 @@ pub mod labels;
 #[cfg(test)]
 mod tests;
 
+pub use appearance::{match_albedo, lab_stats, periodic_component, relight_photo};
 pub use convert::{
     image_tensor, maps_tensor, renormalize_normals, resize_maps, upsample2x_circular,
     validate_inputs, Edge, MapInputs, NormalConvention,
