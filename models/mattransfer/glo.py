@@ -4,26 +4,23 @@
     python -m mattransfer.glo --config configs/glo_cpu64.json --max-minutes 60
     python -m mattransfer.glo export --run runs/glo64 --out runs/glo64/export.pt
 
-Why (thirteenth session, `layout_probe`): the 473k prior's synthesis network could not draw a
-running bond from any w or W+, 470k images of adversarial training had not taught it one, and an
-encoder-driven reconstruction phase did not either, but a copy of the synthesis network trained
-with one free code per tile (Bojanowski et al. 2018, "Optimizing the latent space of generative
-networks") drew the bonds of 32 brick tiles within 1500 steps. This is that fit as a resumable run
-over a set of every family: `per_family` procedural tiles per family, drawn once from `seed` (so a
-restart redraws the same set instead of storing it), one code per tile started at its family's
-mean w, the L1 at the best offset and orientation (`encoder.align_to`), `batch` tiles per step.
-The mapping network is untouched while the synthesis is fitted.
+A copy of the generator's synthesis network is fitted with one free code per tile (Bojanowski et
+al. 2018, "Optimizing the latent space of generative networks"): `per_family` procedural tiles per
+family, drawn once from `seed` (so a restart redraws the same set instead of storing it), one code
+per tile started at its family's mean w, the L1 at the best offset and orientation
+(`align.align_to`), `batch` tiles per step. The mapping network is untouched while the synthesis
+is fitted. An adversarial loss alone does not teach the synthesis the layouts (running bonds,
+weaves) that this per-tile fit does.
 
-`export` then fits the sampling path to the learned codes (`fit_mapping`): G's mapping (z, c) -> w
-is trained so that each family's w are distributed as that family's codes (the sliced
-Wasserstein distance in W; no images, so a few minutes), because free codes that only the fit
-knows are not a generator one can sample.
+`export` writes a generator checkpoint whose sampler draws w either from the codes themselves
+(`--sampler codebook`: `GeneratorConfig.codebook`, what the shipped prior uses) or from G's
+mapping (z, c) -> w fitted to each family's codes (`--sampler mapping`, `fit_mapping`: the sliced
+Wasserstein distance in W).
 
 A run lives in runs/<name>/: checkpoint.pt (G, the codes, both optimisers, RNG, step: an exact
-resume), log.jsonl, sheets/step_*.png (tiles and their fits, two per family). `export` writes a
-generator checkpoint (`g_ema` = the fitted G with the fitted mapping, so the report, `layout_probe`
-and `--init-generator` read it; the init's discriminator is carried for an adversarial fine-tune)
-with the codes and their families added (`glo_codes`, `glo_classes`).
+resume), log.jsonl, sheets/step_*.png (tiles and their fits, two per family). The export holds
+`g_ema` = `g` = the fitted G, the init's discriminator (for an adversarial fine-tune with
+`train --init-generator`) and the codes with their families (`glo_codes`, `glo_classes`).
 """
 from __future__ import annotations
 
@@ -42,7 +39,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .encoder import align_to, w_stats
+from .align import align_to
 from .generator import Generator, GeneratorConfig
 from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
 
@@ -60,11 +57,10 @@ class GloConfig:
     lr: float = 0.002
     betas: tuple[float, float] = (0.0, 0.99)  # the GAN trainer's G betas
     code_lr: float = 0.01
-    # "random": fresh noise maps each step (the first runs): L1 against random noise taught the fit
-    # to switch the noise strengths off (the 32 and 64 px ones fell from ~0.08 to ~0.001 in
-    # 3k steps), and with them the GAN's fine grain. "zero": the fit sees zero noise and the noise
-    # strengths are frozen, so a sample keeps the grain they add (export --noise-from restores
-    # strengths an earlier "random" stage lowered).
+    # "random": fresh noise maps each step; the L1 against random noise drives the fine noise
+    # strengths towards zero, and with them the GAN's fine grain. "zero": the fit sees zero noise
+    # and the noise strengths are frozen, so a sample keeps the grain they add (export
+    # --noise-from restores strengths that a "random" stage lowered).
     noise: str = "random"
     seed: int = 0
     supersample: int = 2
@@ -92,7 +88,19 @@ class GloConfig:
         return Path(self.run_dir) if self.run_dir else MODELS / "runs" / self.name
 
 
-MAPPING_PREFIXES = ("style.", "embed.", "class_offset")  # G's mapping: what the synthesis fit leaves alone
+MAPPING_PREFIXES = ("style.", "embed.", "class_offset")
+
+
+@torch.no_grad()
+def w_stats(g: Generator, n_per_class: int = 64, seed: int = 0) -> tuple[Tensor, Tensor]:
+    """Mean and std [K, style_dim] of mapping(z, c) per class c (K = 1 for an unconditional G),
+    from fixed z (a local generator: the global RNG is untouched)."""
+    gen = torch.Generator().manual_seed(seed)
+    k = max(1, g.cfg.n_classes)
+    z = torch.randn(k * n_per_class, g.style_dim, generator=gen).to(g.input.input.device)
+    c = torch.arange(k, device=z.device).repeat_interleave(n_per_class) if g.cfg.n_classes else None
+    w = g.mapping(z, c).float().view(k, n_per_class, -1)
+    return w.mean(1), w.std(1) + 1e-4  # G's mapping: what the synthesis fit leaves alone
 
 
 class SynthesisFit:
@@ -183,7 +191,7 @@ def fit_mapping(g: Generator, codes: Tensor, classes: Tensor | None, steps: int,
     effective weights move at lr like the class offsets. Returns the distance before and after on
     fixed directions and z, as a root mean square over the codes' spread along those directions.
     `nearest_weight` adds `nearest_code`: the SWD alone leaves samples between the codes, where
-    the synthesis was never fitted (fourteenth session), and the SWD keeps every code covered."""
+    the synthesis was never fitted, and the SWD keeps every code covered."""
     if codes.dim() != 2:
         raise ValueError("fit_mapping: the mapping draws one w per sample; W+ codes cannot be its target")
     gen = torch.Generator().manual_seed(seed)
@@ -250,7 +258,7 @@ class GloRun:
         self.cfg = cfg
         self.dir = cfg.path()
         torch.manual_seed(cfg.seed)
-        from .export import sha256_file  # the exporter's helper, as train.py uses it
+        from .export import sha256_file  # the exporter's helper; onnx is imported only here
 
         init_path = MODELS / cfg.init  # an absolute init stays absolute
         ck = torch.load(init_path, map_location="cpu", weights_only=False)

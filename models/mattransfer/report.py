@@ -9,7 +9,9 @@ Measures, for generated maps against procedural maps (the training distribution)
     generator, for the random-init generator (the run's 0-image snapshot) and, as the floor,
     between two independent procedural sets;
   * the same SWD over the run's saved snapshots (images seen on the x axis);
-  * tileability of generated samples: wrap-around vs interior neighbour differences.
+  * tileability of generated samples: wrap-around vs interior neighbour differences;
+  * for a conditional prior, per family: the SWD to every family, the layout's power spectrum
+    (`log_spectra`) and the samples' diversity (`pair_distance`) against the family's data.
 Writes report.json, report.md, swd_curve.png and the sample sheets to --out (default <run>/report).
 
 Projection and transfer quality on ../shared/samples (map/render L1 after projection, gan vs
@@ -28,10 +30,9 @@ import torch
 import torch.nn.functional as F
 from PIL import Image, ImageDraw
 
-from .diversity import GROUP_NAMES, pair_distance
+from .align import align_to
 from .generator import Generator, GeneratorConfig, with_class_offset
 from .procedural import DATASET_VERSION, ProceduralStream
-from .spectra import log_spectra
 
 MODELS = Path(__file__).resolve().parents[1]
 GROUPS = {"all": slice(0, 9), "albedo": slice(0, 3), "normal": slice(3, 5), "roughness": slice(5, 6),
@@ -137,6 +138,43 @@ def swd_report(fake: torch.Tensor, real: torch.Tensor, seed: int = 0, per_image:
 
 
 # ---------------------------------------------------------------------------------------------
+# layout: power spectra and pair diversity
+
+SPECTRUM_EPS = 1e-5  # power floor of the log spectra (maps in [-1, 1], orthonormal FFT)
+PAIR_GROUPS = ((0, 3), (3, 5), (5, 9))  # albedo, normal, roughness + specular
+PAIR_GROUP_NAMES = ("albedo", "normal", "rough_spec")
+
+
+def log_spectra(maps: torch.Tensor) -> torch.Tensor:
+    """Log power spectra [B, 4, H, W] of maps [B, 9, H, W]: albedo luminance, the normal (the
+    powers of x and y summed, so that a quarter turn, which swaps them, keeps it), roughness and
+    specular luminance; means removed. Symmetrised over the quarter turns and mirrors (the data's
+    augmentations) and smoothed over 3x3 bins, which cuts the variance of one sample's spectrum.
+    The maps tile, so the FFT needs no window. A grid of stripes (a sum of an x- and a y-pattern)
+    has its power on the frequency axes; a running bond, a weave or veins (products, diagonals)
+    off them."""
+    x = maps.float()
+    x = x - x.mean((2, 3), keepdim=True)
+    power = torch.fft.fft2(x, norm="ortho").abs().pow(2)
+    p = torch.stack([power[:, 0:3].mean(1), power[:, 3:5].sum(1), power[:, 5], power[:, 6:9].mean(1)], 1)
+    mirrored = torch.roll(torch.flip(p, (3,)), 1, 3)  # k_x -> -k_x on the FFT grid
+    p = (p + p.transpose(2, 3) + mirrored + mirrored.transpose(2, 3)) / 4
+    p = F.avg_pool2d(F.pad(p, (1, 1, 1, 1), mode="circular"), 3, stride=1)
+    return torch.log(p + SPECTRUM_EPS)
+
+
+def pair_distance(a: torch.Tensor, b: torch.Tensor, pool: int = 2) -> torch.Tensor:
+    """[P, 3]: per pair and map group, the L1 between a and b aligned to it (`align_to`: the 8
+    quarter turns and mirrors and every circular shift), after `pool` x `pool` average pooling
+    (layouts, not grain). Symmetric: the mean of a against aligned b and b against aligned a."""
+    a, b = a.float(), b.float()
+    ab = (a - align_to(b.detach(), a.detach())).abs()
+    ba = (b - align_to(a.detach(), b.detach())).abs()
+    d = 0.5 * (F.avg_pool2d(ab, pool) + F.avg_pool2d(ba, pool)) if pool > 1 else 0.5 * (ab + ba)
+    return torch.stack([d[:, lo:hi].mean((1, 2, 3)) for lo, hi in PAIR_GROUPS], 1)
+
+
+# ---------------------------------------------------------------------------------------------
 # tileability
 
 
@@ -211,7 +249,7 @@ def family_report(g: Generator, n: int, seed: int = 20_000) -> dict[str, Any]:
         # Diversity: mean aligned pair distance of the samples over the data's (1 = as varied).
         div_real = pair_distance(reals[k][0::2], reals[k][1::2]).mean(0)
         div_fake = pair_distance(fake[0::2], fake[1::2]).mean(0)
-        diversity = {g_name: float(f / r) for g_name, f, r in zip(GROUP_NAMES, div_fake, div_real)}
+        diversity = {g_name: float(f / r) for g_name, f, r in zip(PAIR_GROUP_NAMES, div_fake, div_real)}
         out["families"][fam] = {"swd_own": to[k], "floor": floor, "nearest": nearest,
                                 "swd_to": dict(zip(fams, to)), "spectrum": spectrum,
                                 "spectrum_floor": spectrum_floor, "diversity": diversity}
@@ -233,46 +271,6 @@ def family_sheet(g: Generator, path: Path, n_fake: int = 5, seed: int = 3) -> No
         fake = generate(g, n_fake, seed=seed + k, cls=k).numpy()
         rows.append((fam, [material_row(m, tile_preview=False)[4] for m in (real, *fake)]))
     sheet(rows, str(path), header=["procedural"] + [f"prior {i + 1}" for i in range(n_fake)], label_width=56)
-
-
-def load_encoder(ck: dict[str, Any]) -> "Encoder | None":
-    """The encoder of a loaded checkpoint trained with the reconstruction term (`encoder.py`), else None."""
-    from .discriminator import DiscriminatorConfig
-    from .encoder import Encoder
-
-    if "encoder" not in ck:
-        return None
-    gcfg = GeneratorConfig(**ck["config"])
-    dcfg = DiscriminatorConfig(**{**ck["discriminator_config"], "resolution": gcfg.resolution, "n_classes": 0})
-    e = Encoder(dcfg, gcfg.style_dim)
-    e.load_state_dict(ck["encoder"])
-    return e.eval()
-
-
-@torch.no_grad()
-def reconstruction_report(g: Generator, e: "Encoder", path: Path, n: int = 16, seed: int = 30_000) -> dict[str, Any]:
-    """Per family: L1 between procedural maps and G.synthesize(E(x)), x moved to its best
-    offset and orientation (what the training term measures), and a
-    sheet: the procedural map's render, then its reconstruction's, for two maps per family."""
-    from .encoder import align_to, decode_w, w_stats
-    from .procedural.preview import material_row, sheet
-
-    out: dict[str, Any] = {"n": n, "families": {}}
-    rows = []
-    stats = w_stats(g)
-    for k, fam in enumerate(g.cfg.classes):
-        x = procedural(n, g.cfg.resolution, seed + k, [fam])
-        gen = torch.Generator().manual_seed(seed + k)
-        noises = [torch.randn(n, *s[1:], generator=gen) for s in g.noise_shapes]
-        w = decode_w(e(x), torch.full((n,), k), stats)
-        rec = g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float()
-        aligned = align_to(x, rec)
-        out["families"][fam] = float((rec - aligned).abs().mean())
-        rows.append((fam, [material_row(m, tile_preview=False)[4] for i in range(2)
-                           for m in (aligned[i].numpy(), rec[i].numpy())]))
-    out["mean"] = float(np.mean(list(out["families"].values())))
-    sheet(rows, str(path), header=["procedural", "reconstructed"] * 2, label_width=56)
-    return out
 
 
 def _curve_png(points: list[tuple[int, float]], floor: float, path: Path) -> None:
@@ -327,8 +325,7 @@ def main(argv: list[str] | None = None) -> None:
     init_path = Path(a.random_init) if a.random_init else (snaps[0] if snaps and images_of(snaps[0]) == 0 else None)
     if trained_path is None:
         raise SystemExit("no generator: pass --checkpoint or a --run with snapshots/")
-    trained_ck = torch.load(trained_path, map_location="cpu", weights_only=False)  # once: G_ema and E
-    g, meta = load_generator(trained_ck)
+    g, meta = load_generator(trained_path)
     res = g.cfg.resolution
     families = meta.get("families")
     print(f"[report] trained {trained_path} ({meta.get('images_seen')} images), {res} px, n={a.n}")
@@ -355,9 +352,6 @@ def main(argv: list[str] | None = None) -> None:
     if g.cfg.n_classes:
         results["per_family"] = family_report(g, a.family_n)
         family_sheet(g, out / "samples_by_family.png")
-        e = load_encoder(trained_ck)
-        if e is not None:
-            results["reconstruction"] = reconstruction_report(g, e, out / "reconstructions.png")
 
     # Curve over the run's snapshots (evenly thinned).
     curve = []
@@ -433,9 +427,9 @@ def markdown(r: dict[str, Any]) -> str:
                   f"Own family nearest for **{pf['own_is_nearest']} of {len(pf['families'])}** classes. "
                   "Sheet: `samples_by_family.png`.",
                   "Spectrum: L1 between the mean log power spectra (albedo, normal, roughness, specular;",
-                  "`mattransfer/spectra.py`) of the class's samples and of its family's maps: the layout",
+                  "`report.log_spectra`) of the class's samples and of its family's maps: the layout",
                   "(power off the frequency axes for bonds, weaves and veins, on them for grids of stripes).",
-                  "Diversity: the samples' mean pair distance over the family's maps' (`mattransfer/diversity.py`:",
+                  "Diversity: the samples' mean pair distance over the family's maps' (`report.pair_distance`:",
                   "L1 after the best offset and orientation, 2x2-pooled; albedo / normal / roughness + specular;",
                   "1 = as varied as the data, well below 1 = one layout recoloured).", "",
                   "| class | SWD to its family | floor | nearest family (SWD) | spectrum L1 | floor | diversity |",
@@ -445,14 +439,6 @@ def markdown(r: dict[str, Any]) -> str:
             div = " / ".join(f"{x:.2f}" for x in v["diversity"].values()) if "diversity" in v else "-"
             lines.append(f"| {f} | {v['swd_own']:.1f} | {v['floor']:.1f} | {v['nearest']} "
                          f"({v['swd_to'][v['nearest']]:.1f}) | {spec} | {div} |")
-    if r.get("reconstruction"):
-        rc = r["reconstruction"]
-        lines += ["", "## Reconstruction (the training term's encoder)", "",
-                  f"L1 (maps in [-1, 1]) between {rc['n']} procedural maps per family and G_ema.synthesize(E(x)),",
-                  "the map moved to its best-matching offset and orientation. Sheet: `reconstructions.png`.",
-                  f"Mean over the families: **{rc['mean']:.4f}**.", "",
-                  "| family | L1 |", "|---|---|"]
-        lines += [f"| {f} | {v:.4f} |" for f, v in rc["families"].items()]
     lines += ["", "## Not in this report", "",
               "Projection quality (map and render L1 after projection on `../shared/samples`) and transfer",
               "comparisons (`gan` vs `pixel` prior): `python -m mattransfer.quality` (models/TRAINING.md).", "",

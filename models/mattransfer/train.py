@@ -36,12 +36,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
-from .diversity import diversity_shortfall, family_diversity, pair_distance
-from .encoder import Encoder, align_to, decode_w, latent_penalty, w_stats
 from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
 from .ops import wrapped_window
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
-from .spectra import family_spectra, spectrum_distance
 
 MODELS = Path(__file__).resolve().parents[1]
 FORMAT_VERSION = 1
@@ -82,42 +79,6 @@ class TrainConfig:
     # conditional G and D model each family on its own, and unconditional sampling still cycles
     # the classes evenly. None: uniform.
     family_weights: dict[str, float] | None = None
-    # Per-family power-spectrum matching (conditional runs): G's loss adds `spectrum_weight` times
-    # the L1 distance between the mean log power spectrum (`log_spectra`) of each family's fakes in
-    # the batch and that family's data mean (from `spectrum_samples` procedural maps per family,
-    # drawn once from their own stream). A grid of stripes has power on the axes only, a running
-    # bond, a weave or veins off them: a direct signal for the layouts that D lets pass. 0: off.
-    spectrum_weight: float = 0.0
-    spectrum_samples: int = 64
-    # Reconstruction (`encoder.py`): an encoder E gives each data tile a code w in W (standardised
-    # by the family's mapping statistics), and G's loss adds `recon_weight` times the L1 distance
-    # between G.synthesize(w) and x (x moved to its best-matching offset and orientation,
-    # `align_to`) plus `recon_latent` times the code's penalty (0.5 u^2). D judges what random z
-    # draw; this asks for the data's layouts directly. The first `recon_warmup_images` images after
-    # E is created train E alone, through a frozen G, so a fresh E's random codes do not pull a
-    # trained G towards the mean. 0: off.
-    recon_weight: float = 0.0
-    recon_latent: float = 0.01
-    recon_batch: int | None = None  # data tiles per step for the term; default batch // 2
-    recon_warmup_images: int = 0
-    # False: a reconstruction-only phase (needs recon_weight > 0): no D, no adversarial loss, no
-    # path-length regularisation; each step trains E and G's synthesis on `recon_batch` tiles. A
-    # GLO fit (`layout_probe --train-synthesis`: free codes per tile) showed the 473k prior's
-    # synthesis weights learn the bricks' running bond in ~1500 steps of reconstruction alone,
-    # which 470k images of adversarial training had not taught them; this asks the same through
-    # the encoder, at about a fifth of a GAN step's time.
-    adversarial: bool = True
-    # Layout diversity (`diversity.py`, conditional runs): every `diversity_every` steps, pairs of
-    # fakes of one family (two z, shared noise) are pushed apart until their aligned, pooled
-    # distance reaches the data's mean for that family (from `diversity_samples` procedural pairs
-    # per family, drawn once from their own stream): G's loss gets `diversity_weight` times the
-    # mean of relu(1 - d / d_data) over pairs and map groups. Against styles that recolour one
-    # fixed layout. 0: off.
-    diversity_weight: float = 0.0
-    diversity_pairs: int = 4
-    diversity_samples: int = 32
-    diversity_pool: int = 2
-    diversity_every: int = 1
     supersample: int = 2
     bf16: bool = False  # autocast the forward passes to bfloat16
     device: str = "auto"  # auto | cpu | cuda
@@ -228,8 +189,8 @@ class Trainer:
                 raise RuntimeError("config asks for CUDA but torch.cuda.is_available() is False")
         self.device = device
         if cfg.bf16 and device.type == "cpu" and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            # Emulated bf16 is not a little slower: on a 2-core AMD EPYC (AVX2 only) a 64 px step took
-            # minutes instead of 6 s in fp32. The config stays as asked (a resume must match it).
+            # Emulated bf16 is many times slower than fp32 (a 64 px step takes minutes instead of
+            # seconds on an AVX2-only CPU). The config stays as asked (a resume must match it).
             print(f"[train] warning: this CPU has no bf16 units (torch: {torch.backends.cpu.get_cpu_capability()}); "
                   "bf16 autocast is emulated and far slower than fp32: set \"bf16\": false", flush=True)
         torch.manual_seed(cfg.seed)
@@ -248,13 +209,6 @@ class Trainer:
             raise ValueError("family_weights needs a conditional run (fakes of a chosen family)")
         self.data = ProceduralStream(cfg.seed + 1, cfg.gcfg.resolution, cfg.families, cfg.supersample, probs)
         self.fake_probs = None if probs is None else torch.tensor(probs, device=device)
-        self.spectra = None
-        if cfg.spectrum_weight > 0:
-            if not cfg.conditional:
-                raise ValueError("spectrum_weight needs a conditional run (the spectra are per family)")
-            # Its own stream: the training batches (and an exact resume) are untouched.
-            ref = ProceduralStream(cfg.seed + 2, cfg.gcfg.resolution, cfg.families, cfg.supersample)
-            self.spectra = family_spectra(ref, cfg.spectrum_samples).to(device)
         if cfg.feature_penalty > 0:
             if not (cfg.conditional and cfg.gcfg.fourier_freqs):
                 raise ValueError("feature_penalty needs a conditional generator with periodic features")
@@ -263,21 +217,6 @@ class Trainer:
             if unknown:
                 raise ValueError(f"feature_families {sorted(unknown)} are not families of this run")
             self.feature_allowed = torch.tensor([f in allowed for f in cfg.family_names], device=device)
-        self.diversity = None
-        if cfg.diversity_weight > 0:
-            if not cfg.conditional:
-                raise ValueError("diversity_weight needs a conditional run (pairs of one family)")
-            ref = ProceduralStream(cfg.seed + 3, cfg.gcfg.resolution, cfg.families, cfg.supersample)
-            self.diversity = family_diversity(ref, cfg.diversity_samples, cfg.diversity_pool).to(device)
-        if not cfg.adversarial and cfg.recon_weight <= 0:
-            raise ValueError("adversarial: false trains the reconstruction only; it needs recon_weight > 0")
-        self.encoder = None
-        if cfg.recon_weight > 0:
-            self.encoder = Encoder(replace(cfg.dcfg, resolution=cfg.gcfg.resolution, n_classes=0),
-                                   cfg.gcfg.style_dim).to(device)
-            self.e_opt = torch.optim.Adam(self.encoder.parameters(), lr=cfg.lr, betas=(0.9, 0.99))
-        self.encoder_images = 0  # images the encoder has seen (its warm-up counts from its creation)
-        self._w_stats: tuple[Tensor, Tensor] | None = None  # per-family W statistics, refreshed
         self.step_count = 0
         self.images = 0
         self.mean_path_length = torch.zeros((), device=device)
@@ -308,9 +247,6 @@ class Trainer:
         b, crop = cfg.batch, cfg.crop_size
         real, real_c = self.real_batch()
         logs: dict[str, float] = {}
-        if not cfg.adversarial:
-            self._recon_step(real, real_c, logs)
-            return self._finish_step(logs)
 
         # Discriminator.
         requires_grad(g, False)
@@ -358,19 +294,10 @@ class Trainer:
                 logs["feature_use_off"] = use[off].mean().item()
             if (~off).any():
                 logs["feature_use_on"] = use[~off].mean().item()
-        if self.spectra is not None:
-            spectrum = spectrum_distance(fake.float(), fake_c, self.spectra)
-            loss = loss + cfg.spectrum_weight * spectrum
-            logs["spectrum"] = spectrum.item()
         g.zero_grad(set_to_none=True)
         loss.backward()
         self.g_opt.step()
         logs["g_loss"] = g_loss.item()
-
-        if self.encoder is not None:
-            self._recon_step(real, real_c, logs)
-        if self.diversity is not None and self.step_count % max(1, cfg.diversity_every) == 0:
-            self._diversity_step(logs)
 
         if cfg.g_reg_every > 0 and cfg.path_weight > 0 and self.step_count % cfg.g_reg_every == 0:
             pb = max(1, b // cfg.path_batch_shrink)
@@ -404,56 +331,6 @@ class Trainer:
         self.last = logs
         return logs
 
-    def _recon_step(self, real: Tensor, real_c: Tensor | None, logs: dict[str, float]) -> None:
-        """The reconstruction term: its own backward and optimiser steps (E always, G after the
-        warm-up), like the lazy regularisers."""
-        cfg, g, e = self.cfg, self.g, self.encoder
-        assert e is not None
-        n = min(cfg.recon_batch or max(1, cfg.batch // 2), real.shape[0])
-        x = real[:n]
-        c = real_c[:n] if real_c is not None else None
-        train_g = self.encoder_images >= cfg.recon_warmup_images
-        requires_grad(g, train_g)
-        # The mapping moves slowly (1/100 of the learning rate): its statistics every 100 steps,
-        # from fixed z; they are in the checkpoint, so a resumed run decodes with the same ones.
-        if self._w_stats is None or self.step_count % 100 == 0:
-            self._w_stats = w_stats(g)
-        with self._autocast():
-            u = e(x)
-            w = decode_w(u, c, self._w_stats)
-            rec = g.synthesize(w[:, None].expand(-1, g.n_latent, -1)).float()
-        l1 = (rec - align_to(x, rec)).abs().mean()
-        prior = latent_penalty(u)
-        e.zero_grad(set_to_none=True)
-        g.zero_grad(set_to_none=True)
-        (cfg.recon_weight * (l1 + cfg.recon_latent * prior)).backward()
-        self.e_opt.step()
-        if train_g:
-            self.g_opt.step()
-        requires_grad(g, True)
-        self.encoder_images += n
-        logs.update(recon_l1=l1.item(), recon_latent=prior.item())
-
-    def _diversity_step(self, logs: dict[str, float]) -> None:
-        """The diversity term (`diversity.py`): its own backward and optimiser step on G."""
-        cfg, g = self.cfg, self.g
-        assert self.diversity is not None
-        p = cfg.diversity_pairs
-        c = self.fake_classes(p)
-        z = torch.randn(2 * p, g.style_dim, device=self.device)
-        # One noise per pair: the distance must come from the styles, not from the noise maps.
-        noises = [torch.randn(p, *s[1:], device=self.device).repeat(2, 1, 1, 1) for s in g.noise_shapes]
-        with self._autocast():
-            w = g.mapping(z, torch.cat([c, c]))
-            img = g.synthesize(w[:, None].expand(-1, g.n_latent, -1), noises).float()
-        dist = pair_distance(img[:p], img[p:], cfg.diversity_pool)
-        shortfall = diversity_shortfall(dist, c, self.diversity)
-        g.zero_grad(set_to_none=True)
-        (cfg.diversity_weight * shortfall).backward()
-        self.g_opt.step()
-        logs.update(diversity_shortfall=shortfall.item(),
-                    diversity_ratio=(dist / self.diversity[c]).mean().item())
-
     # -- state ----------------------------------------------------------------------------
     def training_meta(self) -> dict[str, Any]:
         return {
@@ -471,13 +348,6 @@ class Trainer:
             "device": self.device.type,
             **({"initialised_from": self.initialised_from} if self.initialised_from else {}),
             **({"family_weights": self.cfg.family_weights} if self.cfg.family_weights else {}),
-            **({"spectrum_weight": self.cfg.spectrum_weight} if self.cfg.spectrum_weight else {}),
-            **({"diversity": {"weight": self.cfg.diversity_weight, "pairs": self.cfg.diversity_pairs,
-                              "every": self.cfg.diversity_every, "pool": self.cfg.diversity_pool}}
-               if self.cfg.diversity_weight else {}),
-            **({"reconstruction": {"weight": self.cfg.recon_weight, "latent": self.cfg.recon_latent,
-                                   "encoder_images": self.encoder_images}} if self.encoder is not None else {}),
-            **({"adversarial": False} if not self.cfg.adversarial else {}),
             **feature_gate_meta(asdict(self.cfg)),
         }
 
@@ -485,12 +355,7 @@ class Trainer:
         rng = {"torch": torch.get_rng_state()}
         if self.device.type == "cuda":
             rng["cuda"] = torch.cuda.get_rng_state_all()
-        extra = {}
-        if self.encoder is not None:
-            extra = {"encoder": self.encoder.state_dict(), "e_optim": self.e_opt.state_dict(),
-                     "w_stats": self._w_stats}
         return {
-            **extra,
             "format": FORMAT_VERSION,
             "g": self.g.state_dict(),
             "d": self.d.state_dict(),
@@ -504,7 +369,7 @@ class Trainer:
             "state": {"step": self.step_count, "images": self.images,
                       "mean_path_length": self.mean_path_length.cpu(), "rng": rng,
                       "data": self.data.state(), "started": self.started,
-                      "initialised_from": self.initialised_from, "encoder_images": self.encoder_images},
+                      "initialised_from": self.initialised_from},
         }
 
     def load_state_dict(self, ck: dict[str, Any]) -> None:
@@ -513,12 +378,7 @@ class Trainer:
         self.g_ema.load_state_dict(ck["g_ema"])
         self.g_opt.load_state_dict(ck["g_optim"])
         self.d_opt.load_state_dict(ck["d_optim"])
-        if self.encoder is not None and "encoder" in ck:
-            self.encoder.load_state_dict(ck["encoder"])
-            self.e_opt.load_state_dict(ck["e_optim"])
-            self._w_stats = ck.get("w_stats")
         st = ck["state"]
-        self.encoder_images = int(st.get("encoder_images", 0))
         self.step_count = int(st["step"])
         self.images = int(st["images"])
         self.mean_path_length = st["mean_path_length"].to(self.device)
@@ -531,7 +391,7 @@ class Trainer:
 
     def init_generator_from(self, path: str | Path) -> None:
         """Start a new run from a committed checkpoint. G_ema always comes from it; G and D too when
-        it carries them (`train export` writes both, so a session that lost `runs/` continues with a
+        it carries them (`train export` writes both, so a checkout without `runs/` continues with a
         trained discriminator). The image and step counters continue from its metadata; the Adam
         moments are fresh (betas (0, 0.99): the second moments rebuild within ~100 steps)."""
         from .export import sha256_file  # the exporter's helper; onnx is imported only here
@@ -581,16 +441,12 @@ class Trainer:
                 d_state = widen_state(d_state, ck_dcfg, dcfg, seed=self.cfg.seed)
             self.d.load_state_dict(d_state)
             self.mean_path_length = ck["mean_path_length"].to(self.device)
-        with_e = self.encoder is not None and "encoder" in ck
-        if with_e:  # a run exported with its encoder continues with it (its warm-up is over)
-            self.encoder.load_state_dict(ck["encoder"])
-            self.encoder_images = int(ck.get("encoder_images", 0))
         meta = ck.get("training", {})
         self.images = int(meta.get("images_seen", 0))
         self.step_count = int(meta.get("steps", 0))
         self.initialised_from = {"file": str(path), "images_seen": self.images, "steps": self.step_count,
                                  "sha256": sha256_file(path),
-                                 "parts": ["g_ema"] + (["g", "d"] if with_d else []) + (["encoder"] if with_e else []),
+                                 "parts": ["g_ema"] + (["g", "d"] if with_d else []),
                                  **({"made_conditional": gcfg.classes} if widen else {}),
                                  **({"added_fourier_features": gcfg.fourier_freqs} if add_fourier else {}),
                                  **({"added_diagonal_features": gcfg.fourier_diag} if add_diag else {}),
@@ -759,12 +615,9 @@ def export_generator(run_dir: Path, out: Path) -> dict[str, Any]:
     (`--init-generator`). The Adam moments stay in runs/ (they would more than double the size)."""
     ck = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)
     small = {k: ck[k] for k in ("g_ema", "config", "training", "g", "d", "discriminator_config")}
-    # From the run's config, so checkpoints saved before the meta named the gate say it too.
+    # From the run's config, so that every export names the gate.
     small["training"] = {**small["training"], **feature_gate_meta(ck["train_config"])}
     small["mean_path_length"] = ck["state"]["mean_path_length"]
-    if "encoder" in ck:
-        small["encoder"] = ck["encoder"]
-        small["encoder_images"] = ck["state"].get("encoder_images", 0)
     atomic_save(small, out)
     return small["training"]
 
@@ -787,7 +640,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, help="torch threads (default: the config's)")
     ap.add_argument("--bf16", choices=["on", "off"], help="override the config's bf16 autocast")
     ap.add_argument("--init-generator", help="new run only: start G and G_ema from this g_ema checkpoint "
-                    "(e.g. checkpoints/cpu64.pt when runs/ was lost)")
+                    "(e.g. checkpoints/cpu64.pt)")
     a = ap.parse_args(argv)
     cfg = TrainConfig.load(a.config)
     if a.run_dir:

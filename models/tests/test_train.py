@@ -11,7 +11,6 @@ import torch
 
 from mattransfer.discriminator import Discriminator, DiscriminatorConfig, widen_state
 from mattransfer.generator import Generator, GeneratorConfig, load_rosinality
-from torch import Tensor
 
 from mattransfer.train import Run, TrainConfig, Trainer, export_generator, tiled_crop
 
@@ -192,22 +191,6 @@ def test_report_metrics_separate_distributions():
     r = torch.linspace(-0.5, 0.5, 32)
     ramp = (r[:, None] + r[None, :]).expand(4, 9, 32, 32).contiguous()
     assert seam_stats(ramp)["seam_ratio"] > 10
-
-
-@pytest.mark.parametrize("conditional", [False, True])
-def test_dprobe_scores_every_family_and_the_generator(tmp_path, conditional):
-    from mattransfer.dprobe import family_scores, load_run
-
-    cfg = tiny_config(tmp_path, conditional=conditional)
-    Run(cfg).run(max_images=4)  # writes config.json and checkpoint.pt, as a real run does
-    t = load_run(Path(cfg.run_dir))
-    assert t.images == 4
-    s = family_scores(t, batches=20)
-    assert {"G_ema", "G"} <= set(s) and s["G"]["n"] == 10 * cfg.batch
-    fams = set(s) - {"G_ema", "G"}
-    assert fams <= set(t.data.families) and len(fams) >= 8  # 80 draws over 14 families
-    assert sum(s[f]["n"] for f in fams) == 20 * cfg.batch
-    assert all(np.isfinite(v["mean"]) and 0 <= v["p_real"] <= 1 for v in s.values())
 
 
 def test_conditional_state_starts_as_the_unconditional_generator():
@@ -466,50 +449,3 @@ def test_family_weights_shift_real_and_fake_batches(tmp_path):
     with pytest.raises(ValueError, match="not families"):
         _ = tiny_config(tmp_path, family_weights={"lava": 2.0}).family_probs
 
-
-def test_log_spectra_separate_stripes_from_products_and_respect_the_augmentations():
-    """A grid of stripes (a sum of an x- and a y-pattern) has power on the axes only; a running
-    bond or a checker (products) off them. The spectra do not change under the data's quarter
-    turns and mirrors."""
-    from mattransfer.procedural.maps import augment
-    from mattransfer.spectra import SPECTRUM_EPS, log_spectra
-
-    n = 32
-    y, x = torch.meshgrid(torch.arange(n) / n, torch.arange(n) / n, indexing="ij")
-    grid = torch.cos(2 * torch.pi * 4 * x) + torch.cos(2 * torch.pi * 6 * y)
-    bond = torch.cos(2 * torch.pi * 4 * x) * torch.cos(2 * torch.pi * 3 * y)
-
-    def off_axis_share(pattern: Tensor) -> float:
-        maps = torch.zeros(1, 9, n, n)
-        maps[0, 0:3] = 0.3 * pattern
-        p = log_spectra(maps)[0, 0].exp() - SPECTRUM_EPS
-        axis = torch.zeros(n, n, dtype=torch.bool)
-        axis[0, :] = axis[:, 0] = True
-        axis = axis | axis.roll(1, 0) | axis.roll(-1, 0) | axis.roll(1, 1) | axis.roll(-1, 1)  # the 3x3 smoothing
-        return float(p[~axis].sum() / p.sum())
-
-    assert off_axis_share(grid) < 1e-6 and off_axis_share(bond) > 0.9
-    maps = torch.from_numpy(np.random.default_rng(0).standard_normal((1, 9, n, n)).astype(np.float32) * 0.2)
-    ref = log_spectra(maps)
-    for k in range(4):
-        for flip in (False, True):
-            moved = torch.from_numpy(augment(maps.numpy(), k, flip))
-            torch.testing.assert_close(log_spectra(moved), ref, rtol=1e-4, atol=1e-4)
-
-
-def test_spectrum_matching_scores_data_near_and_a_random_generator_far(tmp_path):
-    """The data's own batches are near the per-family table, a random generator far; the term
-    enters G's loss and is logged."""
-    from mattransfer.spectra import spectrum_distance
-
-    t = Trainer(tiny_config(tmp_path, conditional=True, spectrum_weight=0.5, spectrum_samples=8))
-    assert t.spectra.shape == (14, 4, 16, 16)
-    real, c = t.real_batch()
-    with torch.no_grad():
-        fake = t.g.synthesize(t.g.mapping(torch.randn(4, 32), c)[:, None].expand(-1, t.g.n_latent, -1))
-    assert spectrum_distance(real, c, t.spectra) < 0.5 * spectrum_distance(fake, c, t.spectra)
-    logs = t.step()
-    assert np.isfinite(logs["spectrum"]) and logs["spectrum"] > 0
-    assert t.training_meta()["spectrum_weight"] == 0.5
-    with pytest.raises(ValueError, match="conditional"):
-        Trainer(tiny_config(tmp_path, spectrum_weight=0.5, spectrum_samples=2))
