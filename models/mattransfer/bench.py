@@ -257,7 +257,7 @@ def cmd_report(args) -> str:
     opt = [e for l, e in eng.items() if l.startswith("opt:")]
     if opt:
         out.append("")
-        out.append("### Settings tried (engine transfer step, default bundle)")
+        out.append("### Engine settings (transfer step, default bundle)")
         out.append("")
         out.append("| setting | median (min-max) | ORT run | style side |")
         out.append("|---|---|---|---|")
