@@ -2,7 +2,7 @@
 # make bench: the engine's optimisation steps (Rust code path, benches/step.rs) against the
 # PyTorch eager reference of the same steps on the same inputs, at the default bundle's
 # resolution and at 512 px with the research topology; a matmul peak; ORT profiles; the
-# settings tried; jobs/hour vs workers. Writes docs/benchmark.md (the generated part) and prints
+# engine settings; jobs/hour vs workers. Writes docs/benchmark.md (the generated part) and prints
 # the tables. Environment: RUNS (10), WARMUP (2), QUICK=1 (skip the research 512 rows),
 # SKIP_OPT=1 (skip the settings sweep), SKIP_WORKERS=1, BUNDLE (models/bundles/default),
 # RUNS_512 (3) / WARMUP_512 (1) for the research rows (about a minute per step each),

@@ -63,10 +63,10 @@ def test_check_ops_refuses_scatternd_with_a_reduction(tmp_path):
 
 @pytest.mark.skipif(not (DEFAULT_BUNDLE / "manifest.json").exists(), reason="default bundle not exported")
 def test_rule_gradients_are_bit_identical_across_sessions_on_two_threads():
-    """Resampled rule regions repeat positions. While the gather's backward was a ScatterND(add),
-    onnxruntime accumulated the repeats from two threads unguarded: on this graph 2 of 3 sessions
-    gave another gradient (up to 6e-3 relative L2 off, against 3e-4 single-threaded). Every
-    session must now give the same bits."""
+    """Resampled rule regions repeat positions. A ScatterND(add) backward of the gather would let
+    onnxruntime accumulate the repeats from two threads unguarded, so the gradient would change
+    from one ORT session to the next; the GatherElements / ScatterElements form must give the same
+    bits in every session."""
     config = json.loads((MODELS / "configs" / "default.json").read_text())
     g, vgg, _ = build_modules(config, str(MODELS / config["generator_checkpoint"]), None)
     builder = GraphBuilder(g, vgg, int(config["refine_resolution"]), list(config["rule_variants"]))
