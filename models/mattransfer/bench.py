@@ -115,7 +115,8 @@ def cmd_torch(args) -> dict:
         w, noises = params[0], params[1:]
         if args.step == "transfer":
             tgt = target_side()
-            st = StyleInputs(dirs=[T[f"dirs_{k}"] for k in range(nslots)], idx=[T[f"mat_idx_{k}"] for k in range(nslots)],
+            st = StyleInputs(dirs=[T[f"dirs_{k}"] for k in range(nslots)],
+                             idx=[T[f"mat_idx_{k}"] for k in range(nslots)],
                              tgt=tgt, rule_w=[T[f"rule_weight_{k}"] for k in range(nslots)])
             return method.transfer(w, list(noises), light, T["content_target"], st, T["style_weight"],
                                    T["content_weight"], T["style_layer_weights"], "wasserstein")["loss"]
@@ -202,7 +203,8 @@ def cmd_profile(args) -> dict:
     total = sum(per_op.values())
     top = sorted(per_op.items(), key=lambda kv: -kv[1])
     nodes = sorted(per_node.items(), key=lambda kv: -kv[1][1])[:12]
-    return {"kind": "profile", "label": args.label, "graph": args.graph, "runs": args.runs, "median_s": statistics.median(t),
+    return {"kind": "profile", "label": args.label, "graph": args.graph, "runs": args.runs,
+            "median_s": statistics.median(t),
             "kernel_ms_per_run": total / 1e3 / args.runs,
             "ops": [{"op": k, "ms_per_run": v / 1e3 / args.runs, "share": v / total} for k, v in top],
             "nodes": [{"node": k, "op": o, "ms_per_run": v / 1e3 / args.runs} for k, (o, v) in nodes],
@@ -224,11 +226,14 @@ def cmd_report(args) -> str:
     prof = [r for r in rows if r.get("kind") == "profile"]
     out = []
     out.append(f"Machine: {meta.get('cpu', '?')}, {meta.get('cores', '?')} cores; load average at start "
-               f"{meta.get('load_start', '?')}, at end {meta.get('load_end', '?')}. onnxruntime {meta.get('ort', '?')}, "
+               f"{meta.get('load_start', '?')}, at end {meta.get('load_end', '?')}. "
+               f"onnxruntime {meta.get('ort', '?')}, "
                f"torch {meta.get('torch', '?')}. Matmul peak (numpy sgemm {peak['n'] if peak else '?'}^3, "
                f"{peak['threads'] if peak else '?'} threads): **{peak_gf:.1f} GFLOP/s**.")
     out.append("")
-    out.append("| step | resolution | engine median (min-max) | engine ORT run | engine style side | PyTorch eager median (min-max) | engine / PyTorch | step GFLOP | engine GFLOP/s (% of peak) | PyTorch GFLOP/s | peak RSS engine / PyTorch |")
+    out.append("| step | resolution | engine median (min-max) | engine ORT run | engine style side "
+               "| PyTorch eager median (min-max) | engine / PyTorch | step GFLOP | engine GFLOP/s (% of peak) "
+               "| PyTorch GFLOP/s | peak RSS engine / PyTorch |")
     out.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for label, e in eng.items():
         t = tor.get(label)
@@ -238,18 +243,21 @@ def cmd_report(args) -> str:
         ratio = e["median_s"] / t["median_s"] if t else float("nan")
         tcell = f"{fmt_s(t['median_s'])} ({fmt_s(t['min_s'])}-{fmt_s(t['max_s'])})" if t else "-"
         out.append(
-            f"| {e['step']} | {e['resolution']} ({e['bundle']}) | {fmt_s(e['median_s'])} ({fmt_s(e['min_s'])}-{fmt_s(e['max_s'])}) | "
+            f"| {e['step']} | {e['resolution']} ({e['bundle']}) | "
+            f"{fmt_s(e['median_s'])} ({fmt_s(e['min_s'])}-{fmt_s(e['max_s'])}) | "
             f"{fmt_s(e['run_median_s'])} | {fmt_s(e['style_median_s'])} | {tcell} | **{ratio:.2f}x** | {gfl:.1f} | "
             f"{gfl / e['median_s']:.1f} ({100 * gfl / e['median_s'] / peak_gf:.0f}%) | "
             f"{(gfl / t['median_s']) if t else float('nan'):.1f} | "
             f"{e['peak_rss_kib'] / 1024:.0f} / {(t['peak_rss_kib'] / 1024) if t else float('nan'):.0f} MiB |")
     out.append("")
     n = next(iter(eng.values()))["runs"] if eng else 0
-    out.append(f"Median and min-max over {n} steps after warm-up; the PyTorch step runs the same inputs (dumped by the Rust "
-               "bench) with `torch.set_num_threads(2)`. FLOPs: `torch.utils.flop_counter` on the eager step (conv, conv "
+    out.append(f"Median and min-max over {n} steps after warm-up; the PyTorch step runs the same inputs "
+               "(dumped by the Rust bench) with `torch.set_num_threads(2)`. FLOPs: `torch.utils.flop_counter` "
+               "on the eager step (conv, conv "
                "backward, matmul). Engine step = style inputs (directions, resampling, target projections, sort) + ORT "
                "run + gradient gather + Adam; PyTorch step = target projections and sort + forward + backward + Adam.")
-    losses = [(l, e.get("first_loss"), tor[l].get("ort_loss"), tor[l].get("first_loss")) for l, e in eng.items() if l in tor]
+    losses = [(l, e.get("first_loss"), tor[l].get("ort_loss"), tor[l].get("first_loss"))
+              for l, e in eng.items() if l in tor]
     if losses:
         out.append("")
         out.append("Same step check (loss of the dumped step): " + "; ".join(
@@ -273,7 +281,8 @@ def cmd_report(args) -> str:
         out.append(f"A job = {job['projection']} projection + {job['transfer']} transfer steps (the default bundle's "
                    "defaults). Workers step concurrently, each with its own sessions and threads = cores / workers.")
         out.append("")
-        out.append("| workers x threads | transfer step (per worker) | projection step (per worker) | jobs/hour | peak RSS (process) |")
+        out.append("| workers x threads | transfer step (per worker) | projection step (per worker) | jobs/hour "
+                   "| peak RSS (process) |")
         out.append("|---|---|---|---|---|")
         by_w: dict[int, dict] = {}
         for e in wk:

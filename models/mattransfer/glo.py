@@ -306,7 +306,8 @@ class GloRun:
         ck = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
         for key in ("init", "families", "per_family", "codes", "seed", "supersample"):
             if ck["config"].get(key) != asdict(self.cfg).get(key):
-                raise SystemExit(f"{self.ckpt_path}: config key {key!r} differs from the checkpoint; use another run dir")
+                raise SystemExit(f"{self.ckpt_path}: config key {key!r} differs from the checkpoint; "
+                                 "use another run dir")
         f = self.fit
         f.g.load_state_dict(ck["g"])
         with torch.no_grad():

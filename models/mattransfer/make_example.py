@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     Image.open(photo).convert("RGB").resize((256, 256), Image.LANCZOS).save(mat / "target.png")
     (out / "README.md").write_text(
         f"# Example job\n\n`material/` holds a procedural {args.family} material ({DATASET_VERSION}, seed {args.seed}, "
-        f"{args.res} px, made by `python -m mattransfer.make_example`) and `target.png`, the scikit-image `{args.target}.png` "
+        f"{args.res} px, made by `python -m mattransfer.make_example`) and `target.png`, "
+        f"the scikit-image `{args.target}.png` "
         "texture photo (CC0), resized to 256 px. Both may be redistributed.\n")
     spec = {"projection": {"iterations": 100}, "transfer": {"iterations": 150}, "seed": 42, "preview_every": 25,
             "outputs": {"formats": ["png8", "png16"]}}

@@ -487,7 +487,7 @@ def sample_maps(g: Generator, n: int, seed: int, device: torch.device, truncatio
 
 def write_sample_sheet(g: Generator, path: Path, device: torch.device, n: int = 8, seed: int = 1234,
                        title: str | None = None) -> None:
-    from .procedural.preview import material_row, sheet, COLUMNS
+    from .procedural.preview import COLUMNS, material_row, sheet
 
     classes = g.cfg.classes
     n = max(n, len(classes))  # one row per family at least

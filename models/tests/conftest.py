@@ -5,7 +5,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 
 from mattransfer.export import build_modules
 from mattransfer.graphs import GraphBuilder

@@ -13,11 +13,13 @@ import pytest
 import torch
 from onnx import numpy_helper
 
-from conftest import MODELS, TINY_BUNDLE
 from mattransfer.export import FORMAT_VERSION, build_modules, check_ops, example_inputs, export_bundle
 from mattransfer.graphs import GraphBuilder
 
-BUNDLES = [p for p in (MODELS / "bundles").iterdir() if (p / "manifest.json").exists()] if (MODELS / "bundles").exists() else []
+from conftest import MODELS, TINY_BUNDLE
+
+BUNDLES = ([p for p in (MODELS / "bundles").iterdir() if (p / "manifest.json").exists()]
+           if (MODELS / "bundles").exists() else [])
 DEFAULT_BUNDLE = MODELS / "bundles" / "default"
 needs_tiny = pytest.mark.skipif(not (TINY_BUNDLE / "manifest.json").exists(), reason="tiny bundle not exported")
 

@@ -152,7 +152,8 @@ def test_zero_padding_would_break_tiling():
 
 
 def test_exportable_conv_matches_native():
-    x, w = torch.randn(2, 3, 9, 9, dtype=torch.float64, requires_grad=True), torch.randn(4, 3, 3, 3, dtype=torch.float64, requires_grad=True)
+    x = torch.randn(2, 3, 9, 9, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(4, 3, 3, 3, dtype=torch.float64, requires_grad=True)
     gy = torch.randn(2, 4, 7, 7, dtype=torch.float64)
     a = torch.autograd.grad((ops.conv2d(x, w) * gy).sum(), (x, w))
     b = torch.autograd.grad((F.conv2d(x, w) * gy).sum(), (x, w))
@@ -190,7 +191,8 @@ def test_circular_ops_match_torch():
     x = torch.randn(1, 2, 6, 6)
     assert torch.equal(ops.circular_pad(x, 1), F.pad(x, (1, 1, 1, 1), mode="circular"))
     up = ops.upsample2x_circular(x)
-    ref = F.interpolate(F.pad(x, (1, 1, 1, 1), mode="circular"), scale_factor=2, mode="bilinear", align_corners=False)[..., 2:-2, 2:-2]
+    padded = F.pad(x, (1, 1, 1, 1), mode="circular")
+    ref = F.interpolate(padded, scale_factor=2, mode="bilinear", align_corners=False)[..., 2:-2, 2:-2]
     assert torch.allclose(up, ref, atol=1e-6)
     assert torch.equal(ops.maxpool2x2(x), F.max_pool2d(x, 2))
 

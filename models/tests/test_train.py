@@ -11,7 +11,6 @@ import torch
 
 from mattransfer.discriminator import Discriminator, DiscriminatorConfig, widen_state
 from mattransfer.generator import Generator, GeneratorConfig, load_rosinality
-
 from mattransfer.train import Run, TrainConfig, Trainer, export_generator, tiled_crop
 
 MODELS = Path(__file__).resolve().parents[1]
@@ -210,7 +209,8 @@ def test_conditional_state_starts_as_the_unconditional_generator():
         for k in range(3):
             torch.testing.assert_close(gc.mapping(z, torch.full((6,), k)), w, rtol=1e-5, atol=1e-6)
         gc.load_state_dict(conditional_state(g.state_dict(), ccfg))  # the default gain: classes differ
-        assert (gc.mapping(z, torch.zeros(6, dtype=torch.long)) - gc.mapping(z, torch.ones(6, dtype=torch.long))).abs().max() > 1e-3
+        zero, one = torch.zeros(6, dtype=torch.long), torch.ones(6, dtype=torch.long)
+        assert (gc.mapping(z, zero) - gc.mapping(z, one)).abs().max() > 1e-3
     d = Discriminator(DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32))
     dc = Discriminator(DiscriminatorConfig(resolution=16, channel_base=256, channel_max=32, n_classes=3))
     dc.load_state_dict({**d.state_dict(), "class_embed": torch.zeros(3, 32)})
@@ -271,7 +271,8 @@ def test_run_with_periodic_features_from_a_checkpoint_without_them(tmp_path):
     w = torch.randn(2, g0.n_latent, 32)
     noises = [torch.randn(2, *s[1:]) for s in g0.noise_shapes]
     with torch.no_grad():
-        torch.testing.assert_close(r.trainer.g_ema.synthesize(w, noises), g0.synthesize(w, noises), rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(r.trainer.g_ema.synthesize(w, noises), g0.synthesize(w, noises),
+                                   rtol=1e-4, atol=1e-5)
     assert r.trainer.initialised_from["added_fourier_features"] == 3
     r.run(max_images=16)
     n_in = cfg.gcfg.channels(8)

@@ -25,7 +25,6 @@ from .noise import (
     smoothstep,
     spectral_noise,
     voronoi,
-    warp,
 )
 
 Fields = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
