@@ -6,7 +6,7 @@ PIP := $(VENV)/bin/pip
 CARGO ?= cargo
 BUNDLE ?= models/bundles/default
 
-.PHONY: venv build demo test test-python test-rust bundles bench clean
+.PHONY: venv build demo test test-python test-rust lint bundles bench clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -23,12 +23,17 @@ build: $(PY)
 demo: build
 	bash deploy/demo.sh
 
+# Rust first: the Python quality test drives the service binary that `cargo test` builds.
 test: $(PY)
-	$(MAKE) test-python
+	$(MAKE) lint
 	$(MAKE) test-rust
+	$(MAKE) test-python
 
 test-python: $(PY)
 	cd models && ../$(PY) -m pytest
+
+lint: $(PY)
+	cd models && ../$(VENV)/bin/ruff check .
 
 test-rust: $(PY)
 	$(CARGO) test

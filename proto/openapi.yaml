@@ -609,12 +609,20 @@ components:
               minItems: 1
               items: {type: string, enum: [png8, png16, exr]}
         preview_every: {type: integer, minimum: 0, maximum: 100000, description: 0 = no previews.}
+        prepare:
+          type: object
+          additionalProperties: false
+          description: How the inputs are prepared before optimising; each defaults to the bundle's `defaults.prepare`.
+          properties:
+            tileable: {type: boolean, description: "Input maps replaced by their periodic component (Moisan's periodic plus smooth decomposition), so the result tiles even when the input does not."}
+            even_lighting: {type: boolean, description: "Each photo's own large-scale lighting (a quadratic fitted to its log luminance, e.g. a flash's bright centre) replaced by the falloff the renderer gives a uniform material, so it is not painted into the maps."}
+            match_colour: {type: boolean, description: "Per-pixel stages start from, and are held to, the input with its albedo moved to the photo's CIELab mean and spread (per rule region)."}
 
     ResolvedSpec:
       type: object
       additionalProperties: false
       description: The complete spec the job runs with (every default filled in), stored with the job.
-      required: [projection, transfer, refine, loss, prior, light, weights, rules, num_targets, seed, normals, formats, preview_every]
+      required: [projection, transfer, refine, loss, prior, light, weights, rules, num_targets, seed, normals, formats, preview_every, prepare]
       properties:
         projection:
           type: object
@@ -691,3 +699,11 @@ components:
           type: array
           items: {type: string, enum: [png8, png16, exr]}
         preview_every: {type: integer}
+        prepare:
+          type: object
+          additionalProperties: false
+          required: [tileable, even_lighting, match_colour]
+          properties:
+            tileable: {type: boolean}
+            even_lighting: {type: boolean}
+            match_colour: {type: boolean}

@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import shutil
 import sys
 import tempfile
 import time
@@ -23,7 +22,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 
 from .generator import Generator, GeneratorConfig, load_rosinality
 from .graphs import GraphBuilder, GraphSpec, style_slot_shapes
-from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, STYLE_SLOTS
+from .model import CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS
 from .render import LIGHT_PRESETS
 from .vgg import RESEARCH_WIDTHS, VGG, VGGConfig, keras_onnx_convs
 
@@ -420,7 +419,12 @@ def manifest(config: dict, g: Generator, vgg: VGG, builder: GraphBuilder, graphs
 
 def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None, vgg_ckpt: str | None = None,
                   verify_graphs: bool = True, time_steps: bool = False, only: list[str] | None = None,
-                  log=print, reuse_graphs: bool = False) -> dict:
+                  log=print, reuse_graphs: bool = False, graphs_dir: Path | None = None,
+                  trace_only: bool = False) -> dict | None:
+    """Export a bundle into `out_dir`. With `graphs_dir`, the traced graphs are kept there and
+    graphs already there are used as they are: an interrupted export continues, and processes with
+    disjoint `only` lists share the tracing (`trace_only` stops after it, before the bundle is
+    written)."""
     g, vgg, provenance = build_modules(config, generator_ckpt, vgg_ckpt)
     builder = GraphBuilder(g, vgg, int(config["refine_resolution"]), list(config["rule_variants"]))
     graphs = builder.all()
@@ -436,14 +440,23 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
             raise FileNotFoundError(f"--reuse-graphs: {out_dir} lacks {missing or WEIGHTS_FILE}")
         stats = stored_weight_stats(out_dir, [s.name for s in graphs])
     else:
-        for old in out_dir.glob("*.onnx"):
-            old.unlink()
         with tempfile.TemporaryDirectory() as tmp:
-            tmpd = Path(tmp)
+            tmpd = Path(graphs_dir or tmp)
+            tmpd.mkdir(parents=True, exist_ok=True)
             for spec in graphs:
+                path = tmpd / f"{spec.name}.onnx"
+                if graphs_dir and path.exists():
+                    log(f"kept {spec.name} from {tmpd}")
+                    continue
                 t0 = time.perf_counter()
-                export_graph(spec, examples[spec.name], tmpd / f"{spec.name}.onnx")
+                partial = path.with_name(f"{spec.name}.partial.onnx")
+                export_graph(spec, examples[spec.name], partial)
+                partial.rename(path)  # a graph file is complete or absent
                 log(f"exported {spec.name} in {time.perf_counter() - t0:.1f}s")
+            if trace_only:
+                return None
+            for old in out_dir.glob("*.onnx"):
+                old.unlink()
             stats = share_weights(tmpd, [s.name for s in graphs], out_dir)
     notes["weights_stored"] = stats
     ops = set()
@@ -485,11 +498,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reuse-graphs", action="store_true",
                     help="keep the graphs already in --out (an export interrupted after writing them) and only "
                          "verify, time and write the manifest")
+    ap.add_argument("--graphs-dir", help="keep the traced graphs in this folder and reuse those already there (an "
+                    "interrupted export continues; processes with disjoint --only lists share one export)")
+    ap.add_argument("--trace-only", action="store_true", help="with --graphs-dir: trace the graphs and stop")
     args = ap.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
     config = json.loads(Path(args.config).read_text())
     export_bundle(config, Path(args.out), args.generator, args.vgg, not args.skip_verify, args.time_steps, args.only,
-                  reuse_graphs=args.reuse_graphs)
+                  reuse_graphs=args.reuse_graphs, graphs_dir=Path(args.graphs_dir) if args.graphs_dir else None,
+                  trace_only=args.trace_only)
     return 0
 
 

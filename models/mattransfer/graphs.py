@@ -12,9 +12,17 @@ import torch
 from torch import Tensor
 
 from .generator import Generator
-from .model import (CONTENT_LAYER, PROJECTION_LAYERS, PROJECTION_SCALES, SHIFT_MULTIPLE, STYLE_SLOTS, Method, StyleInputs,
-                    layout_factor)
-from .render import LIGHT_PRESETS, Light, render
+from .model import (
+    CONTENT_LAYER,
+    PROJECTION_LAYERS,
+    PROJECTION_SCALES,
+    SHIFT_MULTIPLE,
+    STYLE_SLOTS,
+    Method,
+    StyleInputs,
+    layout_factor,
+)
+from .render import Light, render
 from .vgg import VGG, layer_channels, layer_downscale
 
 

@@ -1,265 +1,379 @@
-"""Projection and transfer quality of a material prior on real sample cases.
+"""How good the service's results are, judged without the VGG that the method optimises.
 
-    python -m mattransfer.quality --checkpoint checkpoints/cpu64.pt --samples ../../shared/samples \\
-        --out runs/cpu64/report/quality [--random-init SNAPSHOT] [--proj-steps 150] [--transfer-steps 150]
+    python -m mattransfer.quality --cases ../examples/material ../../shared/samples/leather \\
+        --out runs/quality [--bundle bundles/default] [--binary ../target/release/material-transfer] \\
+        [--variant NAME=SPEC.json[@BUNDLE] ...] [--no-run]
 
-For each case folder (albedo/normal/roughness[/specular] + target photo), at the generator's
-resolution, with the method's losses in PyTorch (the same functions the bundle's graphs are
-traced from, VGG19 of the default bundle config):
-  * projection of the input maps into the trained and into the random-init generator (W+ and
-    noise, Adam lr 0.08, normal weight 10 -> 1): map L1 and render L1 of the result;
-  * transfer towards the photo with the `gan` prior (latent of the trained generator's
-    projection, Adam lr 0.02) and with the `pixel` prior (the maps themselves, lr 0.01, circular
-    VGG, random wrapped origin, normal smoothness): the loss terms, and the renderings side by
-    side in one image per case (input, photo, gan with trained G, gan with random-init G, pixel).
-Writes quality.json, quality.md and one PNG per case to --out.
+Every case is a folder in the research layout (albedo, normal, roughness[, specular], target*,
+optional mat_mask/target_mask*/config.json). Every variant (default: the bundle's defaults) is
+run through the product itself, `material-transfer run`, and scored against the photo with:
+  * texture: sliced Wasserstein distance between 5x5 patches of a Laplacian pyramid of the
+    rendering and of the photo (per transfer rule: the material's region against the target's);
+    x100, lower is closer. The same for the input maps and for the colour-match baseline (the
+    input with its albedo's CIELab mean and spread moved to the photo's, an artist's "match colour");
+  * structure: correlation between input and output of the low-passed albedo luminance and normal
+    x and y (Gaussian, sigma = resolution / 64), their mean; 1 = the layout is kept;
+  * seam_z: how unusual the wrap-around boundary of the output maps is among all their pixel
+    boundaries (|z| < 3 is an ordinary boundary: the maps tile).
+Writes quality.json, quality.md and a sheet per case and variant: photo | input | colour match |
+output | output tiled 2x2, then the output maps.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
-from PIL import Image
+from PIL import Image, ImageDraw
+from skimage import color, filters
 
-from . import losses
-from .generator import Generator
-from .model import SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, Method, StyleInputs
 from .render import Light, render
-from .vgg import VGG19, VGGConfig
 
 MODELS = Path(__file__).resolve().parents[1]
-MAP_WEIGHTS_END = [1.0, 1.0, 1.0, 1.0]  # albedo, normal, roughness, specular
-NORMAL_WEIGHT_START = 10.0
+REPO = MODELS.parent
+MAPS = ("albedo", "normal", "roughness", "specular")
+DEFAULTS = {"roughness": 0.5, "specular": 0.04}
 
 
 # -- inputs ---------------------------------------------------------------------------------
 def read_image(path: Path) -> np.ndarray:
     """Any 8/16-bit PNG, JPEG or BMP as float [H, W, C] in [0, 1]."""
     from skimage import io  # reads 16-bit RGB(A) PNGs, unlike PIL
+
     a = io.imread(str(path))
-    scale = 65535.0 if a.dtype == np.uint16 else 255.0
-    a = a.astype(np.float32) / scale
+    a = a.astype(np.float32) / (65535.0 if a.dtype == np.uint16 else 255.0)
     return a[..., None] if a.ndim == 2 else a
 
 
-def to_tensor(a: np.ndarray, res: int, channels: int) -> torch.Tensor:
-    """[H, W, C] -> [1, channels, res, res], centre square crop, area resize."""
-    h, w = a.shape[:2]
-    s = min(h, w)
-    a = a[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s]
-    t = torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None]
-    t = t[:, :3] if t.shape[1] >= 3 else t.expand(-1, 3, -1, -1)
-    t = t[:, :channels] if channels < 3 else t
-    return F.interpolate(t, size=(res, res), mode="area")
-
-
 def find(folder: Path, stem: str) -> Path | None:
-    for ext in (".png", ".jpg", ".jpeg", ".bmp"):
+    for ext in (".png", ".jpg", ".jpeg", ".bmp", ".tga"):
         if (folder / f"{stem}{ext}").exists():
             return folder / f"{stem}{ext}"
     return None
 
 
-def load_case(folder: Path, res: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Maps [1, 9, res, res] in [-1, 1] (defaults of REFERENCE.md for missing maps) and the
-    first target photo [1, 3, res, res] in [0, 1]."""
-    albedo = to_tensor(read_image(find(folder, "albedo")), res, 3)
+def resize(a: np.ndarray, res: int) -> np.ndarray:
+    """[H, W, C] float to [res, res, C] (Lanczos, no crop: the service resizes photos the same way)."""
+    planes = [np.asarray(Image.fromarray(a[..., c]).resize((res, res), Image.LANCZOS)) for c in range(a.shape[2])]
+    return np.clip(np.stack(planes, -1), 0.0, 1.0)
+
+
+def load_maps(folder: Path, res: int) -> np.ndarray:
+    """[9, res, res] in [-1, 1]: albedo 0:3, normal x, y 3:5, roughness 5, specular 6:9 (the
+    bundle layout; missing maps take their defaults)."""
+    out = []
+    p = find(folder, "albedo")
+    out.append(resize(read_image(p), res)[..., :3] if p else np.full((res, res, 3), 0.5, np.float32))
     p = find(folder, "normal")
-    normal = to_tensor(read_image(p), res, 3)[:, :2] if p else torch.full((1, 2, res, res), 0.5)
+    out.append(resize(read_image(p), res)[..., :2] if p else np.full((res, res, 2), 0.5, np.float32))
     p = find(folder, "roughness")
-    rough = to_tensor(read_image(p), res, 1)[:, :1] if p else torch.full((1, 1, res, res), 0.5)
+    out.append(resize(read_image(p), res)[..., :3].mean(-1, keepdims=True) if p
+               else np.full((res, res, 1), DEFAULTS["roughness"], np.float32))
     p = find(folder, "specular")
-    spec = to_tensor(read_image(p), res, 3) if p else torch.full((1, 3, res, res), 0.04)
-    maps = torch.cat([albedo, normal, rough, spec], dim=1) * 2 - 1
-    target = to_tensor(read_image(find(folder, "target") or find(folder, "target0")), res, 3)
-    return maps.clamp(-1, 1), target
+    spec = resize(read_image(p), res) if p else np.full((res, res, 1), DEFAULTS["specular"], np.float32)
+    out.append(np.repeat(spec[..., :1], 3, -1) if spec.shape[-1] < 3 else spec[..., :3])
+    return np.moveaxis(np.concatenate(out, -1), -1, 0) * 2 - 1
 
 
-# -- the method's loops, in PyTorch ---------------------------------------------------------
-def style_inputs(method: Method, target_feats: list[torch.Tensor], gen: torch.Generator) -> StyleInputs:
-    """One step's directions, whole-map indices and sorted target projections per slot."""
-    dirs, idx, tgt, rw = [], [], [], []
-    for f in target_feats:
-        c, n = f.shape[1], f.shape[2] * f.shape[3]
-        d = torch.randn(c, c, generator=gen)
-        d = d / d.norm(dim=0, keepdim=True)
-        dirs.append(d)
-        idx.append(torch.arange(n)[None])
-        tgt.append(torch.sort(d.t() @ f.reshape(c, n), dim=-1).values[None])
-        rw.append(torch.ones(1))
-    return StyleInputs(dirs, idx, tgt, rw)
+def load_photo(path: Path, res: int) -> np.ndarray:
+    a = read_image(path)
+    a = np.repeat(a[..., :1], 3, -1) if a.shape[-1] < 3 else a[..., :3]
+    return np.moveaxis(resize(a, res), -1, 0)
 
 
-def project(method: Method, maps: torch.Tensor, light: Light, steps: int, seed: int
-            ) -> tuple[torch.Tensor, list[torch.Tensor], dict[str, float]]:
-    g = method.G
-    gen = torch.Generator().manual_seed(seed)
-    w = g.mean_latent(2000, seed=seed).unsqueeze(1).repeat(1, g.n_latent, 1).requires_grad_(True)
-    noises = [torch.randn(s, generator=gen).requires_grad_(True) for s in g.noise_shapes]
+def load_labels(path: Path, res: int) -> np.ndarray:
+    """Labels as the service reads them (8-bit luminance), nearest-resized."""
+    return np.asarray(Image.open(path).convert("L").resize((res, res), Image.NEAREST))
+
+
+@dataclass
+class Region:
+    """One transfer rule: where on the material, which photo, where on the photo."""
+    material: np.ndarray  # bool [res, res]
+    target: int
+    photo: np.ndarray  # bool [res, res]
+
+
+def targets_of(folder: Path) -> list[Path]:
+    if (p := find(folder, "target")) is not None:
+        return [p]
+    out, i = [], 0
+    while (p := find(folder, f"target{i}")) is not None:
+        out.append(p)
+        i += 1
+    return out
+
+
+def regions_of(folder: Path, res: int) -> list[Region]:
+    config = folder / "config.json"
+    full = np.ones((res, res), bool)
+    if not config.exists():
+        return [Region(full, 0, full)]
+    labels = json.loads(config.read_text())["labels"]
+    mat = load_labels(find(folder, "mat_mask") or find(folder, "material_mask"), res)
+    out = []
+    for mat_label, (t, t_label) in labels.items():
+        mask = find(folder, "target_mask") if t == 0 and find(folder, "target_mask") else find(folder, f"target_mask{t}")
+        out.append(Region(mat == int(mat_label), int(t), load_labels(mask, res) == int(t_label)))
+    return out
+
+
+# -- measures -------------------------------------------------------------------------------
+def render_maps(maps: np.ndarray, light: str = "point") -> np.ndarray:
     with torch.no_grad():
-        targets = method.projection_features(maps, light)
-    opt = torch.optim.Adam([w, *noises], lr=0.08)
-    for it in range(steps):
-        frac = it / max(1, steps - 1)
-        nw = NORMAL_WEIGHT_START + (MAP_WEIGHTS_END[1] - NORMAL_WEIGHT_START) * frac
-        mw = torch.tensor([MAP_WEIGHTS_END[0], nw, MAP_WEIGHTS_END[2], MAP_WEIGHTS_END[3]])
-        t = method.projection(w, noises, maps, targets, light, mw, torch.tensor([1e-3]), torch.tensor([1.0]))
-        opt.zero_grad()
-        t["loss"].backward()
-        opt.step()
-    with torch.no_grad():
-        out = g.synthesize(w, noises)
-        metrics = {"map_l1": float((out - maps).abs().mean()),
-                   "render_l1": float((render(out, light) - render(maps, light)).abs().mean()),
-                   "loss": float(t["loss"])}
-    return w.detach(), [n.detach() for n in noises], metrics
+        return render(torch.from_numpy(maps[None].astype(np.float32)), Light.preset(light))[0].numpy()
 
 
-def transfer_gan(method: Method, w: torch.Tensor, noises: list[torch.Tensor], target: torch.Tensor,
-                 light: Light, steps: int, seed: int) -> tuple[torch.Tensor, dict[str, float]]:
-    gen = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        feats = method.style_features(target)
-        content = method.content_features(method.G.synthesize(w, noises))
-    w = w.clone().requires_grad_(True)
-    noises = [n.clone().requires_grad_(True) for n in noises]
-    opt = torch.optim.Adam([w, *noises], lr=0.02)
-    terms = first = None
-    for _ in range(steps):
-        terms = method.transfer(w, noises, light, content, style_inputs(method, feats, gen), torch.ones(1),
-                                torch.ones(1), torch.tensor(STYLE_SLOT_WEIGHTS), "wasserstein")
-        first = first or {k: float(terms[k].detach()) for k in ("loss", "loss_style", "loss_content")}
-        opt.zero_grad()
-        terms["loss"].backward()
-        opt.step()
-    with torch.no_grad():
-        out = method.G.synthesize(w, noises)
-    return out, {"first": first, "last": {k: float(terms[k].detach()) for k in ("loss", "loss_style", "loss_content")}}
+def pyramid(img: np.ndarray, levels: int = 4) -> list[np.ndarray]:
+    """Laplacian pyramid of [C, H, W]: `levels` band-pass images, then the low-pass residual."""
+    out, cur = [], img
+    for _ in range(levels):
+        low = np.stack([filters.gaussian(c, sigma=1.0, mode="reflect") for c in cur])
+        out.append(cur - low)
+        cur = low[:, ::2, ::2]
+    out.append(cur)
+    return out
 
 
-def transfer_pixel(method: Method, maps: torch.Tensor, target: torch.Tensor, light: Light, steps: int,
-                   seed: int, smooth: float = 2.0) -> tuple[torch.Tensor, dict[str, float]]:
-    gen = torch.Generator().manual_seed(seed)
+def patches(band: np.ndarray, mask: np.ndarray, k: int, rng: np.random.Generator, limit: int) -> np.ndarray:
+    """Up to `limit` k x k patches [n, C*k*k] of `band` whose centre lies in `mask`."""
+    c, h, w = band.shape
+    r = k // 2
+    ys, xs = np.nonzero(mask[r:h - r, r:w - r])
+    if len(ys) == 0:
+        return np.zeros((0, c * k * k), np.float32)
+    pick = rng.choice(len(ys), size=min(limit, len(ys)), replace=False)
+    ys, xs = ys[pick] + r, xs[pick] + r
+    offs = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
+    return np.concatenate([band[:, ys + dy, xs + dx].T for dy, dx in offs], axis=1)
+
+
+def sliced_wasserstein(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, directions: int = 128) -> float:
+    """Mean over random unit directions of the L1 distance between the two sets' quantiles."""
+    d = rng.standard_normal((a.shape[1], directions))
+    d /= np.linalg.norm(d, axis=0, keepdims=True)
+    q = (np.arange(256) + 0.5) / 256
+    pa, pb = np.quantile(a @ d, q, axis=0), np.quantile(b @ d, q, axis=0)
+    return float(np.abs(pa - pb).mean())
+
+
+def texture_distance(img: np.ndarray, photo: np.ndarray, img_mask: np.ndarray, photo_mask: np.ndarray,
+                     seed: int = 0, limit: int = 4096) -> float:
+    """Sliced Wasserstein between 5x5 patches of each Laplacian level (3x3 on the residual), x100,
+    averaged over the levels. The same seed draws the same patches and directions for every image
+    compared with one photo."""
+    total, levels = 0.0, 0
+    bands_a, bands_b = pyramid(img), pyramid(photo)
+    for i, (a, b) in enumerate(zip(bands_a, bands_b)):
+        scale = img.shape[1] // a.shape[1]
+        ma, mb = img_mask[::scale, ::scale], photo_mask[::scale, ::scale]
+        k = 3 if i == len(bands_a) - 1 else 5  # the low-pass residual is small: colour, not texture
+        rng = np.random.default_rng(seed + i)
+        pa, pb = patches(a, ma, k, rng, limit), patches(b, mb, k, rng, limit)
+        if len(pa) < 16 or len(pb) < 16:
+            continue
+        total += sliced_wasserstein(pa, pb, np.random.default_rng(seed + 100 + i))
+        levels += 1
+    return 100.0 * total / max(levels, 1)
+
+
+def luminance(albedo: np.ndarray) -> np.ndarray:
+    return np.tensordot([0.2126, 0.7152, 0.0722], (albedo + 1) / 2, axes=1)
+
+
+def structure(inp: np.ndarray, out: np.ndarray) -> dict[str, float]:
+    """Correlation of the low-passed albedo luminance and normal x, y; `mean` over those the input
+    has (a flat input normal has no layout to keep)."""
+    sigma = inp.shape[-1] / 64
+    low = lambda a: filters.gaussian(a, sigma=sigma, mode="wrap")  # noqa: E731
+    r: dict[str, float] = {}
+    for name, a, b in (("albedo", luminance(inp[0:3]), luminance(out[0:3])), ("normal_x", inp[3], out[3]),
+                       ("normal_y", inp[4], out[4])):
+        la, lb = low(a), low(b)
+        if la.std() < 1e-3:
+            continue
+        r[name] = float(np.corrcoef(la.ravel(), lb.ravel())[0, 1]) if lb.std() > 1e-6 else 0.0
+    r["mean"] = float(np.mean(list(r.values()))) if r else float("nan")
+    return r
+
+
+def seam_z(plane_stack: np.ndarray) -> float:
+    """z-score of the wrap-around boundary's mean absolute difference among the interior
+    boundaries, per axis, the larger (the service's `seam_z`)."""
+    cols = np.abs(np.roll(plane_stack, -1, axis=-1) - plane_stack).mean(axis=(0, 1))
+    rows = np.abs(np.roll(plane_stack, -1, axis=-2) - plane_stack).mean(axis=(0, 2))
+
+    def z(d: np.ndarray) -> float:
+        inner, seam = d[:-1], d[-1]
+        return float((seam - inner.mean()) / (inner.std(ddof=1) + 1e-9 * (1 + inner.mean())))
+
+    return max(z(cols), z(rows))
+
+
+def maps_seam_z(maps: np.ndarray) -> float:
+    """The largest seam z of the albedo, normal and roughness maps."""
+    return max(seam_z(maps[s]) for s in (slice(0, 3), slice(3, 5), slice(5, 6)))
+
+
+def colour_match(maps: np.ndarray, photos: list[np.ndarray], regions: list[Region]) -> np.ndarray:
+    """The baseline: each rule's material region with its albedo's CIELab mean and standard
+    deviation moved to those of its photo region."""
+    out = maps.copy()
+    lab = color.rgb2lab(np.moveaxis((maps[0:3] + 1) / 2, 0, -1))
+    for reg in regions:
+        tgt = color.rgb2lab(np.moveaxis(photos[reg.target], 0, -1))[reg.photo]
+        src = lab[reg.material]
+        if len(src) == 0 or len(tgt) == 0:
+            continue
+        gain = np.where(src.std(0) > 1e-3, tgt.std(0) / np.maximum(src.std(0), 1e-3), 1.0)
+        moved = (src - src.mean(0)) * gain + tgt.mean(0)
+        rgb = np.clip(color.lab2rgb(moved[None]), 0, 1)[0]
+        for c in range(3):
+            out[c][reg.material] = rgb[:, c] * 2 - 1
+    return out
+
+
+# -- one case -------------------------------------------------------------------------------
+@dataclass
+class Variant:
+    name: str
+    spec: dict
+    bundle: Path
+
+
+def run_case(binary: Path, case: Path, variant: Variant, out: Path, log=print) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    spec_file = out / "spec.json"
+    spec_file.write_text(json.dumps(variant.spec))
+    t0 = time.perf_counter()
+    cmd = [str(binary), "run", "--bundle", str(variant.bundle), "--material", str(case), "--spec", str(spec_file),
+           "--out", str(out)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
+    log(f"[quality] {case.name}/{variant.name}: ran in {time.perf_counter() - t0:.0f} s")
+    return json.loads((out / "report.json").read_text())
+
+
+def score_case(case: Path, out: Path, light: str = "point") -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Scores of the output in `out` (and of the input and the colour-match baseline) against the
+    case's photos, at the output's resolution; and the images the sheet shows."""
+    res = Image.open(find(out, "albedo")).size[0]
+    output = load_maps(out, res)
+    inp = load_maps(case, res)
+    photos = [load_photo(p, res) for p in targets_of(case)]
+    regions = regions_of(case, res)
+    matched = colour_match(inp, photos, regions)
+    images = {"input": render_maps(inp, light), "colour match": render_maps(matched, light),
+              "output": render_maps(output, light)}
+
+    def texture(img: np.ndarray) -> float:
+        d = [texture_distance(img, photos[r.target], r.material, r.photo, seed=i) for i, r in enumerate(regions)]
+        return float(np.mean(d))
+
+    scores = {"resolution": res, "rules": len(regions),
+              "texture": {k: texture(v) for k, v in images.items()},
+              "structure": structure(inp, output), "structure_colour_match": structure(inp, matched),
+              "seam_z": {"output": maps_seam_z(output), "input": maps_seam_z(inp)}}
+    images["photo"] = photos[0]
+    images["maps"] = output
+    return scores, images
+
+
+def to_pil(img: np.ndarray) -> Image.Image:
+    return Image.fromarray((np.clip(np.moveaxis(img, 0, -1), 0, 1) * 255).round().astype(np.uint8))
+
+
+def sheet(images: dict[str, np.ndarray], path: Path, title: str) -> None:
+    """Row 1: photo | input | colour match | output | output tiled 2x2. Row 2: the output maps."""
+    maps = images["maps"]
     res = maps.shape[-1]
-    with torch.no_grad():
-        feats = method.style_features(target, method.vgg_circular)
-        content = method.content_features(maps, method.vgg_circular)
-    x = maps.clone().requires_grad_(True)
-    opt = torch.optim.Adam([x], lr=0.01)
-    keys = ("loss", "loss_style", "loss_content", "loss_smoothness")
-    terms = first = None
-    for _ in range(steps):
-        shift = torch.randint(0, res // SHIFT_MULTIPLE, (2,), generator=gen) * SHIFT_MULTIPLE
-        terms = method.pixel(x, maps, light, content, style_inputs(method, feats, gen), torch.ones(1), torch.ones(1),
-                             torch.tensor(STYLE_SLOT_WEIGHTS), torch.tensor([0.1]), torch.tensor([smooth]), shift,
-                             "wasserstein")
-        first = first or {k: float(terms[k].detach()) for k in keys}
-        opt.zero_grad()
-        terms["loss"].backward()
-        opt.step()
-        with torch.no_grad():
-            x.clamp_(-1, 1)
-    return x.detach(), {"first": first, "last": {k: float(terms[k].detach()) for k in keys}}
+    tiled = np.tile(images["output"], (1, 2, 2))[:, ::2, ::2] if res >= 128 else np.tile(images["output"], (1, 2, 2))
+    row1 = [("photo", images["photo"]), ("input", images["input"]), ("colour match", images["colour match"]),
+            ("output", images["output"]), ("output 2x2", tiled)]
+    normal = np.concatenate([(maps[3:5] + 1) / 2, np.ones_like(maps[:1])], 0)
+    row2 = [("albedo", (maps[0:3] + 1) / 2), ("normal", normal), ("roughness", np.repeat((maps[5:6] + 1) / 2, 3, 0)),
+            ("specular", (maps[6:9] + 1) / 2)]
+    cell, pad = res, 16
+    out = Image.new("RGB", (cell * 5, 2 * (cell + pad) + pad), "white")
+    draw = ImageDraw.Draw(out)
+    draw.text((2, 2), title, fill="black")
+    for row, items in enumerate((row1, row2)):
+        y = pad + row * (cell + pad)
+        for i, (label, img) in enumerate(items):
+            draw.text((i * cell + 2, y), label, fill="black")
+            out.paste(to_pil(img).resize((cell, cell), Image.LANCZOS), (i * cell, y + pad - 2))
+    out.save(path)
 
 
 # -- report ---------------------------------------------------------------------------------
-def to_png(img: torch.Tensor) -> Image.Image:
-    return Image.fromarray((img[0].permute(1, 2, 0).clamp(0, 1).numpy() * 255).round().astype(np.uint8))
-
-
-def side_by_side(images: list[tuple[str, torch.Tensor]], path: Path, scale: int = 2) -> None:
-    from PIL import ImageDraw
-    res = images[0][1].shape[-1] * scale
-    sheet = Image.new("RGB", (res * len(images), res + 14), "white")
-    draw = ImageDraw.Draw(sheet)
-    for i, (label, img) in enumerate(images):
-        sheet.paste(to_png(img).resize((res, res), Image.NEAREST), (i * res, 14))
-        draw.text((i * res + 2, 1), label, fill="black")
-    sheet.save(path)
-
-
-def evaluate(cases: list[Path], trained: Generator, random_init: Generator, vgg: VGG19, out: Path,
-             proj_steps: int, transfer_steps: int, seed: int = 0, log=print) -> dict[str, Any]:
-    out.mkdir(parents=True, exist_ok=True)
-    res = trained.cfg.resolution
-    light = Light.preset("point")
-    m_trained, m_random = Method(trained, vgg), Method(random_init, vgg)
-    results: dict[str, Any] = {"resolution": res, "proj_steps": proj_steps, "transfer_steps": transfer_steps,
-                               "light": "point", "cases": {}}
-    for case in cases:
-        maps, target = load_case(case, res)
-        r: dict[str, Any] = {}
-        w, nz, r["projection_trained"] = project(m_trained, maps, light, proj_steps, seed)
-        w0, nz0, r["projection_random_init"] = project(m_random, maps, light, proj_steps, seed)
-        gan, r["transfer_gan_trained"] = transfer_gan(m_trained, w, nz, target, light, transfer_steps, seed)
-        gan0, r["transfer_gan_random_init"] = transfer_gan(m_random, w0, nz0, target, light, transfer_steps, seed)
-        pix, r["transfer_pixel"] = transfer_pixel(m_trained, maps, target, light, transfer_steps, seed)
-        with torch.no_grad():
-            side_by_side([("input", render(maps, light)), ("photo", target),
-                          ("proj trained", render(trained.synthesize(w, nz), light)),
-                          ("gan trained", render(gan, light)), ("gan random G", render(gan0, light)),
-                          ("pixel", render(pix, light))], out / f"{case.name}.png")
-        results["cases"][case.name] = r
-        log(f"[quality] {case.name}: projection map L1 trained {r['projection_trained']['map_l1']:.4f} "
-            f"vs random {r['projection_random_init']['map_l1']:.4f}")
-    (out / "quality.json").write_text(json.dumps(results, indent=2))
-    (out / "quality.md").write_text(markdown(results))
-    return results
-
-
-def markdown(r: dict[str, Any]) -> str:
-    lines = [f"Projection and transfer at {r['resolution']} px ({r['proj_steps']} projection, "
-             f"{r['transfer_steps']} transfer steps, point light).", "",
-             "| case | proj map L1 trained | random init | proj render L1 trained | random init | "
-             "gan style loss trained (first -> last) | random init | pixel style loss |", "|---|---|---|---|---|---|---|---|"]
-    for name, c in r["cases"].items():
-        pt, pr = c["projection_trained"], c["projection_random_init"]
-        g, g0, p = c["transfer_gan_trained"], c["transfer_gan_random_init"], c["transfer_pixel"]
-        lines.append(f"| {name} | {pt['map_l1']:.4f} | {pr['map_l1']:.4f} | {pt['render_l1']:.4f} | {pr['render_l1']:.4f} | "
-                     f"{g['first']['loss_style']:.2f} -> {g['last']['loss_style']:.2f} | "
-                     f"{g0['first']['loss_style']:.2f} -> {g0['last']['loss_style']:.2f} | "
-                     f"{p['first']['loss_style']:.2f} -> {p['last']['loss_style']:.2f} |")
+def markdown(results: dict[str, Any]) -> str:
+    lines = ["| case | variant | texture: input | colour match | output | structure | seam z (input -> output) | s |",
+             "|---|---|---|---|---|---|---|---|"]
+    for case, variants in results["cases"].items():
+        for name, r in variants.items():
+            t = r["texture"]
+            lines.append(f"| {case} | {name} | {t['input']:.2f} | {t['colour match']:.2f} | **{t['output']:.2f}** | "
+                         f"{r['structure']['mean']:.2f} | {r['seam_z']['input']:.1f} -> {r['seam_z']['output']:.1f} | "
+                         f"{r.get('wall_seconds', float('nan')):.0f} |")
     return "\n".join(lines) + "\n"
 
 
-def main(argv: list[str] | None = None) -> None:
-    from .report import load_generator
+def parse_variant(text: str, bundle: Path) -> Variant:
+    """NAME=SPEC[@BUNDLE]: SPEC is a JSON file or inline JSON."""
+    name, _, rest = text.partition("=")
+    spec_text, _, b = rest.partition("@")
+    spec = json.loads(Path(spec_text).read_text()) if spec_text and Path(spec_text).is_file() else json.loads(spec_text or "{}")
+    return Variant(name, spec, Path(b) if b else bundle)
+
+
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m mattransfer.quality", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="trained generator (train.py export or run checkpoint)")
-    ap.add_argument("--random-init", help="random-init generator (default: a fresh one of the same config, seed 0)")
-    ap.add_argument("--samples", default=str(MODELS.parent.parent / "shared" / "samples"))
-    ap.add_argument("--cases", nargs="*", default=["leather", "grass", "tile", "brick1"])
-    ap.add_argument("--vgg-config", default=str(MODELS / "configs" / "default.json"),
-                    help="bundle config whose VGG19 (and seed) the losses use")
-    ap.add_argument("--proj-steps", type=int, default=150)
-    ap.add_argument("--transfer-steps", type=int, default=150)
+    ap.add_argument("--cases", nargs="+", required=True, help="case folders (research layout)")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--bundle", default=str(MODELS / "bundles" / "default"))
+    ap.add_argument("--binary", default=str(REPO / "target" / "release" / "material-transfer"))
+    ap.add_argument("--variant", action="append", default=[],
+                    help="NAME=SPEC[@BUNDLE], SPEC a JSON file or inline JSON (default: one variant, the defaults)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--no-run", action="store_true", help="score the outputs already in --out")
     a = ap.parse_args(argv)
-    torch.set_num_threads(a.threads)
-    cases = [Path(a.samples) / c for c in a.cases if (Path(a.samples) / c).is_dir()]
-    if not cases:
-        raise SystemExit(f"no sample cases under {a.samples}")
-    trained, _ = load_generator(Path(a.checkpoint))
-    if a.random_init:
-        random_init, _ = load_generator(Path(a.random_init))
-    else:
-        torch.manual_seed(0)
-        random_init = Generator(trained.cfg.untrained()).eval()
-    cfg = json.loads(Path(a.vgg_config).read_text())
-    vgg = VGG19(VGGConfig(**{**cfg["vgg"], "widths": tuple(cfg["vgg"]["widths"])}))
-    vgg.random_init(int(cfg["seed"]) + 1)  # the default bundle's VGG (same seed as the exporter)
-    for p in list(trained.parameters()) + list(random_init.parameters()) + list(vgg.parameters()):
-        p.requires_grad_(False)
-    r = evaluate(cases, trained, random_init, vgg.eval(), Path(a.out), a.proj_steps, a.transfer_steps)
-    print(markdown(r))
+    variants = [parse_variant(v, Path(a.bundle)) for v in a.variant] or [Variant("default", {}, Path(a.bundle))]
+    out = Path(a.out)
+    results: dict[str, Any] = {"cases": {}}
+    if (out / "quality.json").exists():
+        results = json.loads((out / "quality.json").read_text())
+    for case in map(Path, a.cases):
+        if not case.is_dir():
+            print(f"[quality] {case}: not a folder, skipped", file=sys.stderr)
+            continue
+        for v in variants:
+            vout = out / case.name / v.name
+            spec = {"seed": a.seed, **v.spec}
+            report = None if a.no_run else run_case(Path(a.binary), case, Variant(v.name, spec, v.bundle), vout)
+            scores, images = score_case(case, vout)
+            if report is not None:
+                scores["wall_seconds"] = report.get("wall_seconds")
+                scores["stages"] = {k: s.get("last_losses") for k, s in report.get("stages", {}).items()}
+            scores["spec"] = spec
+            results["cases"].setdefault(case.name, {})[v.name] = scores
+            sheet(images, out / f"{case.name}_{v.name}.png", f"{case.name} / {v.name}")
+            print(f"[quality] {case.name}/{v.name}: texture input {scores['texture']['input']:.2f}, colour match "
+                  f"{scores['texture']['colour match']:.2f}, output {scores['texture']['output']:.2f}; structure "
+                  f"{scores['structure']['mean']:.2f}; seam z {scores['seam_z']['output']:.2f}", flush=True)
+            (out / "quality.json").write_text(json.dumps(results, indent=2))
+            (out / "quality.md").write_text(markdown(results))
+    print(markdown(results))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -89,7 +89,7 @@ def test_vgg_loads_torchvision_and_gatys():
     v = VGG(VGGConfig(normalisation="torchvision"))
     sd = torchvision_vgg19_state()
     v.load_torchvision(sd)
-    assert torch.equal(v.weights["4_2"], sd[f"features.{torchvision_index("vgg19")[9]}.weight"])
+    assert torch.equal(v.weights["4_2"], sd[f"features.{torchvision_index('vgg19')[9]}.weight"])
     v2 = VGG(VGGConfig(blocks=4))
     gs = gatys_vgg_state()
     v2.load_gatys(gs)

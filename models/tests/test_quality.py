@@ -1,39 +1,94 @@
-"""The quality script on a made-up case folder (the real samples are not in a fresh clone)."""
+"""The result measures, and one quality run through the service binary on the tiny bundle."""
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
 import numpy as np
+import pytest
 from PIL import Image
+from skimage import color
 
-from mattransfer.export import build_modules
+from mattransfer import quality
 from mattransfer.procedural import sample
-from mattransfer.quality import evaluate, load_case
+
+from conftest import MODELS, TINY_BUNDLE
+
+REPO = MODELS.parent
 
 
-def write_case(folder, res: int = 48) -> None:
+def write_case(folder: Path, res: int = 64, seed: int = 0) -> None:
+    """A procedural tile material (tileable) and a photo of other bricks with a flash falloff."""
     folder.mkdir()
-    m = (sample("tiles", res, np.random.default_rng(0)) + 1) / 2
-    img = lambda a: Image.fromarray((np.moveaxis(a, 0, -1) * 255).round().astype(np.uint8))  # noqa: E731
-    img(m[0:3]).save(folder / "albedo.png")
-    img(np.concatenate([m[3:5], np.ones_like(m[5:6])])).save(folder / "normal.png")
+    m = (sample("tiles", res, np.random.default_rng(seed)) + 1) / 2
+    save = lambda a, name: Image.fromarray((np.moveaxis(a, 0, -1) * 255).round().astype(np.uint8)).save(folder / name)  # noqa: E731
+    save(m[0:3], "albedo.png")
+    save(np.concatenate([m[3:5], np.ones_like(m[5:6])]), "normal.png")
     Image.fromarray((m[5] * 255).round().astype(np.uint8)).save(folder / "roughness.png")
-    img(m[0:3][::-1]).convert("RGB").resize((40, 56)).save(folder / "target.jpg")  # not square
+    photo = (sample("bricks", 80, np.random.default_rng(seed + 1))[0:3] + 1) / 2
+    yy, xx = np.mgrid[0:80, 0:80] / 80 - 0.5
+    save(np.clip(photo * np.exp(-3 * (xx ** 2 + yy ** 2)) * 1.3, 0, 1), "target.jpg")
 
 
-def test_cases_load_with_defaults_and_the_report_is_written(tmp_path, tiny_config):
+def test_texture_distance_is_zero_for_the_photo_and_grows_with_difference():
+    rng = np.random.default_rng(0)
+    photo = rng.random((3, 64, 64)).astype(np.float32)
+    full = np.ones((64, 64), bool)
+    assert quality.texture_distance(photo, photo, full, full) == 0.0
+    near = np.clip(photo + 0.05 * rng.standard_normal(photo.shape), 0, 1)
+    smooth = np.full_like(photo, photo.mean())
+    assert 0 < quality.texture_distance(near, photo, full, full) < quality.texture_distance(smooth, photo, full, full)
+
+
+def test_structure_and_seam_measures():
+    rng = np.random.default_rng(1)
+    maps = np.tanh(rng.standard_normal((9, 64, 64))).astype(np.float32) * 0.5
+    assert quality.structure(maps, maps)["mean"] == pytest.approx(1.0)
+    shuffled = maps[:, rng.permutation(64)][:, :, rng.permutation(64)]
+    assert quality.structure(maps, shuffled)["mean"] < 0.5
+    ramp = np.broadcast_to(np.linspace(-1, 1, 64, dtype=np.float32), (9, 64, 64)).copy()
+    assert quality.maps_seam_z(ramp) > 3  # the ramp jumps from 1 back to -1 at the wrap
+    assert abs(quality.maps_seam_z(maps)) < 3  # noise tiles
+
+
+def test_colour_match_moves_the_albedo_to_the_photos_lab_statistics():
+    rng = np.random.default_rng(2)
+    maps = np.tanh(rng.standard_normal((9, 32, 32))).astype(np.float32) * 0.3
+    photo = np.clip(rng.normal([[[0.7]], [[0.5]], [[0.3]]], 0.05, (3, 32, 32)), 0, 1)
+    full = np.ones((32, 32), bool)
+    out = quality.colour_match(maps, [photo], [quality.Region(full, 0, full)])
+    lab_out = color.rgb2lab(np.moveaxis((out[0:3] + 1) / 2, 0, -1)).reshape(-1, 3)
+    lab_photo = color.rgb2lab(np.moveaxis(photo, 0, -1)).reshape(-1, 3)
+    np.testing.assert_allclose(lab_out.mean(0), lab_photo.mean(0), atol=1.0)
+    np.testing.assert_allclose(lab_out.std(0), lab_photo.std(0), rtol=0.15, atol=0.5)
+    np.testing.assert_array_equal(out[3:], maps[3:])  # only the albedo
+
+
+def service_binary() -> Path:
+    for profile in ("debug", "release"):
+        p = REPO / "target" / profile / "material-transfer"
+        if p.exists():
+            return p
+    raise AssertionError("the service binary is not built: `make test` runs `cargo test` first (cargo build works too)")
+
+
+@pytest.mark.skipif(not (TINY_BUNDLE / "manifest.json").exists(), reason="tiny bundle not exported")
+def test_quality_run_through_the_service_on_the_tiny_bundle(tmp_path):
     write_case(tmp_path / "case")
-    maps, target = load_case(tmp_path / "case", 32)
-    assert maps.shape == (1, 9, 32, 32) and target.shape == (1, 3, 32, 32)
-    assert maps.min() >= -1 and maps.max() <= 1
-    assert abs(float(maps[:, 6:9].mean()) - (0.04 * 2 - 1)) < 1e-6  # missing specular: 0.04
-    g, vgg, _ = build_modules(tiny_config, None, None)
-    g0, _, _ = build_modules({**tiny_config, "seed": 5}, None, None)
-    r = evaluate([tmp_path / "case"], g, g0, vgg, tmp_path / "out", proj_steps=4, transfer_steps=3, log=lambda *_: None)
-    c = r["cases"]["case"]
-    assert c["projection_trained"]["map_l1"] > 0 and c["projection_random_init"]["map_l1"] > 0
-    for k in ("transfer_gan_trained", "transfer_gan_random_init", "transfer_pixel"):
-        assert np.isfinite(c[k]["last"]["loss"])
-    assert json.loads((tmp_path / "out" / "quality.json").read_text())["cases"]["case"]
-    assert Image.open(tmp_path / "out" / "case.png").size == (6 * 64, 64 + 14)
-    assert "| case |" in (tmp_path / "out" / "quality.md").read_text()
+    spec = {"transfer": {"iterations": 4}, "projection": {"iterations": 3}, "refine": {"iterations": 2},
+            "prepare": {"tileable": True, "even_lighting": True, "match_colour": True}}
+    os.environ.setdefault("MT_INTRA_THREADS", "1")
+    code = quality.main(["--cases", str(tmp_path / "case"), "--out", str(tmp_path / "q"), "--bundle", str(TINY_BUNDLE),
+                         "--binary", str(service_binary()), "--variant", f"pixel={json.dumps({**spec, 'prior': 'pixel'})}",
+                         "--variant", f"gan={json.dumps(spec)}"])
+    assert code == 0
+    r = json.loads((tmp_path / "q" / "quality.json").read_text())["cases"]["case"]
+    for name in ("pixel", "gan"):
+        s = r[name]
+        assert s["resolution"] == 64
+        assert all(np.isfinite(v) and v > 0 for v in s["texture"].values())
+        assert s["texture"]["colour match"] < s["texture"]["input"]  # the photo is another colour
+        assert -1 <= s["structure"]["mean"] <= 1 and np.isfinite(s["seam_z"]["output"])
+        assert Image.open(tmp_path / "q" / f"case_{name}.png").size == (5 * 64, 2 * (64 + 16) + 16)
+    assert "| case | pixel |" in (tmp_path / "q" / "quality.md").read_text()

@@ -11,9 +11,10 @@ import pytest
 import torch
 from onnx import numpy_helper
 
-from conftest import MODELS
 from mattransfer.export import load_vgg, resolve_package_file, sha256_file, vgg_from_file
 from mattransfer.vgg import CAFFE_MEAN_BGR, VGG, VGGConfig, keras_onnx_convs, torchvision_index
+
+from conftest import MODELS
 
 DEFAULT_CONFIG = json.loads((MODELS / "configs" / "default.json").read_text())
 SOURCE = DEFAULT_CONFIG["vgg_weights"]
