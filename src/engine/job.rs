@@ -538,13 +538,16 @@ impl<'a> JobRun<'a> {
         mut project: impl FnMut(&mut [f32]),
     ) -> anyhow::Result<StageResult> {
         let mut vars = start;
-        let mut adam = Adam::new(vars.data.len(), lr, betas[0], betas[1]);
+        // Maps optimised per pixel share one second moment (see `Adam::shared`); latents do not.
+        let per_pixel = vars.names.len() == 1 && vars.names[0] == "maps";
+        let mut adam = if per_pixel { Adam::shared(vars.data.len(), lr, betas[0], betas[1]) } else { Adam::new(vars.data.len(), lr, betas[0], betas[1]) };
         let mut best = vars.data.clone();
         let mut best_loss = f32::INFINITY;
         let mut first: BTreeMap<String, f32> = BTreeMap::new();
         let mut it0 = 0;
         if let Some(r) = self.resume.take_if(|r| r.stage == stage) {
             anyhow::ensure!(r.vars.len() == vars.data.len(), "checkpoint does not fit this stage");
+            anyhow::ensure!(r.v.len() == adam.v.len(), "checkpoint's optimiser state does not fit this stage");
             vars.data = r.vars;
             adam.m = r.m;
             adam.v = r.v;
