@@ -187,3 +187,47 @@ fn devices_parse_and_a_cpu_build_refuses_cuda_plainly() {
         assert!(format!("{err:#}").contains("--features cuda"), "{err:#}");
     }
 }
+
+/// Mean of each albedo channel of a PNG result, in [0, 1].
+fn mean_rgb(path: &Path) -> [f64; 3] {
+    let img = image::open(path).unwrap().to_rgb8();
+    let n = (img.width() * img.height()) as f64;
+    let mut m = [0.0; 3];
+    for p in img.pixels() {
+        for c in 0..3 {
+            m[c] += p[c] as f64 / 255.0 / n;
+        }
+    }
+    m
+}
+
+#[test]
+fn prepared_inputs_tile_and_start_from_the_photos_colours() {
+    let Some(bundle) = tiny() else { return };
+    // No optimisation at all: the result is the prepared start of the per-pixel prior.
+    let spec = |prepare: bool| {
+        format!(r#"{{"prior": "pixel", "transfer": {{"iterations": 0}}, "refine": null, "seed": 2,
+                    "prepare": {{"tileable": {prepare}, "even_lighting": {prepare}, "match_colour": {prepare}}}}}"#)
+    };
+    let (on, off) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let ctx_on = context(&bundle, on.path(), &spec(true), false);
+    let ctx_off = context(&bundle, off.path(), &spec(false), false);
+    // A red albedo that does not tile: a ramp from left to right under a fine checker.
+    let ramp = image::RgbImage::from_fn(64, 64, |x, y| {
+        let v = 40.0 + 2.5 * x as f32 + if (x / 4 + y / 4) % 2 == 0 { 12.0 } else { 0.0 };
+        image::Rgb([(v + 40.0) as u8, (v * 0.4) as u8, (v * 0.3) as u8])
+    });
+    for ctx in [&ctx_on, &ctx_off] {
+        ramp.save_with_format(ctx.input_dir.join("albedo"), image::ImageFormat::Png).unwrap();
+    }
+    let RunOutcome::Completed { summary: s_on, .. } = run(&bundle, &ctx_on, &Recorder::default()) else { panic!() };
+    let RunOutcome::Completed { summary: s_off, .. } = run(&bundle, &ctx_off, &Recorder::default()) else { panic!() };
+    // The ramp jumps back at the wrap; its periodic component does not.
+    let (z_on, z_off) = (s_on["seam_z"]["maps"].as_f64().unwrap(), s_off["seam_z"]["maps"].as_f64().unwrap());
+    assert!(z_off > 3.0 && z_on < 3.0, "seam z without / with prepare.tileable: {z_off} / {z_on}");
+    // The albedo moved towards the photo's colours (gravel: grey; the input: red).
+    let photo = mean_rgb(&repo().join("tests/fixtures/material/gravel_128.png"));
+    let dist = |m: [f64; 3]| m.iter().zip(photo).map(|(a, b)| (a - b).abs()).sum::<f64>();
+    let (d_on, d_off) = (dist(mean_rgb(&ctx_on.output_dir.join("albedo.png"))), dist(mean_rgb(&ctx_off.output_dir.join("albedo.png"))));
+    assert!(d_on < 0.5 * d_off, "albedo mean distance to the photo with / without match_colour: {d_on} / {d_off}");
+}

@@ -12,7 +12,7 @@ run through the product itself, `material-transfer run`, and scored against the 
     x100, lower is closer. The same for the input maps and for the colour-match baseline (the
     input with its albedo's CIELab mean and spread moved to the photo's, an artist's "match colour");
   * structure: correlation between input and output of the low-passed albedo luminance and normal
-    x and y (Gaussian, sigma = resolution / 64), their mean; 1 = the layout is kept;
+    x and y (Gaussian, sigma = resolution / 32), their mean; 1 = the layout is kept;
   * seam_z: how unusual the wrap-around boundary of the output maps is among all their pixel
     boundaries (|z| < 3 is an ordinary boundary: the maps tile).
 Writes quality.json, quality.md and a sheet per case and variant: photo | input | colour match |
@@ -191,7 +191,7 @@ def luminance(albedo: np.ndarray) -> np.ndarray:
 def structure(inp: np.ndarray, out: np.ndarray) -> dict[str, float]:
     """Correlation of the low-passed albedo luminance and normal x, y; `mean` over those the input
     has (a flat input normal has no layout to keep)."""
-    sigma = inp.shape[-1] / 64
+    sigma = inp.shape[-1] / 32  # the layout: a brick and its joints, not the grain inside
     low = lambda a: filters.gaussian(a, sigma=sigma, mode="wrap")  # noqa: E731
     r: dict[str, float] = {}
     for name, a, b in (("albedo", luminance(inp[0:3]), luminance(out[0:3])), ("normal_x", inp[3], out[3]),
@@ -301,7 +301,7 @@ def sheet(images: dict[str, np.ndarray], path: Path, title: str) -> None:
     normal = np.concatenate([(maps[3:5] + 1) / 2, np.ones_like(maps[:1])], 0)
     row2 = [("albedo", (maps[0:3] + 1) / 2), ("normal", normal), ("roughness", np.repeat((maps[5:6] + 1) / 2, 3, 0)),
             ("specular", (maps[6:9] + 1) / 2)]
-    cell, pad = res, 16
+    cell, pad = max(res, 192), 16
     out = Image.new("RGB", (cell * 5, 2 * (cell + pad) + pad), "white")
     draw = ImageDraw.Draw(out)
     draw.text((2, 2), title, fill="black")
