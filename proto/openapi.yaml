@@ -11,6 +11,10 @@ info:
     Every error answers with the same body, `Error`: clients switch on `code`, people read
     `message`; `field` names the request field at fault when there is one.
 
+    With `--api-keys`, every route but `/health` needs `Authorization: Bearer <key>` (or
+    `X-API-Key`), and a key sees only the jobs it submitted (others' answer 404); admin keys see
+    all.
+
     Contract test: `tests/contract.rs` checks this document against the router, the error
     codes and the JSON the server produces.
   license:
@@ -329,7 +333,15 @@ components:
         job_not_found (404); file_not_found (404); route_not_found (404); method_not_allowed (405);
         job_not_finished (409) the job is still queued or running;
         conflict (409) the request does not fit the job's state (e.g. cancel a succeeded job);
-        shutting_down (503); internal_error (500).
+        shutting_down (503);
+        storage_unavailable (503) the data folder or database was replaced or cannot be written (see /ready);
+        invalid_request (400) a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors);
+        request_timeout (408) the body arrived slower than --min-body-rate;
+        too_many_connections (503) the server holds --max-connections connections;
+        unauthorized (401) no API key or an unknown one (servers started with --api-keys);
+        origin_not_allowed (403) a browser request from an origin not in --allowed-origins;
+        host_not_allowed (421) a Host not in --allowed-hosts (loopback servers accept only loopback names);
+        internal_error (500).
       type: string
       enum:
         - invalid_spec
@@ -352,6 +364,13 @@ components:
         - job_not_finished
         - conflict
         - shutting_down
+        - storage_unavailable
+        - invalid_request
+        - request_timeout
+        - too_many_connections
+        - unauthorized
+        - origin_not_allowed
+        - host_not_allowed
         - internal_error
 
     JobState:

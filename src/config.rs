@@ -38,11 +38,12 @@ pub struct EngineArgs {
     /// ONNX Runtime intra-op threads per worker (0 = the CPU cores shared among workers).
     #[arg(long, env = "MT_INTRA_THREADS", default_value_t = 0)]
     pub intra_threads: usize,
-    /// Largest width x height accepted for any uploaded image (decompression-bomb guard).
-    #[arg(long, env = "MT_MAX_IMAGE_PIXELS", default_value_t = 64 * 1024 * 1024)]
+    /// Largest width x height accepted for any uploaded image (decompression-bomb guard; the
+    /// engine works at a few hundred pixels, so 16 Mi pixels leaves room for 12 MP photos).
+    #[arg(long, env = "MT_MAX_IMAGE_PIXELS", default_value_t = 16 * 1024 * 1024)]
     pub max_image_pixels: u64,
     /// Largest width or height accepted for any uploaded image.
-    #[arg(long, env = "MT_MAX_IMAGE_DIMENSION", default_value_t = 16384)]
+    #[arg(long, env = "MT_MAX_IMAGE_DIMENSION", default_value_t = 8192)]
     pub max_image_dimension: u32,
     /// Write a preview every N iterations unless a job's spec says otherwise (default: the bundle's).
     #[arg(long, env = "MT_PREVIEW_EVERY")]
@@ -61,6 +62,7 @@ impl EngineArgs {
         DecodeLimits {
             max_pixels: self.max_image_pixels,
             max_dimension: self.max_image_dimension,
+            working_side: None,
         }
     }
 
@@ -119,11 +121,67 @@ pub struct ServeArgs {
     /// Keep-alive comment interval of event streams.
     #[arg(long, env = "MT_SSE_KEEP_ALIVE_SECS", default_value_t = 15)]
     pub sse_keep_alive_secs: u64,
+    /// Decoded pixel bytes of all images of one submission together (a budget for the work a
+    /// request may cause; each image alone is bounded by --max-image-pixels).
+    #[arg(long, env = "MT_MAX_DECODED_BYTES", default_value_t = 512 * 1024 * 1024)]
+    pub max_decoded_bytes: u64,
+    /// Seconds a client has to send a request's headers (0 = no limit).
+    #[arg(long, env = "MT_HEADER_READ_TIMEOUT_SECS", default_value_t = 10)]
+    pub header_read_timeout_secs: u64,
+    /// Seconds an idle keep-alive connection stays open (0 = no limit).
+    #[arg(long, env = "MT_IDLE_TIMEOUT_SECS", default_value_t = 60)]
+    pub idle_timeout_secs: u64,
+    /// Slowest accepted request body in bytes per second, after --body-grace-secs (0 = no limit).
+    #[arg(long, env = "MT_MIN_BODY_RATE", default_value_t = 1024)]
+    pub min_body_rate: u64,
+    /// Seconds every request body gets before --min-body-rate applies.
+    #[arg(long, env = "MT_BODY_GRACE_SECS", default_value_t = 10)]
+    pub body_grace_secs: u64,
+    /// Open connections at most; further ones get 503 `too_many_connections` (0 = no limit).
+    #[arg(long, env = "MT_MAX_CONNECTIONS", default_value_t = 256)]
+    pub max_connections: usize,
+    /// How often the data folder and database are checked to still be the ones opened at start.
+    #[arg(long, env = "MT_STORAGE_CHECK_SECS", default_value_t = 5)]
+    pub storage_check_secs: u64,
+    /// API key file: one `<name> <sha256 of the key, hex> [admin]` per line. With it, every route
+    /// but /health needs `Authorization: Bearer <key>`, and a key sees only its own jobs (admin
+    /// keys see all).
+    #[arg(long, env = "MT_API_KEYS")]
+    pub api_keys: Option<PathBuf>,
+    /// Browser origins allowed to call the API (comma-separated, `*` for any); they get CORS
+    /// headers. Requests with any other foreign `Origin` are refused.
+    #[arg(long, env = "MT_ALLOWED_ORIGINS", value_delimiter = ',')]
+    pub allowed_origins: Vec<String>,
+    /// Host names requests may address (comma-separated). Default: localhost, 127.0.0.1 and
+    /// [::1] when bound to loopback (against DNS rebinding), any otherwise.
+    #[arg(long, env = "MT_ALLOWED_HOSTS", value_delimiter = ',')]
+    pub allowed_hosts: Vec<String>,
 }
 
 impl ServeArgs {
     pub fn job_ttl(&self) -> Option<Duration> {
         (self.job_ttl_secs > 0).then(|| Duration::from_secs(self.job_ttl_secs))
+    }
+
+    pub fn conn_limits(&self) -> crate::api::ConnLimits {
+        crate::api::ConnLimits {
+            header_read_timeout: Duration::from_secs(self.header_read_timeout_secs),
+            idle_timeout: Duration::from_secs(self.idle_timeout_secs),
+            min_body_rate: self.min_body_rate,
+            body_grace: Duration::from_secs(self.body_grace_secs),
+            max_connections: self.max_connections,
+        }
+    }
+
+    /// Host names to accept: the flag's, else the loopback names for a loopback bind.
+    pub fn allowed_hosts(&self) -> Option<Vec<String>> {
+        if !self.allowed_hosts.is_empty() {
+            Some(self.allowed_hosts.iter().map(|h| h.trim().to_string()).collect())
+        } else if self.bind.ip().is_loopback() {
+            Some(crate::api::Access::loopback_hosts())
+        } else {
+            None
+        }
     }
 }
 

@@ -654,7 +654,7 @@ async fn store_transitions_are_checked() {
         || 1,
     )
     .unwrap();
-    store.insert("j1", &spec).unwrap();
+    store.insert("j1", &spec, None).unwrap();
     assert!(
         store
             .transition("j1", JobState::Succeeded, TransitionUpdate::default())
@@ -708,4 +708,221 @@ fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
 #[allow(dead_code)]
 fn _form() -> Form {
     Form::new()
+}
+
+#[tokio::test]
+async fn a_job_whose_failure_cannot_be_stored_still_ends_once_storage_works() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    *app.script.fail.lock().unwrap() = true;
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "running").await;
+    // The disk "fills up" while the job runs: its failure cannot be written.
+    app.service.store().set_query_only(true).unwrap();
+    app.script.gate.open();
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    let ready = loop {
+        let r = app.get("/ready").await;
+        if r.status == StatusCode::SERVICE_UNAVAILABLE {
+            break r.json();
+        }
+        assert!(std::time::Instant::now() < deadline, "never unready: {}", r.text());
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    assert!(ready["reason"].as_str().unwrap().starts_with("storage:"), "{ready}");
+    assert_eq!(app.get(&format!("/jobs/{id}")).await.json()["state"], "running");
+    // New jobs are refused while outcomes cannot be stored.
+    app.submit(fixtures::simple_form(FAST))
+        .await
+        .expect_error(503, "storage_unavailable", None);
+    // Storage works again: the job ends, failed with storage_error, and its stream gets `end`.
+    app.service.store().set_query_only(false).unwrap();
+    let job = app.wait_state(&id, "failed").await;
+    assert_eq!(job["error"]["code"], "storage_error", "{job}");
+    assert!(job["error"]["message"].as_str().unwrap().contains("fake runner fails"), "{job}");
+    let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
+    let end = events.last().unwrap();
+    assert_eq!((end.1.as_str(), &end.2["state"]), ("end", &Value::from("failed")));
+    assert_eq!(app.get("/ready").await.status, StatusCode::OK);
+    *app.script.fail.lock().unwrap() = false;
+    let next = app.submit_ok(FAST).await;
+    app.wait_state(&next, "succeeded").await;
+}
+
+#[tokio::test]
+async fn a_replaced_data_folder_refuses_new_jobs_and_says_why() {
+    let app = TestApp::new(Options::default());
+    let done = app.submit_ok(FAST).await;
+    app.wait_state(&done, "succeeded").await;
+    // The data folder is deleted (here: moved away) and an empty one appears in its place.
+    let root = app.dir.path().to_path_buf();
+    let moved = root.with_extension("moved");
+    std::fs::rename(&root, &moved).unwrap();
+    std::fs::create_dir_all(&root).unwrap();
+    let v = app
+        .submit(fixtures::simple_form(FAST))
+        .await
+        .expect_error(503, "storage_unavailable", None);
+    assert!(v["message"].as_str().unwrap().contains("restart"), "{v}");
+    assert!(!v["message"].as_str().unwrap().contains(&root.display().to_string()), "{v}");
+    let ready = app.get("/ready").await;
+    assert_eq!(ready.status, StatusCode::SERVICE_UNAVAILABLE);
+    assert!(ready.json()["reason"].as_str().unwrap().contains("since the server started"));
+    std::fs::remove_dir_all(&root).unwrap();
+    std::fs::rename(&moved, &root).unwrap();
+}
+
+fn keyed(keys: &str) -> Options {
+    Options {
+        access: material_transfer::api::Access {
+            keys: Some(material_transfer::api::ApiKeys::parse(keys).unwrap()),
+            ..Default::default()
+        },
+        ..Options::default()
+    }
+}
+
+fn sha256_hex(key: &str) -> String {
+    use sha2::Digest;
+    hex::encode(sha2::Sha256::digest(key.as_bytes()))
+}
+
+async fn as_key(app: &TestApp, key: &str, method: Method, path: &str) -> inproc::Reply {
+    app.send(
+        Request::builder()
+            .method(method)
+            .uri(path)
+            .header("authorization", format!("Bearer {key}"))
+            .body(Body::empty())
+            .unwrap(),
+    )
+    .await
+}
+
+#[tokio::test]
+async fn api_keys_keep_each_client_to_its_own_jobs() {
+    let keys = format!(
+        "alice {}\nbob {}\nops {} admin\n",
+        sha256_hex("alice-key"),
+        sha256_hex("bob-key"),
+        sha256_hex("ops-key")
+    );
+    let app = TestApp::new(keyed(&keys));
+    // No key, a wrong key: 401 everywhere but /health.
+    assert_eq!(app.get("/health").await.status, StatusCode::OK);
+    let r = app.get("/jobs").await;
+    r.expect_error(401, "unauthorized", None);
+    assert_eq!(r.headers["www-authenticate"], "Bearer");
+    app.submit(fixtures::simple_form(FAST))
+        .await
+        .expect_error(401, "unauthorized", None);
+    as_key(&app, "mallory", Method::GET, "/models")
+        .await
+        .expect_error(401, "unauthorized", None);
+
+    let (ct, body) = fixtures::simple_form(FAST).finish();
+    let r = app
+        .send(
+            Request::post("/jobs")
+                .header("content-type", ct)
+                .header("x-api-key", "alice-key")
+                .body(Body::from(body))
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let job = format!("/jobs/{id}");
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while as_key(&app, "alice-key", Method::GET, &job).await.json()["state"] != "succeeded" {
+        assert!(std::time::Instant::now() < deadline);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    // Bob cannot see, stream, download, cancel or delete it: it does not exist for him.
+    for (m, p) in [
+        (Method::GET, job.clone()),
+        (Method::GET, format!("{job}/events")),
+        (Method::GET, format!("{job}/result")),
+        (Method::GET, format!("{job}/result.zip")),
+        (Method::GET, format!("{job}/files/albedo.png")),
+        (Method::POST, format!("{job}/cancel")),
+        (Method::DELETE, job.clone()),
+    ] {
+        as_key(&app, "bob-key", m.clone(), &p)
+            .await
+            .expect_error(404, "job_not_found", None);
+    }
+    let bobs = as_key(&app, "bob-key", Method::GET, "/jobs").await.json();
+    assert_eq!(bobs["jobs"].as_array().unwrap().len(), 0, "{bobs}");
+    let alices = as_key(&app, "alice-key", Method::GET, "/jobs").await.json();
+    assert_eq!(alices["jobs"][0]["id"], id.as_str());
+    let all = as_key(&app, "ops-key", Method::GET, "/jobs").await.json();
+    assert_eq!(all["jobs"].as_array().unwrap().len(), 1);
+    assert_eq!(as_key(&app, "ops-key", Method::GET, &format!("{job}/result")).await.status, StatusCode::OK);
+    assert_eq!(as_key(&app, "alice-key", Method::DELETE, &job).await.status, StatusCode::NO_CONTENT);
+}
+
+#[tokio::test]
+async fn foreign_origins_and_hosts_are_refused() {
+    let app = TestApp::new(Options {
+        access: material_transfer::api::Access {
+            allowed_origins: vec!["https://app.example".into()],
+            allowed_hosts: Some(material_transfer::api::Access::loopback_hosts()),
+            ..Default::default()
+        },
+        ..Options::default()
+    });
+    let get = |origin: Option<&str>, host: &str| {
+        let mut r = Request::get("/jobs").header("host", host);
+        if let Some(o) = origin {
+            r = r.header("origin", o);
+        }
+        r.body(Body::empty()).unwrap()
+    };
+    assert_eq!(app.send(get(None, "127.0.0.1:8080")).await.status, StatusCode::OK);
+    assert_eq!(app.send(get(None, "localhost")).await.status, StatusCode::OK);
+    // DNS rebinding: a page of evil.example resolved to 127.0.0.1.
+    app.send(get(None, "evil.example:8080"))
+        .await
+        .expect_error(421, "host_not_allowed", None);
+    app.send(get(Some("https://evil.example"), "127.0.0.1:8080"))
+        .await
+        .expect_error(403, "origin_not_allowed", None);
+    // The server's own pages and the allowed origin pass; only the latter gets CORS headers.
+    let same = app.send(get(Some("http://127.0.0.1:8080"), "127.0.0.1:8080")).await;
+    assert_eq!(same.status, StatusCode::OK);
+    assert!(!same.headers.contains_key("access-control-allow-origin"));
+    let cors = app.send(get(Some("https://app.example"), "localhost:8080")).await;
+    assert_eq!(cors.status, StatusCode::OK);
+    assert_eq!(cors.headers["access-control-allow-origin"], "https://app.example");
+    let preflight = app
+        .send(
+            Request::builder()
+                .method(Method::OPTIONS)
+                .uri("/jobs")
+                .header("host", "localhost:8080")
+                .header("origin", "https://app.example")
+                .header("access-control-request-method", "POST")
+                .body(Body::empty())
+                .unwrap(),
+        )
+        .await;
+    assert_eq!(preflight.status, StatusCode::NO_CONTENT);
+    assert!(preflight.headers["access-control-allow-headers"].to_str().unwrap().contains("authorization"));
+}
+
+#[tokio::test]
+async fn echoed_names_are_cut_short() {
+    let app = TestApp::new(Options::default());
+    let long = "x".repeat(5000);
+    let v = app.get(&format!("/jobs/{long}")).await.expect_error(404, "job_not_found", None);
+    assert!(v["message"].as_str().unwrap().len() < 200, "{v}");
+    let v = app.get(&format!("/{long}")).await.expect_error(404, "route_not_found", None);
+    assert!(v["message"].as_str().unwrap().len() < 200, "{v}");
+    let v = app
+        .submit(fixtures::simple_form(FAST).file(&long, "x.png", &fixtures::png_rgb(4, 4)))
+        .await
+        .expect_error(422, "unknown_field", None);
+    assert!(v["field"].as_str().unwrap().len() <= 70, "{v}");
+    assert!(v["message"].as_str().unwrap().len() < 400, "{v}");
 }

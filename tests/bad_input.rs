@@ -412,3 +412,84 @@ async fn bad_input_never_harms_the_service() {
     let id = app.submit_ok("{}").await;
     app.wait_state(&id, "succeeded").await;
 }
+
+#[tokio::test]
+async fn spec_is_one_json_document_and_seeds_stay_below_2_pow_53() {
+    let app = TestApp::new(Options::default());
+    let v = app
+        .submit(target_form(r#"{"seed":1}{"transfer":{"iterations":-5}}"#))
+        .await
+        .expect_error(422, "invalid_spec", Some("spec"));
+    assert!(v["message"].as_str().unwrap().contains("after the JSON object"), "{v}");
+    app.submit(target_form(r#"{"seed": 18446744073709551615}"#))
+        .await
+        .expect_error(422, "invalid_spec", Some("spec.seed"));
+    app.submit(target_form(r#"{"seed": 9007199254740992}"#))
+        .await
+        .expect_error(422, "invalid_spec", Some("spec.seed"));
+    // The largest allowed seed, and trailing whitespace, pass.
+    let r = app
+        .submit(target_form("{\"seed\": 9007199254740991}\n  \n"))
+        .await;
+    assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
+    assert_eq!(r.json()["spec"]["seed"], 9007199254740991u64);
+}
+
+#[tokio::test]
+async fn truncated_jpegs_and_header_bombs_are_refused() {
+    let app = TestApp::new(Options {
+        decode: material_transfer::material::DecodeLimits::default(),
+        ..Options::default()
+    });
+    app.submit(
+        Form::new()
+            .text("spec", "{}")
+            .file("target", "t.jpg", &fixtures::truncated_jpeg()),
+    )
+    .await
+    .expect_error(422, "invalid_image", Some("target"));
+    // 8000x8000 declared in a few hundred bytes: over the default pixel limit, refused from
+    // the header (the old default of 64 Mi pixels decoded it to ~1 GB of f32).
+    let bomb = fixtures::jpeg_declaring(8000, 8000);
+    assert!(bomb.len() < 2000, "{}", bomb.len());
+    let v = app
+        .submit(target_form("{}").file("albedo", "bomb.jpg", &bomb))
+        .await
+        .expect_error(413, "image_too_large", Some("albedo"));
+    assert!(v["message"].as_str().unwrap().contains("8000x8000"), "{v}");
+}
+
+#[tokio::test]
+async fn the_images_of_one_request_share_a_decoding_budget() {
+    // Each 64x64 RGB image decodes to 12 KiB; three of them do not fit in 32 KiB.
+    let app = TestApp::new(Options {
+        max_decoded_bytes: 32 * 1024,
+        ..Options::default()
+    });
+    let form = Form::new()
+        .text("spec", "{}")
+        .file("target", "t.png", &png_rgb(64, 64))
+        .file("albedo", "a.png", &png_rgb(64, 64))
+        .file("specular", "s.png", &png_rgb(64, 64));
+    let v = app.submit(form).await.expect_error(413, "image_too_large", None);
+    assert!(v["message"].as_str().unwrap().contains("--max-decoded-bytes"), "{v}");
+    let r = app
+        .submit(Form::new().text("spec", "{}").file("target", "t.png", &png_rgb(64, 64)))
+        .await;
+    assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
+}
+
+#[tokio::test]
+async fn unknown_parts_are_refused_before_their_bytes_are_read() {
+    let app = TestApp::new(Options::default());
+    // The unknown part never ends (no closing boundary): reading it would fail as a broken
+    // body; refusing it by its name answers `unknown_field`.
+    let (ct, body) = target_form("{}")
+        .file("texture", "x.bin", &vec![1u8; 200_000])
+        .unfinished();
+    let v = app
+        .post_body(&ct, body, true)
+        .await
+        .expect_error(422, "unknown_field", Some("texture"));
+    assert!(v["message"].as_str().unwrap().contains("unknown upload field"), "{v}");
+}

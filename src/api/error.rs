@@ -54,6 +54,20 @@ pub enum ApiError {
     Conflict(String),
     #[error("the server is shutting down; retry later")]
     ShuttingDown,
+    #[error("storage cannot keep jobs right now: {0}")]
+    StorageUnavailable(String),
+    #[error("{0}")]
+    InvalidRequest(String),
+    #[error("{0}")]
+    RequestTimeout(String),
+    #[error("the server holds its limit of {limit} connections; retry in a moment")]
+    TooManyConnections { limit: usize },
+    #[error("{0}")]
+    Unauthorized(String),
+    #[error("requests from the origin `{0}` are not allowed (server flag --allowed-origins)")]
+    OriginNotAllowed(String),
+    #[error("the host name `{0}` is not served here (server flag --allowed-hosts)")]
+    HostNotAllowed(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -81,8 +95,27 @@ pub const ERROR_CODES: &[&str] = &[
     "job_not_finished",
     "conflict",
     "shutting_down",
+    "storage_unavailable",
+    "invalid_request",
+    "request_timeout",
+    "too_many_connections",
+    "unauthorized",
+    "origin_not_allowed",
+    "host_not_allowed",
     "internal_error",
 ];
+
+/// Longest client-supplied text (a field name, a path, an id) echoed back in an error.
+pub const MAX_ECHO_CHARS: usize = 64;
+
+/// `s` cut to `MAX_ECHO_CHARS` characters, marked with "..." when cut: a client must not be able
+/// to make error bodies (and log lines) as long as its request.
+pub fn echo(s: &str) -> String {
+    match s.char_indices().nth(MAX_ECHO_CHARS) {
+        Some((i, _)) => format!("{}...", &s[..i]),
+        None => s.to_string(),
+    }
+}
 
 /// The body of every error response.
 #[derive(Debug, Clone, Serialize)]
@@ -117,6 +150,13 @@ impl ApiError {
             ApiError::JobNotFinished(_) => "job_not_finished",
             ApiError::Conflict(_) => "conflict",
             ApiError::ShuttingDown => "shutting_down",
+            ApiError::StorageUnavailable(_) => "storage_unavailable",
+            ApiError::InvalidRequest(_) => "invalid_request",
+            ApiError::RequestTimeout(_) => "request_timeout",
+            ApiError::TooManyConnections { .. } => "too_many_connections",
+            ApiError::Unauthorized(_) => "unauthorized",
+            ApiError::OriginNotAllowed(_) => "origin_not_allowed",
+            ApiError::HostNotAllowed(_) => "host_not_allowed",
             ApiError::Internal(_) => "internal_error",
         }
     }
@@ -129,8 +169,15 @@ impl ApiError {
             | ApiError::DuplicateField { .. }
             | ApiError::InvalidImage { .. }
             | ApiError::UnsupportedImage { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::InvalidMultipart(_) | ApiError::InvalidQuery { .. } => {
-                StatusCode::BAD_REQUEST
+            ApiError::InvalidMultipart(_)
+            | ApiError::InvalidQuery { .. }
+            | ApiError::InvalidRequest(_) => StatusCode::BAD_REQUEST,
+            ApiError::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+            ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+            ApiError::OriginNotAllowed(_) => StatusCode::FORBIDDEN,
+            ApiError::HostNotAllowed(_) => StatusCode::MISDIRECTED_REQUEST,
+            ApiError::StorageUnavailable(_) | ApiError::TooManyConnections { .. } => {
+                StatusCode::SERVICE_UNAVAILABLE
             }
             ApiError::UnsupportedMediaType(_) | ApiError::UnknownFormat { .. } => {
                 StatusCode::UNSUPPORTED_MEDIA_TYPE
@@ -165,10 +212,59 @@ impl ApiError {
     }
 
     pub fn body(&self) -> ErrorBody {
+        let e = self.clone().clipped();
         ErrorBody {
-            code: self.code(),
-            message: self.to_string(),
-            field: self.field().map(str::to_string),
+            code: e.code(),
+            message: e.to_string(),
+            field: e.field().map(str::to_string),
+        }
+    }
+
+    /// Client-supplied names cut short (`echo`), server paths cut from internal messages.
+    fn clipped(self) -> ApiError {
+        use ApiError::*;
+        match self {
+            UnknownField { field, message } => UnknownField {
+                field: echo(&field),
+                message,
+            },
+            DuplicateField { field } => DuplicateField { field: echo(&field) },
+            InvalidQuery { field, message } => InvalidQuery {
+                field: echo(&field),
+                message,
+            },
+            JobNotFound(id) => JobNotFound(echo(&id)),
+            FileNotFound { id, name } => FileNotFound {
+                id: echo(&id),
+                name: echo(&name),
+            },
+            RouteNotFound(r) => RouteNotFound(echo(&r)),
+            MethodNotAllowed { method, path } => MethodNotAllowed {
+                method: echo(&method),
+                path: echo(&path),
+            },
+            OriginNotAllowed(o) => OriginNotAllowed(echo(&o)),
+            HostNotAllowed(h) => HostNotAllowed(echo(&h)),
+            Internal(m) => Internal(crate::jobs::store::without_paths(&m)),
+            StorageUnavailable(m) => StorageUnavailable(crate::jobs::store::without_paths(&m)),
+            other => other,
+        }
+    }
+
+    /// The error a bare status from below the router stands for (hyper, tower layers): every
+    /// answer gets a `{code, message}` body.
+    pub fn from_status(status: StatusCode) -> ApiError {
+        match status.as_u16() {
+            404 => ApiError::RouteNotFound("this path".into()),
+            408 => ApiError::RequestTimeout("the request took too long to arrive".into()),
+            413 => ApiError::InvalidRequest("the request is too large".into()),
+            415 => ApiError::UnsupportedMediaType("this content type is not accepted here".into()),
+            431 => ApiError::InvalidRequest("the request headers are too large".into()),
+            s if s >= 500 => ApiError::Internal(format!("the server answered {status}")),
+            _ => ApiError::InvalidRequest(format!(
+                "the request could not be read ({})",
+                status.canonical_reason().unwrap_or("bad request")
+            )),
         }
     }
 
@@ -231,6 +327,13 @@ impl ApiError {
             ApiError::JobNotFinished(JobState::Running),
             ApiError::Conflict(f("the job is already succeeded")),
             ApiError::ShuttingDown,
+            ApiError::StorageUnavailable(f("the data folder's `jobs.sqlite3` was deleted since the server started; jobs would not survive a restart, so new ones are refused; restart the server")),
+            ApiError::InvalidRequest(f("a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them")),
+            ApiError::RequestTimeout(f("the request body arrived slower than 1024 bytes/s (server flag --min-body-rate)")),
+            ApiError::TooManyConnections { limit: 512 },
+            ApiError::Unauthorized(f("this server needs an API key: send `Authorization: Bearer <key>`")),
+            ApiError::OriginNotAllowed(f("https://evil.example")),
+            ApiError::HostNotAllowed(f("rebind.example:8080")),
             ApiError::Internal(f("database is locked")),
         ]
     }
@@ -246,9 +349,14 @@ impl IntoResponse for ApiError {
             ApiError::QueueFull {
                 retry_after_secs, ..
             } => Some(*retry_after_secs),
-            ApiError::ShuttingDown => Some(5),
+            ApiError::ShuttingDown | ApiError::TooManyConnections { .. } => Some(5),
+            ApiError::StorageUnavailable(_) => Some(30),
             _ => None,
         };
+        if matches!(self, ApiError::Unauthorized(_)) {
+            resp.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
         if let Some(secs) = retry {
             resp.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from(secs));
@@ -317,6 +425,7 @@ impl From<ServiceError> for ApiError {
             }
             ServiceError::Stopping => ApiError::Conflict(e.to_string()),
             ServiceError::ShuttingDown => ApiError::ShuttingDown,
+            ServiceError::StorageUnavailable(why) => ApiError::StorageUnavailable(why),
             ServiceError::Storage(e) => ApiError::Internal(format!("{e:#}")),
         }
     }

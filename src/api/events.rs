@@ -25,6 +25,7 @@ pub(super) struct EventsQuery {
 
 pub(super) async fn stream(
     State(app): State<AppState>,
+    caller: super::access::Caller,
     ApiPath(id): ApiPath<String>,
     headers: HeaderMap,
     query: Result<Query<EventsQuery>, QueryRejection>,
@@ -33,11 +34,7 @@ pub(super) async fn stream(
         field: "after".into(),
         message: e.body_text(),
     })?;
-    app.service()
-        .store()
-        .get(&id)
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .ok_or_else(|| ApiError::JobNotFound(id.clone()))?;
+    super::jobs::load(&app, &caller, &id)?;
     let header_id = headers
         .get("last-event-id")
         .and_then(|v| v.to_str().ok())

@@ -11,16 +11,10 @@ use axum::Json;
 use tokio_util::io::ReaderStream;
 
 use super::resource::{ResultFileView, ResultResource};
+use super::access::Caller;
+use super::jobs::load;
 use super::{ApiError, ApiPath, AppState};
 use crate::jobs::{JobRecord, JobState};
-
-fn load(app: &AppState, id: &str) -> Result<JobRecord, ApiError> {
-    app.service()
-        .store()
-        .get(id)
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .ok_or_else(|| ApiError::JobNotFound(id.into()))
-}
 
 /// Results exist only for succeeded jobs; say why otherwise.
 fn require_succeeded(job: &JobRecord) -> Result<(), ApiError> {
@@ -36,9 +30,10 @@ fn require_succeeded(job: &JobRecord) -> Result<(), ApiError> {
 
 pub(super) async fn result(
     State(app): State<AppState>,
+    caller: Caller,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<ResultResource>, ApiError> {
-    let job = load(&app, &id)?;
+    let job = load(&app, &caller, &id)?;
     require_succeeded(&job)?;
     let out = app.service().layout().outputs(&id);
     let files = job
@@ -113,9 +108,10 @@ async fn send_file(
 /// Any file under the job's outputs: the listed results, and previews while the job runs.
 pub(super) async fn file(
     State(app): State<AppState>,
+    caller: Caller,
     ApiPath((id, name)): ApiPath<(String, String)>,
 ) -> Result<Response, ApiError> {
-    let job = load(&app, &id)?;
+    let job = load(&app, &caller, &id)?;
     let not_found = || ApiError::FileNotFound {
         id: id.clone(),
         name: name.clone(),
@@ -142,9 +138,10 @@ pub(super) async fn file(
 
 pub(super) async fn result_zip(
     State(app): State<AppState>,
+    caller: Caller,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let job = load(&app, &id)?;
+    let job = load(&app, &caller, &id)?;
     require_succeeded(&job)?;
     let layout = app.service().layout().clone();
     let zip_path = layout.result_zip(&id);

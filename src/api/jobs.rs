@@ -9,18 +9,22 @@ use axum::response::IntoResponse;
 use axum::Json;
 use serde::Deserialize;
 
+use super::access::Caller;
 use super::resource::{JobList, JobResource};
 use super::{ApiError, ApiPath, AppState};
 use crate::jobs::intake::{self, Upload};
 use crate::jobs::{JobRecord, JobState, ServiceError};
 
+/// The job, if `caller` may see it: another key's job is "not found", like a job that does
+/// not exist, so ids of others' jobs cannot even be confirmed.
 /// Store lookups are indexed single-row queries on a local SQLite file (well under a
 /// millisecond), so handlers make them inline rather than hopping to the blocking pool.
-fn load(app: &AppState, id: &str) -> Result<JobRecord, ApiError> {
+pub(super) fn load(app: &AppState, caller: &Caller, id: &str) -> Result<JobRecord, ApiError> {
     app.service()
         .store()
         .get(id)
         .map_err(|e| ApiError::Internal(e.to_string()))?
+        .filter(|rec| caller.sees(rec.owner.as_deref()))
         .ok_or_else(|| ApiError::JobNotFound(id.into()))
 }
 
@@ -38,6 +42,7 @@ async fn blocking<T: Send + 'static>(
 
 pub(super) async fn submit(
     State(app): State<AppState>,
+    caller: Caller,
     headers: HeaderMap,
     multipart: Result<Multipart, MultipartRejection>,
 ) -> Result<impl IntoResponse, ApiError> {
@@ -61,13 +66,14 @@ pub(super) async fn submit(
     let worker_app = app.clone();
     let rec = blocking(move || {
         let inner = &worker_app.inner;
-        let job = intake::validate(
+        let job = intake::validate_within(
             spec.as_deref(),
             uploads,
             &inner.defaults,
             &inner.limits.decode,
+            inner.limits.max_decoded_bytes,
         )?;
-        Ok(inner.service.submit(job)?)
+        Ok(inner.service.submit_as(job, caller.name.as_deref())?)
     })
     .await?;
     let res = resource(&app, &rec);
@@ -79,6 +85,14 @@ pub(super) async fn submit(
 }
 
 fn multipart_error(e: MultipartError, limit: u64) -> ApiError {
+    // A body that arrived too slowly surfaces as a read error somewhere down the chain.
+    let mut cause: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+    while let Some(c) = cause {
+        if let Some(slow) = c.downcast_ref::<super::conn::BodyTooSlow>() {
+            return ApiError::RequestTimeout(slow.to_string());
+        }
+        cause = c.source();
+    }
     if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
         ApiError::PayloadTooLarge { limit }
     } else {
@@ -100,6 +114,10 @@ async fn collect(mut mp: Multipart, limit: u64) -> Result<(Option<Bytes>, Vec<Up
                 "a part has no name (Content-Disposition: form-data; name=...)".into(),
             )
         })?;
+        // Refused before its bytes are read: an unknown part may be anything, of any size.
+        if name != "spec" && intake::InputKind::from_field(&name).is_none() {
+            return Err(intake::unknown_field(&name).into());
+        }
         let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
         if name == "spec" {
             if spec.replace(bytes).is_some() {
@@ -125,6 +143,7 @@ pub const MAX_PAGE: u32 = 100;
 
 pub(super) async fn list(
     State(app): State<AppState>,
+    caller: Caller,
     query: Result<Query<ListQuery>, QueryRejection>,
 ) -> Result<Json<JobList>, ApiError> {
     let Query(q) = query.map_err(|e| ApiError::InvalidQuery {
@@ -167,7 +186,7 @@ pub(super) async fn list(
     let mut rows = app
         .service()
         .store()
-        .list(state, before, limit + 1)
+        .list(state, caller.filter(), before, limit + 1)
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     let more = rows.len() > limit as usize;
     rows.truncate(limit as usize);
@@ -184,21 +203,24 @@ pub(super) async fn list(
 
 pub(super) async fn get_job(
     State(app): State<AppState>,
+    caller: Caller,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<JobResource>, ApiError> {
-    let rec = load(&app, &id)?;
+    let rec = load(&app, &caller, &id)?;
     Ok(Json(resource(&app, &rec)))
 }
 
 pub(super) async fn cancel(
     State(app): State<AppState>,
+    caller: Caller,
     ApiPath(id): ApiPath<String>,
 ) -> Result<Json<JobResource>, ApiError> {
+    load(&app, &caller, &id)?;
     match app.service().cancel(&id) {
         Ok(rec) => Ok(Json(resource(&app, &rec))),
         // Canceling twice is harmless: answer with the job as it is.
         Err(ServiceError::AlreadyFinished(JobState::Canceled)) => {
-            Ok(Json(resource(&app, &load(&app, &id)?)))
+            Ok(Json(resource(&app, &load(&app, &caller, &id)?)))
         }
         Err(e) => Err(e.into()),
     }
@@ -206,8 +228,10 @@ pub(super) async fn cancel(
 
 pub(super) async fn delete_job(
     State(app): State<AppState>,
+    caller: Caller,
     ApiPath(id): ApiPath<String>,
 ) -> Result<StatusCode, ApiError> {
+    load(&app, &caller, &id)?;
     let svc = app.service().clone();
     blocking(move || Ok(svc.delete(&id)?)).await?;
     Ok(StatusCode::NO_CONTENT)

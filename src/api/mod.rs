@@ -1,5 +1,7 @@
 //! The HTTP layer: the axum router over the job service, and nothing else.
 
+pub mod access;
+pub mod conn;
 pub mod error;
 mod events;
 mod files;
@@ -13,11 +15,14 @@ use std::time::Duration;
 
 use axum::extract::{DefaultBodyLimit, FromRequestParts, Path};
 use axum::http::request::Parts;
-use axum::http::{Method, Uri};
+use axum::http::{header, Method, Uri};
+use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 
 use axum::Router;
 
+pub use access::{Access, ApiKeys, Caller};
+pub use conn::ConnLimits;
 pub use error::{ApiError, ErrorBody, ERROR_CODES};
 
 use crate::jobs::{Defaults, JobService};
@@ -30,6 +35,19 @@ pub struct Limits {
     pub max_upload_bytes: u64,
     /// Declared image dimensions accepted per upload.
     pub decode: DecodeLimits,
+    /// Decoded pixel bytes (as the files store them) of all uploads of one submission together.
+    pub max_decoded_bytes: u64,
+}
+
+impl Limits {
+    /// Limits with a generous decoded-bytes budget: each image within `decode` alone fits.
+    pub fn new(max_upload_bytes: u64, decode: DecodeLimits) -> Limits {
+        Limits {
+            max_upload_bytes,
+            decode,
+            max_decoded_bytes: 1 << 30,
+        }
+    }
 }
 
 /// Submissions validated concurrently (see `Inner::decoding`).
@@ -48,6 +66,7 @@ struct Inner {
     manifest: serde_json::Value,
     limits: Limits,
     keep_alive: Duration,
+    access: Access,
     /// Submissions decoded at the same time: each decode holds a whole image as f32, so a
     /// burst of large uploads must not multiply that.
     decoding: Arc<tokio::sync::Semaphore>,
@@ -69,6 +88,7 @@ impl AppState {
                 manifest,
                 limits,
                 keep_alive: Duration::from_secs(15),
+                access: Access::default(),
                 decoding: Arc::new(tokio::sync::Semaphore::new(DECODE_CONCURRENCY)),
             }),
         }
@@ -78,6 +98,15 @@ impl AppState {
     pub fn with_keep_alive(self, every: Duration) -> AppState {
         let mut inner = (*self.inner).clone();
         inner.keep_alive = every;
+        AppState {
+            inner: Arc::new(inner),
+        }
+    }
+
+    /// Who may call (API keys, origins, hosts); open to everyone by default.
+    pub fn with_access(self, access: Access) -> AppState {
+        let mut inner = (*self.inner).clone();
+        inner.access = access;
         AppState {
             inner: Arc::new(inner),
         }
@@ -126,8 +155,35 @@ pub fn router(state: AppState) -> Router {
         .route("/models", get(system::models))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            access::check,
+        ))
+        .layer(axum::middleware::map_response(json_errors))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
+}
+
+/// Errors made below the handlers (extractor rejections, body limits) come as plain text or
+/// empty: give them the `{code, message}` body every other error has, keeping their status.
+async fn json_errors(resp: Response) -> Response {
+    let status = resp.status();
+    let is_json = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_json {
+        return resp;
+    }
+    let mut json = ApiError::from_status(status).into_response();
+    *json.status_mut() = status;
+    for (name, value) in resp.headers() {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            json.headers_mut().insert(name, value.clone());
+        }
+    }
+    json
 }
 
 /// `Path` whose rejection is an `ApiError` (JSON body), like every other answer.

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use super::{router, AppState, Limits};
+use super::{router, Access, ApiKeys, AppState, Limits};
 use crate::config::ServeArgs;
 use crate::jobs::{Defaults, JobService, RunnerFactory, ServiceConfig};
 use crate::runtime::Bundle;
@@ -27,7 +27,22 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     let manifest = bundle.manifest.clone();
     let threads = args.engine.threads_per_worker(args.workers);
-    let factory = match crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(args.workers), args.engine.decode_limits()) {
+    let mut decode = args.engine.decode_limits();
+    // Inputs are kept at the largest resolution the bundle works at, no larger.
+    decode.working_side = ["resolution", "refine_resolution"]
+        .iter()
+        .filter_map(|k| manifest.get(*k).and_then(|v| v.as_u64()))
+        .max()
+        .map(|r| r as u32);
+    let access = Access {
+        keys: match &args.api_keys {
+            Some(path) => Some(ApiKeys::load(path)?),
+            None => None,
+        },
+        allowed_origins: args.allowed_origins.iter().map(|o| o.trim().to_string()).collect(),
+        allowed_hosts: args.allowed_hosts(),
+    };
+    let factory = match crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(args.workers), decode) {
         Ok(f) => f,
         Err(e) => {
             tracing::error!("the engine cannot run jobs: {e:#}");
@@ -47,10 +62,13 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     )?;
     let limits = Limits {
         max_upload_bytes: args.max_upload_bytes,
-        decode: args.engine.decode_limits(),
+        decode,
+        max_decoded_bytes: args.max_decoded_bytes,
     };
+    let keys = access.keys.as_ref().map_or(0, |k| k.len());
     let app = AppState::new(service.clone(), manifest, defaults, limits)
-        .with_keep_alive(Duration::from_secs(args.sse_keep_alive_secs.max(1)));
+        .with_keep_alive(Duration::from_secs(args.sse_keep_alive_secs.max(1)))
+        .with_access(access);
 
     let listener = tokio::net::TcpListener::bind(args.bind)
         .await
@@ -59,7 +77,12 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     // The one line on stdout: scripts and tests read the address from it.
     println!("listening on http://{addr}");
     std::io::stdout().flush().ok();
-    tracing::info!(%addr, workers = args.workers, intra_threads = threads, device = %args.engine.device, data_dir = %args.data_dir.display(), "serving");
+    tracing::info!(%addr, workers = args.workers, intra_threads = threads, device = %args.engine.device, data_dir = %args.data_dir.display(), api_keys = keys, "serving");
+    tokio::spawn(
+        service
+            .clone()
+            .run_storage_watch(Duration::from_secs(args.storage_check_secs.max(1))),
+    );
 
     if args.job_ttl().is_some() {
         tokio::spawn(
@@ -75,17 +98,21 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
 
     let on_signal = service.clone();
-    axum::serve(listener, router(app))
-        .with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            tracing::info!(
-                "shutting down: interrupting running jobs (they resume at the next start)"
-            );
-            // Ends event streams too, so open SSE connections do not hold the shutdown up.
-            on_signal.begin_shutdown();
-        })
-        .await
-        .context("serving HTTP")?;
+    let on_shutdown = async move {
+        shutdown_signal().await;
+        tracing::info!("shutting down: interrupting running jobs (they resume at the next start)");
+        // Ends event streams too, so open SSE connections do not hold the shutdown up.
+        on_signal.begin_shutdown();
+    };
+    super::conn::serve(
+        listener,
+        router(app),
+        args.conn_limits(),
+        on_shutdown,
+        Duration::from_secs(10),
+    )
+    .await
+    .context("serving HTTP")?;
 
     let grace = Duration::from_secs(args.shutdown_grace_secs);
     let svc = service.clone();

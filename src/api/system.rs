@@ -12,9 +12,10 @@ pub(super) async fn health() -> Json<Value> {
     Json(json!({"status": "ok"}))
 }
 
-/// 200 once every worker built its runner (graphs loaded, sessions created); 503 with the reason
-/// before that or when one failed, so a load balancer never sends jobs to a server that would
-/// only queue them.
+/// 200 once every worker built its runner (graphs loaded, sessions created) and storage works;
+/// 503 with the reason before that, when one failed, or while job outcomes cannot be stored or
+/// the data folder was replaced, so a load balancer never sends jobs to a server that would
+/// only queue or lose them.
 pub(super) async fn ready(State(app): State<AppState>) -> (StatusCode, Json<Value>) {
     let workers: Vec<WorkerStatus> = app.service().health().borrow().clone();
     let problems: Vec<String> = workers
@@ -28,9 +29,15 @@ pub(super) async fn ready(State(app): State<AppState>) -> (StatusCode, Json<Valu
         })
         .collect();
     let shutting_down = app.service().is_shutting_down();
-    let ready = problems.is_empty() && !shutting_down;
+    let storage = app
+        .service()
+        .storage_problem()
+        .map(|why| crate::jobs::store::without_paths(&why));
+    let ready = problems.is_empty() && !shutting_down && storage.is_none();
     let reason = if shutting_down {
         Some("the server is shutting down".to_string())
+    } else if let Some(why) = &storage {
+        Some(format!("storage: {why}"))
     } else {
         problems.first().cloned()
     };

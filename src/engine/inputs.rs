@@ -1,4 +1,4 @@
-//! A job's uploaded inputs, decoded from the job's input folder.
+//! A job's uploaded inputs, decoded from the job's input folder at the size the engine uses them (`DecodeLimits::working_side`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -6,7 +6,7 @@ use std::path::Path;
 use anyhow::Context;
 use ndarray::Array4;
 
-use crate::material::{self, DecodeLimits, LabelMap, MapInputs, NormalConvention, RawImage};
+use crate::material::{self, DecodeLimits, LabelMap, MapInputs, NormalConvention, RawImage, Sampling};
 
 pub struct JobInputs {
     pub albedo: Option<RawImage>,
@@ -18,13 +18,24 @@ pub struct JobInputs {
     pub target_masks: BTreeMap<usize, LabelMap>,
 }
 
-fn read(dir: &Path, name: &str, limits: &DecodeLimits) -> anyhow::Result<Option<RawImage>> {
+/// An input reduced to the working side while decoding: a worker holds every input of a job at
+/// once, so full-size photos would cost the sum of their full sizes in f32.
+fn read_as(dir: &Path, name: &str, limits: &DecodeLimits, sampling: Sampling) -> anyhow::Result<Option<RawImage>> {
     let path = dir.join(name);
     if !path.exists() {
         return Ok(None);
     }
-    let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Some(material::decode(&bytes, name, limits)?))
+    let bytes = std::fs::read(&path).with_context(|| format!("reading the input {name}"))?;
+    Ok(Some(material::decode_as(&bytes, name, limits, sampling)?))
+}
+
+fn read(dir: &Path, name: &str, limits: &DecodeLimits) -> anyhow::Result<Option<RawImage>> {
+    read_as(dir, name, limits, Sampling::Area)
+}
+
+/// Label masks keep one pixel of each block: a mean would invent labels.
+fn read_mask(dir: &Path, name: &str, limits: &DecodeLimits) -> anyhow::Result<Option<LabelMap>> {
+    Ok(read_as(dir, name, limits, Sampling::Nearest)?.map(|m| LabelMap::from_image(&m)))
 }
 
 impl JobInputs {
@@ -34,8 +45,8 @@ impl JobInputs {
         for i in 0..num_targets.max(1) {
             let t = read(dir, &format!("target{i}"), limits)?.with_context(|| format!("input target{i} is missing"))?;
             targets.push(t);
-            if let Some(m) = read(dir, &format!("target_mask{i}"), limits)? {
-                target_masks.insert(i, LabelMap::from_image(&m));
+            if let Some(m) = read_mask(dir, &format!("target_mask{i}"), limits)? {
+                target_masks.insert(i, m);
             }
         }
         Ok(JobInputs {
@@ -44,7 +55,7 @@ impl JobInputs {
             roughness: read(dir, "roughness", limits)?,
             specular: read(dir, "specular", limits)?,
             targets,
-            material_mask: read(dir, "material_mask", limits)?.map(|m| LabelMap::from_image(&m)),
+            material_mask: read_mask(dir, "material_mask", limits)?,
             target_masks,
         })
     }

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use bytes::Bytes;
 
 use super::spec::{self, Defaults, InputSummary, ResolvedSpec, SpecError};
-use crate::material::{self, DecodeLimits, LabelMap, MapInputs, MaterialError};
+use crate::material::{self, DecodeLimits, LabelMap, MapInputs, MaterialError, Sampling};
 
 /// Most target photos one job may have; far above what the bundle's rule variants can use.
 pub const MAX_TARGETS: u32 = 16;
@@ -103,6 +103,16 @@ impl IntakeError {
     }
 }
 
+/// The error for an upload field the API does not know.
+pub fn unknown_field(name: &str) -> IntakeError {
+    IntakeError::UnknownField {
+        field: name.to_string(),
+        message: "unknown upload field; use spec, albedo, normal, roughness, specular, target (or target0, target1, ...), \
+                  material_mask, target_mask (or target_mask0, ...)"
+            .into(),
+    }
+}
+
 /// Check a whole submission. CPU-heavy (every image is decoded once): call it off the async
 /// runtime. Images are decoded one at a time and dropped, so peak memory is one image.
 pub fn validate(
@@ -111,18 +121,39 @@ pub fn validate(
     defaults: &Defaults,
     limits: &DecodeLimits,
 ) -> Result<ValidatedJob, IntakeError> {
+    validate_within(spec_json, uploads, defaults, limits, u64::MAX)
+}
+
+/// `validate`, refusing a submission whose images would decode to more than
+/// `max_decoded_bytes` together (from their headers, before any is decoded): many images
+/// just under the per-image limit must not cost the sum of them.
+pub fn validate_within(
+    spec_json: Option<&[u8]>,
+    uploads: Vec<Upload>,
+    defaults: &Defaults,
+    limits: &DecodeLimits,
+    max_decoded_bytes: u64,
+) -> Result<ValidatedJob, IntakeError> {
     let mut by_kind: BTreeMap<InputKind, Upload> = BTreeMap::new();
+    let mut decoded: u64 = 0;
     for up in uploads {
-        let kind = InputKind::from_field(&up.field).ok_or_else(|| IntakeError::UnknownField {
-            field: up.field.clone(),
-            message: "unknown upload field; use spec, albedo, normal, roughness, specular, target (or target0, target1, ...), \
-                      material_mask, target_mask (or target_mask0, ...)"
-                .into(),
-        })?;
+        let kind = InputKind::from_field(&up.field).ok_or_else(|| unknown_field(&up.field))?;
         if by_kind.contains_key(&kind) {
             return Err(IntakeError::DuplicateField {
                 field: kind.canonical(),
             });
+        }
+        let (width, height, bytes) = material::declared_bytes(&up.bytes, &up.field, limits)?;
+        decoded = decoded.saturating_add(bytes);
+        if decoded > max_decoded_bytes {
+            return Err(IntakeError::Image(MaterialError::TooLarge {
+                field: up.field.clone(),
+                width,
+                height,
+                limit: format!(
+                    "the images of one job may decode to {max_decoded_bytes} bytes together (server flag --max-decoded-bytes); this one brings them to {decoded}"
+                ),
+            }));
         }
         by_kind.insert(kind, up);
     }
@@ -162,7 +193,11 @@ pub fn validate(
     };
     for (kind, up) in &by_kind {
         let field = up.field.as_str();
-        let img = material::decode(&up.bytes, field, limits)?;
+        let sampling = match kind {
+            InputKind::MaterialMask | InputKind::TargetMask(_) => Sampling::Nearest,
+            _ => Sampling::Area,
+        };
+        let img = material::decode_as(&up.bytes, field, limits, sampling)?;
         match kind {
             InputKind::Map("normal") => material::validate_inputs(&MapInputs {
                 normal: Some(&img),

@@ -8,6 +8,7 @@ pub mod runner;
 pub mod service;
 pub mod spec;
 pub mod state;
+pub mod storage;
 pub mod store;
 pub mod worker;
 

@@ -15,6 +15,7 @@ use super::layout::DataLayout;
 use super::queue::JobQueue;
 use super::runner::RunnerFactory;
 use super::state::JobState;
+use super::storage::StorageHealth;
 use super::store::{now_ms, JobRecord, Store, StoreError, TransitionUpdate};
 use super::worker::{self, WorkerStatus};
 
@@ -42,6 +43,7 @@ pub(crate) struct Shared {
     /// Set once at shutdown: running jobs stop at their next iteration and go back to queued.
     pub shutdown: CancellationToken,
     pub health: watch::Sender<Vec<WorkerStatus>>,
+    pub storage: StorageHealth,
 }
 
 impl Shared {
@@ -89,6 +91,8 @@ pub enum ServiceError {
     ShuttingDown,
     #[error("storage: {0:#}")]
     Storage(anyhow::Error),
+    #[error("{0}")]
+    StorageUnavailable(String),
 }
 
 impl From<StoreError> for ServiceError {
@@ -114,6 +118,8 @@ impl JobService {
         let layout = DataLayout::create(&cfg.data_dir)
             .with_context(|| format!("creating the data directory {}", cfg.data_dir.display()))?;
         let store = Store::open(&layout.database())?;
+        let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
+            .context("reading the identity of the data directory")?;
         let workers = cfg.workers.max(1);
         let shared = Arc::new(Shared {
             store,
@@ -122,6 +128,7 @@ impl JobService {
             tokens: Mutex::new(HashMap::new()),
             shutdown: CancellationToken::new(),
             health: watch::channel(vec![WorkerStatus::Starting; workers]).0,
+            storage,
         });
         let recovered = shared
             .store
@@ -177,14 +184,46 @@ impl JobService {
         self.shared.shutdown.clone()
     }
 
+    /// Why storage cannot keep jobs right now (folder or database replaced, writes failing).
+    /// Checks the identity of the folder and database first (two `stat`s).
+    pub fn storage_problem(&self) -> Option<String> {
+        self.shared.storage.check_identity();
+        self.shared.storage.problem()
+    }
+
+    /// Check the data folder every `interval` until shutdown, so `/ready` notices a replaced
+    /// folder without waiting for a submission.
+    pub async fn run_storage_watch(self: Arc<Self>, interval: Duration) {
+        loop {
+            tokio::select! {
+                _ = self.shared.shutdown.cancelled() => return,
+                _ = tokio::time::sleep(interval) => {}
+            }
+            self.shared.storage.check_identity();
+        }
+    }
+
     pub fn is_shutting_down(&self) -> bool {
         self.shared.shutdown.is_cancelled()
     }
 
     /// Store a validated submission and queue it. Blocking (writes files): call off the runtime.
     pub fn submit(&self, job: ValidatedJob) -> Result<JobRecord, ServiceError> {
+        self.submit_as(job, None)
+    }
+
+    /// `submit` for the API key named `owner`: only it (and admin keys) will see the job.
+    pub fn submit_as(
+        &self,
+        job: ValidatedJob,
+        owner: Option<&str>,
+    ) -> Result<JobRecord, ServiceError> {
         if self.is_shutting_down() {
             return Err(ServiceError::ShuttingDown);
+        }
+        // Accepting a job that storage cannot keep would lose it at the next restart.
+        if let Some(why) = self.storage_problem() {
+            return Err(ServiceError::StorageUnavailable(why));
         }
         // Reserve first, so a full queue costs nothing and two racing submissions cannot both
         // take the last place.
@@ -208,17 +247,27 @@ impl JobService {
         };
         if let Err(e) = write() {
             let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
-            return Err(ServiceError::Storage(anyhow::anyhow!(
-                "storing the inputs: {e}"
+            return Err(ServiceError::StorageUnavailable(format!(
+                "the uploads could not be stored ({}); retry later",
+                e.kind()
             )));
         }
-        let rec = match self.shared.store.insert(&id, &job.spec) {
+        let rec = match self.shared.store.insert(&id, &job.spec, owner) {
             Ok(r) => r,
             Err(e) => {
                 let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
+                if let StoreError::Db(e) = &e {
+                    self.shared
+                        .storage
+                        .write_failed(format!("the job database cannot be written: {e:#}"));
+                    return Err(ServiceError::StorageUnavailable(
+                        "the job database cannot be written; retry later".into(),
+                    ));
+                }
                 return Err(e.into());
             }
         };
+        self.shared.storage.write_worked();
         slot.push(id.clone());
         tracing::info!(job = %id, "job queued");
         Ok(rec)

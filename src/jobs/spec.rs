@@ -347,7 +347,7 @@ pub fn parse(json: &[u8]) -> Result<JobSpec, SpecError> {
         return Err(SpecError::invalid("spec", message));
     }
     let de = &mut serde_json::Deserializer::from_slice(json);
-    let spec: JobSpec = serde_path_to_error::deserialize(de).map_err(|e| {
+    let spec: JobSpec = serde_path_to_error::deserialize(&mut *de).map_err(|e| {
         let path = e.path().to_string();
         // Segments serde could not name ("?") appear when the JSON itself is broken.
         let path = path
@@ -377,6 +377,13 @@ pub fn parse(json: &[u8]) -> Result<JobSpec, SpecError> {
             message,
         }
     })?;
+    // One document: `{"seed":1}{"transfer":...}` must not pass with its second half ignored.
+    de.end().map_err(|_| {
+        SpecError::invalid(
+            "spec",
+            "has text after the JSON object; send exactly one JSON object",
+        )
+    })?;
     Ok(spec)
 }
 
@@ -388,6 +395,9 @@ fn strip_position(msg: &str) -> String {
     }
 }
 
+/// Largest seed: integers above 2^53 - 1 do not survive a JavaScript (double) round trip.
+pub const MAX_SEED: u64 = (1 << 53) - 1;
+
 /// Fill every value of `spec` from `defaults`, check ranges, and check the rules against the
 /// uploaded masks. `random_seed` is used when the spec has no seed.
 pub fn resolve(
@@ -397,6 +407,12 @@ pub fn resolve(
     random_seed: impl FnOnce() -> u64,
 ) -> Result<ResolvedSpec, SpecError> {
     let prior = spec.prior.unwrap_or(defaults.prior);
+    if spec.seed.is_some_and(|s| s > MAX_SEED) {
+        return Err(SpecError::invalid(
+            "spec.seed",
+            format!("must be at most 2^53 - 1 = {MAX_SEED}, so every JSON client reads it back exactly"),
+        ));
+    }
 
     let proj = spec.projection.clone().unwrap_or_default();
     let projection = ProjectionParams {

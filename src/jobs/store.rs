@@ -55,6 +55,43 @@ pub struct JobError {
     pub message: String,
 }
 
+impl JobError {
+    /// `message` is shown to clients: server paths in it are cut to their last component.
+    pub fn new(code: &str, message: &str) -> JobError {
+        JobError {
+            code: code.into(),
+            message: without_paths(message),
+        }
+    }
+}
+
+/// `text` with every absolute path cut to its file name: error chains name server files
+/// ("reading /srv/data/jobs/<id>/inputs/target0: ..."), which clients must not learn.
+pub fn without_paths(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut rest = text;
+    let mut prev: Option<char> = None;
+    while let Some(c) = rest.chars().next() {
+        let starts_token = prev.is_none_or(|p| p.is_whitespace() || "([{`'\"=,".contains(p));
+        if c == '/' && starts_token {
+            let end = rest
+                .find(|ch: char| ch.is_whitespace() || ")]}`'\",;".contains(ch))
+                .unwrap_or(rest.len());
+            let token = &rest[..end];
+            if token[1..].contains('/') {
+                out.push_str(token.rsplit('/').next().unwrap_or(""));
+                prev = token.chars().last();
+                rest = &rest[end..];
+                continue;
+            }
+        }
+        out.push(c);
+        prev = Some(c);
+        rest = &rest[c.len_utf8()..];
+    }
+    out
+}
+
 /// One job as stored.
 #[derive(Debug, Clone)]
 pub struct JobRecord {
@@ -76,6 +113,8 @@ pub struct JobRecord {
     pub started_ms: Option<i64>,
     pub finished_ms: Option<i64>,
     pub updated_ms: i64,
+    /// Name of the API key that submitted the job (`None` on a server without keys).
+    pub owner: Option<String>,
 }
 
 /// The kinds of event a job emits, in the order a client sees them.
@@ -184,12 +223,29 @@ impl Store {
         conn.busy_timeout(std::time::Duration::from_secs(5))?;
         conn.execute_batch(SCHEMA)
             .context("creating the job tables")?;
+        // Databases from before API keys have no owner column: their jobs belong to no key
+        // (only admin keys see them).
+        let has_owner: bool = conn
+            .prepare("SELECT 1 FROM pragma_table_info('jobs') WHERE name = 'owner'")?
+            .exists([])?;
+        if !has_owner {
+            conn.execute_batch("ALTER TABLE jobs ADD COLUMN owner TEXT")
+                .context("adding the owner column")?;
+        }
         let last: i64 =
             conn.query_row("SELECT COALESCE(MAX(id), 0) FROM events", [], |r| r.get(0))?;
         Ok(Store {
             conn: Mutex::new(conn),
             last_event: watch::channel(last).0,
         })
+    }
+
+    /// Make every write fail (SQLite `query_only`) or work again: a storage-fault drill for
+    /// tests and operators, with the same errors a full or read-only disk gives.
+    #[doc(hidden)]
+    pub fn set_query_only(&self, on: bool) -> Result<(), StoreError> {
+        self.conn().pragma_update(None, "query_only", on)?;
+        Ok(())
     }
 
     fn conn(&self) -> MutexGuard<'_, Connection> {
@@ -217,14 +273,19 @@ impl Store {
     }
 
     /// Insert a new queued job and its first event.
-    pub fn insert(&self, id: &str, spec: &ResolvedSpec) -> Result<JobRecord, StoreError> {
+    pub fn insert(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+    ) -> Result<JobRecord, StoreError> {
         let now = now_ms();
         let spec_json = serde_json::to_string(spec).map_err(anyhow::Error::from)?;
         let mut conn = self.conn();
         let tx = conn.transaction()?;
         tx.execute(
-            "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms) VALUES (?1, ?2, ?3, ?4, ?5, ?5)",
-            params![id, JobState::Queued.as_str(), Phase::Queued.as_str(), spec_json, now],
+            "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms, owner) VALUES (?1, ?2, ?3, ?4, ?5, ?5, ?6)",
+            params![id, JobState::Queued.as_str(), Phase::Queued.as_str(), spec_json, now, owner],
         )?;
         let ev = append(
             &tx,
@@ -251,20 +312,22 @@ impl Store {
         rec.transpose().map_err(StoreError::Db)
     }
 
-    /// Jobs newest first, optionally of one state, strictly older than `before_seq`.
+    /// Jobs newest first, optionally of one state and one owner, strictly older than
+    /// `before_seq`.
     pub fn list(
         &self,
         state: Option<JobState>,
+        owner: Option<&str>,
         before_seq: Option<i64>,
         limit: u32,
     ) -> Result<Vec<JobRecord>, StoreError> {
         let conn = self.conn();
         let mut stmt = conn.prepare(&format!(
             "SELECT {COLUMNS} FROM jobs WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR seq < ?2) \
-             ORDER BY seq DESC LIMIT ?3"
+             AND (?4 IS NULL OR owner = ?4) ORDER BY seq DESC LIMIT ?3"
         ))?;
         let rows = stmt.query_map(
-            params![state.map(|s| s.as_str()), before_seq, limit],
+            params![state.map(|s| s.as_str()), before_seq, limit, owner],
             from_row,
         )?;
         let mut out = Vec::new();
@@ -533,7 +596,7 @@ fn append(
 
 const COLUMNS: &str =
     "seq, id, state, phase, iteration, total, losses, eta_secs, spec, error_code, error_message, \
-                       files, summary, attempts, created_ms, started_ms, finished_ms, updated_ms";
+                       files, summary, attempts, created_ms, started_ms, finished_ms, updated_ms, owner";
 
 /// Row -> record; the outer error is SQLite's, the inner one a column we cannot interpret.
 fn from_row(r: &Row<'_>) -> rusqlite::Result<anyhow::Result<JobRecord>> {
@@ -550,6 +613,7 @@ fn from_row(r: &Row<'_>) -> rusqlite::Result<anyhow::Result<JobRecord>> {
         (r.get(0)?, r.get(4)?, r.get(5)?, r.get(7)?, r.get(13)?);
     let (created_ms, started_ms, finished_ms, updated_ms) =
         (r.get(14)?, r.get(15)?, r.get(16)?, r.get(17)?);
+    let owner: Option<String> = r.get(18)?;
     Ok((|| {
         Ok(JobRecord {
             seq,
@@ -573,7 +637,27 @@ fn from_row(r: &Row<'_>) -> rusqlite::Result<anyhow::Result<JobRecord>> {
             started_ms,
             finished_ms,
             updated_ms,
+            owner,
             id,
         })
     })())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::without_paths;
+
+    #[test]
+    fn server_paths_are_cut_to_their_file_name() {
+        assert_eq!(
+            without_paths("reading /srv/data/jobs/4b0c/inputs/target0: No such file (os error 2)"),
+            "reading target0: No such file (os error 2)"
+        );
+        assert_eq!(
+            without_paths("opening `/var/lib/mt/jobs.sqlite3`, then (/a/b)"),
+            "opening `jobs.sqlite3`, then (b)"
+        );
+        // Not paths: ratios, a lone slash, relative names.
+        assert_eq!(without_paths("lr 1/2 and / and a/b"), "lr 1/2 and / and a/b");
+    }
 }

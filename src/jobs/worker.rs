@@ -12,10 +12,13 @@ use super::runner::{JobContext, JobControl, JobRunner, Progress, RunOutcome, Run
 use super::service::Shared;
 use super::spec::{PriorKind, ResolvedSpec};
 use super::state::{JobState, Phase};
-use super::store::{EventKind, JobError, TransitionUpdate};
+use super::store::{EventKind, JobError, StoreError, TransitionUpdate};
 
 /// At most this many progress writes (and events) per second per job.
 const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
+
+/// Longest pause between two attempts to store an outcome while storage fails.
+const RECORD_RETRY_MAX: Duration = Duration::from_secs(2);
 
 /// What a worker is doing, published on the service's health watch channel.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -126,10 +129,12 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
         return true; // canceled while waiting
     }
     let token = shared.token(id);
-    if let Err(e) = shared
-        .store
-        .transition(id, JobState::Running, TransitionUpdate::default())
-    {
+    if let Some(why) = shared.storage.replaced() {
+        // Its results could not be found after a restart: end it rather than run it.
+        fail(shared, id, "storage_error", why);
+        return true;
+    }
+    if let Err(e) = record(shared, id, JobState::Running, |_| TransitionUpdate::default()) {
         tracing::info!("not started: {e}");
         return true;
     }
@@ -157,12 +162,12 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
     let mut healthy = true;
     match outcome {
         Ok(Ok(RunOutcome::Completed { files, summary })) => {
-            let update = TransitionUpdate {
-                files: Some(files),
-                summary: Some(summary),
+            let update = |_| TransitionUpdate {
+                files: Some(files.clone()),
+                summary: Some(summary.clone()),
                 ..Default::default()
             };
-            match shared.store.transition(id, JobState::Succeeded, update) {
+            match record(shared, id, JobState::Succeeded, update) {
                 Ok(_) => tracing::info!(seconds = elapsed, "job succeeded"),
                 // Canceled at the last moment: the cancel won, the outputs stay unlisted.
                 Err(e) => tracing::info!("finished but not recorded as succeeded: {e}"),
@@ -217,6 +222,7 @@ fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
                 ..Default::default()
             },
         ) {
+            // Still `running` in the database: re-queued at the next start all the same.
             tracing::warn!("could not re-queue the interrupted job: {e}");
         } else {
             tracing::info!("job interrupted by shutdown, re-queued");
@@ -235,16 +241,69 @@ fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
     );
 }
 
+/// Record the job as failed. When storage refuses the first attempt, the failure is recorded
+/// as `storage_error` once storage works again (the original message kept).
 fn fail(shared: &Shared, id: &str, code: &str, message: String) {
-    let update = TransitionUpdate {
-        error: Some(JobError {
-            code: code.into(),
-            message,
-        }),
-        ..Default::default()
+    let update = |retried: bool| {
+        let error = if retried && code != "storage_error" {
+            JobError::new(
+                "storage_error",
+                &format!("the job failed and storage failed while recording it: {message}"),
+            )
+        } else {
+            JobError::new(code, &message)
+        };
+        TransitionUpdate {
+            error: Some(error),
+            ..Default::default()
+        }
     };
-    if let Err(e) = shared.store.transition(id, JobState::Failed, update) {
+    if let Err(e) = record(shared, id, JobState::Failed, update) {
+        // Canceled or deleted meanwhile: their own outcome stands.
         tracing::info!("failure not recorded: {e}");
+    }
+}
+
+/// Store a state change, retrying while the database cannot be written, so that no outcome is
+/// lost to a full or read-only disk and every job ends (and its stream gets `end`). Meanwhile
+/// the fault shows in `/ready` and new jobs are refused. `update(retried)` builds the change;
+/// `retried` is true once an attempt failed. `Err` when the store refuses the change (the job
+/// was canceled or deleted) and at shutdown (the job stays `running` and is re-queued at the
+/// next start).
+fn record(
+    shared: &Shared,
+    id: &str,
+    to: JobState,
+    update: impl Fn(bool) -> TransitionUpdate,
+) -> Result<(), StoreError> {
+    let mut pause = Duration::from_millis(20);
+    let mut retried = false;
+    loop {
+        match shared.store.transition(id, to, update(retried)) {
+            Ok(_) => {
+                shared.storage.write_worked();
+                if retried {
+                    tracing::info!("recorded as {to} after storage recovered");
+                }
+                return Ok(());
+            }
+            Err(StoreError::Db(e)) => {
+                shared
+                    .storage
+                    .write_failed(format!("job outcomes cannot be stored: {e:#}"));
+                if !retried {
+                    tracing::error!("cannot record the job as {to}: {e:#}; retrying until storage works");
+                }
+                retried = true;
+                if shared.shutdown.is_cancelled() {
+                    tracing::warn!("shutting down with the job's outcome unrecorded; it resumes at the next start");
+                    return Err(StoreError::Db(e));
+                }
+                std::thread::sleep(pause);
+                pause = (pause * 2).min(RECORD_RETRY_MAX);
+            }
+            Err(e) => return Err(e),
+        }
     }
 }
 

@@ -18,16 +18,31 @@ pub struct DecodeLimits {
     pub max_pixels: u64,
     /// Largest width or height accepted.
     pub max_dimension: u32,
+    /// The largest side anything uses the image at (the engine's largest resolution). Larger
+    /// images are reduced by a whole factor while decoding, straight from the file's 8/16-bit
+    /// samples, to the smallest size whose longer side is still at least this: the full image
+    /// never exists as f32. `None` keeps every image at full size.
+    pub working_side: Option<u32>,
 }
 
 impl Default for DecodeLimits {
-    /// 64 Mi pixels (so an 8192x8192 map passes) and 16384 pixels per side.
+    /// 16 Mi pixels (a 4096x4096 map, a 12 MP photo) and 8192 pixels per side.
     fn default() -> Self {
         DecodeLimits {
-            max_pixels: 64 * 1024 * 1024,
-            max_dimension: 16384,
+            max_pixels: 16 * 1024 * 1024,
+            max_dimension: 8192,
+            working_side: None,
         }
     }
+}
+
+/// How a reduced image keeps its samples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sampling {
+    /// The mean of each block (photos and maps).
+    Area,
+    /// One pixel of each block (label masks: a mean would invent labels).
+    Nearest,
 }
 
 /// A decoded image: interleaved f32 samples, row-major, `channels` per pixel.
@@ -167,6 +182,16 @@ fn known_unsupported(bytes: &[u8]) -> Option<&'static str> {
 /// before pixels are decoded. Corrupt, truncated or hostile input gives an error, never a panic
 /// (a panic inside a third-party decoder is caught and reported as `invalid_image`).
 pub fn decode(bytes: &[u8], field: &str, limits: &DecodeLimits) -> Result<RawImage, MaterialError> {
+    decode_as(bytes, field, limits, Sampling::Area)
+}
+
+/// `decode`, reducing an image larger than `limits.working_side` with `sampling`.
+pub fn decode_as(
+    bytes: &[u8],
+    field: &str,
+    limits: &DecodeLimits,
+    sampling: Sampling,
+) -> Result<RawImage, MaterialError> {
     if bytes.is_empty() {
         return Err(MaterialError::corrupt(field, "the file is empty"));
     }
@@ -184,17 +209,156 @@ pub fn decode(bytes: &[u8], field: &str, limits: &DecodeLimits) -> Result<RawIma
     };
     // Decoders are third-party code fed with untrusted bytes: a panic there must become an error
     // for this upload, not take a worker thread down.
+    if format == SniffedFormat::Jpeg && !jpeg_is_complete(bytes) {
+        // The JPEG decoder fills a missing end with grey and reports success.
+        return Err(MaterialError::corrupt(
+            field,
+            "the JPEG file is truncated (it does not end with the end-of-image marker)",
+        ));
+    }
     match catch_unwind(AssertUnwindSafe(|| match format {
-        SniffedFormat::Exr => decode_exr(bytes, field, limits),
-        SniffedFormat::Png => decode_with_image(bytes, ImageFormat::Png, field, limits),
-        SniffedFormat::Jpeg => decode_with_image(bytes, ImageFormat::Jpeg, field, limits),
-        SniffedFormat::Bmp => decode_with_image(bytes, ImageFormat::Bmp, field, limits),
+        SniffedFormat::Exr => decode_exr(bytes, field, limits)
+            .map(|img| reduce_f32(img, limits.working_side, sampling)),
+        SniffedFormat::Png => decode_with_image(bytes, ImageFormat::Png, field, limits, sampling),
+        SniffedFormat::Jpeg => decode_with_image(bytes, ImageFormat::Jpeg, field, limits, sampling),
+        SniffedFormat::Bmp => decode_with_image(bytes, ImageFormat::Bmp, field, limits, sampling),
     })) {
         Ok(result) => result,
         Err(_) => Err(MaterialError::corrupt(
             field,
             "the decoder failed on malformed data",
         )),
+    }
+}
+
+/// Whether a JPEG ends with its end-of-image marker (trailing zero padding allowed).
+fn jpeg_is_complete(bytes: &[u8]) -> bool {
+    let end = bytes.iter().rposition(|b| *b != 0).map_or(0, |i| i + 1);
+    end >= 4 && bytes[..end].ends_with(&[0xFF, 0xD9])
+}
+
+/// Bytes the file's samples take once decoded at full size (as 8/16-bit integers or 16/32-bit
+/// floats), read from its header only. For a per-request budget, before anything is decoded.
+/// Returns (width, height, bytes) of the first layer.
+pub fn declared_bytes(
+    bytes: &[u8],
+    field: &str,
+    limits: &DecodeLimits,
+) -> Result<(u64, u64, u64), MaterialError> {
+    let format = match sniff(bytes) {
+        Some(f) => f,
+        // `decode` gives the precise error.
+        None => return Ok((0, 0, 0)),
+    };
+    let image_format = match format {
+        SniffedFormat::Png => ImageFormat::Png,
+        SniffedFormat::Jpeg => ImageFormat::Jpeg,
+        SniffedFormat::Bmp => ImageFormat::Bmp,
+        SniffedFormat::Exr => {
+            let meta = exr::meta::MetaData::read_from_buffered(Cursor::new(bytes), false)
+                .map_err(|e| MaterialError::corrupt(field, e))?;
+            let mut total: u64 = 0;
+            let first = meta
+                .headers
+                .first()
+                .map_or((0, 0), |h| (h.layer_size.0 as u64, h.layer_size.1 as u64));
+            for h in meta.headers.iter() {
+                check_limits(field, h.layer_size.0 as u64, h.layer_size.1 as u64, limits)?;
+                let samples = (h.layer_size.0 as u64 * h.layer_size.1 as u64)
+                    .saturating_mul(h.channels.list.len() as u64);
+                total = total.saturating_add(samples.saturating_mul(4));
+            }
+            return Ok((first.0, first.1, total));
+        }
+    };
+    let decoder = catch_unwind(AssertUnwindSafe(|| {
+        ImageReader::with_format(Cursor::new(bytes), image_format).into_decoder()
+    }))
+    .map_err(|_| MaterialError::corrupt(field, "the decoder failed on malformed data"))?
+    .map_err(|e| map_image_error(field, e, None))?;
+    let (w, h) = decoder.dimensions();
+    check_limits(field, w as u64, h as u64, limits)?;
+    Ok((w as u64, h as u64, decoder.total_bytes()))
+}
+
+/// The whole factor an image of `width` x `height` is reduced by for `working_side`.
+fn reduction(width: u32, height: u32, working_side: Option<u32>) -> usize {
+    match working_side {
+        Some(side) if side > 0 => (width.max(height) / side).max(1) as usize,
+        _ => 1,
+    }
+}
+
+/// Interleaved samples of `w` x `h` pixels reduced by `k` in each direction, scaled by `scale`.
+fn reduce_samples<T: Copy + Into<f32>>(
+    raw: &[T],
+    w: usize,
+    h: usize,
+    c: usize,
+    k: usize,
+    scale: f32,
+    sampling: Sampling,
+) -> (usize, usize, Vec<f32>) {
+    let (ow, oh) = ((w / k).max(1), (h / k).max(1));
+    let mut out = vec![0f32; ow * oh * c];
+    match sampling {
+        Sampling::Nearest => {
+            for oy in 0..oh {
+                let y = (oy * k + k / 2).min(h - 1);
+                for ox in 0..ow {
+                    let x = (ox * k + k / 2).min(w - 1);
+                    for ch in 0..c {
+                        out[(oy * ow + ox) * c + ch] = raw[(y * w + x) * c + ch].into() * scale;
+                    }
+                }
+            }
+        }
+        Sampling::Area => {
+            // Row by row into one accumulator row: memory stays at one output row.
+            let mut acc = vec![0f32; ow * c];
+            let norm = scale / (k * k) as f32;
+            for oy in 0..oh {
+                acc.iter_mut().for_each(|v| *v = 0.0);
+                for y in oy * k..(oy * k + k).min(h) {
+                    let row = &raw[y * w * c..(y + 1) * w * c];
+                    for ox in 0..ow {
+                        for x in ox * k..ox * k + k {
+                            for ch in 0..c {
+                                acc[ox * c + ch] += row[x * c + ch].into();
+                            }
+                        }
+                    }
+                }
+                for (o, a) in out[oy * ow * c..(oy + 1) * ow * c].iter_mut().zip(&acc) {
+                    *o = a * norm;
+                }
+            }
+        }
+    }
+    (ow, oh, out)
+}
+
+/// An already decoded float image reduced for `working_side` (EXR files).
+fn reduce_f32(img: RawImage, working_side: Option<u32>, sampling: Sampling) -> RawImage {
+    let k = reduction(img.width, img.height, working_side);
+    if k == 1 {
+        return img;
+    }
+    let c = img.channels as usize;
+    let (ow, oh, data) = reduce_samples(
+        &img.data,
+        img.width as usize,
+        img.height as usize,
+        c,
+        k,
+        1.0,
+        sampling,
+    );
+    RawImage {
+        width: ow as u32,
+        height: oh as u32,
+        data,
+        ..img
     }
 }
 
@@ -249,6 +413,7 @@ fn decode_with_image(
     format: ImageFormat,
     field: &str,
     limits: &DecodeLimits,
+    sampling: Sampling,
 ) -> Result<RawImage, MaterialError> {
     // The decoder enforces the same bounds while decoding (second line of defence), and its
     // allocations are capped at what the largest accepted image needs (4 channels x 16 bit) plus
@@ -282,6 +447,10 @@ fn decode_with_image(
         DynamicImage::from_decoder(decoder).map_err(|e| map_image_error(field, e, size))?;
     img.apply_orientation(orientation);
     let (width, height) = (img.width(), img.height());
+    let k = reduction(width, height, limits.working_side);
+    if k > 1 {
+        return Ok(reduce_image(img, k, sampling));
+    }
 
     fn scale8(raw: Vec<u8>) -> Vec<f32> {
         raw.into_iter().map(|v| v as f32 / 255.0).collect()
@@ -311,6 +480,34 @@ fn decode_with_image(
         linear,
         bit_depth,
     })
+}
+
+/// A decoded image reduced by `k` straight from its integer samples.
+fn reduce_image(img: DynamicImage, k: usize, sampling: Sampling) -> RawImage {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let (channels, bit_depth, linear, (ow, oh, data)) = match &img {
+        DynamicImage::ImageLuma8(b) => (1, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 1, k, 1.0 / 255.0, sampling)),
+        DynamicImage::ImageLumaA8(b) => (2, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 2, k, 1.0 / 255.0, sampling)),
+        DynamicImage::ImageRgb8(b) => (3, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 3, k, 1.0 / 255.0, sampling)),
+        DynamicImage::ImageRgba8(b) => (4, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 4, k, 1.0 / 255.0, sampling)),
+        DynamicImage::ImageLuma16(b) => (1, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 1, k, 1.0 / 65535.0, sampling)),
+        DynamicImage::ImageLumaA16(b) => (2, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 2, k, 1.0 / 65535.0, sampling)),
+        DynamicImage::ImageRgb16(b) => (3, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 3, k, 1.0 / 65535.0, sampling)),
+        DynamicImage::ImageRgba16(b) => (4, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 4, k, 1.0 / 65535.0, sampling)),
+        other => {
+            let f = other.to_rgba32f();
+            let (ow, oh, d) = reduce_samples(f.as_raw().as_slice(), w, h, 4, k, 1.0, sampling);
+            (4, 32, true, (ow, oh, sanitize(d)))
+        }
+    };
+    RawImage {
+        width: ow as u32,
+        height: oh as u32,
+        channels,
+        data,
+        linear,
+        bit_depth,
+    }
 }
 
 /// NaN would poison the optimisation and infinities overflow later arithmetic: NaN becomes 0 and
@@ -810,6 +1007,7 @@ pub(crate) mod tests {
         let tight = DecodeLimits {
             max_pixels: 100,
             max_dimension: 50,
+            working_side: None,
         };
         let png = png8(20, 20, ExtendedColorType::L8, &vec![0; 400]);
         assert_eq!(
@@ -838,8 +1036,51 @@ pub(crate) mod tests {
         let ok = DecodeLimits {
             max_pixels: 400,
             max_dimension: 20,
+            working_side: None,
         };
         assert!(decode(&exr, "a", &ok).is_ok());
+    }
+
+    #[test]
+    fn large_images_are_reduced_to_the_working_side_while_decoding() {
+        let lim = DecodeLimits {
+            working_side: Some(16),
+            ..DecodeLimits::default()
+        };
+        // 70x40 by a factor 4 (70 / 16): 17x10, each pixel the mean of its 4x4 block.
+        let raw: Vec<u8> = (0..70 * 40).map(|i| if (i % 70) % 2 == 0 { 0 } else { 255 }).collect();
+        let img = decode(&png8(70, 40, ExtendedColorType::L8, &raw), "albedo", &lim).unwrap();
+        assert_eq!((img.width, img.height, img.channels), (17, 10, 1));
+        assert!(img.data.iter().all(|v| (v - 0.5).abs() < 1e-6), "{:?}", &img.data[..4]);
+        // Masks keep their labels.
+        let m = decode_as(&png8(70, 40, ExtendedColorType::L8, &raw), "mask", &lim, Sampling::Nearest).unwrap();
+        assert!(m.data.iter().all(|v| *v == 0.0 || *v == 1.0));
+        // At most twice the working side: kept as it is.
+        let img = decode(&png8(31, 8, ExtendedColorType::L8, &[9; 31 * 8]), "albedo", &lim).unwrap();
+        assert_eq!((img.width, img.height), (31, 8));
+        let exr = exr_file(64, 32, &[("Y", vec![0.25; 64 * 32])], false);
+        let img = decode(&exr, "a", &lim).unwrap();
+        assert_eq!((img.width, img.height), (16, 8));
+        assert_eq!(
+            declared_bytes(&png8(70, 40, ExtendedColorType::L8, &raw), "a", &lim).unwrap(),
+            (70, 40, 2800)
+        );
+    }
+
+    #[test]
+    fn truncated_jpegs_are_refused() {
+        let mut jpg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new(&mut jpg)
+            .write_image(&gradient8(32, 32, 3), 32, 32, ExtendedColorType::Rgb8)
+            .unwrap();
+        assert!(decode(&jpg, "target0", &lim()).is_ok());
+        let cut = &jpg[..jpg.len() * 2 / 3];
+        let err = decode(cut, "target0", &lim()).unwrap_err();
+        assert_eq!(err.code(), "invalid_image", "{err}");
+        assert!(err.to_string().contains("truncated"), "{err}");
+        let mut padded = jpg.clone();
+        padded.extend_from_slice(&[0, 0, 0]);
+        assert!(decode(&padded, "target0", &lim()).is_ok());
     }
 
     #[test]

@@ -13,7 +13,7 @@ pub use convert::{
     image_tensor, maps_tensor, renormalize_normals, resize_maps, upsample2x_circular,
     validate_inputs, Edge, MapInputs, NormalConvention,
 };
-pub use decode::{decode, DecodeLimits, RawImage};
+pub use decode::{decode, decode_as, declared_bytes, DecodeLimits, RawImage, Sampling};
 pub use encode::{
     encode_maps, encode_rgb_png8, seam_ratio, seam_z, tile2x2, try_encode_rgb_png8, MapFormat,
 };

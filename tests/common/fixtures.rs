@@ -177,3 +177,23 @@ pub fn simple_form(spec: &str) -> Form {
         .file("albedo", "albedo.png", &png_rgb(16, 16))
         .file("target", "t.jpg", &jpeg(16, 16))
 }
+
+/// A small complete JPEG whose frame header claims `w` x `h` (a header bomb: a few hundred
+/// bytes that would decode to w*h pixels).
+pub fn jpeg_declaring(w: u16, h: u16) -> Vec<u8> {
+    let mut out = jpeg(16, 16);
+    let sof = out
+        .windows(2)
+        .position(|m| m[0] == 0xFF && (m[1] == 0xC0 || m[1] == 0xC2))
+        .expect("a frame header");
+    // FF C0, length (2), precision (1), height (2), width (2).
+    out[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+    out[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+    out
+}
+
+/// A JPEG cut off in its scan data.
+pub fn truncated_jpeg() -> Vec<u8> {
+    let full = jpeg(64, 64);
+    full[..full.len() * 2 / 3].to_vec()
+}

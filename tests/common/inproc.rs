@@ -10,7 +10,7 @@ use axum::body::{Body, Bytes};
 use axum::http::{HeaderMap, Method, Request, StatusCode};
 use axum::Router;
 use http_body_util::BodyExt;
-use material_transfer::api::{self, AppState, Limits};
+use material_transfer::api::{self, Access, AppState, Limits};
 use material_transfer::jobs::runner::{
     JobContext, JobControl, JobRunner, Progress, ResultFile, RunOutcome, RunnerFactory,
 };
@@ -223,7 +223,9 @@ pub struct Options {
     pub queue_capacity: usize,
     pub max_upload_bytes: u64,
     pub decode: DecodeLimits,
+    pub max_decoded_bytes: u64,
     pub job_ttl: Option<Duration>,
+    pub access: Access,
 }
 
 impl Default for Options {
@@ -235,8 +237,11 @@ impl Default for Options {
             decode: DecodeLimits {
                 max_pixels: 4096 * 4096,
                 max_dimension: 8192,
+                working_side: None,
             },
+            max_decoded_bytes: 1 << 30,
             job_ttl: None,
+            access: Access::default(),
         }
     }
 }
@@ -263,9 +268,11 @@ impl TestApp {
         let limits = Limits {
             max_upload_bytes: opts.max_upload_bytes,
             decode: opts.decode,
+            max_decoded_bytes: opts.max_decoded_bytes,
         };
         let state = AppState::new(service.clone(), manifest(), defaults, limits)
-            .with_keep_alive(Duration::from_secs(1));
+            .with_keep_alive(Duration::from_secs(1))
+            .with_access(opts.access.clone());
         TestApp {
             router: api::router(state),
             service,

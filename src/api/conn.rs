@@ -1,0 +1,470 @@
+//! Connections: the accept loop with a connection limit, header-read and idle keep-alive timeouts, a minimum body rate, and refusal of ambiguous framing.
+
+use std::convert::Infallible;
+use std::future::Future;
+use std::io;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
+
+use axum::body::Body;
+use axum::http::{Request, Response};
+use axum::response::IntoResponse;
+use axum::Router;
+use bytes::Bytes;
+use hyper::body::{Frame, Incoming, SizeHint};
+use hyper_util::rt::TokioIo;
+use tokio::io::{AsyncRead, AsyncWrite, AsyncWriteExt, ReadBuf};
+use tokio::net::{TcpListener, TcpStream};
+use tokio_util::sync::CancellationToken;
+use tower::ServiceExt;
+
+use super::ApiError;
+
+/// What one connection may cost. Zero durations or rates switch a limit off.
+#[derive(Debug, Clone, Copy)]
+pub struct ConnLimits {
+    /// From the first byte of a request (or the connection's start) to the end of its headers.
+    pub header_read_timeout: Duration,
+    /// Between requests on a kept-alive connection.
+    pub idle_timeout: Duration,
+    /// Slowest accepted request body, bytes per second, averaged from the end of the headers...
+    pub min_body_rate: u64,
+    /// ...after this much time, which every body gets for free.
+    pub body_grace: Duration,
+    /// Open connections; further ones get a 503 `too_many_connections` and are closed.
+    pub max_connections: usize,
+}
+
+impl Default for ConnLimits {
+    fn default() -> Self {
+        ConnLimits {
+            header_read_timeout: Duration::from_secs(10),
+            idle_timeout: Duration::from_secs(60),
+            min_body_rate: 1024,
+            body_grace: Duration::from_secs(10),
+            max_connections: 256,
+        }
+    }
+}
+
+/// Largest request head the framing check buffers; hyper refuses longer heads itself.
+const MAX_HEAD: usize = 64 * 1024;
+
+/// Shared between a connection's socket wrapper, its request service and its watchdog.
+struct ConnState {
+    born: Instant,
+    /// Milliseconds since `born` of the last byte read or written.
+    last_io_ms: AtomicU64,
+    /// Milliseconds since `born` + 1 at which the current request head began; 0 = none.
+    head_since_ms: AtomicU64,
+    /// Requests whose response head is not ready yet.
+    in_flight: AtomicUsize,
+    /// The head being read, for the framing check.
+    head: Mutex<Vec<u8>>,
+    /// The last complete head had both Transfer-Encoding and Content-Length.
+    ambiguous: AtomicBool,
+}
+
+impl ConnState {
+    fn new() -> ConnState {
+        ConnState {
+            born: Instant::now(),
+            last_io_ms: AtomicU64::new(0),
+            // The first request's head is awaited from the start: a silent connection is a
+            // half-sent header too.
+            head_since_ms: AtomicU64::new(1),
+            in_flight: AtomicUsize::new(0),
+            head: Mutex::new(Vec::new()),
+            ambiguous: AtomicBool::new(false),
+        }
+    }
+
+    fn now_ms(&self) -> u64 {
+        self.born.elapsed().as_millis() as u64
+    }
+
+    fn saw_io(&self) {
+        self.last_io_ms.store(self.now_ms(), Ordering::Relaxed);
+    }
+
+    /// Bytes read from the client: between requests they begin (or continue) a head.
+    fn read(&self, data: &[u8]) {
+        self.saw_io();
+        if self.in_flight.load(Ordering::Acquire) > 0 || data.is_empty() {
+            return;
+        }
+        let _ = self.head_since_ms.compare_exchange(
+            0,
+            self.now_ms() + 1,
+            Ordering::AcqRel,
+            Ordering::Relaxed,
+        );
+        let mut head = self.head.lock().unwrap_or_else(|p| p.into_inner());
+        if head.len() >= MAX_HEAD {
+            return;
+        }
+        let room = MAX_HEAD - head.len();
+        head.extend_from_slice(&data[..data.len().min(room)]);
+        if let Some(end) = find(&head, b"\r\n\r\n") {
+            if has_te_and_cl(&head[..end]) {
+                self.ambiguous.store(true, Ordering::Release);
+            }
+        }
+    }
+
+    /// hyper parsed a head and calls the service.
+    fn request_started(&self) -> bool {
+        self.in_flight.fetch_add(1, Ordering::AcqRel);
+        self.head_since_ms.store(0, Ordering::Release);
+        self.head.lock().unwrap_or_else(|p| p.into_inner()).clear();
+        self.ambiguous.swap(false, Ordering::AcqRel)
+    }
+
+    fn request_done(&self) {
+        self.saw_io();
+        self.in_flight.fetch_sub(1, Ordering::AcqRel);
+    }
+
+    /// Why the watchdog should close the connection now, if it should.
+    fn expired(&self, limits: &ConnLimits) -> Option<&'static str> {
+        if self.in_flight.load(Ordering::Acquire) > 0 {
+            return None;
+        }
+        let now = self.now_ms();
+        let head = self.head_since_ms.load(Ordering::Acquire);
+        if head > 0 {
+            let t = limits.header_read_timeout.as_millis() as u64;
+            return (t > 0 && now >= (head - 1) + t).then_some("request headers not complete in time");
+        }
+        let t = limits.idle_timeout.as_millis() as u64;
+        let last = self.last_io_ms.load(Ordering::Relaxed);
+        (t > 0 && now >= last + t).then_some("idle keep-alive connection")
+    }
+}
+
+fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
+    hay.windows(needle.len()).position(|w| w == needle)
+}
+
+/// Whether a request head names both framings. hyper would silently prefer chunked; a proxy in
+/// front may have preferred the length (request smuggling), so the request is refused.
+fn has_te_and_cl(head: &[u8]) -> bool {
+    let (mut te, mut cl) = (false, false);
+    for line in head.split(|b| *b == b'\n').skip(1) {
+        let name = line.split(|b| *b == b':').next().unwrap_or(b"");
+        let name = name.trim_ascii();
+        te |= name.eq_ignore_ascii_case(b"transfer-encoding");
+        cl |= name.eq_ignore_ascii_case(b"content-length");
+    }
+    te && cl
+}
+
+/// The socket, reporting what passes through it to the connection's state.
+struct Watched {
+    io: TcpStream,
+    state: Arc<ConnState>,
+}
+
+impl AsyncRead for Watched {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut ReadBuf<'_>,
+    ) -> Poll<io::Result<()>> {
+        let before = buf.filled().len();
+        let r = Pin::new(&mut self.io).poll_read(cx, buf);
+        if let Poll::Ready(Ok(())) = &r {
+            let state = self.state.clone();
+            state.read(&buf.filled()[before..]);
+        }
+        r
+    }
+}
+
+impl AsyncWrite for Watched {
+    fn poll_write(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        data: &[u8],
+    ) -> Poll<io::Result<usize>> {
+        let r = Pin::new(&mut self.io).poll_write(cx, data);
+        if let Poll::Ready(Ok(n)) = &r {
+            if *n > 0 {
+                self.state.saw_io();
+            }
+        }
+        r
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.io).poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<io::Result<()>> {
+        Pin::new(&mut self.io).poll_shutdown(cx)
+    }
+}
+
+/// The request body arrived slower than `--min-body-rate`.
+#[derive(Debug)]
+pub struct BodyTooSlow {
+    pub min_rate: u64,
+}
+
+impl std::fmt::Display for BodyTooSlow {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the request body arrived slower than {} bytes/s (server flag --min-body-rate)",
+            self.min_rate
+        )
+    }
+}
+
+impl std::error::Error for BodyTooSlow {}
+
+/// A request body that fails once it falls behind `min_rate` bytes/s after `grace`: a body
+/// trickling in at 1 byte/s would otherwise hold its connection (and file handle) for hours.
+struct MinRate {
+    inner: Incoming,
+    min_rate: u64,
+    started: Instant,
+    grace: Duration,
+    received: u64,
+    timer: Pin<Box<tokio::time::Sleep>>,
+}
+
+impl MinRate {
+    fn new(inner: Incoming, min_rate: u64, grace: Duration) -> MinRate {
+        let started = Instant::now();
+        MinRate {
+            inner,
+            min_rate,
+            started,
+            grace,
+            received: 0,
+            timer: Box::pin(tokio::time::sleep_until((started + grace).into())),
+        }
+    }
+
+    /// When the bytes received so far stop being enough.
+    fn deadline(&self) -> Instant {
+        let earned = Duration::from_secs_f64(self.received as f64 / self.min_rate as f64);
+        self.started + self.grace + earned
+    }
+}
+
+impl hyper::body::Body for MinRate {
+    type Data = Bytes;
+    type Error = Box<dyn std::error::Error + Send + Sync>;
+
+    fn poll_frame(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+    ) -> Poll<Option<Result<Frame<Bytes>, Self::Error>>> {
+        match Pin::new(&mut self.inner).poll_frame(cx) {
+            Poll::Ready(Some(Ok(frame))) => {
+                if let Some(d) = frame.data_ref() {
+                    self.received += d.len() as u64;
+                    let next = self.deadline();
+                    self.timer.as_mut().reset(next.into());
+                }
+                Poll::Ready(Some(Ok(frame)))
+            }
+            Poll::Ready(Some(Err(e))) => Poll::Ready(Some(Err(e.into()))),
+            Poll::Ready(None) => Poll::Ready(None),
+            Poll::Pending => match self.timer.as_mut().poll(cx) {
+                Poll::Ready(()) => Poll::Ready(Some(Err(Box::new(BodyTooSlow {
+                    min_rate: self.min_rate,
+                })))),
+                Poll::Pending => Poll::Pending,
+            },
+        }
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// Serve `router` on `listener` until `shutdown`, then let open connections finish their
+/// current request (at most `drain`).
+pub async fn serve(
+    listener: TcpListener,
+    router: Router,
+    limits: ConnLimits,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+    drain: Duration,
+) -> io::Result<()> {
+    let stop = CancellationToken::new();
+    {
+        let stop = stop.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            stop.cancel();
+        });
+    }
+    let max = if limits.max_connections == 0 {
+        tokio::sync::Semaphore::MAX_PERMITS
+    } else {
+        limits.max_connections
+    };
+    let slots = Arc::new(tokio::sync::Semaphore::new(max));
+    let tracker = tokio_util::task::TaskTracker::new();
+    loop {
+        let (stream, peer) = tokio::select! {
+            _ = stop.cancelled() => break,
+            accepted = listener.accept() => match accepted {
+                Ok(a) => a,
+                Err(e) => {
+                    // Out of file handles and the like: wait instead of spinning.
+                    tracing::warn!("accept failed: {e}");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+        };
+        let Ok(permit) = slots.clone().try_acquire_owned() else {
+            tracker.spawn(refuse(stream, limits.max_connections));
+            continue;
+        };
+        let _ = stream.set_nodelay(true);
+        let router = router.clone();
+        let stop = stop.clone();
+        tracker.spawn(async move {
+            connection(stream, router, limits, stop).await;
+            drop(permit);
+            tracing::trace!(%peer, "connection closed");
+        });
+    }
+    tracker.close();
+    if tokio::time::timeout(drain, tracker.wait()).await.is_err() {
+        tracing::warn!("connections still open after {} s; closing them", drain.as_secs());
+    }
+    Ok(())
+}
+
+/// Over the connection limit: answer 503 in JSON and close, without reading the request.
+async fn refuse(mut stream: TcpStream, limit: usize) {
+    let body = serde_json::to_vec(&ApiError::TooManyConnections { limit }.body()).unwrap_or_default();
+    let head = format!(
+        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\ncontent-length: {}\r\nretry-after: 5\r\nconnection: close\r\n\r\n",
+        body.len()
+    );
+    let write = async {
+        stream.write_all(head.as_bytes()).await?;
+        stream.write_all(&body).await?;
+        stream.shutdown().await
+    };
+    let _ = tokio::time::timeout(Duration::from_secs(2), write).await;
+}
+
+async fn connection(stream: TcpStream, router: Router, limits: ConnLimits, stop: CancellationToken) {
+    let state = Arc::new(ConnState::new());
+    let io = TokioIo::new(Watched {
+        io: stream,
+        state: state.clone(),
+    });
+    let svc_state = state.clone();
+    let service = hyper::service::service_fn(move |req: Request<Incoming>| {
+        let state = svc_state.clone();
+        let router = router.clone();
+        async move {
+            let ambiguous = state.request_started();
+            struct Done(Arc<ConnState>);
+            impl Drop for Done {
+                fn drop(&mut self) {
+                    self.0.request_done();
+                }
+            }
+            let _done = Done(state);
+            if ambiguous {
+                return Ok::<_, Infallible>(
+                    ApiError::InvalidRequest(
+                        "a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them".into(),
+                    )
+                    .into_response(),
+                );
+            }
+            let req = if limits.min_body_rate > 0 {
+                req.map(|b| Body::new(MinRate::new(b, limits.min_body_rate, limits.body_grace)))
+            } else {
+                req.map(Body::new)
+            };
+            let resp: Response<Body> = router.oneshot(req).await.unwrap_or_else(|e| match e {});
+            Ok(resp)
+        }
+    });
+    let mut builder = hyper::server::conn::http1::Builder::new();
+    // The watchdog below times heads and idle connections; hyper's own header timer would
+    // also run between requests and cut keep-alive short.
+    builder.timer(hyper_util::rt::TokioTimer::new());
+    builder.header_read_timeout(None::<Duration>);
+    let conn = builder.serve_connection(io, service);
+    tokio::pin!(conn);
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    let mut draining = false;
+    loop {
+        tokio::select! {
+            r = conn.as_mut() => {
+                if let Err(e) = r {
+                    tracing::debug!("connection ended: {e}");
+                }
+                return;
+            }
+            _ = stop.cancelled(), if !draining => {
+                draining = true;
+                conn.as_mut().graceful_shutdown();
+            }
+            _ = tick.tick() => {
+                if let Some(why) = state.expired(&limits) {
+                    tracing::debug!("closing a connection: {why}");
+                    return;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn both_framings_are_seen_in_either_order_and_any_case() {
+        assert!(has_te_and_cl(
+            b"POST /jobs HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\ncontent-length: 5"
+        ));
+        assert!(has_te_and_cl(
+            b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\ntransfer-encoding : chunked"
+        ));
+        assert!(!has_te_and_cl(b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nX-Transfer-Encoding: chunked"));
+    }
+
+    #[test]
+    fn watchdog_times_heads_then_idleness() {
+        let limits = ConnLimits {
+            header_read_timeout: Duration::from_millis(30),
+            idle_timeout: Duration::from_millis(60),
+            ..ConnLimits::default()
+        };
+        let s = ConnState::new();
+        assert_eq!(s.expired(&limits), None);
+        std::thread::sleep(Duration::from_millis(40));
+        assert!(s.expired(&limits).unwrap().contains("headers"));
+        assert!(!s.request_started());
+        assert_eq!(s.expired(&limits), None, "a request in flight is never cut");
+        s.request_done();
+        std::thread::sleep(Duration::from_millis(40));
+        assert_eq!(s.expired(&limits), None, "idle, but within the idle timeout");
+        std::thread::sleep(Duration::from_millis(30));
+        assert!(s.expired(&limits).unwrap().contains("idle"));
+    }
+}

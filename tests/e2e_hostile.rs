@@ -1,0 +1,318 @@
+//! The real binary under a hostile but realistic client: slow and idle connections, a flood over the connection limit, ambiguous framing, header bombs, a deleted data folder and API keys.
+
+mod common;
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use common::fixtures::{jpeg, jpeg_declaring};
+use common::{tiny_bundle, Server};
+
+const LONG: Duration = Duration::from_secs(300);
+
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).unwrap();
+    p.display().to_string()
+}
+
+fn submit(server: &Server, spec: &str, target: &str, extra: &[&str]) -> common::Curl {
+    let spec = format!("spec={spec}");
+    let target = format!("target=@{target}");
+    let mut args = vec!["-X", "POST", "-F", &spec, "-F", &target];
+    args.extend_from_slice(extra);
+    server.curl(&args, "/jobs")
+}
+
+fn wait_terminal(server: &Server, id: &str) -> serde_json::Value {
+    server.poll_json(&format!("/jobs/{id}"), LONG, |v| {
+        matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled"))
+    })
+}
+
+/// Peak resident memory of a process (VmHWM), in bytes.
+fn peak_rss(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .map_or(0, |kb| kb * 1024)
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Kind {
+    /// Sends half a request head, then nothing.
+    HalfHeader,
+    /// One complete request, then keeps the connection idle.
+    Idle,
+    /// A complete head announcing a large upload, then one byte per second.
+    SlowBody,
+}
+
+struct Slow {
+    kind: Kind,
+    stream: TcpStream,
+    opened: Instant,
+    last_byte: Instant,
+}
+
+impl Slow {
+    fn open(addr: &str, kind: Kind) -> std::io::Result<Slow> {
+        let mut stream = TcpStream::connect(addr)?;
+        match kind {
+            Kind::HalfHeader => stream.write_all(b"POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Ty")?,
+            Kind::Idle => {
+                stream.write_all(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")?;
+                stream.set_read_timeout(Some(Duration::from_secs(10)))?;
+                let mut buf = [0u8; 512];
+                let n = stream.read(&mut buf)?;
+                assert!(buf[..n].starts_with(b"HTTP/1.1 200"), "{}", String::from_utf8_lossy(&buf[..n]));
+            }
+            Kind::SlowBody => stream.write_all(
+                b"POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=b\r\nContent-Length: 1000000\r\n\r\n--b\r\n",
+            )?,
+        }
+        stream.set_nonblocking(true)?;
+        let now = Instant::now();
+        Ok(Slow {
+            kind,
+            stream,
+            opened: now,
+            last_byte: now,
+        })
+    }
+
+    /// `Some(what the server sent)` once the server closed the connection (or answered).
+    fn closed(&mut self) -> Option<String> {
+        let mut buf = [0u8; 2048];
+        match self.stream.read(&mut buf) {
+            Ok(0) => Some(String::new()),
+            Ok(n) => Some(String::from_utf8_lossy(&buf[..n]).to_string()),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                if self.kind == Kind::SlowBody && self.last_byte.elapsed() >= Duration::from_secs(1) {
+                    self.last_byte = Instant::now();
+                    if self.stream.write_all(b"x").is_err() {
+                        return Some(String::new());
+                    }
+                }
+                None
+            }
+            Err(_) => Some(String::new()),
+        }
+    }
+}
+
+#[test]
+fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let server = Server::start(
+        &bundle,
+        &[
+            "--header-read-timeout-secs", "2",
+            "--idle-timeout-secs", "3",
+            "--min-body-rate", "1000",
+            "--body-grace-secs", "2",
+            "--max-connections", "100",
+        ],
+    );
+    let dir = server.scratch().to_path_buf();
+    let target = write(&dir, "t.jpg", &jpeg(32, 32));
+    let spec = r#"{"projection": {"iterations": 40}, "transfer": {"iterations": 120}, "refine": null, "seed": 3}"#;
+    let r = submit(&server, spec, &target, &[]);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let started = Instant::now();
+
+    // 30 sockets of each kind, re-opened as the server closes them, until the job ends.
+    let addr = server.addr();
+    let kinds = [Kind::HalfHeader, Kind::Idle, Kind::SlowBody];
+    let mut held: Vec<Slow> = Vec::new();
+    for k in kinds {
+        for _ in 0..30 {
+            held.push(Slow::open(&addr, k).unwrap());
+        }
+    }
+    // Over the limit of 100 (90 held, the curl polls and these): answered 503 in JSON.
+    let mut refused = 0;
+    let mut extra = Vec::new();
+    for _ in 0..15 {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf).to_string();
+        if text.starts_with("HTTP/1.1 503") {
+            assert!(text.contains(r#""code":"too_many_connections""#), "{text}");
+            refused += 1;
+        } else {
+            extra.push(s);
+        }
+    }
+    assert!(refused >= 4, "over the connection limit, {refused} of 15 refused");
+    drop(extra);
+
+    let mut lifetimes: Vec<(Kind, Duration)> = Vec::new();
+    let mut answers_408 = 0;
+    let deadline = Instant::now() + LONG;
+    let mut last_poll = Instant::now();
+    let job = loop {
+        let mut i = 0;
+        while i < held.len() {
+            if let Some(answer) = held[i].closed() {
+                let s = held.swap_remove(i);
+                lifetimes.push((s.kind, s.opened.elapsed()));
+                if s.kind == Kind::SlowBody && answer.starts_with("HTTP/1.1 408") {
+                    assert!(answer.contains(r#""code":"request_timeout""#), "{answer}");
+                    answers_408 += 1;
+                }
+                // The attacker comes back at once.
+                if let Ok(again) = Slow::open(&addr, s.kind) {
+                    held.push(again);
+                }
+            } else {
+                i += 1;
+            }
+        }
+        if last_poll.elapsed() > Duration::from_millis(500) {
+            last_poll = Instant::now();
+            let v = server.curl(&[], &format!("/jobs/{id}")).json();
+            if matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled")) {
+                break v;
+            }
+        }
+        assert!(Instant::now() < deadline, "the job did not finish");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let at_finish = held.len();
+    assert_eq!(job["state"], "succeeded", "{job}\n{}", server.log());
+    for k in kinds {
+        let l: Vec<Duration> = lifetimes.iter().filter(|(kk, _)| *kk == k).map(|(_, d)| *d).collect();
+        let longest = l.iter().max().copied().unwrap_or_default();
+        eprintln!("{k:?}: {} closed by the server, longest held {:.1} s", l.len(), longest.as_secs_f64());
+        // Timeout + a 250 ms watchdog tick + a loaded machine's slack.
+        let bound = match k {
+            Kind::HalfHeader => 2.0,
+            Kind::Idle => 3.0,
+            Kind::SlowBody => 2.0 + 2.0,
+        } + 4.0;
+        assert!(longest.as_secs_f64() < bound, "{k:?} held {longest:?}");
+    }
+    eprintln!(
+        "job finished after {:.1} s while {at_finish} slow sockets were held; {} closed by the server; {refused} refused over the limit; {answers_408} slow bodies answered 408",
+        started.elapsed().as_secs_f64(),
+        lifetimes.len()
+    );
+    assert!(lifetimes.iter().any(|(k, _)| *k == Kind::HalfHeader));
+    assert!(lifetimes.iter().any(|(k, _)| *k == Kind::Idle));
+    assert!(answers_408 > 0, "slow bodies are answered 408 request_timeout");
+    drop(held);
+    // The server still answers normally.
+    assert_eq!(server.curl(&[], "/health").status, 200);
+}
+
+#[test]
+fn ambiguous_framing_is_refused_and_header_bombs_stay_cheap() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let server = Server::start(&bundle, &[]);
+    let addr = server.addr();
+
+    // Transfer-Encoding and Content-Length together: 400 in JSON, whatever their order.
+    for head in [
+        "POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nTransfer-Encoding: chunked\r\nContent-Length: 5\r\n\r\n0\r\n\r\n",
+        "POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n",
+    ] {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        s.write_all(head.as_bytes()).unwrap();
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf);
+        assert!(text.starts_with("HTTP/1.1 400"), "{text}");
+        assert!(text.contains(r#""code":"invalid_request""#), "{text}");
+    }
+
+    // A 1 KB JPEG claiming 8000x8000: refused from its header with the default limits.
+    let dir = server.scratch().to_path_buf();
+    let target = write(&dir, "t.jpg", &jpeg(32, 32));
+    let bomb = write(&dir, "bomb.jpg", &jpeg_declaring(8000, 8000));
+    let pid = server.pid().unwrap();
+    // Let the worker load the bundle first, so its sessions are not counted below.
+    server.poll_json("/ready", LONG, |v| v["ready"] == true);
+    let before = peak_rss(pid);
+    let bomb_part = format!("albedo=@{bomb}");
+    let v = submit(&server, "{}", &target, &["-F", &bomb_part]).expect_error(413, "image_too_large");
+    assert_eq!(v["field"], "albedo");
+
+    // An image just within the limit (4096x4096, 48 MiB of 8-bit samples, ~50 KB as a PNG):
+    // accepted, decoded straight to the bundle's working size, at a bounded peak.
+    let big = image::RgbImage::from_pixel(4096, 4096, image::Rgb([90, 60, 40]));
+    let big_path = dir.join("big.png");
+    big.save(&big_path).unwrap();
+    eprintln!("4096x4096 PNG: {} bytes", std::fs::metadata(&big_path).unwrap().len());
+    let spec = r#"{"projection": {"iterations": 2}, "transfer": {"iterations": 2}, "refine": null}"#;
+    let r = submit(&server, spec, &big_path.display().to_string(), &[]);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let job = wait_terminal(&server, r.json()["id"].as_str().unwrap());
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let after = peak_rss(pid);
+    let grew = after.saturating_sub(before) as f64 / (1 << 20) as f64;
+    eprintln!(
+        "peak RSS before {:.0} MiB, after the bomb and the 4096x4096 job {:.0} MiB (+{grew:.0} MiB)",
+        before as f64 / (1 << 20) as f64,
+        after as f64 / (1 << 20) as f64
+    );
+    // Full size in f32 would be 192 MiB per copy (intake, then the worker).
+    assert!(grew < 150.0, "peak grew by {grew:.0} MiB");
+}
+
+#[test]
+fn a_deleted_data_folder_stops_new_jobs_and_keys_guard_the_rest() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let keys_dir = tempfile::tempdir().unwrap();
+    let key = "s3cret-key-of-alice";
+    let hash = {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(key.as_bytes()))
+    };
+    let key_file = keys_dir.path().join("keys");
+    std::fs::write(&key_file, format!("# name sha256 [admin]\nalice {hash}\n")).unwrap();
+    let server = Server::start(
+        &bundle,
+        &["--api-keys", key_file.to_str().unwrap(), "--storage-check-secs", "1"],
+    );
+    let dir = server.scratch().to_path_buf();
+    let target = write(&dir, "t.jpg", &jpeg(32, 32));
+    let auth = format!("Authorization: Bearer {key}");
+    assert_eq!(server.curl(&[], "/health").status, 200);
+    server.curl(&[], "/jobs").expect_error(401, "unauthorized");
+    let r = submit(&server, r#"{"transfer": {"iterations": 2}, "projection": {"iterations": 2}, "refine": null}"#, &target, &["-H", &auth]);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let with_key = |path: &str, done: &dyn Fn(&common::Curl) -> bool| {
+        let deadline = Instant::now() + LONG;
+        loop {
+            let r = server.curl(&["-H", &auth], path);
+            if done(&r) {
+                return r;
+            }
+            assert!(Instant::now() < deadline, "{path}: {}", String::from_utf8_lossy(&r.body));
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    };
+    with_key(&format!("/jobs/{id}"), &|r| r.json()["state"] == "succeeded");
+
+    // The data folder goes away under the running server: /ready says so within the check
+    // interval, and new jobs are refused instead of being acknowledged and lost.
+    std::fs::remove_dir_all(&server.data_dir).unwrap();
+    let ready = with_key("/ready", &|r| r.status == 503);
+    let reason = ready.json()["reason"].as_str().unwrap().to_string();
+    assert!(reason.contains("deleted"), "{reason}");
+    let r = submit(&server, "{}", &target, &["-H", &auth]);
+    let v = r.expect_error(503, "storage_unavailable");
+    assert!(!v["message"].as_str().unwrap().contains(&server.data_dir.display().to_string()), "{v}");
+    // The key itself never reaches the log.
+    assert!(!server.log().contains(key), "{}", server.log());
+}
