@@ -120,7 +120,7 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
     );
     let dir = server.scratch().to_path_buf();
     let target = write(&dir, "t.jpg", &jpeg(32, 32));
-    let spec = r#"{"projection": {"iterations": 40}, "transfer": {"iterations": 120}, "refine": null, "seed": 3}"#;
+    let spec = r#"{"projection": {"iterations": 150}, "transfer": {"iterations": 450}, "refine": null, "seed": 3}"#;
     let r = submit(&server, spec, &target, &[]);
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
@@ -138,9 +138,10 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
     // Over the limit of 100 (90 held, the curl polls and these): answered 503 in JSON.
     let mut refused = 0;
     let mut extra = Vec::new();
-    for _ in 0..15 {
-        let mut s = TcpStream::connect(&addr).unwrap();
-        s.set_read_timeout(Some(Duration::from_millis(500))).unwrap();
+    // All at once, before any of the held ones times out.
+    let flood: Vec<TcpStream> = (0..15).map(|_| TcpStream::connect(&addr).unwrap()).collect();
+    for mut s in flood {
+        s.set_read_timeout(Some(Duration::from_millis(300))).unwrap();
         let mut buf = Vec::new();
         let _ = s.read_to_end(&mut buf);
         let text = String::from_utf8_lossy(&buf).to_string();
