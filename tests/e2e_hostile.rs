@@ -235,6 +235,32 @@ fn ambiguous_framing_is_refused_and_header_bombs_stay_cheap() {
         assert!(text.contains(r#""code":"invalid_request""#), "{text}");
     }
 
+    // Requests hyper cannot parse get its status with the usual JSON body too.
+    let huge = format!("GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: {}\r\n\r\n", "a".repeat(600_000));
+    for (raw, status) in [
+        ("GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: abc\r\n\r\n".to_string(), "400"),
+        ("NOT-HTTP\r\n\r\n".to_string(), "400"),
+        (huge, "431"),
+    ] {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        let _ = s.write_all(raw.as_bytes());
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf);
+        assert!(text.starts_with(&format!("HTTP/1.1 {status}")), "{text}");
+        assert!(text.contains("content-type: application/json"), "{text}");
+        assert!(text.contains(r#""code":"invalid_request""#), "{text}");
+    }
+    // And a normal request on a kept-alive connection is left alone.
+    let mut s = TcpStream::connect(&addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    s.write_all(b"GET /nope HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\nGET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
+    let mut buf = Vec::new();
+    let _ = s.read_to_end(&mut buf);
+    let text = String::from_utf8_lossy(&buf);
+    assert!(text.contains("route_not_found") && text.contains(r#"{"status":"ok"}"#), "{text}");
+
     // A 1 KB JPEG claiming 8000x8000: refused from its header with the default limits.
     let dir = server.scratch().to_path_buf();
     let target = write(&dir, "t.jpg", &jpeg(32, 32));

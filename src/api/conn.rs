@@ -66,6 +66,9 @@ struct ConnState {
     head: Mutex<Vec<u8>>,
     /// The last complete head had both Transfer-Encoding and Content-Length.
     ambiguous: AtomicBool,
+    /// Final response heads the router owes (requests handed to it, heads not yet written). A
+    /// head written while none is owed is hyper's own answer to a request it could not parse.
+    owed: AtomicUsize,
 }
 
 impl ConnState {
@@ -79,6 +82,7 @@ impl ConnState {
             in_flight: AtomicUsize::new(0),
             head: Mutex::new(Vec::new()),
             ambiguous: AtomicBool::new(false),
+            owed: AtomicUsize::new(0),
         }
     }
 
@@ -118,6 +122,7 @@ impl ConnState {
     /// hyper parsed a head and calls the service.
     fn request_started(&self) -> bool {
         self.in_flight.fetch_add(1, Ordering::AcqRel);
+        self.owed.fetch_add(1, Ordering::AcqRel);
         self.head_since_ms.store(0, Ordering::Release);
         self.head.lock().unwrap_or_else(|p| p.into_inner()).clear();
         self.ambiguous.swap(false, Ordering::AcqRel)
@@ -162,10 +167,38 @@ fn has_te_and_cl(head: &[u8]) -> bool {
     te && cl
 }
 
-/// The socket, reporting what passes through it to the connection's state.
+/// The socket, reporting what passes through it to the connection's state. It also gives
+/// hyper's own error answers (a malformed request line or header, headers too large: bare
+/// statuses with empty bodies) the JSON body every other error has.
 struct Watched {
     io: TcpStream,
     state: Arc<ConnState>,
+    /// The JSON answer replacing hyper's, and how much of it is written. Once set, hyper's bytes
+    /// are dropped: hyper closes the connection after such an answer.
+    replacement: Option<(Vec<u8>, usize)>,
+}
+
+/// The status of a final response head at the start of `data`, if one starts there.
+fn final_status(data: &[u8]) -> Option<u16> {
+    if data.len() < 12 || !data.starts_with(b"HTTP/1.") {
+        return None;
+    }
+    let code: u16 = std::str::from_utf8(&data[9..12]).ok()?.parse().ok()?;
+    (code >= 200).then_some(code)
+}
+
+fn json_answer(status: u16) -> Vec<u8> {
+    let status = axum::http::StatusCode::from_u16(status).unwrap_or(axum::http::StatusCode::BAD_REQUEST);
+    let body = serde_json::to_vec(&ApiError::from_status(status).body()).unwrap_or_default();
+    let mut out = format!(
+        "HTTP/1.1 {} {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+        status.as_u16(),
+        status.canonical_reason().unwrap_or(""),
+        body.len()
+    )
+    .into_bytes();
+    out.extend(body);
+    out
 }
 
 impl AsyncRead for Watched {
@@ -190,6 +223,27 @@ impl AsyncWrite for Watched {
         cx: &mut Context<'_>,
         data: &[u8],
     ) -> Poll<io::Result<usize>> {
+        if self.replacement.is_none() {
+            if let Some(status) = final_status(data) {
+                let owed = &self.state.owed;
+                if owed.load(Ordering::Acquire) > 0 {
+                    owed.fetch_sub(1, Ordering::AcqRel);
+                } else if status >= 400 {
+                    self.replacement = Some((json_answer(status), 0));
+                }
+            }
+        }
+        let this = &mut *self;
+        if let Some((answer, written)) = &mut this.replacement {
+            while *written < answer.len() {
+                match Pin::new(&mut this.io).poll_write(cx, &answer[*written..]) {
+                    Poll::Ready(Ok(0)) => return Poll::Ready(Ok(0)),
+                    Poll::Ready(Ok(n)) => *written += n,
+                    other => return other,
+                }
+            }
+            return Poll::Ready(Ok(data.len()));
+        }
         let r = Pin::new(&mut self.io).poll_write(cx, data);
         if let Poll::Ready(Ok(n)) = &r {
             if *n > 0 {
@@ -371,6 +425,7 @@ async fn connection(stream: TcpStream, router: Router, limits: ConnLimits, stop:
     let io = TokioIo::new(Watched {
         io: stream,
         state: state.clone(),
+        replacement: None,
     });
     let svc_state = state.clone();
     let service = hyper::service::service_fn(move |req: Request<Incoming>| {
@@ -446,6 +501,16 @@ mod tests {
             b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\ntransfer-encoding : chunked"
         ));
         assert!(!has_te_and_cl(b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nX-Transfer-Encoding: chunked"));
+    }
+
+    #[test]
+    fn only_final_heads_count() {
+        assert_eq!(final_status(b"HTTP/1.1 400 Bad Request\r\n"), Some(400));
+        assert_eq!(final_status(b"HTTP/1.1 100 Continue\r\n\r\n"), None);
+        assert_eq!(final_status(b"data: {}\n\n"), None);
+        let a = String::from_utf8(json_answer(431)).unwrap();
+        assert!(a.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"), "{a}");
+        assert!(a.ends_with(r#""code":"invalid_request","message":"the request headers are too large"}"#), "{a}");
     }
 
     #[test]
