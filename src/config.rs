@@ -176,7 +176,12 @@ impl ServeArgs {
     /// Host names to accept: the flag's, else the loopback names for a loopback bind.
     pub fn allowed_hosts(&self) -> Option<Vec<String>> {
         if !self.allowed_hosts.is_empty() {
-            Some(self.allowed_hosts.iter().map(|h| h.trim().to_string()).collect())
+            Some(
+                self.allowed_hosts
+                    .iter()
+                    .map(|h| h.trim().to_string())
+                    .collect(),
+            )
         } else if self.bind.ip().is_loopback() {
             Some(crate::api::Access::loopback_hosts())
         } else {

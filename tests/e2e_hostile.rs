@@ -28,7 +28,10 @@ fn submit(server: &Server, spec: &str, target: &str, extra: &[&str]) -> common::
 
 fn wait_terminal(server: &Server, id: &str) -> serde_json::Value {
     server.poll_json(&format!("/jobs/{id}"), LONG, |v| {
-        matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled"))
+        matches!(
+            v["state"].as_str(),
+            Some("succeeded" | "failed" | "canceled")
+        )
     })
 }
 
@@ -92,7 +95,8 @@ impl Slow {
             Ok(0) => Some(String::new()),
             Ok(n) => Some(String::from_utf8_lossy(&buf[..n]).to_string()),
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                if self.kind == Kind::SlowBody && self.last_byte.elapsed() >= Duration::from_secs(1) {
+                if self.kind == Kind::SlowBody && self.last_byte.elapsed() >= Duration::from_secs(1)
+                {
                     self.last_byte = Instant::now();
                     if self.stream.write_all(b"x").is_err() {
                         return Some(String::new());
@@ -111,11 +115,16 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
     let server = Server::start(
         &bundle,
         &[
-            "--header-read-timeout-secs", "2",
-            "--idle-timeout-secs", "3",
-            "--min-body-rate", "1000",
-            "--body-grace-secs", "2",
-            "--max-connections", "100",
+            "--header-read-timeout-secs",
+            "2",
+            "--idle-timeout-secs",
+            "3",
+            "--min-body-rate",
+            "1000",
+            "--body-grace-secs",
+            "2",
+            "--max-connections",
+            "100",
         ],
     );
     let dir = server.scratch().to_path_buf();
@@ -139,9 +148,12 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
     let mut refused = 0;
     let mut extra = Vec::new();
     // All at once, before any of the held ones times out.
-    let flood: Vec<TcpStream> = (0..15).map(|_| TcpStream::connect(&addr).unwrap()).collect();
+    let flood: Vec<TcpStream> = (0..15)
+        .map(|_| TcpStream::connect(&addr).unwrap())
+        .collect();
     for mut s in flood {
-        s.set_read_timeout(Some(Duration::from_millis(300))).unwrap();
+        s.set_read_timeout(Some(Duration::from_millis(300)))
+            .unwrap();
         let mut buf = Vec::new();
         let _ = s.read_to_end(&mut buf);
         let text = String::from_utf8_lossy(&buf).to_string();
@@ -152,7 +164,10 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
             extra.push(s);
         }
     }
-    assert!(refused >= 4, "over the connection limit, {refused} of 15 refused");
+    assert!(
+        refused >= 4,
+        "over the connection limit, {refused} of 15 refused"
+    );
     drop(extra);
 
     let mut lifetimes: Vec<(Kind, Duration)> = Vec::new();
@@ -180,7 +195,10 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
         if last_poll.elapsed() > Duration::from_millis(500) {
             last_poll = Instant::now();
             let v = server.curl(&[], &format!("/jobs/{id}")).json();
-            if matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled")) {
+            if matches!(
+                v["state"].as_str(),
+                Some("succeeded" | "failed" | "canceled")
+            ) {
                 break v;
             }
         }
@@ -190,9 +208,17 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
     let at_finish = held.len();
     assert_eq!(job["state"], "succeeded", "{job}\n{}", server.log());
     for k in kinds {
-        let l: Vec<Duration> = lifetimes.iter().filter(|(kk, _)| *kk == k).map(|(_, d)| *d).collect();
+        let l: Vec<Duration> = lifetimes
+            .iter()
+            .filter(|(kk, _)| *kk == k)
+            .map(|(_, d)| *d)
+            .collect();
         let longest = l.iter().max().copied().unwrap_or_default();
-        eprintln!("{k:?}: {} closed by the server, longest held {:.1} s", l.len(), longest.as_secs_f64());
+        eprintln!(
+            "{k:?}: {} closed by the server, longest held {:.1} s",
+            l.len(),
+            longest.as_secs_f64()
+        );
         // Timeout + a 250 ms watchdog tick + a loaded machine's slack.
         let bound = match k {
             Kind::HalfHeader => 2.0,
@@ -208,7 +234,10 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
     );
     assert!(lifetimes.iter().any(|(k, _)| *k == Kind::HalfHeader));
     assert!(lifetimes.iter().any(|(k, _)| *k == Kind::Idle));
-    assert!(answers_408 > 0, "slow bodies are answered 408 request_timeout");
+    assert!(
+        answers_408 > 0,
+        "slow bodies are answered 408 request_timeout"
+    );
     drop(held);
     // The server still answers normally.
     assert_eq!(server.curl(&[], "/health").status, 200);
@@ -236,9 +265,15 @@ fn ambiguous_framing_is_refused_and_header_bombs_stay_cheap() {
     }
 
     // Requests hyper cannot parse get its status with the usual JSON body too.
-    let huge = format!("GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: {}\r\n\r\n", "a".repeat(600_000));
+    let huge = format!(
+        "GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: {}\r\n\r\n",
+        "a".repeat(600_000)
+    );
     for (raw, status) in [
-        ("GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: abc\r\n\r\n".to_string(), "400"),
+        (
+            "GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: abc\r\n\r\n".to_string(),
+            "400",
+        ),
         ("NOT-HTTP\r\n\r\n".to_string(), "400"),
         (huge, "431"),
     ] {
@@ -259,7 +294,10 @@ fn ambiguous_framing_is_refused_and_header_bombs_stay_cheap() {
     let mut buf = Vec::new();
     let _ = s.read_to_end(&mut buf);
     let text = String::from_utf8_lossy(&buf);
-    assert!(text.contains("route_not_found") && text.contains(r#"{"status":"ok"}"#), "{text}");
+    assert!(
+        text.contains("route_not_found") && text.contains(r#"{"status":"ok"}"#),
+        "{text}"
+    );
 
     // A 1 KB JPEG claiming 8000x8000: refused from its header with the default limits.
     let dir = server.scratch().to_path_buf();
@@ -270,7 +308,8 @@ fn ambiguous_framing_is_refused_and_header_bombs_stay_cheap() {
     server.poll_json("/ready", LONG, |v| v["ready"] == true);
     let before = peak_rss(pid);
     let bomb_part = format!("albedo=@{bomb}");
-    let v = submit(&server, "{}", &target, &["-F", &bomb_part]).expect_error(413, "image_too_large");
+    let v =
+        submit(&server, "{}", &target, &["-F", &bomb_part]).expect_error(413, "image_too_large");
     assert_eq!(v["field"], "albedo");
 
     // An image just within the limit (4096x4096, 48 MiB of 8-bit samples, ~50 KB as a PNG):
@@ -278,8 +317,12 @@ fn ambiguous_framing_is_refused_and_header_bombs_stay_cheap() {
     let big = image::RgbImage::from_pixel(4096, 4096, image::Rgb([90, 60, 40]));
     let big_path = dir.join("big.png");
     big.save(&big_path).unwrap();
-    eprintln!("4096x4096 PNG: {} bytes", std::fs::metadata(&big_path).unwrap().len());
-    let spec = r#"{"projection": {"iterations": 2}, "transfer": {"iterations": 2}, "refine": null}"#;
+    eprintln!(
+        "4096x4096 PNG: {} bytes",
+        std::fs::metadata(&big_path).unwrap().len()
+    );
+    let spec =
+        r#"{"projection": {"iterations": 2}, "transfer": {"iterations": 2}, "refine": null}"#;
     let r = submit(&server, spec, &big_path.display().to_string(), &[]);
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let job = wait_terminal(&server, r.json()["id"].as_str().unwrap());
@@ -308,14 +351,24 @@ fn a_deleted_data_folder_stops_new_jobs_and_keys_guard_the_rest() {
     std::fs::write(&key_file, format!("# name sha256 [admin]\nalice {hash}\n")).unwrap();
     let server = Server::start(
         &bundle,
-        &["--api-keys", key_file.to_str().unwrap(), "--storage-check-secs", "1"],
+        &[
+            "--api-keys",
+            key_file.to_str().unwrap(),
+            "--storage-check-secs",
+            "1",
+        ],
     );
     let dir = server.scratch().to_path_buf();
     let target = write(&dir, "t.jpg", &jpeg(32, 32));
     let auth = format!("Authorization: Bearer {key}");
     assert_eq!(server.curl(&[], "/health").status, 200);
     server.curl(&[], "/jobs").expect_error(401, "unauthorized");
-    let r = submit(&server, r#"{"transfer": {"iterations": 2}, "projection": {"iterations": 2}, "refine": null}"#, &target, &["-H", &auth]);
+    let r = submit(
+        &server,
+        r#"{"transfer": {"iterations": 2}, "projection": {"iterations": 2}, "refine": null}"#,
+        &target,
+        &["-H", &auth],
+    );
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
     let with_key = |path: &str, done: &dyn Fn(&common::Curl) -> bool| {
@@ -325,11 +378,17 @@ fn a_deleted_data_folder_stops_new_jobs_and_keys_guard_the_rest() {
             if done(&r) {
                 return r;
             }
-            assert!(Instant::now() < deadline, "{path}: {}", String::from_utf8_lossy(&r.body));
+            assert!(
+                Instant::now() < deadline,
+                "{path}: {}",
+                String::from_utf8_lossy(&r.body)
+            );
             std::thread::sleep(Duration::from_millis(100));
         }
     };
-    with_key(&format!("/jobs/{id}"), &|r| r.json()["state"] == "succeeded");
+    with_key(&format!("/jobs/{id}"), &|r| {
+        r.json()["state"] == "succeeded"
+    });
 
     // The data folder goes away under the running server: /ready says so within the check
     // interval, and new jobs are refused instead of being acknowledged and lost.
@@ -339,7 +398,13 @@ fn a_deleted_data_folder_stops_new_jobs_and_keys_guard_the_rest() {
     assert!(reason.contains("deleted"), "{reason}");
     let r = submit(&server, "{}", &target, &["-H", &auth]);
     let v = r.expect_error(503, "storage_unavailable");
-    assert!(!v["message"].as_str().unwrap().contains(&server.data_dir.display().to_string()), "{v}");
+    assert!(
+        !v["message"]
+            .as_str()
+            .unwrap()
+            .contains(&server.data_dir.display().to_string()),
+        "{v}"
+    );
     // The key itself never reaches the log.
     assert!(!server.log().contains(key), "{}", server.log());
 }

@@ -51,7 +51,11 @@ impl<S: Send + Sync> FromRequestParts<S> for Caller {
 
     async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
         // The access layer puts it there; a router without that layer is an open server.
-        Ok(parts.extensions.get::<Caller>().cloned().unwrap_or_else(Caller::open))
+        Ok(parts
+            .extensions
+            .get::<Caller>()
+            .cloned()
+            .unwrap_or_else(Caller::open))
     }
 }
 
@@ -84,7 +88,8 @@ impl ApiKeys {
                 _ => anyhow::bail!("line {}: expected `<name> <sha256 hex> [admin]`", n + 1),
             };
             anyhow::ensure!(
-                name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.@".contains(c)),
+                name.chars()
+                    .all(|c| c.is_ascii_alphanumeric() || "-_.@".contains(c)),
                 "line {}: a key name is letters, digits and - _ . @",
                 n + 1
             );
@@ -92,7 +97,9 @@ impl ApiKeys {
             let bytes: [u8; 32] = hex::decode(hash)
                 .ok()
                 .and_then(|b| b.try_into().ok())
-                .with_context(|| format!("line {}: the hash is not 64 hex digits (sha256)", n + 1))?;
+                .with_context(|| {
+                    format!("line {}: the hash is not 64 hex digits (sha256)", n + 1)
+                })?;
             let caller = Caller {
                 name: Some(name.to_string()),
                 admin,
@@ -103,7 +110,10 @@ impl ApiKeys {
                 n + 1
             );
         }
-        anyhow::ensure!(!by_hash.is_empty(), "no keys (a server with keys needs at least one)");
+        anyhow::ensure!(
+            !by_hash.is_empty(),
+            "no keys (a server with keys needs at least one)"
+        );
         Ok(ApiKeys { by_hash })
     }
 
@@ -137,7 +147,9 @@ pub struct Access {
 impl Access {
     /// The host names a loopback-bound server answers to by default.
     pub fn loopback_hosts() -> Vec<String> {
-        ["localhost", "127.0.0.1", "[::1]", "::1"].map(String::from).to_vec()
+        ["localhost", "127.0.0.1", "[::1]", "::1"]
+            .map(String::from)
+            .to_vec()
     }
 }
 
@@ -150,13 +162,19 @@ fn host_name(authority: &str) -> &str {
 }
 
 fn key_of(headers: &HeaderMap) -> Option<&str> {
-    if let Some(v) = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()) {
+    if let Some(v) = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+    {
         let v = v.trim();
         if v.len() > 7 && v[..7].eq_ignore_ascii_case("bearer ") {
             return Some(v[7..].trim());
         }
     }
-    headers.get("x-api-key").and_then(|v| v.to_str().ok()).map(str::trim)
+    headers
+        .get("x-api-key")
+        .and_then(|v| v.to_str().ok())
+        .map(str::trim)
 }
 
 /// The middleware: `Host`, then `Origin` (and CORS preflights), then the API key.
@@ -198,7 +216,9 @@ pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: N
     }
     if let Some(origin) = &cors_origin {
         if req.method() == Method::OPTIONS
-            && req.headers().contains_key(header::ACCESS_CONTROL_REQUEST_METHOD)
+            && req
+                .headers()
+                .contains_key(header::ACCESS_CONTROL_REQUEST_METHOD)
         {
             let mut resp = StatusCode::NO_CONTENT.into_response();
             let h = resp.headers_mut();
@@ -211,7 +231,10 @@ pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: N
                 header::ACCESS_CONTROL_ALLOW_HEADERS,
                 HeaderValue::from_static("authorization, x-api-key, content-type, last-event-id"),
             );
-            h.insert(header::ACCESS_CONTROL_MAX_AGE, HeaderValue::from_static("600"));
+            h.insert(
+                header::ACCESS_CONTROL_MAX_AGE,
+                HeaderValue::from_static("600"),
+            );
             h.insert(header::VARY, HeaderValue::from_static("Origin"));
             return resp;
         }
@@ -228,15 +251,20 @@ pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: N
             }
             Some(key) => match keys.lookup(key) {
                 Some(c) => c,
-                None => return ApiError::Unauthorized("the API key is not known here".into()).into_response(),
+                None => {
+                    return ApiError::Unauthorized("the API key is not known here".into())
+                        .into_response()
+                }
             },
         },
     };
     req.extensions_mut().insert(caller);
     let mut resp = next.run(req).await;
     if let Some(origin) = cors_origin {
-        resp.headers_mut().insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, origin);
-        resp.headers_mut().append(header::VARY, HeaderValue::from_static("Origin"));
+        resp.headers_mut()
+            .insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, origin);
+        resp.headers_mut()
+            .append(header::VARY, HeaderValue::from_static("Origin"));
     }
     resp
 }
@@ -251,13 +279,20 @@ mod tests {
 
     #[test]
     fn key_files() {
-        let text = format!("# team keys\nalice {}\nops sha256:{} admin  # on call\n", sha("k1"), sha("k2"));
+        let text = format!(
+            "# team keys\nalice {}\nops sha256:{} admin  # on call\n",
+            sha("k1"),
+            sha("k2")
+        );
         let keys = ApiKeys::parse(&text).unwrap();
         assert_eq!(keys.len(), 2);
         assert_eq!(keys.lookup("k1").unwrap().name.as_deref(), Some("alice"));
         assert!(keys.lookup("k2").unwrap().admin);
         assert_eq!(keys.lookup("k3"), None);
-        assert!(ApiKeys::parse("alice k1").is_err(), "plain keys are refused");
+        assert!(
+            ApiKeys::parse("alice k1").is_err(),
+            "plain keys are refused"
+        );
         assert!(ApiKeys::parse("").is_err());
         assert!(ApiKeys::parse(&format!("a {0}\nb {0}", sha("x"))).is_err());
     }

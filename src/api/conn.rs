@@ -142,7 +142,8 @@ impl ConnState {
         let head = self.head_since_ms.load(Ordering::Acquire);
         if head > 0 {
             let t = limits.header_read_timeout.as_millis() as u64;
-            return (t > 0 && now >= (head - 1) + t).then_some("request headers not complete in time");
+            return (t > 0 && now >= (head - 1) + t)
+                .then_some("request headers not complete in time");
         }
         let t = limits.idle_timeout.as_millis() as u64;
         let last = self.last_io_ms.load(Ordering::Relaxed);
@@ -188,7 +189,8 @@ fn final_status(data: &[u8]) -> Option<u16> {
 }
 
 fn json_answer(status: u16) -> Vec<u8> {
-    let status = axum::http::StatusCode::from_u16(status).unwrap_or(axum::http::StatusCode::BAD_REQUEST);
+    let status =
+        axum::http::StatusCode::from_u16(status).unwrap_or(axum::http::StatusCode::BAD_REQUEST);
     let body = serde_json::to_vec(&ApiError::from_status(status).body()).unwrap_or_default();
     let mut out = format!(
         "HTTP/1.1 {} {}\r\ncontent-type: application/json\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
@@ -400,14 +402,18 @@ pub async fn serve(
     }
     tracker.close();
     if tokio::time::timeout(drain, tracker.wait()).await.is_err() {
-        tracing::warn!("connections still open after {} s; closing them", drain.as_secs());
+        tracing::warn!(
+            "connections still open after {} s; closing them",
+            drain.as_secs()
+        );
     }
     Ok(())
 }
 
 /// Over the connection limit: answer 503 in JSON and close, without reading the request.
 async fn refuse(mut stream: TcpStream, limit: usize) {
-    let body = serde_json::to_vec(&ApiError::TooManyConnections { limit }.body()).unwrap_or_default();
+    let body =
+        serde_json::to_vec(&ApiError::TooManyConnections { limit }.body()).unwrap_or_default();
     let head = format!(
         "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\ncontent-length: {}\r\nretry-after: 5\r\nconnection: close\r\n\r\n",
         body.len()
@@ -420,7 +426,12 @@ async fn refuse(mut stream: TcpStream, limit: usize) {
     let _ = tokio::time::timeout(Duration::from_secs(2), write).await;
 }
 
-async fn connection(stream: TcpStream, router: Router, limits: ConnLimits, stop: CancellationToken) {
+async fn connection(
+    stream: TcpStream,
+    router: Router,
+    limits: ConnLimits,
+    stop: CancellationToken,
+) {
     let state = Arc::new(ConnState::new());
     let io = TokioIo::new(Watched {
         io: stream,
@@ -500,7 +511,9 @@ mod tests {
         assert!(has_te_and_cl(
             b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\ntransfer-encoding : chunked"
         ));
-        assert!(!has_te_and_cl(b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nX-Transfer-Encoding: chunked"));
+        assert!(!has_te_and_cl(
+            b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nX-Transfer-Encoding: chunked"
+        ));
     }
 
     #[test]
@@ -509,8 +522,16 @@ mod tests {
         assert_eq!(final_status(b"HTTP/1.1 100 Continue\r\n\r\n"), None);
         assert_eq!(final_status(b"data: {}\n\n"), None);
         let a = String::from_utf8(json_answer(431)).unwrap();
-        assert!(a.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"), "{a}");
-        assert!(a.ends_with(r#""code":"invalid_request","message":"the request headers are too large"}"#), "{a}");
+        assert!(
+            a.starts_with("HTTP/1.1 431 Request Header Fields Too Large\r\n"),
+            "{a}"
+        );
+        assert!(
+            a.ends_with(
+                r#""code":"invalid_request","message":"the request headers are too large"}"#
+            ),
+            "{a}"
+        );
     }
 
     #[test]
@@ -528,7 +549,11 @@ mod tests {
         assert_eq!(s.expired(&limits), None, "a request in flight is never cut");
         s.request_done();
         std::thread::sleep(Duration::from_millis(40));
-        assert_eq!(s.expired(&limits), None, "idle, but within the idle timeout");
+        assert_eq!(
+            s.expired(&limits),
+            None,
+            "idle, but within the idle timeout"
+        );
         std::thread::sleep(Duration::from_millis(30));
         assert!(s.expired(&limits).unwrap().contains("idle"));
     }

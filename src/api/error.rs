@@ -228,7 +228,9 @@ impl ApiError {
                 field: echo(&field),
                 message,
             },
-            DuplicateField { field } => DuplicateField { field: echo(&field) },
+            DuplicateField { field } => DuplicateField {
+                field: echo(&field),
+            },
             InvalidQuery { field, message } => InvalidQuery {
                 field: echo(&field),
                 message,

@@ -57,14 +57,22 @@ impl StorageHealth {
         }
         for (path, id) in &self.identity {
             let now = file_id(path);
-            let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            let name = path
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
             let why = match now {
                 Ok(now) if now == *id => continue,
-                Ok(_) => format!("the data folder's `{name}` was replaced since the server started"),
+                Ok(_) => {
+                    format!("the data folder's `{name}` was replaced since the server started")
+                }
                 Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                     format!("the data folder's `{name}` was deleted since the server started")
                 }
-                Err(e) => format!("the data folder's `{name}` cannot be checked ({})", e.kind()),
+                Err(e) => format!(
+                    "the data folder's `{name}` cannot be checked ({})",
+                    e.kind()
+                ),
             };
             tracing::error!("{why}; new jobs are refused until the server is restarted on a working data folder");
             self.faults().replaced = Some(format!(
@@ -118,7 +126,11 @@ mod tests {
         std::fs::rename(&data, dir.path().join("old")).unwrap();
         std::fs::create_dir_all(&data).unwrap();
         h.check_identity();
-        assert!(h.replaced().unwrap().contains("replaced"), "{:?}", h.problem());
+        assert!(
+            h.replaced().unwrap().contains("replaced"),
+            "{:?}",
+            h.problem()
+        );
         std::fs::remove_dir_all(&data).unwrap();
         std::fs::rename(dir.path().join("old"), &data).unwrap();
         h.check_identity();

@@ -658,6 +658,9 @@ mod tests {
             "opening `jobs.sqlite3`, then (b)"
         );
         // Not paths: ratios, a lone slash, relative names.
-        assert_eq!(without_paths("lr 1/2 and / and a/b"), "lr 1/2 and / and a/b");
+        assert_eq!(
+            without_paths("lr 1/2 and / and a/b"),
+            "lr 1/2 and / and a/b"
+        );
     }
 }

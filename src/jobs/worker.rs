@@ -134,7 +134,9 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
         fail(shared, id, "storage_error", why);
         return true;
     }
-    if let Err(e) = record(shared, id, JobState::Running, |_| TransitionUpdate::default()) {
+    if let Err(e) = record(shared, id, JobState::Running, |_| {
+        TransitionUpdate::default()
+    }) {
         tracing::info!("not started: {e}");
         return true;
     }
@@ -292,7 +294,9 @@ fn record(
                     .storage
                     .write_failed(format!("job outcomes cannot be stored: {e:#}"));
                 if !retried {
-                    tracing::error!("cannot record the job as {to}: {e:#}; retrying until storage works");
+                    tracing::error!(
+                        "cannot record the job as {to}: {e:#}; retrying until storage works"
+                    );
                 }
                 retried = true;
                 if shared.shutdown.is_cancelled() {

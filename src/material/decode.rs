@@ -486,14 +486,54 @@ fn decode_with_image(
 fn reduce_image(img: DynamicImage, k: usize, sampling: Sampling) -> RawImage {
     let (w, h) = (img.width() as usize, img.height() as usize);
     let (channels, bit_depth, linear, (ow, oh, data)) = match &img {
-        DynamicImage::ImageLuma8(b) => (1, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 1, k, 1.0 / 255.0, sampling)),
-        DynamicImage::ImageLumaA8(b) => (2, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 2, k, 1.0 / 255.0, sampling)),
-        DynamicImage::ImageRgb8(b) => (3, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 3, k, 1.0 / 255.0, sampling)),
-        DynamicImage::ImageRgba8(b) => (4, 8, false, reduce_samples(b.as_raw().as_slice(), w, h, 4, k, 1.0 / 255.0, sampling)),
-        DynamicImage::ImageLuma16(b) => (1, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 1, k, 1.0 / 65535.0, sampling)),
-        DynamicImage::ImageLumaA16(b) => (2, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 2, k, 1.0 / 65535.0, sampling)),
-        DynamicImage::ImageRgb16(b) => (3, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 3, k, 1.0 / 65535.0, sampling)),
-        DynamicImage::ImageRgba16(b) => (4, 16, false, reduce_samples(b.as_raw().as_slice(), w, h, 4, k, 1.0 / 65535.0, sampling)),
+        DynamicImage::ImageLuma8(b) => (
+            1,
+            8,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 1, k, 1.0 / 255.0, sampling),
+        ),
+        DynamicImage::ImageLumaA8(b) => (
+            2,
+            8,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 2, k, 1.0 / 255.0, sampling),
+        ),
+        DynamicImage::ImageRgb8(b) => (
+            3,
+            8,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 3, k, 1.0 / 255.0, sampling),
+        ),
+        DynamicImage::ImageRgba8(b) => (
+            4,
+            8,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 4, k, 1.0 / 255.0, sampling),
+        ),
+        DynamicImage::ImageLuma16(b) => (
+            1,
+            16,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 1, k, 1.0 / 65535.0, sampling),
+        ),
+        DynamicImage::ImageLumaA16(b) => (
+            2,
+            16,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 2, k, 1.0 / 65535.0, sampling),
+        ),
+        DynamicImage::ImageRgb16(b) => (
+            3,
+            16,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 3, k, 1.0 / 65535.0, sampling),
+        ),
+        DynamicImage::ImageRgba16(b) => (
+            4,
+            16,
+            false,
+            reduce_samples(b.as_raw().as_slice(), w, h, 4, k, 1.0 / 65535.0, sampling),
+        ),
         other => {
             let f = other.to_rgba32f();
             let (ow, oh, d) = reduce_samples(f.as_raw().as_slice(), w, h, 4, k, 1.0, sampling);
@@ -1048,15 +1088,32 @@ pub(crate) mod tests {
             ..DecodeLimits::default()
         };
         // 70x40 by a factor 4 (70 / 16): 17x10, each pixel the mean of its 4x4 block.
-        let raw: Vec<u8> = (0..70 * 40).map(|i| if (i % 70) % 2 == 0 { 0 } else { 255 }).collect();
+        let raw: Vec<u8> = (0..70 * 40)
+            .map(|i| if (i % 70) % 2 == 0 { 0 } else { 255 })
+            .collect();
         let img = decode(&png8(70, 40, ExtendedColorType::L8, &raw), "albedo", &lim).unwrap();
         assert_eq!((img.width, img.height, img.channels), (17, 10, 1));
-        assert!(img.data.iter().all(|v| (v - 0.5).abs() < 1e-6), "{:?}", &img.data[..4]);
+        assert!(
+            img.data.iter().all(|v| (v - 0.5).abs() < 1e-6),
+            "{:?}",
+            &img.data[..4]
+        );
         // Masks keep their labels.
-        let m = decode_as(&png8(70, 40, ExtendedColorType::L8, &raw), "mask", &lim, Sampling::Nearest).unwrap();
+        let m = decode_as(
+            &png8(70, 40, ExtendedColorType::L8, &raw),
+            "mask",
+            &lim,
+            Sampling::Nearest,
+        )
+        .unwrap();
         assert!(m.data.iter().all(|v| *v == 0.0 || *v == 1.0));
         // At most twice the working side: kept as it is.
-        let img = decode(&png8(31, 8, ExtendedColorType::L8, &[9; 31 * 8]), "albedo", &lim).unwrap();
+        let img = decode(
+            &png8(31, 8, ExtendedColorType::L8, &[9; 31 * 8]),
+            "albedo",
+            &lim,
+        )
+        .unwrap();
         assert_eq!((img.width, img.height), (31, 8));
         let exr = exr_file(64, 32, &[("Y", vec![0.25; 64 * 32])], false);
         let img = decode(&exr, "a", &lim).unwrap();
