@@ -106,10 +106,11 @@ async fn results_of_unfinished_or_failed_jobs_are_refused() {
     app.script.gate.open();
     let failed = app.wait_state(&id, "failed").await;
     assert_eq!(failed["error"]["code"], "engine_error");
-    assert!(failed["error"]["message"]
-        .as_str()
-        .unwrap()
-        .contains("fails as asked"));
+    let message = failed["error"]["message"].as_str().unwrap();
+    assert!(message.contains("fails as asked"), "{message}");
+    // No server path reaches the client: the file is named by its name.
+    assert!(message.contains("(reading target0)"), "{message}");
+    assert!(!message.contains(&app.dir.path().display().to_string()), "{message}");
     app.get(&format!("/jobs/{id}/result"))
         .await
         .expect_error(409, "conflict", None);

@@ -187,7 +187,11 @@ impl JobRunner for FakeRunner {
             }
         }
         if *s.fail.lock().unwrap() {
-            anyhow::bail!("fake runner fails as asked");
+            // Engine errors name files by their server paths, as real ones do.
+            anyhow::bail!(
+                "fake runner fails as asked (reading {})",
+                ctx.input_dir.join("target0").display()
+            );
         }
         ctl.progress(&Progress {
             phase: Phase::Writing,
