@@ -408,3 +408,69 @@ fn a_deleted_data_folder_stops_new_jobs_and_keys_guard_the_rest() {
     // The key itself never reaches the log.
     assert!(!server.log().contains(key), "{}", server.log());
 }
+
+/// `chattr -R +i` on a folder while it lives; `-i` again when dropped (also on a failed assert,
+/// or the temporary folder could never be removed).
+struct Immutable<'a>(&'a Path);
+
+impl<'a> Immutable<'a> {
+    fn set(dir: &'a Path) -> Option<Immutable<'a>> {
+        let ok = std::process::Command::new("chattr")
+            .arg("-R")
+            .arg("+i")
+            .arg(dir)
+            .status()
+            .is_ok_and(|s| s.success());
+        if !ok {
+            eprintln!("skipping: chattr +i does not work here (needs root on ext4 or similar)");
+            let _ = std::process::Command::new("chattr").arg("-R").arg("-i").arg(dir).status();
+            return None;
+        }
+        Some(Immutable(dir))
+    }
+}
+
+impl Drop for Immutable<'_> {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("chattr")
+            .arg("-R")
+            .arg("-i")
+            .arg(self.0)
+            .status();
+    }
+}
+
+#[test]
+fn a_job_ends_failed_with_storage_error_when_the_data_folder_turns_immutable() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let server = Server::start(&bundle, &[]);
+    let dir = server.scratch().to_path_buf();
+    let target = write(&dir, "t.jpg", &jpeg(32, 32));
+    let spec = r#"{"projection": {"iterations": 3000}, "transfer": {"iterations": 3000}, "refine": null}"#;
+    let r = submit(&server, spec, &target, &[]);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    server.poll_json(&format!("/jobs/{id}"), LONG, |v| {
+        v["progress"]["iteration"].as_u64() > Some(10)
+    });
+
+    let Some(lock) = Immutable::set(&server.data_dir) else { return };
+    // The job can no longer checkpoint, nor record that it failed: the server says so.
+    let ready = server.poll_json("/ready", Duration::from_secs(60), |v| v["ready"] == false);
+    assert!(ready["reason"].as_str().unwrap().starts_with("storage:"), "{ready}");
+    assert_eq!(server.curl(&[], &format!("/jobs/{id}")).json()["state"], "running");
+    submit(&server, "{}", &target, &[]).expect_error(503, "storage_unavailable");
+
+    // Writable again: the job ends at once, failed with storage_error, and its stream ends.
+    drop(lock);
+    let job = wait_terminal(&server, &id);
+    assert_eq!(job["state"], "failed", "{job}");
+    assert_eq!(job["error"]["code"], "storage_error", "{job}");
+    let message = job["error"]["message"].as_str().unwrap();
+    eprintln!("/ready said: {}\nthe job: {message}", ready["reason"]);
+    assert!(!message.contains(&server.data_dir.display().to_string()), "{message}");
+    let events = server.curl(&["-N"], &format!("/jobs/{id}/events"));
+    let text = String::from_utf8_lossy(&events.body);
+    assert!(text.trim_end().rsplit("\n\n").next().unwrap().contains("event: end"), "{text}");
+    server.poll_json("/ready", Duration::from_secs(30), |v| v["ready"] == true);
+}
