@@ -21,6 +21,10 @@ info:
     name: MIT OR Apache-2.0
 servers:
   - url: http://127.0.0.1:8080
+# Open unless the server runs with --api-keys; then every operation but /health needs a key.
+security:
+  - {}
+  - apiKey: []
 tags:
   - name: jobs
   - name: results
@@ -36,8 +40,10 @@ paths:
         multipart/form-data. All parts optional except at least one target photo. Images may be
         PNG (8/16 bit; gray, gray+alpha, RGB, RGBA), JPEG, BMP or OpenEXR. Missing maps take the
         defaults (roughness 0.5, specular 0.04, flat normal). The whole body is limited by the
-        server flag `--max-upload-bytes`, each image's declared size by `--max-image-pixels`.
-        Every image is decoded and the spec resolved before the job is accepted.
+        server flag `--max-upload-bytes`, each image's declared size by `--max-image-pixels`, the
+        decoded size of all images together by `--max-decoded-bytes`; parts other than the ones
+        below are refused before they are read. `spec` is exactly one JSON object; a seed is at
+        most 2^53 - 1. Every image is decoded and the spec resolved before the job is accepted.
       requestBody:
         required: true
         content:
@@ -243,6 +249,7 @@ paths:
       tags: [service]
       operationId: health
       summary: Liveness
+      security: []
       responses:
         "200":
           description: The process is up.
@@ -290,6 +297,16 @@ paths:
                     items: {$ref: "#/components/schemas/Model"}
 
 components:
+  securitySchemes:
+    apiKey:
+      type: http
+      scheme: bearer
+      description: |
+        A key from the server's --api-keys file (which holds only its sha256), as
+        `Authorization: Bearer <key>` or `X-API-Key: <key>`. A key sees only the jobs it
+        submitted (others' answer 404 `job_not_found`); admin keys see all. Missing or unknown:
+        401 `unauthorized`.
+
   parameters:
     JobId:
       name: id

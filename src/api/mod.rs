@@ -67,7 +67,7 @@ struct Inner {
     limits: Limits,
     keep_alive: Duration,
     access: Access,
-    /// Submissions decoded at the same time: each decode holds a whole image as f32, so a
+    /// Submissions decoded at the same time: each decode holds a whole image's samples, so a
     /// burst of large uploads must not multiply that.
     decoding: Arc<tokio::sync::Semaphore>,
 }
