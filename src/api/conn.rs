@@ -50,7 +50,8 @@ impl Default for ConnLimits {
     }
 }
 
-/// Largest request head the framing check buffers; hyper refuses longer heads itself.
+/// Largest request head: hyper answers 431 to longer ones (its read buffer is this size), so
+/// the framing check always sees a whole head.
 const MAX_HEAD: usize = 64 * 1024;
 
 /// Shared between a connection's socket wrapper, its request service and its watchdog.
@@ -63,7 +64,7 @@ struct ConnState {
     /// Requests whose response head is not ready yet.
     in_flight: AtomicUsize,
     /// The head being read, for the framing check.
-    head: Mutex<Vec<u8>>,
+    head: Mutex<Head>,
     /// The last complete head had both Transfer-Encoding and Content-Length.
     ambiguous: AtomicBool,
     /// Final response heads the router owes (requests handed to it, heads not yet written). A
@@ -80,7 +81,7 @@ impl ConnState {
             // half-sent header too.
             head_since_ms: AtomicU64::new(1),
             in_flight: AtomicUsize::new(0),
-            head: Mutex::new(Vec::new()),
+            head: Mutex::new(Head::default()),
             ambiguous: AtomicBool::new(false),
             owed: AtomicUsize::new(0),
         }
@@ -107,13 +108,16 @@ impl ConnState {
             Ordering::Relaxed,
         );
         let mut head = self.head.lock().unwrap_or_else(|p| p.into_inner());
-        if head.len() >= MAX_HEAD {
+        if head.complete || head.bytes.len() >= MAX_HEAD {
             return;
         }
-        let room = MAX_HEAD - head.len();
-        head.extend_from_slice(&data[..data.len().min(room)]);
-        if let Some(end) = find(&head, b"\r\n\r\n") {
-            if has_te_and_cl(&head[..end]) {
+        // Only the new bytes (and the 3 before them) can complete the end-of-head mark.
+        let from = head.bytes.len().saturating_sub(3);
+        let room = MAX_HEAD - head.bytes.len();
+        head.bytes.extend_from_slice(&data[..data.len().min(room)]);
+        if let Some(end) = find(&head.bytes[from..], b"\r\n\r\n") {
+            head.complete = true;
+            if has_te_and_cl(&head.bytes[..from + end]) {
                 self.ambiguous.store(true, Ordering::Release);
             }
         }
@@ -124,7 +128,7 @@ impl ConnState {
         self.in_flight.fetch_add(1, Ordering::AcqRel);
         self.owed.fetch_add(1, Ordering::AcqRel);
         self.head_since_ms.store(0, Ordering::Release);
-        self.head.lock().unwrap_or_else(|p| p.into_inner()).clear();
+        *self.head.lock().unwrap_or_else(|p| p.into_inner()) = Head::default();
         self.ambiguous.swap(false, Ordering::AcqRel)
     }
 
@@ -149,6 +153,13 @@ impl ConnState {
         let last = self.last_io_ms.load(Ordering::Relaxed);
         (t > 0 && now >= last + t).then_some("idle keep-alive connection")
     }
+}
+
+/// The bytes of a request head until its end (`\r\n\r\n`) was seen.
+#[derive(Default)]
+struct Head {
+    bytes: Vec<u8>,
+    complete: bool,
 }
 
 fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
@@ -473,6 +484,7 @@ async fn connection(
     // also run between requests and cut keep-alive short.
     builder.timer(hyper_util::rt::TokioTimer::new());
     builder.header_read_timeout(None::<Duration>);
+    builder.max_buf_size(MAX_HEAD);
     let conn = builder.serve_connection(io, service);
     tokio::pin!(conn);
     let mut tick = tokio::time::interval(Duration::from_millis(250));
@@ -514,6 +526,19 @@ mod tests {
         assert!(!has_te_and_cl(
             b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nX-Transfer-Encoding: chunked"
         ));
+    }
+
+    #[test]
+    fn heads_fed_a_byte_at_a_time_are_checked_once() {
+        let s = ConnState::new();
+        let head = b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n";
+        for b in head.iter() {
+            s.read(std::slice::from_ref(b));
+        }
+        assert!(s.request_started(), "both framings seen");
+        s.request_done();
+        s.read(b"GET /health HTTP/1.1\r\nHost: x\r\n\r\n");
+        assert!(!s.request_started(), "the next head is judged on its own");
     }
 
     #[test]
