@@ -130,6 +130,14 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
     let dir = server.scratch().to_path_buf();
     let target = write(&dir, "t.jpg", &jpeg(32, 32));
     let spec = r#"{"projection": {"iterations": 150}, "transfer": {"iterations": 450}, "refine": null, "seed": 3}"#;
+    // The same job without attackers, for comparison.
+    let quiet = Instant::now();
+    let r = submit(&server, spec, &target, &[]);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let baseline = wait_terminal(&server, r.json()["id"].as_str().unwrap());
+    assert_eq!(baseline["state"], "succeeded", "{baseline}");
+    let quiet = quiet.elapsed();
+
     let r = submit(&server, spec, &target, &[]);
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
@@ -228,9 +236,16 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
         assert!(longest.as_secs_f64() < bound, "{k:?} held {longest:?}");
     }
     eprintln!(
-        "job finished after {:.1} s while {at_finish} slow sockets were held; {} closed by the server; {refused} refused over the limit; {answers_408} slow bodies answered 408",
+        "job finished after {:.1} s (alone: {:.1} s) while {at_finish} slow sockets were held; {} closed by the server; {refused} refused over the limit; {answers_408} slow bodies answered 408",
         started.elapsed().as_secs_f64(),
+        quiet.as_secs_f64(),
         lifetimes.len()
+    );
+    // Slack for a shared machine; a job starved of its worker would take many times longer.
+    assert!(
+        started.elapsed() < quiet * 3 + Duration::from_secs(10),
+        "{:?} vs {quiet:?}",
+        started.elapsed()
     );
     assert!(lifetimes.iter().any(|(k, _)| *k == Kind::HalfHeader));
     assert!(lifetimes.iter().any(|(k, _)| *k == Kind::Idle));
@@ -423,7 +438,11 @@ impl<'a> Immutable<'a> {
             .is_ok_and(|s| s.success());
         if !ok {
             eprintln!("skipping: chattr +i does not work here (needs root on ext4 or similar)");
-            let _ = std::process::Command::new("chattr").arg("-R").arg("-i").arg(dir).status();
+            let _ = std::process::Command::new("chattr")
+                .arg("-R")
+                .arg("-i")
+                .arg(dir)
+                .status();
             return None;
         }
         Some(Immutable(dir))
@@ -446,7 +465,8 @@ fn a_job_ends_failed_with_storage_error_when_the_data_folder_turns_immutable() {
     let server = Server::start(&bundle, &[]);
     let dir = server.scratch().to_path_buf();
     let target = write(&dir, "t.jpg", &jpeg(32, 32));
-    let spec = r#"{"projection": {"iterations": 3000}, "transfer": {"iterations": 3000}, "refine": null}"#;
+    let spec =
+        r#"{"projection": {"iterations": 3000}, "transfer": {"iterations": 3000}, "refine": null}"#;
     let r = submit(&server, spec, &target, &[]);
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
@@ -454,11 +474,19 @@ fn a_job_ends_failed_with_storage_error_when_the_data_folder_turns_immutable() {
         v["progress"]["iteration"].as_u64() > Some(10)
     });
 
-    let Some(lock) = Immutable::set(&server.data_dir) else { return };
+    let Some(lock) = Immutable::set(&server.data_dir) else {
+        return;
+    };
     // The job can no longer checkpoint, nor record that it failed: the server says so.
     let ready = server.poll_json("/ready", Duration::from_secs(60), |v| v["ready"] == false);
-    assert!(ready["reason"].as_str().unwrap().starts_with("storage:"), "{ready}");
-    assert_eq!(server.curl(&[], &format!("/jobs/{id}")).json()["state"], "running");
+    assert!(
+        ready["reason"].as_str().unwrap().starts_with("storage:"),
+        "{ready}"
+    );
+    assert_eq!(
+        server.curl(&[], &format!("/jobs/{id}")).json()["state"],
+        "running"
+    );
     submit(&server, "{}", &target, &[]).expect_error(503, "storage_unavailable");
 
     // Writable again: the job ends at once, failed with storage_error, and its stream ends.
@@ -468,9 +496,19 @@ fn a_job_ends_failed_with_storage_error_when_the_data_folder_turns_immutable() {
     assert_eq!(job["error"]["code"], "storage_error", "{job}");
     let message = job["error"]["message"].as_str().unwrap();
     eprintln!("/ready said: {}\nthe job: {message}", ready["reason"]);
-    assert!(!message.contains(&server.data_dir.display().to_string()), "{message}");
+    assert!(
+        !message.contains(&server.data_dir.display().to_string()),
+        "{message}"
+    );
     let events = server.curl(&["-N"], &format!("/jobs/{id}/events"));
     let text = String::from_utf8_lossy(&events.body);
-    assert!(text.trim_end().rsplit("\n\n").next().unwrap().contains("event: end"), "{text}");
+    assert!(
+        text.trim_end()
+            .rsplit("\n\n")
+            .next()
+            .unwrap()
+            .contains("event: end"),
+        "{text}"
+    );
     server.poll_json("/ready", Duration::from_secs(30), |v| v["ready"] == true);
 }
