@@ -66,6 +66,18 @@ impl EngineArgs {
         }
     }
 
+    /// `decode_limits`, with inputs kept at the largest resolution the bundle of `manifest`
+    /// works at (its generator's or its refinement's), no larger.
+    pub fn decode_limits_for(&self, manifest: &serde_json::Value) -> DecodeLimits {
+        let mut limits = self.decode_limits();
+        limits.working_side = ["resolution", "refine_resolution"]
+            .iter()
+            .filter_map(|k| manifest.get(*k).and_then(|v| v.as_u64()))
+            .max()
+            .map(|r| r as u32);
+        limits
+    }
+
     /// ORT session settings for one of `workers` workers.
     pub fn tuning(&self, workers: usize) -> SessionTuning {
         SessionTuning {

@@ -39,16 +39,6 @@ pub struct Limits {
     pub max_decoded_bytes: u64,
 }
 
-impl Limits {
-    /// Limits with a generous decoded-bytes budget: each image within `decode` alone fits.
-    pub fn new(max_upload_bytes: u64, decode: DecodeLimits) -> Limits {
-        Limits {
-            max_upload_bytes,
-            decode,
-            max_decoded_bytes: 1 << 30,
-        }
-    }
-}
 
 /// Submissions validated concurrently (see `Inner::decoding`).
 const DECODE_CONCURRENCY: usize = 2;

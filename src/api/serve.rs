@@ -27,13 +27,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     let manifest = bundle.manifest.clone();
     let threads = args.engine.threads_per_worker(args.workers);
-    let mut decode = args.engine.decode_limits();
-    // Inputs are kept at the largest resolution the bundle works at, no larger.
-    decode.working_side = ["resolution", "refine_resolution"]
-        .iter()
-        .filter_map(|k| manifest.get(*k).and_then(|v| v.as_u64()))
-        .max()
-        .map(|r| r as u32);
+    let decode = args.engine.decode_limits_for(&manifest);
     let access = Access {
         keys: match &args.api_keys {
             Some(path) => Some(ApiKeys::load(path)?),

@@ -147,12 +147,8 @@ fn run_inner(args: &RunArgs) -> anyhow::Result<bool> {
         defaults.preview_every = every;
     }
     let (uploads, spec_json) = collect_folder(args)?;
-    let mut job = intake::validate(
-        Some(&spec_json),
-        uploads,
-        &defaults,
-        &args.engine.decode_limits(),
-    )?;
+    let limits = args.engine.decode_limits_for(&bundle.manifest);
+    let mut job = intake::validate(Some(&spec_json), uploads, &defaults, &limits)?;
 
     // Work files live in <out>/.job so a second run of the same command resumes.
     let work = args.out.join(".job");
@@ -178,7 +174,7 @@ fn run_inner(args: &RunArgs) -> anyhow::Result<bool> {
     }
     std::fs::write(&spec_file, serde_json::to_vec_pretty(&job.spec)?)?;
 
-    let factory = crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(1), args.engine.decode_limits())?;
+    let factory = crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(1), limits)?;
     let mut runner = factory()?;
     let ctx = JobContext {
         id: "local".into(),
