@@ -736,6 +736,10 @@ async fn a_job_whose_failure_cannot_be_stored_still_ends_once_storage_works() {
     app.submit(fixtures::simple_form(FAST))
         .await
         .expect_error(503, "storage_unavailable", None);
+    // Nor can it be canceled meanwhile: that is a write too.
+    app.request(Method::POST, &format!("/jobs/{id}/cancel"))
+        .await
+        .expect_error(503, "storage_unavailable", None);
     // Storage works again: the job ends, failed with storage_error, and its stream gets `end`.
     app.service.store().set_query_only(false).unwrap();
     let job = app.wait_state(&id, "failed").await;

@@ -428,7 +428,8 @@ impl From<ServiceError> for ApiError {
             ServiceError::Stopping => ApiError::Conflict(e.to_string()),
             ServiceError::ShuttingDown => ApiError::ShuttingDown,
             ServiceError::StorageUnavailable(why) => ApiError::StorageUnavailable(why),
-            ServiceError::Storage(e) => ApiError::Internal(format!("{e:#}")),
+            // The database refused a write or read: a storage condition, retried by the client.
+            ServiceError::Storage(e) => ApiError::StorageUnavailable(format!("{e:#}")),
         }
     }
 }
