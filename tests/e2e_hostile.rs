@@ -378,6 +378,13 @@ fn a_deleted_data_folder_stops_new_jobs_and_keys_guard_the_rest() {
     let auth = format!("Authorization: Bearer {key}");
     assert_eq!(server.curl(&[], "/health").status, 200);
     server.curl(&[], "/jobs").expect_error(401, "unauthorized");
+    // Bound to loopback: another Host is a DNS-rebinding page; a foreign Origin is refused.
+    server
+        .curl(&["-H", "Host: rebind.example"], "/health")
+        .expect_error(421, "host_not_allowed");
+    server
+        .curl(&["-H", &auth, "-H", "Origin: https://evil.example"], "/jobs")
+        .expect_error(403, "origin_not_allowed");
     let r = submit(
         &server,
         r#"{"transfer": {"iterations": 2}, "projection": {"iterations": 2}, "refine": null}"#,

@@ -64,6 +64,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         .with_keep_alive(Duration::from_secs(args.sse_keep_alive_secs.max(1)))
         .with_access(access);
 
+    ensure_file_handles(args.max_connections);
     let listener = tokio::net::TcpListener::bind(args.bind)
         .await
         .with_context(|| format!("binding {}", args.bind))?;
@@ -123,6 +124,44 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     tracing::info!("stopped");
     Ok(())
 }
+
+/// Every connection holds a file handle, and so do the database, the jobs' files and ONNX
+/// Runtime: running out fails jobs. Raise the soft limit to what `--max-connections` needs (up
+/// to the hard limit), or say that it does not fit.
+#[cfg(unix)]
+fn ensure_file_handles(max_connections: usize) {
+    // Handles besides connections: database, job files, bundle, runtime, logs.
+    const RESERVE: u64 = 128;
+    if max_connections == 0 {
+        return;
+    }
+    let need = max_connections as u64 + RESERVE;
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit only writes the struct it is given.
+    if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) } != 0 || lim.rlim_cur >= need {
+        return;
+    }
+    let raised = libc::rlimit {
+        rlim_cur: need.min(lim.rlim_max),
+        rlim_max: lim.rlim_max,
+    };
+    // SAFETY: setrlimit only reads the struct it is given.
+    if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &raised) } == 0 {
+        lim.rlim_cur = raised.rlim_cur;
+    }
+    if lim.rlim_cur < need {
+        tracing::warn!(
+            open_files = lim.rlim_cur,
+            "--max-connections {max_connections} needs about {need} open files; lower it or raise `ulimit -n`"
+        );
+    }
+}
+
+#[cfg(not(unix))]
+fn ensure_file_handles(_max_connections: usize) {}
 
 async fn shutdown_signal() {
     let ctrl_c = async {
