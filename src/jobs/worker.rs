@@ -394,8 +394,13 @@ impl JobControl for Control<'_> {
         c.last_write = Some(now);
         let eta = self.eta(&c, p);
         drop(c);
-        if let Err(e) = self.shared.store.progress(self.id, p, eta, true) {
-            tracing::warn!("progress not recorded: {e}");
+        // A failing disk is reported once (and in /ready), not at every progress report.
+        match self.shared.store.progress(self.id, p, eta, true) {
+            Ok(_) => self.shared.storage.write_worked(),
+            Err(e) => self
+                .shared
+                .storage
+                .write_failed(format!("progress cannot be stored: {e:#}")),
         }
     }
 
