@@ -61,7 +61,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     };
     let keys = access.keys.as_ref().map_or(0, |k| k.len());
     let app = AppState::new(service.clone(), manifest, defaults, limits)
-        .with_keep_alive(Duration::from_secs(args.sse_keep_alive_secs.max(1)))
+        .with_keep_alive(sse_keep_alive(&args))
         .with_access(access);
 
     ensure_file_handles(args.max_connections);
@@ -123,6 +123,18 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Event streams must write more often than the idle timeout, or it would cut them.
+fn sse_keep_alive(args: &ServeArgs) -> Duration {
+    let every = args.sse_keep_alive_secs.max(1);
+    let idle = args.idle_timeout_secs;
+    if idle > 0 && every * 2 > idle {
+        let every = (idle / 2).max(1);
+        tracing::warn!("--sse-keep-alive-secs lowered to {every} s, half of --idle-timeout-secs");
+        return Duration::from_secs(every);
+    }
+    Duration::from_secs(every)
 }
 
 /// Every connection holds a file handle, and so do the database, the jobs' files and ONNX
