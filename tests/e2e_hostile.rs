@@ -124,7 +124,7 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
             "--body-grace-secs",
             "2",
             "--max-connections",
-            "100",
+            "200",
         ],
     );
     let dir = server.scratch().to_path_buf();
@@ -152,32 +152,6 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
             held.push(Slow::open(&addr, k).unwrap());
         }
     }
-    // Over the limit of 100 (90 held, the curl polls and these): answered 503 in JSON.
-    let mut refused = 0;
-    let mut extra = Vec::new();
-    // All at once, before any of the held ones times out.
-    let flood: Vec<TcpStream> = (0..15)
-        .map(|_| TcpStream::connect(&addr).unwrap())
-        .collect();
-    for mut s in flood {
-        s.set_read_timeout(Some(Duration::from_millis(300)))
-            .unwrap();
-        let mut buf = Vec::new();
-        let _ = s.read_to_end(&mut buf);
-        let text = String::from_utf8_lossy(&buf).to_string();
-        if text.starts_with("HTTP/1.1 503") {
-            assert!(text.contains(r#""code":"too_many_connections""#), "{text}");
-            refused += 1;
-        } else {
-            extra.push(s);
-        }
-    }
-    assert!(
-        refused >= 4,
-        "over the connection limit, {refused} of 15 refused"
-    );
-    drop(extra);
-
     let mut lifetimes: Vec<(Kind, Duration)> = Vec::new();
     let mut answers_408 = 0;
     let deadline = Instant::now() + LONG;
@@ -236,7 +210,7 @@ fn slow_and_idle_connections_are_cut_and_a_running_job_is_unaffected() {
         assert!(longest.as_secs_f64() < bound, "{k:?} held {longest:?}");
     }
     eprintln!(
-        "job finished after {:.1} s (alone: {:.1} s) while {at_finish} slow sockets were held; {} closed by the server; {refused} refused over the limit; {answers_408} slow bodies answered 408",
+        "job finished after {:.1} s (alone: {:.1} s) while {at_finish} slow sockets were held; {} closed by the server; {answers_408} slow bodies answered 408",
         started.elapsed().as_secs_f64(),
         quiet.as_secs_f64(),
         lifetimes.len()
@@ -383,7 +357,10 @@ fn a_deleted_data_folder_stops_new_jobs_and_keys_guard_the_rest() {
         .curl(&["-H", "Host: rebind.example"], "/health")
         .expect_error(421, "host_not_allowed");
     server
-        .curl(&["-H", &auth, "-H", "Origin: https://evil.example"], "/jobs")
+        .curl(
+            &["-H", &auth, "-H", "Origin: https://evil.example"],
+            "/jobs",
+        )
         .expect_error(403, "origin_not_allowed");
     let r = submit(
         &server,
@@ -518,4 +495,29 @@ fn a_job_ends_failed_with_storage_error_when_the_data_folder_turns_immutable() {
         "{text}"
     );
     server.poll_json("/ready", Duration::from_secs(30), |v| v["ready"] == true);
+}
+
+#[test]
+fn connections_over_the_limit_get_a_json_503() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let server = Server::start(&bundle, &["--max-connections", "5"]);
+    let addr = server.addr();
+    // Five connections that hold their place (half a head, within the 10 s header timeout).
+    let held: Vec<Slow> = (0..5)
+        .map(|_| Slow::open(&addr, Kind::HalfHeader).unwrap())
+        .collect();
+    std::thread::sleep(Duration::from_millis(200));
+    for _ in 0..5 {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf);
+        assert!(text.starts_with("HTTP/1.1 503"), "{text}");
+        assert!(text.contains("retry-after: 5"), "{text}");
+        assert!(text.contains(r#""code":"too_many_connections""#), "{text}");
+    }
+    // Places free up as connections close.
+    drop(held);
+    server.poll_json("/health", Duration::from_secs(30), |v| v["status"] == "ok");
 }
