@@ -722,9 +722,12 @@ async fn a_job_whose_failure_cannot_be_stored_still_ends_once_storage_works() {
     app.service.store().set_query_only(true).unwrap();
     app.script.gate.open();
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    // Progress writes fail first; wait until the job's failure itself cannot be recorded.
     let ready = loop {
         let r = app.get("/ready").await;
-        if r.status == StatusCode::SERVICE_UNAVAILABLE {
+        if r.status == StatusCode::SERVICE_UNAVAILABLE
+            && r.text().contains("outcomes cannot be stored")
+        {
             break r.json();
         }
         assert!(std::time::Instant::now() < deadline, "never unready: {}", r.text());

@@ -462,7 +462,13 @@ fn a_job_ends_failed_with_storage_error_when_the_data_folder_turns_immutable() {
         return;
     };
     // The job can no longer checkpoint, nor record that it failed: the server says so.
-    let ready = server.poll_json("/ready", Duration::from_secs(60), |v| v["ready"] == false);
+    // (Progress writes fail first; wait for the job's own failure to be unrecordable.)
+    let ready = server.poll_json("/ready", Duration::from_secs(60), |v| {
+        v["ready"] == false
+            && v["reason"]
+                .as_str()
+                .is_some_and(|r| r.contains("outcomes cannot be stored"))
+    });
     assert!(
         ready["reason"].as_str().unwrap().starts_with("storage:"),
         "{ready}"
