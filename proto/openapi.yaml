@@ -11,12 +11,20 @@ info:
     Every error answers with the same body, `Error`: clients switch on `code`, people read
     `message`; `field` names the request field at fault when there is one.
 
+    With `--api-keys`, every route but `/health` needs `Authorization: Bearer <key>` (or
+    `X-API-Key`), and a key sees only the jobs it submitted (others' answer 404); admin keys see
+    all.
+
     Contract test: `tests/contract.rs` checks this document against the router, the error
     codes and the JSON the server produces.
   license:
     name: MIT OR Apache-2.0
 servers:
   - url: http://127.0.0.1:8080
+# Open unless the server runs with --api-keys; then every operation but /health needs a key.
+security:
+  - {}
+  - apiKey: []
 tags:
   - name: jobs
   - name: results
@@ -32,8 +40,10 @@ paths:
         multipart/form-data. All parts optional except at least one target photo. Images may be
         PNG (8/16 bit; gray, gray+alpha, RGB, RGBA), JPEG, BMP or OpenEXR. Missing maps take the
         defaults (roughness 0.5, specular 0.04, flat normal). The whole body is limited by the
-        server flag `--max-upload-bytes`, each image's declared size by `--max-image-pixels`.
-        Every image is decoded and the spec resolved before the job is accepted.
+        server flag `--max-upload-bytes`, each image's declared size by `--max-image-pixels`, the
+        decoded size of all images together by `--max-decoded-bytes`; parts other than the ones
+        below are refused before they are read. `spec` is exactly one JSON object; a seed is at
+        most 2^53 - 1. Every image is decoded and the spec resolved before the job is accepted.
       requestBody:
         required: true
         content:
@@ -239,6 +249,7 @@ paths:
       tags: [service]
       operationId: health
       summary: Liveness
+      security: []
       responses:
         "200":
           description: The process is up.
@@ -286,6 +297,16 @@ paths:
                     items: {$ref: "#/components/schemas/Model"}
 
 components:
+  securitySchemes:
+    apiKey:
+      type: http
+      scheme: bearer
+      description: |
+        A key from the server's --api-keys file (which holds only its sha256), as
+        `Authorization: Bearer <key>` or `X-API-Key: <key>`. A key sees only the jobs it
+        submitted (others' answer 404 `job_not_found`); admin keys see all. Missing or unknown:
+        401 `unauthorized`.
+
   parameters:
     JobId:
       name: id
@@ -329,7 +350,15 @@ components:
         job_not_found (404); file_not_found (404); route_not_found (404); method_not_allowed (405);
         job_not_finished (409) the job is still queued or running;
         conflict (409) the request does not fit the job's state (e.g. cancel a succeeded job);
-        shutting_down (503); internal_error (500).
+        shutting_down (503);
+        storage_unavailable (503) the data folder or database was replaced or cannot be written (see /ready);
+        invalid_request (400) a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors);
+        request_timeout (408) the body arrived slower than --min-body-rate;
+        too_many_connections (503) the server holds --max-connections connections;
+        unauthorized (401) no API key or an unknown one (servers started with --api-keys);
+        origin_not_allowed (403) a browser request from an origin not in --allowed-origins;
+        host_not_allowed (421) a Host not in --allowed-hosts (loopback servers accept only loopback names);
+        internal_error (500).
       type: string
       enum:
         - invalid_spec
@@ -352,6 +381,13 @@ components:
         - job_not_finished
         - conflict
         - shutting_down
+        - storage_unavailable
+        - invalid_request
+        - request_timeout
+        - too_many_connections
+        - unauthorized
+        - origin_not_allowed
+        - host_not_allowed
         - internal_error
 
     JobState:

@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use super::{router, AppState, Limits};
+use super::{router, Access, ApiKeys, AppState, Limits};
 use crate::config::ServeArgs;
 use crate::jobs::{Defaults, JobService, RunnerFactory, ServiceConfig};
 use crate::runtime::Bundle;
@@ -27,7 +27,16 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
     let manifest = bundle.manifest.clone();
     let threads = args.engine.threads_per_worker(args.workers);
-    let factory = match crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(args.workers), args.engine.decode_limits()) {
+    let decode = args.engine.decode_limits_for(&manifest);
+    let access = Access {
+        keys: match &args.api_keys {
+            Some(path) => Some(ApiKeys::load(path)?),
+            None => None,
+        },
+        allowed_origins: args.allowed_origins.iter().map(|o| o.trim().to_string()).collect(),
+        allowed_hosts: args.allowed_hosts(),
+    };
+    let factory = match crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(args.workers), decode) {
         Ok(f) => f,
         Err(e) => {
             tracing::error!("the engine cannot run jobs: {e:#}");
@@ -47,11 +56,15 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     )?;
     let limits = Limits {
         max_upload_bytes: args.max_upload_bytes,
-        decode: args.engine.decode_limits(),
+        decode,
+        max_decoded_bytes: args.max_decoded_bytes,
     };
+    let keys = access.keys.as_ref().map_or(0, |k| k.len());
     let app = AppState::new(service.clone(), manifest, defaults, limits)
-        .with_keep_alive(Duration::from_secs(args.sse_keep_alive_secs.max(1)));
+        .with_keep_alive(sse_keep_alive(&args))
+        .with_access(access);
 
+    ensure_file_handles(args.max_connections);
     let listener = tokio::net::TcpListener::bind(args.bind)
         .await
         .with_context(|| format!("binding {}", args.bind))?;
@@ -59,7 +72,12 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     // The one line on stdout: scripts and tests read the address from it.
     println!("listening on http://{addr}");
     std::io::stdout().flush().ok();
-    tracing::info!(%addr, workers = args.workers, intra_threads = threads, device = %args.engine.device, data_dir = %args.data_dir.display(), "serving");
+    tracing::info!(%addr, workers = args.workers, intra_threads = threads, device = %args.engine.device, data_dir = %args.data_dir.display(), api_keys = keys, "serving");
+    tokio::spawn(
+        service
+            .clone()
+            .run_storage_watch(Duration::from_secs(args.storage_check_secs.max(1))),
+    );
 
     if args.job_ttl().is_some() {
         tokio::spawn(
@@ -75,17 +93,21 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     }
 
     let on_signal = service.clone();
-    axum::serve(listener, router(app))
-        .with_graceful_shutdown(async move {
-            shutdown_signal().await;
-            tracing::info!(
-                "shutting down: interrupting running jobs (they resume at the next start)"
-            );
-            // Ends event streams too, so open SSE connections do not hold the shutdown up.
-            on_signal.begin_shutdown();
-        })
-        .await
-        .context("serving HTTP")?;
+    let on_shutdown = async move {
+        shutdown_signal().await;
+        tracing::info!("shutting down: interrupting running jobs (they resume at the next start)");
+        // Ends event streams too, so open SSE connections do not hold the shutdown up.
+        on_signal.begin_shutdown();
+    };
+    super::conn::serve(
+        listener,
+        router(app),
+        args.conn_limits(),
+        on_shutdown,
+        Duration::from_secs(10),
+    )
+    .await
+    .context("serving HTTP")?;
 
     let grace = Duration::from_secs(args.shutdown_grace_secs);
     let svc = service.clone();
@@ -102,6 +124,56 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     tracing::info!("stopped");
     Ok(())
 }
+
+/// Event streams must write more often than the idle timeout, or it would cut them.
+fn sse_keep_alive(args: &ServeArgs) -> Duration {
+    let every = args.sse_keep_alive_secs.max(1);
+    let idle = args.idle_timeout_secs;
+    if idle > 0 && every * 2 > idle {
+        let every = (idle / 2).max(1);
+        tracing::warn!("--sse-keep-alive-secs lowered to {every} s, half of --idle-timeout-secs");
+        return Duration::from_secs(every);
+    }
+    Duration::from_secs(every)
+}
+
+/// Every connection holds a file handle, and so do the database, the jobs' files and ONNX
+/// Runtime: running out fails jobs. Raise the soft limit to what `--max-connections` needs (up
+/// to the hard limit), or say that it does not fit.
+#[cfg(unix)]
+fn ensure_file_handles(max_connections: usize) {
+    // Handles besides connections: database, job files, bundle, runtime, logs.
+    const RESERVE: u64 = 128;
+    if max_connections == 0 {
+        return;
+    }
+    let need = max_connections as u64 + RESERVE;
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit only writes the struct it is given.
+    if unsafe { libc::getrlimit(libc::RLIMIT_NOFILE, &mut lim) } != 0 || lim.rlim_cur >= need {
+        return;
+    }
+    let raised = libc::rlimit {
+        rlim_cur: need.min(lim.rlim_max),
+        rlim_max: lim.rlim_max,
+    };
+    // SAFETY: setrlimit only reads the struct it is given.
+    if unsafe { libc::setrlimit(libc::RLIMIT_NOFILE, &raised) } == 0 {
+        lim.rlim_cur = raised.rlim_cur;
+    }
+    if lim.rlim_cur < need {
+        tracing::warn!(
+            open_files = lim.rlim_cur,
+            "--max-connections {max_connections} needs about {need} open files; lower it or raise `ulimit -n`"
+        );
+    }
+}
+
+#[cfg(not(unix))]
+fn ensure_file_handles(_max_connections: usize) {}
 
 async fn shutdown_signal() {
     let ctrl_c = async {
