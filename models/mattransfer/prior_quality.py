@@ -216,11 +216,13 @@ def markdown(r: dict[str, Any]) -> str:
     lines = [f"Projection and transfer at {r['resolution']} px ({r['proj_steps']} projection, "
              f"{r['transfer_steps']} transfer steps, point light).", "",
              "| case | proj map L1 trained | random init | proj render L1 trained | random init | "
-             "gan style loss trained (first -> last) | random init | pixel style loss |", "|---|---|---|---|---|---|---|---|"]
+             "gan style loss trained (first -> last) | random init | pixel style loss |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, c in r["cases"].items():
         pt, pr = c["projection_trained"], c["projection_random_init"]
         g, g0, p = c["transfer_gan_trained"], c["transfer_gan_random_init"], c["transfer_pixel"]
-        lines.append(f"| {name} | {pt['map_l1']:.4f} | {pr['map_l1']:.4f} | {pt['render_l1']:.4f} | {pr['render_l1']:.4f} | "
+        lines.append(f"| {name} | {pt['map_l1']:.4f} | {pr['map_l1']:.4f} | {pt['render_l1']:.4f} | "
+                     f"{pr['render_l1']:.4f} | "
                      f"{g['first']['loss_style']:.2f} -> {g['last']['loss_style']:.2f} | "
                      f"{g0['first']['loss_style']:.2f} -> {g0['last']['loss_style']:.2f} | "
                      f"{p['first']['loss_style']:.2f} -> {p['last']['loss_style']:.2f} |")

@@ -120,7 +120,7 @@ def regions_of(folder: Path, res: int) -> list[Region]:
     mat = load_labels(find(folder, "mat_mask") or find(folder, "material_mask"), res)
     out = []
     for mat_label, (t, t_label) in labels.items():
-        mask = find(folder, "target_mask") if t == 0 and find(folder, "target_mask") else find(folder, f"target_mask{t}")
+        mask = find(folder, f"target_mask{t}") or (find(folder, "target_mask") if t == 0 else None)
         out.append(Region(mat == int(mat_label), int(t), load_labels(mask, res) == int(t_label)))
     return out
 
@@ -191,7 +191,7 @@ def luminance(albedo: np.ndarray) -> np.ndarray:
 def structure(inp: np.ndarray, out: np.ndarray) -> dict[str, float]:
     """Correlation of the low-passed albedo luminance and normal x, y; `mean` over those the input
     has (a flat input normal has no layout to keep)."""
-    sigma = inp.shape[-1] / 32  # the layout: a brick and its joints, not the grain inside
+    sigma = inp.shape[-1] / 64  # the layout (a brick and its joints), not the grain inside
     low = lambda a: filters.gaussian(a, sigma=sigma, mode="wrap")  # noqa: E731
     r: dict[str, float] = {}
     for name, a, b in (("albedo", luminance(inp[0:3]), luminance(out[0:3])), ("normal_x", inp[3], out[3]),
@@ -330,7 +330,8 @@ def parse_variant(text: str, bundle: Path) -> Variant:
     """NAME=SPEC[@BUNDLE]: SPEC is a JSON file or inline JSON."""
     name, _, rest = text.partition("=")
     spec_text, _, b = rest.partition("@")
-    spec = json.loads(Path(spec_text).read_text()) if spec_text and Path(spec_text).is_file() else json.loads(spec_text or "{}")
+    is_file = bool(spec_text) and Path(spec_text).is_file()
+    spec = json.loads(Path(spec_text).read_text() if is_file else spec_text or "{}")
     return Variant(name, spec, Path(b) if b else bundle)
 
 

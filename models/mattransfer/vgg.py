@@ -74,8 +74,9 @@ def layer_downscale(layer: str) -> int:
 
 
 class VGG(nn.Module):
-    def __init__(self, cfg: VGGConfig = VGGConfig(), padding: str = "zeros") -> None:
+    def __init__(self, cfg: VGGConfig | None = None, padding: str = "zeros") -> None:
         super().__init__()
+        cfg = cfg or VGGConfig()
         self.cfg = cfg
         self.padding = padding
         self.names = [n for n in layer_names(cfg.arch) if int(n[0]) <= cfg.blocks]
@@ -211,9 +212,11 @@ def keras_onnx_convs(path: str | Path) -> dict[tuple[str, str], Tensor]:
         if not m or node.input[1] not in init or node.input[2] not in init:
             continue
         attrs = {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
-        if list(attrs.get("strides", [1, 1])) != [1, 1] or list(attrs.get("dilations", [1, 1])) != [1, 1] or \
-                attrs.get("group", 1) != 1 or (list(attrs.get("pads", [1, 1, 1, 1])) != [1, 1, 1, 1]
-                                                and attrs.get("auto_pad", b"").decode() not in ("SAME_UPPER", "SAME_LOWER")):
+        same = list(attrs.get("pads", [1, 1, 1, 1])) == [1, 1, 1, 1] or \
+            attrs.get("auto_pad", b"").decode() in ("SAME_UPPER", "SAME_LOWER")
+        plain = list(attrs.get("strides", [1, 1])) == [1, 1] and list(attrs.get("dilations", [1, 1])) == [1, 1] and \
+            attrs.get("group", 1) == 1
+        if not (same and plain):
             raise ValueError(f"{path}: {node.name or node.input[1]} is not a 3x3 stride-1 'same' convolution: {attrs}")
         name = f"{m.group(1)}_{m.group(2)}"
         out[(name, "weight")] = torch.from_numpy(numpy_helper.to_array(init[node.input[1]]).copy())

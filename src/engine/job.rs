@@ -29,6 +29,9 @@ const STAGE_TRANSFER: u64 = 2;
 const STAGE_REFINE: u64 = 3;
 const STAGE_NOISE_INIT: u64 = 99;
 
+/// Seam z from which a map counts as not tileable (an ordinary pixel boundary stays below it).
+const SEAM_Z_TILES: f32 = 3.0;
+
 /// The engine behind `JobRunner`: owns its ORT sessions (opened on first use) for the life of
 /// its worker thread.
 pub struct EngineRunner {
@@ -273,13 +276,20 @@ impl<'a> JobRun<'a> {
     }
 
     // -- inputs as the optimisation sees them ------------------------------------------------
-    /// The input maps at `res`, replaced by their periodic component when the spec asks for
-    /// tileable inputs (the result then tiles even when the input does not).
+    /// The input maps at `res`; with `prepare.tileable`, each map that does not tile (seam z of 3
+    /// or more) replaced by its periodic component, so the result tiles even when the input does
+    /// not. A map that tiles is left as it is: the periodic component would only add a faint
+    /// ramp, which for a normal map can be as strong as its own low frequencies.
     fn prepared_maps(&self, res: usize) -> Array4<f32> {
         let mut maps = self.inputs.maps(res, self.spec.normals.input);
         if self.spec.prepare.tileable {
-            maps = material::periodic_component(&maps);
-            maps.mapv_inplace(|v| v.clamp(-1.0, 1.0));
+            for (lo, hi) in [(0, 3), (3, 5), (5, 6), (6, 9)] {
+                let part = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
+                if material::seam_z(&part) >= SEAM_Z_TILES {
+                    let periodic = material::periodic_component(&part).mapv(|v| v.clamp(-1.0, 1.0));
+                    maps.slice_mut(ndarray::s![.., lo..hi, .., ..]).assign(&periodic);
+                }
+            }
             material::renormalize_normals(&mut maps);
         }
         maps
