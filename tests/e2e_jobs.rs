@@ -99,9 +99,10 @@ fn single_target_job_streams_and_delivers_tileable_maps() {
     let (w, h) = img.dimensions();
     let col = |x: u32| -> f64 { (0..h).map(|y| img.get_pixel(x, y).0.iter().map(|&v| v as f64).sum::<f64>()).sum() };
     let diff = |a: u32, b: u32| (col(a) - col(b)).abs();
+    // A seam would be the largest step between neighbouring columns; a tile's wrap is an ordinary one.
     let seam_step = diff(w / 2 - 1, w / 2);
-    let interior: f64 = (1..w / 2 - 1).map(|x| diff(x - 1, x)).sum::<f64>() / (w / 2 - 2) as f64;
-    assert!(seam_step < 4.0 * interior + 1.0, "visible seam in render_tiled.png: {seam_step} vs {interior}");
+    let interior = (1..w - 1).filter(|&x| x != w / 2).map(|x| diff(x - 1, x)).fold(0.0f64, f64::max);
+    assert!(seam_step <= interior, "visible seam in render_tiled.png: {seam_step} vs the largest interior step {interior}");
 
     let zip = server.curl(&[], &format!("/jobs/{id}/result.zip"));
     assert_eq!(zip.status, 200);

@@ -14,7 +14,9 @@ run through the product itself, `material-transfer run`, and scored against the 
   * structure: correlation between input and output of the low-passed albedo luminance and normal
     x and y (Gaussian, sigma = resolution / 32), their mean; 1 = the layout is kept;
   * seam_z: how unusual the wrap-around boundary of the output maps is among all their pixel
-    boundaries (|z| < 3 is an ordinary boundary: the maps tile).
+    boundaries (|z| < 3 is an ordinary boundary: the maps tile);
+  * falloff: centre-to-corner brightness ratio of the photo and of the input and output albedo
+    (a flash's lighting painted into the albedo shows as an output ratio above the input's).
 Writes quality.json, quality.md and a sheet per case and variant: photo | input | colour match |
 output | output tiled 2x2, then the output maps.
 """
@@ -222,6 +224,19 @@ def maps_seam_z(maps: np.ndarray) -> float:
     return max(seam_z(maps[s]) for s in (slice(0, 3), slice(3, 5), slice(5, 6)))
 
 
+def falloff(rgb: np.ndarray) -> float:
+    """Centre-to-corner brightness ratio of a radial fit, log luminance ~ a + b r^2, of an sRGB
+    image [3, H, W] in [0, 1]: about 1 for an evenly lit albedo, well above 1 for a flash photo
+    (bright centre, dark corners) or for maps that have its lighting painted in."""
+    h, w = rgb.shape[1:]
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = (((xx + 0.5) / w - 0.5) ** 2 + ((yy + 0.5) / h - 0.5) ** 2).ravel()
+    lum = np.tensordot([0.2126, 0.7152, 0.0722], np.clip(rgb, 0, 1) ** 2.2, axes=1).ravel()
+    a = np.stack([np.ones_like(r2), r2], 1)
+    b = np.linalg.lstsq(a, np.log(lum + 1e-4), rcond=None)[0][1]
+    return float(np.exp(-b * 0.5))
+
+
 def colour_match(maps: np.ndarray, photos: list[np.ndarray], regions: list[Region]) -> np.ndarray:
     """The baseline: each rule's material region with its albedo's CIELab mean and standard
     deviation moved to those of its photo region."""
@@ -281,7 +296,9 @@ def score_case(case: Path, out: Path, light: str = "point") -> tuple[dict[str, A
     scores = {"resolution": res, "rules": len(regions),
               "texture": {k: texture(v) for k, v in images.items()},
               "structure": structure(inp, output), "structure_colour_match": structure(inp, matched),
-              "seam_z": {"output": maps_seam_z(output), "input": maps_seam_z(inp)}}
+              "seam_z": {"output": maps_seam_z(output), "input": maps_seam_z(inp)},
+              "falloff": {"photo": falloff(photos[0]), "input_albedo": falloff((inp[0:3] + 1) / 2),
+                          "output_albedo": falloff((output[0:3] + 1) / 2)}}
     images["photo"] = photos[0]
     images["maps"] = output
     return scores, images
