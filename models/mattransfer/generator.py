@@ -53,7 +53,7 @@ class GeneratorConfig:
     # MLP: `codebook` codes are stored with their classes, and a sample is a code of its class moved
     # a fraction t ~ U(0, codebook_mix) of the way to another code of the class. An MLP fitted to the
     # codes' distribution left its samples between the codes, where the synthesis renders blends
-    # (fourteenth session); along a segment between two codes of a family it renders one layout.
+    # (models/TRAINING.md); along a segment between two codes of a family it renders one layout.
     # 0: the mapping MLP. Only sampling changes: the synthesis, W+ and the graphs are the same.
     codebook: int = 0
     codebook_mix: float = 0.5
