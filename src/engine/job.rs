@@ -280,12 +280,17 @@ impl<'a> JobRun<'a> {
     /// or more) replaced by its periodic component, so the result tiles even when the input does
     /// not. A map that tiles is left as it is: the periodic component would only add a faint
     /// ramp, which for a normal map can be as strong as its own low frequencies.
+    ///
+    /// Whether a map tiles is judged once, at the job's output resolution, so that every stage
+    /// (64 px and the refinement) treats the same maps the same way.
     fn prepared_maps(&self, res: usize) -> Array4<f32> {
         let mut maps = self.inputs.maps(res, self.spec.normals.input);
         if self.spec.prepare.tileable {
+            let judge_res = self.spec.refine.map_or(self.res, |r| r.resolution as usize);
+            let judged = if judge_res == res { maps.clone() } else { self.inputs.maps(judge_res, self.spec.normals.input) };
             for (lo, hi) in [(0, 3), (3, 5), (5, 6), (6, 9)] {
                 let part = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
-                if material::seam_z(&part) >= SEAM_Z_TILES {
+                if material::seam_z(&judged.slice(ndarray::s![.., lo..hi, .., ..]).to_owned()) >= SEAM_Z_TILES {
                     let periodic = material::periodic_component(&part).mapv(|v| v.clamp(-1.0, 1.0));
                     maps.slice_mut(ndarray::s![.., lo..hi, .., ..]).assign(&periodic);
                 }
