@@ -29,6 +29,7 @@ from PIL import Image
 
 from .generator import Generator
 from .model import SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, Method, StyleInputs
+from .quality import find, read_image
 from .render import Light, render
 from .vgg import VGG
 
@@ -38,15 +39,6 @@ NORMAL_WEIGHT_START = 10.0
 
 
 # -- inputs ---------------------------------------------------------------------------------
-def read_image(path: Path) -> np.ndarray:
-    """Any 8/16-bit PNG, JPEG or BMP as float [H, W, C] in [0, 1]."""
-    from skimage import io  # reads 16-bit RGB(A) PNGs, unlike PIL
-    a = io.imread(str(path))
-    scale = 65535.0 if a.dtype == np.uint16 else 255.0
-    a = a.astype(np.float32) / scale
-    return a[..., None] if a.ndim == 2 else a
-
-
 def to_tensor(a: np.ndarray, res: int, channels: int) -> torch.Tensor:
     """[H, W, C] -> [1, channels, res, res], centre square crop, area resize."""
     h, w = a.shape[:2]
@@ -56,13 +48,6 @@ def to_tensor(a: np.ndarray, res: int, channels: int) -> torch.Tensor:
     t = t[:, :3] if t.shape[1] >= 3 else t.expand(-1, 3, -1, -1)
     t = t[:, :channels] if channels < 3 else t
     return F.interpolate(t, size=(res, res), mode="area")
-
-
-def find(folder: Path, stem: str) -> Path | None:
-    for ext in (".png", ".jpg", ".jpeg", ".bmp"):
-        if (folder / f"{stem}{ext}").exists():
-            return folder / f"{stem}{ext}"
-    return None
 
 
 def load_case(folder: Path, res: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -32,6 +32,22 @@ const STAGE_NOISE_INIT: u64 = 99;
 /// Seam z from which a map counts as not tileable (an ordinary pixel boundary stays below it).
 const SEAM_Z_TILES: f32 = 3.0;
 
+/// Channels of albedo, normal, roughness and specular in a maps tensor.
+const MAP_CHANNELS: [(usize, usize); 4] = [(0, 3), (3, 5), (5, 6), (6, 9)];
+
+/// With `prepare.tileable`: which maps do not tile (seam z of 3 or more). A map that tiles is left
+/// as it is: its periodic component would only add a faint ramp, which for a normal map can be as
+/// strong as its own low frequencies. Judged once, at the job's output resolution, so the 64 px
+/// stage and the refinement treat the same maps the same way.
+fn non_tiling_maps(inputs: &JobInputs, spec: &ResolvedSpec, res: usize) -> [bool; 4] {
+    if !spec.prepare.tileable {
+        return [false; 4];
+    }
+    let judge_res = spec.refine.map_or(res, |r| r.resolution as usize);
+    let maps = inputs.maps(judge_res, spec.normals.input);
+    MAP_CHANNELS.map(|(lo, hi)| material::seam_z(&maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned()) >= SEAM_Z_TILES)
+}
+
 /// The engine behind `JobRunner`: owns its ORT sessions (opened on first use) for the life of
 /// its worker thread.
 pub struct EngineRunner {
@@ -159,6 +175,8 @@ struct JobRun<'a> {
     resume: Option<Resume>,
     /// Summaries of the stages done so far, by stage name.
     summaries: serde_json::Map<String, serde_json::Value>,
+    /// Which maps are made periodic before optimising (`non_tiling_maps`).
+    periodic: [bool; 4],
     started: Instant,
 }
 
@@ -178,7 +196,9 @@ impl<'a> JobRun<'a> {
             None
         };
         let summaries = resume.as_ref().and_then(|r| r.summaries.as_object().cloned()).unwrap_or_default();
+        let periodic = non_tiling_maps(&inputs, &spec, eng.bundle.info.resolution);
         Ok(JobRun {
+            periodic,
             res: eng.bundle.info.resolution,
             light: LightInputs::from_spec(&spec.light),
             eng,
@@ -276,24 +296,15 @@ impl<'a> JobRun<'a> {
     }
 
     // -- inputs as the optimisation sees them ------------------------------------------------
-    /// The input maps at `res`; with `prepare.tileable`, each map that does not tile (seam z of 3
-    /// or more) replaced by its periodic component, so the result tiles even when the input does
-    /// not. A map that tiles is left as it is: the periodic component would only add a faint
-    /// ramp, which for a normal map can be as strong as its own low frequencies.
-    ///
-    /// Whether a map tiles is judged once, at the job's output resolution, so that every stage
-    /// (64 px and the refinement) treats the same maps the same way.
+    /// The input maps at `res`, each map in `self.periodic` replaced by its periodic component
+    /// (see `non_tiling_maps`), so the result tiles even when the input does not.
     fn prepared_maps(&self, res: usize) -> Array4<f32> {
         let mut maps = self.inputs.maps(res, self.spec.normals.input);
-        if self.spec.prepare.tileable {
-            let judge_res = self.spec.refine.map_or(self.res, |r| r.resolution as usize);
-            let judged = if judge_res == res { maps.clone() } else { self.inputs.maps(judge_res, self.spec.normals.input) };
-            for (lo, hi) in [(0, 3), (3, 5), (5, 6), (6, 9)] {
+        if self.periodic.iter().any(|&p| p) {
+            for (&(lo, hi), _) in MAP_CHANNELS.iter().zip(self.periodic).filter(|(_, p)| *p) {
                 let part = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
-                if material::seam_z(&judged.slice(ndarray::s![.., lo..hi, .., ..]).to_owned()) >= SEAM_Z_TILES {
-                    let periodic = material::periodic_component(&part).mapv(|v| v.clamp(-1.0, 1.0));
-                    maps.slice_mut(ndarray::s![.., lo..hi, .., ..]).assign(&periodic);
-                }
+                let periodic = material::periodic_component(&part).mapv(|v| v.clamp(-1.0, 1.0));
+                maps.slice_mut(ndarray::s![.., lo..hi, .., ..]).assign(&periodic);
             }
             material::renormalize_normals(&mut maps);
         }
