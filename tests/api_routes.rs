@@ -110,7 +110,10 @@ async fn results_of_unfinished_or_failed_jobs_are_refused() {
     assert!(message.contains("fails as asked"), "{message}");
     // No server path reaches the client: the file is named by its name.
     assert!(message.contains("(reading target0)"), "{message}");
-    assert!(!message.contains(&app.dir.path().display().to_string()), "{message}");
+    assert!(
+        !message.contains(&app.dir.path().display().to_string()),
+        "{message}"
+    );
     app.get(&format!("/jobs/{id}/result"))
         .await
         .expect_error(409, "conflict", None);
@@ -730,11 +733,21 @@ async fn a_job_whose_failure_cannot_be_stored_still_ends_once_storage_works() {
         {
             break r.json();
         }
-        assert!(std::time::Instant::now() < deadline, "never unready: {}", r.text());
+        assert!(
+            std::time::Instant::now() < deadline,
+            "never unready: {}",
+            r.text()
+        );
         tokio::time::sleep(Duration::from_millis(10)).await;
     };
-    assert!(ready["reason"].as_str().unwrap().starts_with("storage:"), "{ready}");
-    assert_eq!(app.get(&format!("/jobs/{id}")).await.json()["state"], "running");
+    assert!(
+        ready["reason"].as_str().unwrap().starts_with("storage:"),
+        "{ready}"
+    );
+    assert_eq!(
+        app.get(&format!("/jobs/{id}")).await.json()["state"],
+        "running"
+    );
     // New jobs are refused while outcomes cannot be stored.
     app.submit(fixtures::simple_form(FAST))
         .await
@@ -747,10 +760,19 @@ async fn a_job_whose_failure_cannot_be_stored_still_ends_once_storage_works() {
     app.service.store().set_query_only(false).unwrap();
     let job = app.wait_state(&id, "failed").await;
     assert_eq!(job["error"]["code"], "storage_error", "{job}");
-    assert!(job["error"]["message"].as_str().unwrap().contains("fake runner fails"), "{job}");
+    assert!(
+        job["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("fake runner fails"),
+        "{job}"
+    );
     let events = parse_sse(&app.get(&format!("/jobs/{id}/events")).await.text());
     let end = events.last().unwrap();
-    assert_eq!((end.1.as_str(), &end.2["state"]), ("end", &Value::from("failed")));
+    assert_eq!(
+        (end.1.as_str(), &end.2["state"]),
+        ("end", &Value::from("failed"))
+    );
     assert_eq!(app.get("/ready").await.status, StatusCode::OK);
     *app.script.fail.lock().unwrap() = false;
     let next = app.submit_ok(FAST).await;
@@ -767,15 +789,25 @@ async fn a_replaced_data_folder_refuses_new_jobs_and_says_why() {
     let moved = root.with_extension("moved");
     std::fs::rename(&root, &moved).unwrap();
     std::fs::create_dir_all(&root).unwrap();
-    let v = app
-        .submit(fixtures::simple_form(FAST))
-        .await
-        .expect_error(503, "storage_unavailable", None);
+    let v = app.submit(fixtures::simple_form(FAST)).await.expect_error(
+        503,
+        "storage_unavailable",
+        None,
+    );
     assert!(v["message"].as_str().unwrap().contains("restart"), "{v}");
-    assert!(!v["message"].as_str().unwrap().contains(&root.display().to_string()), "{v}");
+    assert!(
+        !v["message"]
+            .as_str()
+            .unwrap()
+            .contains(&root.display().to_string()),
+        "{v}"
+    );
     let ready = app.get("/ready").await;
     assert_eq!(ready.status, StatusCode::SERVICE_UNAVAILABLE);
-    assert!(ready.json()["reason"].as_str().unwrap().contains("since the server started"));
+    assert!(ready.json()["reason"]
+        .as_str()
+        .unwrap()
+        .contains("since the server started"));
     std::fs::remove_dir_all(&root).unwrap();
     std::fs::rename(&moved, &root).unwrap();
 }
@@ -866,8 +898,16 @@ async fn api_keys_keep_each_client_to_its_own_jobs() {
     assert_eq!(alices["jobs"][0]["id"], id.as_str());
     let all = as_key(&app, "ops-key", Method::GET, "/jobs").await.json();
     assert_eq!(all["jobs"].as_array().unwrap().len(), 1);
-    assert_eq!(as_key(&app, "ops-key", Method::GET, &format!("{job}/result")).await.status, StatusCode::OK);
-    assert_eq!(as_key(&app, "alice-key", Method::DELETE, &job).await.status, StatusCode::NO_CONTENT);
+    assert_eq!(
+        as_key(&app, "ops-key", Method::GET, &format!("{job}/result"))
+            .await
+            .status,
+        StatusCode::OK
+    );
+    assert_eq!(
+        as_key(&app, "alice-key", Method::DELETE, &job).await.status,
+        StatusCode::NO_CONTENT
+    );
 }
 
 #[tokio::test]
@@ -887,8 +927,14 @@ async fn foreign_origins_and_hosts_are_refused() {
         }
         r.body(Body::empty()).unwrap()
     };
-    assert_eq!(app.send(get(None, "127.0.0.1:8080")).await.status, StatusCode::OK);
-    assert_eq!(app.send(get(None, "localhost")).await.status, StatusCode::OK);
+    assert_eq!(
+        app.send(get(None, "127.0.0.1:8080")).await.status,
+        StatusCode::OK
+    );
+    assert_eq!(
+        app.send(get(None, "localhost")).await.status,
+        StatusCode::OK
+    );
     // DNS rebinding: a page of evil.example resolved to 127.0.0.1.
     app.send(get(None, "evil.example:8080"))
         .await
@@ -897,12 +943,19 @@ async fn foreign_origins_and_hosts_are_refused() {
         .await
         .expect_error(403, "origin_not_allowed", None);
     // The server's own pages and the allowed origin pass; only the latter gets CORS headers.
-    let same = app.send(get(Some("http://127.0.0.1:8080"), "127.0.0.1:8080")).await;
+    let same = app
+        .send(get(Some("http://127.0.0.1:8080"), "127.0.0.1:8080"))
+        .await;
     assert_eq!(same.status, StatusCode::OK);
     assert!(!same.headers.contains_key("access-control-allow-origin"));
-    let cors = app.send(get(Some("https://app.example"), "localhost:8080")).await;
+    let cors = app
+        .send(get(Some("https://app.example"), "localhost:8080"))
+        .await;
     assert_eq!(cors.status, StatusCode::OK);
-    assert_eq!(cors.headers["access-control-allow-origin"], "https://app.example");
+    assert_eq!(
+        cors.headers["access-control-allow-origin"],
+        "https://app.example"
+    );
     let preflight = app
         .send(
             Request::builder()
@@ -916,16 +969,25 @@ async fn foreign_origins_and_hosts_are_refused() {
         )
         .await;
     assert_eq!(preflight.status, StatusCode::NO_CONTENT);
-    assert!(preflight.headers["access-control-allow-headers"].to_str().unwrap().contains("authorization"));
+    assert!(preflight.headers["access-control-allow-headers"]
+        .to_str()
+        .unwrap()
+        .contains("authorization"));
 }
 
 #[tokio::test]
 async fn echoed_names_are_cut_short() {
     let app = TestApp::new(Options::default());
     let long = "x".repeat(5000);
-    let v = app.get(&format!("/jobs/{long}")).await.expect_error(404, "job_not_found", None);
+    let v = app
+        .get(&format!("/jobs/{long}"))
+        .await
+        .expect_error(404, "job_not_found", None);
     assert!(v["message"].as_str().unwrap().len() < 200, "{v}");
-    let v = app.get(&format!("/{long}")).await.expect_error(404, "route_not_found", None);
+    let v = app
+        .get(&format!("/{long}"))
+        .await
+        .expect_error(404, "route_not_found", None);
     assert!(v["message"].as_str().unwrap().len() < 200, "{v}");
     let v = app
         .submit(fixtures::simple_form(FAST).file(&long, "x.png", &fixtures::png_rgb(4, 4)))

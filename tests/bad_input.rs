@@ -420,7 +420,13 @@ async fn spec_is_one_json_document_and_seeds_stay_below_2_pow_53() {
         .submit(target_form(r#"{"seed":1}{"transfer":{"iterations":-5}}"#))
         .await
         .expect_error(422, "invalid_spec", Some("spec"));
-    assert!(v["message"].as_str().unwrap().contains("after the JSON object"), "{v}");
+    assert!(
+        v["message"]
+            .as_str()
+            .unwrap()
+            .contains("after the JSON object"),
+        "{v}"
+    );
     app.submit(target_form(r#"{"seed": 18446744073709551615}"#))
         .await
         .expect_error(422, "invalid_spec", Some("spec.seed"));
@@ -471,10 +477,23 @@ async fn the_images_of_one_request_share_a_decoding_budget() {
         .file("target", "t.png", &png_rgb(64, 64))
         .file("albedo", "a.png", &png_rgb(64, 64))
         .file("specular", "s.png", &png_rgb(64, 64));
-    let v = app.submit(form).await.expect_error(413, "image_too_large", None);
-    assert!(v["message"].as_str().unwrap().contains("--max-decoded-bytes"), "{v}");
+    let v = app
+        .submit(form)
+        .await
+        .expect_error(413, "image_too_large", None);
+    assert!(
+        v["message"]
+            .as_str()
+            .unwrap()
+            .contains("--max-decoded-bytes"),
+        "{v}"
+    );
     let r = app
-        .submit(Form::new().text("spec", "{}").file("target", "t.png", &png_rgb(64, 64)))
+        .submit(
+            Form::new()
+                .text("spec", "{}")
+                .file("target", "t.png", &png_rgb(64, 64)),
+        )
         .await;
     assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
 }
@@ -487,9 +506,15 @@ async fn unknown_parts_are_refused_before_their_bytes_are_read() {
     let (ct, body) = target_form("{}")
         .file("texture", "x.bin", &vec![1u8; 200_000])
         .unfinished();
-    let v = app
-        .post_body(&ct, body, true)
-        .await
-        .expect_error(422, "unknown_field", Some("texture"));
-    assert!(v["message"].as_str().unwrap().contains("unknown upload field"), "{v}");
+    let v =
+        app.post_body(&ct, body, true)
+            .await
+            .expect_error(422, "unknown_field", Some("texture"));
+    assert!(
+        v["message"]
+            .as_str()
+            .unwrap()
+            .contains("unknown upload field"),
+        "{v}"
+    );
 }

@@ -13,13 +13,18 @@ use common::{tiny_bundle, Server};
 const LONG: Duration = Duration::from_secs(300);
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/material").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/material")
+        .join(name)
 }
 
 fn write_mask(dir: &Path, name: &str, w: u32, h: u32, left: u8, right: u8) -> String {
-    let img = image::GrayImage::from_fn(w, h, |x, _| image::Luma([if x < w / 2 { left } else { right }]));
+    let img = image::GrayImage::from_fn(w, h, |x, _| {
+        image::Luma([if x < w / 2 { left } else { right }])
+    });
     let path = dir.join(name);
-    img.save_with_format(&path, image::ImageFormat::Png).unwrap();
+    img.save_with_format(&path, image::ImageFormat::Png)
+        .unwrap();
     path.display().to_string()
 }
 
@@ -35,7 +40,12 @@ fn submit(server: &Server, fields: &[(&str, String)]) -> String {
     }
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     let r = server.curl(&refs, "/jobs");
-    assert_eq!(r.status, 202, "submit failed: {}", String::from_utf8_lossy(&r.body));
+    assert_eq!(
+        r.status,
+        202,
+        "submit failed: {}",
+        String::from_utf8_lossy(&r.body)
+    );
     let job = r.json();
     let id = job["id"].as_str().unwrap().to_string();
     assert_eq!(r.header("location"), Some(format!("/jobs/{id}").as_str()));
@@ -44,7 +54,10 @@ fn submit(server: &Server, fields: &[(&str, String)]) -> String {
 
 fn wait_terminal(server: &Server, id: &str) -> serde_json::Value {
     server.poll_json(&format!("/jobs/{id}"), LONG, |v| {
-        matches!(v["state"].as_str(), Some("succeeded" | "failed" | "canceled"))
+        matches!(
+            v["state"].as_str(),
+            Some("succeeded" | "failed" | "canceled")
+        )
     })
 }
 
@@ -59,24 +72,41 @@ fn single_target_job_streams_and_delivers_tileable_maps() {
     let server = Server::start(&bundle, &[]);
     let spec = r#"{"projection": {"iterations": 10}, "transfer": {"iterations": 30, "lr": 0.05}, "seed": 9,
                    "preview_every": 10, "outputs": {"formats": ["png8", "png16", "exr"]}}"#;
-    let id = submit(&server, &[
-        ("spec", format!("{spec};type=application/json")),
-        ("albedo", at(fixture("brick_128.png"))),
-        ("target", at(fixture("gravel_128.png"))),
-    ]);
+    let id = submit(
+        &server,
+        &[
+            ("spec", format!("{spec};type=application/json")),
+            ("albedo", at(fixture("brick_128.png"))),
+            ("target", at(fixture("gravel_128.png"))),
+        ],
+    );
     // The event stream ends by itself after the end event.
     let events = server.curl(&["-N"], &format!("/jobs/{id}/events"));
     let text = String::from_utf8_lossy(&events.body).to_string();
-    for kind in ["event: state", "event: progress", "event: preview", "event: end"] {
+    for kind in [
+        "event: state",
+        "event: progress",
+        "event: preview",
+        "event: end",
+    ] {
         assert!(text.contains(kind), "no `{kind}` in the stream:\n{text}");
     }
-    assert!(text.contains("\"phase\":\"transfer\""), "no transfer progress:\n{text}");
+    assert!(
+        text.contains("\"phase\":\"transfer\""),
+        "no transfer progress:\n{text}"
+    );
     let job = wait_terminal(&server, &id);
     assert_eq!(job["state"], "succeeded", "{job}");
 
     let result = server.curl(&[], &format!("/jobs/{id}/result")).json();
     let listed = result.to_string();
-    for f in ["albedo.png", "normal_16.png", "roughness.exr", "render_tiled.png", "report.json"] {
+    for f in [
+        "albedo.png",
+        "normal_16.png",
+        "roughness.exr",
+        "render_tiled.png",
+        "report.json",
+    ] {
         assert!(listed.contains(f), "{f} not listed in {listed}");
     }
     let albedo = server.curl(&[], &format!("/jobs/{id}/files/albedo.png"));
@@ -85,30 +115,51 @@ fn single_target_job_streams_and_delivers_tileable_maps() {
     let normal16 = server.curl(&[], &format!("/jobs/{id}/files/normal_16.png"));
     assert_eq!(png_size(&normal16.body).2, image::ColorType::Rgb16);
     let exr = server.curl(&[], &format!("/jobs/{id}/files/roughness.exr"));
-    assert!(exr.body.starts_with(&[0x76, 0x2f, 0x31, 0x01]), "not an EXR file");
+    assert!(
+        exr.body.starts_with(&[0x76, 0x2f, 0x31, 0x01]),
+        "not an EXR file"
+    );
     let tiled = server.curl(&[], &format!("/jobs/{id}/files/render_tiled.png"));
     assert_eq!(png_size(&tiled.body).0, 64);
 
-    let report = server.curl(&[], &format!("/jobs/{id}/files/report.json")).json();
+    let report = server
+        .curl(&[], &format!("/jobs/{id}/files/report.json"))
+        .json();
     let t = &report["stages"]["transfer"];
-    assert!(t["best_loss"].as_f64().unwrap() < t["first_losses"]["loss"].as_f64().unwrap(), "loss did not go down: {t}");
+    assert!(
+        t["best_loss"].as_f64().unwrap() < t["first_losses"]["loss"].as_f64().unwrap(),
+        "loss did not go down: {t}"
+    );
     let seam = report["seam_ratio"]["maps"].as_f64().unwrap();
     assert!(seam < 1.5, "output maps do not tile: seam ratio {seam}");
     // Seam of the tiled rendering as downloaded, measured here independently.
     let img = image::load_from_memory(&tiled.body).unwrap().to_rgb8();
     let (w, h) = img.dimensions();
-    let col = |x: u32| -> f64 { (0..h).map(|y| img.get_pixel(x, y).0.iter().map(|&v| v as f64).sum::<f64>()).sum() };
+    let col = |x: u32| -> f64 {
+        (0..h)
+            .map(|y| img.get_pixel(x, y).0.iter().map(|&v| v as f64).sum::<f64>())
+            .sum()
+    };
     let diff = |a: u32, b: u32| (col(a) - col(b)).abs();
     // A seam would be the largest step between neighbouring columns; a tile's wrap is an ordinary one.
     let seam_step = diff(w / 2 - 1, w / 2);
-    let interior = (1..w - 1).filter(|&x| x != w / 2).map(|x| diff(x - 1, x)).fold(0.0f64, f64::max);
-    assert!(seam_step <= interior, "visible seam in render_tiled.png: {seam_step} vs the largest interior step {interior}");
+    let interior = (1..w - 1)
+        .filter(|&x| x != w / 2)
+        .map(|x| diff(x - 1, x))
+        .fold(0.0f64, f64::max);
+    assert!(
+        seam_step <= interior,
+        "visible seam in render_tiled.png: {seam_step} vs the largest interior step {interior}"
+    );
 
     let zip = server.curl(&[], &format!("/jobs/{id}/result.zip"));
     assert_eq!(zip.status, 200);
     let archive = zip::ZipArchive::new(std::io::Cursor::new(zip.body)).expect("a zip");
     let names: Vec<&str> = archive.file_names().collect();
-    assert!(names.contains(&"albedo.png") && names.contains(&"report.json"), "{names:?}");
+    assert!(
+        names.contains(&"albedo.png") && names.contains(&"report.json"),
+        "{names:?}"
+    );
 }
 
 #[test]
@@ -119,19 +170,36 @@ fn two_targets_with_label_maps() {
     let spec = r#"{"projection": {"iterations": 5}, "transfer": {"iterations": 15}, "seed": 2,
                    "rules": [{"material_label": 0, "target": 0, "target_label": 255},
                              {"material_label": 255, "target": 1, "target_label": 0}]}"#;
-    let id = submit(&server, &[
-        ("spec", format!("{spec};type=application/json")),
-        ("albedo", at(fixture("brick_128.png"))),
-        ("target0", at(fixture("gravel_128.png"))),
-        ("target1", at(fixture("brick_128.png"))),
-        ("material_mask", format!("@{}", write_mask(&dir, "mat.png", 64, 64, 0, 255))),
-        ("target_mask0", format!("@{}", write_mask(&dir, "t0.png", 128, 128, 255, 0))),
-        ("target_mask1", format!("@{}", write_mask(&dir, "t1.png", 128, 128, 0, 255))),
-    ]);
+    let id = submit(
+        &server,
+        &[
+            ("spec", format!("{spec};type=application/json")),
+            ("albedo", at(fixture("brick_128.png"))),
+            ("target0", at(fixture("gravel_128.png"))),
+            ("target1", at(fixture("brick_128.png"))),
+            (
+                "material_mask",
+                format!("@{}", write_mask(&dir, "mat.png", 64, 64, 0, 255)),
+            ),
+            (
+                "target_mask0",
+                format!("@{}", write_mask(&dir, "t0.png", 128, 128, 255, 0)),
+            ),
+            (
+                "target_mask1",
+                format!("@{}", write_mask(&dir, "t1.png", 128, 128, 0, 255)),
+            ),
+        ],
+    );
     let job = wait_terminal(&server, &id);
     assert_eq!(job["state"], "succeeded", "{job}");
-    let report = server.curl(&[], &format!("/jobs/{id}/files/report.json")).json();
-    assert!(report["stages"]["transfer"]["best_loss"].as_f64().unwrap().is_finite());
+    let report = server
+        .curl(&[], &format!("/jobs/{id}/files/report.json"))
+        .json();
+    assert!(report["stages"]["transfer"]["best_loss"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
     assert_eq!(job["spec"]["rules"].as_array().unwrap().len(), 2);
 }
 
@@ -145,13 +213,23 @@ fn cancel_stops_a_running_job() {
     ]);
     server.poll_json(&format!("/jobs/{id}"), LONG, |v| v["phase"] == "transfer");
     let r = server.curl(&["-X", "POST"], &format!("/jobs/{id}/cancel"));
-    assert!(r.status == 200 || r.status == 202, "cancel: {} {}", r.status, String::from_utf8_lossy(&r.body));
+    assert!(
+        r.status == 200 || r.status == 202,
+        "cancel: {} {}",
+        r.status,
+        String::from_utf8_lossy(&r.body)
+    );
     let job = wait_terminal(&server, &id);
     assert_eq!(job["state"], "canceled");
     assert!(job["progress"]["iteration"].as_u64().unwrap() < 100000);
     // Still readable, and deletable.
     assert_eq!(server.curl(&[], &format!("/jobs/{id}")).status, 200);
-    assert_eq!(server.curl(&["-X", "DELETE"], &format!("/jobs/{id}")).status, 204);
+    assert_eq!(
+        server
+            .curl(&["-X", "DELETE"], &format!("/jobs/{id}"))
+            .status,
+        204
+    );
     assert_eq!(server.curl(&[], &format!("/jobs/{id}")).status, 404);
 }
 
@@ -165,17 +243,28 @@ fn kill_9_mid_job_then_restart_resumes_from_the_checkpoint() {
         ("albedo", at(fixture("brick_128.png"))),
         ("target", at(fixture("gravel_128.png"))),
     ]);
-    server.poll_json(&format!("/jobs/{id}"), LONG, |v| v["phase"] == "transfer" && v["progress"]["iteration"].as_u64() >= Some(25));
+    server.poll_json(&format!("/jobs/{id}"), LONG, |v| {
+        v["phase"] == "transfer" && v["progress"]["iteration"].as_u64() >= Some(25)
+    });
     server.kill9();
     let checkpoint = data.path().join("jobs").join(&id).join("checkpoint.bin");
-    assert!(checkpoint.exists(), "no checkpoint at {}", checkpoint.display());
+    assert!(
+        checkpoint.exists(),
+        "no checkpoint at {}",
+        checkpoint.display()
+    );
 
     let server = Server::start_in(&bundle, data.path(), &[]);
     let job = wait_terminal(&server, &id);
     assert_eq!(job["state"], "succeeded", "{job}\n{}", server.log());
-    let report = server.curl(&[], &format!("/jobs/{id}/files/report.json")).json();
+    let report = server
+        .curl(&[], &format!("/jobs/{id}/files/report.json"))
+        .json();
     let t = &report["stages"]["transfer"];
     // Resumed, not restarted: this run did fewer than all 400 iterations.
     let this_run = t["iterations_this_run"].as_u64().unwrap();
-    assert!(this_run < 400 && t["iterations"].as_u64() == Some(400), "{t}");
+    assert!(
+        this_run < 400 && t["iterations"].as_u64() == Some(400),
+        "{t}"
+    );
 }

@@ -34,9 +34,15 @@ fn job_dir(root: &Path, masks: bool) -> PathBuf {
     std::fs::copy(fx.join("gravel_128.png"), input.join("target0")).unwrap();
     if masks {
         let half = |w: u32, h: u32, left: u8, right: u8| {
-            let img = image::GrayImage::from_fn(w, h, |x, _| image::Luma([if x < w / 2 { left } else { right }]));
+            let img = image::GrayImage::from_fn(w, h, |x, _| {
+                image::Luma([if x < w / 2 { left } else { right }])
+            });
             let mut bytes = Vec::new();
-            img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png).unwrap();
+            img.write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Png,
+            )
+            .unwrap();
             bytes
         };
         std::fs::write(input.join("material_mask"), half(64, 64, 0, 255)).unwrap();
@@ -57,7 +63,9 @@ impl JobControl for Recorder {
     fn is_canceled(&self) -> bool {
         if let Some((phase, it)) = self.cancel_after {
             let p = self.progress.lock().unwrap();
-            if p.last().is_some_and(|l| l.phase == phase && l.iteration >= it) {
+            if p.last()
+                .is_some_and(|l| l.phase == phase && l.iteration >= it)
+            {
                 self.canceled.store(1, Ordering::SeqCst);
                 return true;
             }
@@ -75,7 +83,10 @@ impl JobControl for Recorder {
 fn context(bundle: &Bundle, root: &Path, spec_json: &str, masks: bool) -> JobContext {
     let defaults = Defaults::from_manifest(&bundle.manifest).unwrap();
     let parsed = spec::parse(spec_json.as_bytes()).unwrap();
-    let mut summary = InputSummary { num_targets: 1, ..Default::default() };
+    let mut summary = InputSummary {
+        num_targets: 1,
+        ..Default::default()
+    };
     if masks {
         summary.material_labels = Some(BTreeSet::from([0, 255]));
         summary.target_labels.insert(0, BTreeSet::from([0, 255]));
@@ -84,11 +95,18 @@ fn context(bundle: &Bundle, root: &Path, spec_json: &str, masks: bool) -> JobCon
     let input_dir = job_dir(root, masks);
     let output_dir = root.join("outputs");
     std::fs::create_dir_all(&output_dir).unwrap();
-    JobContext { id: "test".into(), spec, input_dir, output_dir, checkpoint_path: root.join("checkpoint.bin") }
+    JobContext {
+        id: "test".into(),
+        spec,
+        input_dir,
+        output_dir,
+        checkpoint_path: root.join("checkpoint.bin"),
+    }
 }
 
 fn run(bundle: &Arc<Bundle>, ctx: &JobContext, ctl: &Recorder) -> RunOutcome {
-    let factory = runner_factory(bundle.clone(), SessionTuning::new(1), Default::default()).unwrap();
+    let factory =
+        runner_factory(bundle.clone(), SessionTuning::new(1), Default::default()).unwrap();
     let mut runner = factory().unwrap();
     runner.run(ctx, ctl).unwrap()
 }
@@ -102,9 +120,19 @@ fn single_target_job_lowers_the_loss_and_tiles() {
     let tmp = tempfile::tempdir().unwrap();
     let ctx = context(&bundle, tmp.path(), SPEC, false);
     let ctl = Recorder::default();
-    let RunOutcome::Completed { files, summary } = run(&bundle, &ctx, &ctl) else { panic!("job did not complete") };
+    let RunOutcome::Completed { files, summary } = run(&bundle, &ctx, &ctl) else {
+        panic!("job did not complete")
+    };
     let names: BTreeSet<String> = files.iter().map(|f| f.name.clone()).collect();
-    for n in ["albedo.png", "normal_16.png", "roughness.exr", "specular.png", "render_output.png", "render_tiled.png", "report.json"] {
+    for n in [
+        "albedo.png",
+        "normal_16.png",
+        "roughness.exr",
+        "specular.png",
+        "render_output.png",
+        "render_tiled.png",
+        "report.json",
+    ] {
         assert!(names.contains(n), "{n} missing from {names:?}");
         assert!(ctx.output_dir.join(n).is_file(), "{n} not written");
     }
@@ -112,7 +140,10 @@ fn single_target_job_lowers_the_loss_and_tiles() {
     let t = &summary["stages"]["transfer"];
     let first = t["first_losses"]["loss"].as_f64().unwrap();
     let best = t["best_loss"].as_f64().unwrap();
-    assert!(best < first, "transfer loss did not go down: {first} -> {best}");
+    assert!(
+        best < first,
+        "transfer loss did not go down: {first} -> {best}"
+    );
     let p = &summary["stages"]["projection"];
     assert!(p["best_loss"].as_f64().unwrap() < p["first_losses"]["loss"].as_f64().unwrap());
     let seam = summary["seam_ratio"]["maps"].as_f64().unwrap();
@@ -121,7 +152,10 @@ fn single_target_job_lowers_the_loss_and_tiles() {
     assert_eq!((img.width(), img.height()), (32, 32));
     let tiled = image::open(ctx.output_dir.join("render_tiled.png")).unwrap();
     assert_eq!(tiled.width(), 64);
-    assert!(!ctx.checkpoint_path.exists(), "checkpoint left behind after success");
+    assert!(
+        !ctx.checkpoint_path.exists(),
+        "checkpoint left behind after success"
+    );
 }
 
 #[test]
@@ -129,20 +163,37 @@ fn same_seed_same_result_and_resume_reproduces_it() {
     let Some(bundle) = tiny() else { return };
     let a = tempfile::tempdir().unwrap();
     let ctx_a = context(&bundle, a.path(), SPEC, false);
-    assert!(matches!(run(&bundle, &ctx_a, &Recorder::default()), RunOutcome::Completed { .. }));
+    assert!(matches!(
+        run(&bundle, &ctx_a, &Recorder::default()),
+        RunOutcome::Completed { .. }
+    ));
 
     // Stopped in the middle of the transfer (after its checkpoint at 10), then resumed.
     let b = tempfile::tempdir().unwrap();
     let ctx_b = context(&bundle, b.path(), SPEC, false);
-    let stop = Recorder { cancel_after: Some((Phase::Transfer, 13)), ..Default::default() };
+    let stop = Recorder {
+        cancel_after: Some((Phase::Transfer, 13)),
+        ..Default::default()
+    };
     assert!(matches!(run(&bundle, &ctx_b, &stop), RunOutcome::Canceled));
     assert!(ctx_b.checkpoint_path.exists());
     let resumed = Recorder::default();
-    assert!(matches!(run(&bundle, &ctx_b, &resumed), RunOutcome::Completed { .. }));
+    assert!(matches!(
+        run(&bundle, &ctx_b, &resumed),
+        RunOutcome::Completed { .. }
+    ));
     let first = resumed.progress.lock().unwrap()[0].clone();
-    assert_eq!((first.phase, first.iteration), (Phase::Transfer, 14), "did not resume from the checkpoint");
+    assert_eq!(
+        (first.phase, first.iteration),
+        (Phase::Transfer, 14),
+        "did not resume from the checkpoint"
+    );
     for f in ["albedo.png", "normal_16.png", "roughness.exr"] {
-        assert_eq!(std::fs::read(ctx_a.output_dir.join(f)).unwrap(), std::fs::read(ctx_b.output_dir.join(f)).unwrap(), "{f} differs");
+        assert_eq!(
+            std::fs::read(ctx_a.output_dir.join(f)).unwrap(),
+            std::fs::read(ctx_b.output_dir.join(f)).unwrap(),
+            "{f} differs"
+        );
     }
 }
 
@@ -153,16 +204,27 @@ fn rules_with_label_maps_and_pixel_prior_with_refinement() {
     let spec = r#"{"transfer": {"iterations": 10}, "projection": {"iterations": 5}, "loss": "cramer",
                    "labels": {"0": [0, 255], "255": [0, 0]}, "num_targets": 1, "seed": 5}"#;
     let ctx = context(&bundle, tmp.path(), spec, true);
-    let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else { panic!() };
-    assert!(summary["stages"]["transfer"]["best_loss"].as_f64().unwrap().is_finite());
+    let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else {
+        panic!()
+    };
+    assert!(summary["stages"]["transfer"]["best_loss"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
 
     let tmp = tempfile::tempdir().unwrap();
     // The per-pixel graphs see the maps from a new origin each step; the rule regions follow it.
     let spec = r#"{"prior": "pixel", "transfer": {"iterations": 10}, "refine": {"iterations": 5}, "seed": 5,
                    "labels": {"0": [0, 255], "255": [0, 0]}, "num_targets": 1}"#;
     let ctx = context(&bundle, tmp.path(), spec, true);
-    let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else { panic!() };
-    assert_eq!(summary["resolution"].as_u64(), Some(64), "refinement did not reach its resolution");
+    let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else {
+        panic!()
+    };
+    assert_eq!(
+        summary["resolution"].as_u64(),
+        Some(64),
+        "refinement did not reach its resolution"
+    );
     assert!(summary["stages"].get("projection").is_none());
     let seam = summary["seam_ratio"]["maps"].as_f64().unwrap();
     assert!(seam < 1.5, "per-pixel output has a seam: {seam}");
@@ -175,12 +237,23 @@ fn devices_parse_and_a_cpu_build_refuses_cuda_plainly() {
     use material_transfer::runtime::{Device, GraphSession};
     assert_eq!("cpu".parse::<Device>(), Ok(Device::Cpu));
     assert_eq!("cuda".parse::<Device>(), Ok(Device::Cuda { device_id: 0 }));
-    assert_eq!("cuda:1".parse::<Device>(), Ok(Device::Cuda { device_id: 1 }));
-    assert!("gpu".parse::<Device>().unwrap_err().contains("cpu, cuda or cuda:N"));
+    assert_eq!(
+        "cuda:1".parse::<Device>(),
+        Ok(Device::Cuda { device_id: 1 })
+    );
+    assert!("gpu"
+        .parse::<Device>()
+        .unwrap_err()
+        .contains("cpu, cuda or cuda:N"));
     let Some(bundle) = tiny() else { return };
     material_transfer::runtime::ort_env::init().unwrap();
-    let tuning = SessionTuning { device: Device::Cuda { device_id: 0 }, ..SessionTuning::new(1) };
-    let err = GraphSession::open_tuned(&bundle, "generator", &tuning).err().expect("no GPU here");
+    let tuning = SessionTuning {
+        device: Device::Cuda { device_id: 0 },
+        ..SessionTuning::new(1)
+    };
+    let err = GraphSession::open_tuned(&bundle, "generator", &tuning)
+        .err()
+        .expect("no GPU here");
     if cfg!(feature = "cuda") {
         assert!(format!("{err:#}").contains("CUDA"), "{err:#}");
     } else {
@@ -206,8 +279,10 @@ fn prepared_inputs_tile_and_start_from_the_photos_colours() {
     let Some(bundle) = tiny() else { return };
     // No optimisation at all: the result is the prepared start of the per-pixel prior.
     let spec = |prepare: bool| {
-        format!(r#"{{"prior": "pixel", "transfer": {{"iterations": 0}}, "refine": null, "seed": 2,
-                    "prepare": {{"tileable": {prepare}, "even_lighting": {prepare}, "match_colour": {prepare}}}}}"#)
+        format!(
+            r#"{{"prior": "pixel", "transfer": {{"iterations": 0}}, "refine": null, "seed": 2,
+                    "prepare": {{"tileable": {prepare}, "even_lighting": {prepare}, "match_colour": {prepare}}}}}"#
+        )
     };
     let (on, off) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let ctx_on = context(&bundle, on.path(), &spec(true), false);
@@ -218,16 +293,35 @@ fn prepared_inputs_tile_and_start_from_the_photos_colours() {
         image::Rgb([(v + 40.0) as u8, (v * 0.4) as u8, (v * 0.3) as u8])
     });
     for ctx in [&ctx_on, &ctx_off] {
-        ramp.save_with_format(ctx.input_dir.join("albedo"), image::ImageFormat::Png).unwrap();
+        ramp.save_with_format(ctx.input_dir.join("albedo"), image::ImageFormat::Png)
+            .unwrap();
     }
-    let RunOutcome::Completed { summary: s_on, .. } = run(&bundle, &ctx_on, &Recorder::default()) else { panic!() };
-    let RunOutcome::Completed { summary: s_off, .. } = run(&bundle, &ctx_off, &Recorder::default()) else { panic!() };
+    let RunOutcome::Completed { summary: s_on, .. } = run(&bundle, &ctx_on, &Recorder::default())
+    else {
+        panic!()
+    };
+    let RunOutcome::Completed { summary: s_off, .. } = run(&bundle, &ctx_off, &Recorder::default())
+    else {
+        panic!()
+    };
     // The ramp jumps back at the wrap; its periodic component does not.
-    let (z_on, z_off) = (s_on["seam_z"]["maps"].as_f64().unwrap(), s_off["seam_z"]["maps"].as_f64().unwrap());
-    assert!(z_off > 3.0 && z_on < 3.0, "seam z without / with prepare.tileable: {z_off} / {z_on}");
+    let (z_on, z_off) = (
+        s_on["seam_z"]["maps"].as_f64().unwrap(),
+        s_off["seam_z"]["maps"].as_f64().unwrap(),
+    );
+    assert!(
+        z_off > 3.0 && z_on < 3.0,
+        "seam z without / with prepare.tileable: {z_off} / {z_on}"
+    );
     // The albedo moved towards the photo's colours (gravel: grey; the input: red).
     let photo = mean_rgb(&repo().join("tests/fixtures/material/gravel_128.png"));
     let dist = |m: [f64; 3]| m.iter().zip(photo).map(|(a, b)| (a - b).abs()).sum::<f64>();
-    let (d_on, d_off) = (dist(mean_rgb(&ctx_on.output_dir.join("albedo.png"))), dist(mean_rgb(&ctx_off.output_dir.join("albedo.png"))));
-    assert!(d_on < 0.5 * d_off, "albedo mean distance to the photo with / without match_colour: {d_on} / {d_off}");
+    let (d_on, d_off) = (
+        dist(mean_rgb(&ctx_on.output_dir.join("albedo.png"))),
+        dist(mean_rgb(&ctx_off.output_dir.join("albedo.png"))),
+    );
+    assert!(
+        d_on < 0.5 * d_off,
+        "albedo mean distance to the photo with / without match_colour: {d_on} / {d_off}"
+    );
 }

@@ -10,9 +10,9 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use tokio_util::io::ReaderStream;
 
-use super::resource::{ResultFileView, ResultResource};
 use super::access::Caller;
 use super::jobs::load;
+use super::resource::{ResultFileView, ResultResource};
 use super::{ApiError, ApiPath, AppState};
 use crate::jobs::{JobRecord, JobState};
 
@@ -195,8 +195,15 @@ fn zip_time(path: &FsPath) -> zip::DateTime {
         .and_then(|m| m.modified())
         .map(time::OffsetDateTime::from)
         .unwrap_or_else(|_| time::OffsetDateTime::now_utc());
-    zip::DateTime::from_date_and_time(t.year() as u16, t.month() as u8, t.day(), t.hour(), t.minute(), t.second())
-        .unwrap_or_default()
+    zip::DateTime::from_date_and_time(
+        t.year() as u16,
+        t.month() as u8,
+        t.day(),
+        t.hour(),
+        t.minute(),
+        t.second(),
+    )
+    .unwrap_or_default()
 }
 
 fn collect_files(root: &FsPath, dir: &FsPath, out: &mut Vec<String>) -> std::io::Result<()> {
@@ -225,7 +232,11 @@ mod tests {
         let mut z = zip::ZipArchive::new(std::fs::File::open(&target).unwrap()).unwrap();
         let entry = z.by_name("report.json").unwrap();
         let year = time::OffsetDateTime::now_utc().year() as u16;
-        assert!(entry.last_modified().unwrap().year() + 1 >= year, "{:?}", entry.last_modified());
+        assert!(
+            entry.last_modified().unwrap().year() + 1 >= year,
+            "{:?}",
+            entry.last_modified()
+        );
     }
 
     #[test]

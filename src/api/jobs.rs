@@ -62,7 +62,12 @@ pub(super) async fn submit(
         ))
     })?;
     let (spec, uploads) = collect(multipart, limit).await?;
-    let _permit = app.inner.decoding.acquire().await.map_err(|_| ApiError::ShuttingDown)?;
+    let _permit = app
+        .inner
+        .decoding
+        .acquire()
+        .await
+        .map_err(|_| ApiError::ShuttingDown)?;
     let worker_app = app.clone();
     let rec = blocking(move || {
         let inner = &worker_app.inner;

@@ -39,7 +39,6 @@ pub struct Limits {
     pub max_decoded_bytes: u64,
 }
 
-
 /// Submissions validated concurrently (see `Inner::decoding`).
 const DECODE_CONCURRENCY: usize = 2;
 

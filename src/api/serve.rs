@@ -33,10 +33,18 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             Some(path) => Some(ApiKeys::load(path)?),
             None => None,
         },
-        allowed_origins: args.allowed_origins.iter().map(|o| o.trim().to_string()).collect(),
+        allowed_origins: args
+            .allowed_origins
+            .iter()
+            .map(|o| o.trim().to_string())
+            .collect(),
         allowed_hosts: args.allowed_hosts(),
     };
-    let factory = match crate::engine::runner_factory(Arc::new(bundle), args.engine.tuning(args.workers), decode) {
+    let factory = match crate::engine::runner_factory(
+        Arc::new(bundle),
+        args.engine.tuning(args.workers),
+        decode,
+    ) {
         Ok(f) => f,
         Err(e) => {
             tracing::error!("the engine cannot run jobs: {e:#}");

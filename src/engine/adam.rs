@@ -23,12 +23,23 @@ pub struct Adam {
 
 impl Adam {
     pub fn new(n: usize, lr: f32, beta1: f32, beta2: f32) -> Adam {
-        Adam { lr, beta1, beta2, eps: 1e-8, step: 0, m: vec![0.0; n], v: vec![0.0; n] }
+        Adam {
+            lr,
+            beta1,
+            beta2,
+            eps: 1e-8,
+            step: 0,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+        }
     }
 
     /// Adam whose second moment is the mean square of the whole gradient (`v` has one element).
     pub fn shared(n: usize, lr: f32, beta1: f32, beta2: f32) -> Adam {
-        Adam { v: vec![0.0; 1], ..Adam::new(n, lr, beta1, beta2) }
+        Adam {
+            v: vec![0.0; 1],
+            ..Adam::new(n, lr, beta1, beta2)
+        }
     }
 
     pub fn is_shared(&self) -> bool {
@@ -46,7 +57,8 @@ impl Adam {
         let step_size = self.lr / bc1;
         let bc2_sqrt = bc2.sqrt();
         if self.is_shared() {
-            let mean_sq = grad.iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>() / grad.len().max(1) as f64;
+            let mean_sq = grad.iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>()
+                / grad.len().max(1) as f64;
             self.v[0] = self.beta2 * self.v[0] + (1.0 - self.beta2) * mean_sq as f32;
             let denom = self.v[0].sqrt() / bc2_sqrt + self.eps;
             for i in 0..params.len() {
@@ -91,10 +103,16 @@ mod tests {
         for (xi, gi) in x.iter().zip(g) {
             assert!((xi + 0.1 * gi / rms).abs() < 1e-5, "{x:?}");
         }
-        assert!(x[1].abs() < 1e-3, "a weak gradient barely moves its element: {x:?}");
+        assert!(
+            x[1].abs() < 1e-3,
+            "a weak gradient barely moves its element: {x:?}"
+        );
         let mut per_element = vec![0.0f32; 4];
         Adam::new(4, 0.1, 0.9, 0.999).update(&mut per_element, &g);
-        assert!((per_element[1] + 0.1).abs() < 1e-5, "per-element Adam moves it by lr");
+        assert!(
+            (per_element[1] + 0.1).abs() < 1e-5,
+            "per-element Adam moves it by lr"
+        );
     }
 
     #[test]

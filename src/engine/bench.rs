@@ -97,8 +97,14 @@ const STAGE_TRANSFER: u64 = 2;
 fn light_preset(bundle: &Bundle, name: &str) -> anyhow::Result<LightInputs> {
     let p = &bundle.manifest["defaults"]["light_presets"][name];
     let v3 = |k: &str| -> anyhow::Result<[f32; 3]> {
-        let a = p[k].as_array().with_context(|| format!("light preset {name}.{k}"))?;
-        Ok([a[0].as_f64().unwrap_or(0.0) as f32, a[1].as_f64().unwrap_or(0.0) as f32, a[2].as_f64().unwrap_or(0.0) as f32])
+        let a = p[k]
+            .as_array()
+            .with_context(|| format!("light preset {name}.{k}"))?;
+        Ok([
+            a[0].as_f64().unwrap_or(0.0) as f32,
+            a[1].as_f64().unwrap_or(0.0) as f32,
+            a[2].as_f64().unwrap_or(0.0) as f32,
+        ])
     };
     Ok(LightInputs {
         pos: v3("position")?,
@@ -113,7 +119,11 @@ fn light_preset(bundle: &Bundle, name: &str) -> anyhow::Result<LightInputs> {
 pub fn initial_latent(bundle: &Bundle, seed: u64) -> anyhow::Result<Variables> {
     let lat = &bundle.info.latent;
     let dims = |s: &[i64]| s.iter().map(|&d| d as usize).collect::<Vec<_>>();
-    let mut parts = vec![(lat.w_plus.name.clone(), dims(&lat.w_plus.shape), bundle.latent_init()?)];
+    let mut parts = vec![(
+        lat.w_plus.name.clone(),
+        dims(&lat.w_plus.shape),
+        bundle.latent_init()?,
+    )];
     let mut rng = sampling::rng(seed, 99, 0);
     for n in &lat.noise {
         let shape = dims(&n.shape);
@@ -137,41 +147,72 @@ fn perturbed_latent(bundle: &Bundle, seed: u64) -> anyhow::Result<Variables> {
 }
 
 impl StepBench {
-    pub fn new(bundle: Arc<Bundle>, kind: StepKind, tuning: &SessionTuning, seed: u64) -> anyhow::Result<StepBench> {
+    pub fn new(
+        bundle: Arc<Bundle>,
+        kind: StepKind,
+        tuning: &SessionTuning,
+        seed: u64,
+    ) -> anyhow::Result<StepBench> {
         crate::runtime::ort_env::init()?;
         let res = bundle.info.resolution;
         let light = light_preset(&bundle, "point")?;
-        let gen_tuning = SessionTuning { profile: None, ..tuning.clone() };
+        let gen_tuning = SessionTuning {
+            profile: None,
+            ..tuning.clone()
+        };
         // Input maps (the material) and a target rendering, from the generator at other seeds.
         let mut generator = GraphSession::open_tuned(&bundle, "generator", &gen_tuning)
             .or_else(|_| anyhow::bail!("the bundle has no generator graph"));
         let (input_maps, target_img) = match generator.as_mut() {
             Ok(g) => {
-                let m = to4(g.run(&perturbed_latent(&bundle, seed + 1000)?.inputs()?)?.take("maps")?)?;
-                let t = to4(g.run(&perturbed_latent(&bundle, seed + 2000)?.inputs()?)?.take("maps")?)?;
+                let m = to4(g
+                    .run(&perturbed_latent(&bundle, seed + 1000)?.inputs()?)?
+                    .take("maps")?)?;
+                let t = to4(g
+                    .run(&perturbed_latent(&bundle, seed + 2000)?.inputs()?)?
+                    .take("maps")?)?;
                 (m, Some(t))
             }
-            Err(_) => (Self::pseudo_maps(res, seed + 1000), Some(Self::pseudo_maps(res, seed + 2000))),
+            Err(_) => (
+                Self::pseudo_maps(res, seed + 1000),
+                Some(Self::pseudo_maps(res, seed + 2000)),
+            ),
         };
         let d = bundle.manifest["defaults"].clone();
         let (transfer, projection, lr, betas) = match kind {
             StepKind::Transfer => {
-                let content = Self::forward(&bundle, &gen_tuning, &format!("content_features_{res}"), &[("maps", view4(&input_maps))])
-                    .and_then(|mut o| o.take("content"))
-                    .or_else(|_| Self::zeros_like_input(&bundle, kind.graph(), "content_target"))?;
+                let content = Self::forward(
+                    &bundle,
+                    &gen_tuning,
+                    &format!("content_features_{res}"),
+                    &[("maps", view4(&input_maps))],
+                )
+                .and_then(|mut o| o.take("content"))
+                .or_else(|_| Self::zeros_like_input(&bundle, kind.graph(), "content_target"))?;
                 let slots = bundle.info.style_slots.clone();
                 let target_feats: Vec<SlotFeatures> = match target_img.as_ref().map(|t| {
                     let mut inputs = vec![("maps", view4(t))];
                     inputs.extend(light.inputs());
                     Self::forward(&bundle, &gen_tuning, &format!("render_{res}"), &inputs)
                         .and_then(|mut o| to4(o.take("image")?))
-                        .and_then(|img| Self::forward(&bundle, &gen_tuning, &format!("style_features_{res}"), &[("image", view4(&img))]))
+                        .and_then(|img| {
+                            Self::forward(
+                                &bundle,
+                                &gen_tuning,
+                                &format!("style_features_{res}"),
+                                &[("image", view4(&img))],
+                            )
+                        })
                 }) {
                     Some(Ok(mut out)) => slots
                         .iter()
                         .map(|s| {
                             let a = out.take(&format!("style_{}", s.index))?;
-                            Ok(SlotFeatures { channels: s.channels, positions: s.height * s.width, data: a.into_raw_vec_and_offset().0 })
+                            Ok(SlotFeatures {
+                                channels: s.channels,
+                                positions: s.height * s.width,
+                                data: a.into_raw_vec_and_offset().0,
+                            })
                         })
                         .collect::<anyhow::Result<_>>()?,
                     // A bench bundle without the forward graphs: ReLU-like random features.
@@ -180,8 +221,16 @@ impl StepBench {
                         .enumerate()
                         .map(|(k, s)| {
                             let mut rng = sampling::rng(seed, 500 + k as u64, 0);
-                            let data = sampling::normal_vec(&mut rng, s.channels * s.height * s.width).into_iter().map(f32::abs).collect();
-                            SlotFeatures { channels: s.channels, positions: s.height * s.width, data }
+                            let data =
+                                sampling::normal_vec(&mut rng, s.channels * s.height * s.width)
+                                    .into_iter()
+                                    .map(f32::abs)
+                                    .collect();
+                            SlotFeatures {
+                                channels: s.channels,
+                                positions: s.height * s.width,
+                                data,
+                            }
                         })
                         .collect(),
                 };
@@ -196,8 +245,19 @@ impl StepBench {
                         .collect(),
                 }];
                 let w = &d["weights"];
-                let layer_w: Vec<f32> = w["style_layers"].as_array().context("style_layers")?.iter().map(|v| v.as_f64().unwrap_or(0.0) as f32).collect();
-                let style = StyleProblem { slots, targets: vec![target_feats], rules, graph_rules: 1, sort_targets: true };
+                let layer_w: Vec<f32> = w["style_layers"]
+                    .as_array()
+                    .context("style_layers")?
+                    .iter()
+                    .map(|v| v.as_f64().unwrap_or(0.0) as f32)
+                    .collect();
+                let style = StyleProblem {
+                    slots,
+                    targets: vec![target_feats],
+                    rules,
+                    graph_rules: 1,
+                    sort_targets: true,
+                };
                 let t = &d["transfer"];
                 let side = TransferSide {
                     content,
@@ -207,8 +267,21 @@ impl StepBench {
                     layer_w,
                     prefetched: None,
                 };
-                let betas = t["betas"].as_array().map(|b| [b[0].as_f64().unwrap_or(0.9) as f32, b[1].as_f64().unwrap_or(0.999) as f32]).unwrap_or([0.9, 0.999]);
-                (Some(side), None, t["lr"].as_f64().unwrap_or(0.02) as f32, betas)
+                let betas = t["betas"]
+                    .as_array()
+                    .map(|b| {
+                        [
+                            b[0].as_f64().unwrap_or(0.9) as f32,
+                            b[1].as_f64().unwrap_or(0.999) as f32,
+                        ]
+                    })
+                    .unwrap_or([0.9, 0.999]);
+                (
+                    Some(side),
+                    None,
+                    t["lr"].as_f64().unwrap_or(0.02) as f32,
+                    betas,
+                )
             }
             StepKind::Projection => {
                 let p = &d["projection"];
@@ -218,59 +291,118 @@ impl StepBench {
                 let lat_names: Vec<&str> = std::iter::once(bundle.info.latent.w_plus.name.as_str())
                     .chain(bundle.info.latent.noise.iter().map(|n| n.name.as_str()))
                     .collect();
-                let fixed = ["target_maps", "light_pos", "camera_pos", "light_power", "plane_size", "light_kind", "map_weights", "vgg_weight", "render_weight"];
-                let target_names: Vec<String> =
-                    info.inputs.iter().map(|i| i.name.clone()).filter(|n| !lat_names.contains(&n.as_str()) && !fixed.contains(&n.as_str())).collect();
-                let targets = match Self::forward(&bundle, &gen_tuning, "projection_features", &inputs) {
-                    Ok(t) => t,
-                    Err(_) => {
-                        let mut m = std::collections::HashMap::new();
-                        for n in &target_names {
-                            m.insert(n.clone(), Self::zeros_like_input(&bundle, "projection", n)?);
+                let fixed = [
+                    "target_maps",
+                    "light_pos",
+                    "camera_pos",
+                    "light_power",
+                    "plane_size",
+                    "light_kind",
+                    "map_weights",
+                    "vgg_weight",
+                    "render_weight",
+                ];
+                let target_names: Vec<String> = info
+                    .inputs
+                    .iter()
+                    .map(|i| i.name.clone())
+                    .filter(|n| !lat_names.contains(&n.as_str()) && !fixed.contains(&n.as_str()))
+                    .collect();
+                let targets =
+                    match Self::forward(&bundle, &gen_tuning, "projection_features", &inputs) {
+                        Ok(t) => t,
+                        Err(_) => {
+                            let mut m = std::collections::HashMap::new();
+                            for n in &target_names {
+                                m.insert(
+                                    n.clone(),
+                                    Self::zeros_like_input(&bundle, "projection", n)?,
+                                );
+                            }
+                            Outputs(m)
                         }
-                        Outputs(m)
-                    }
-                };
+                    };
                 let side = ProjectionSide {
                     target_maps: input_maps.clone(),
                     targets,
                     target_names,
                     vgg_w: [p["vgg_weight"].as_f64().unwrap_or(1e-3) as f32],
                     render_w: [p["render_weight"].as_f64().unwrap_or(1.0) as f32],
-                    map_w: [1.0, p["normal_weight_start"].as_f64().unwrap_or(10.0) as f32, 1.0, 1.0],
+                    map_w: [
+                        1.0,
+                        p["normal_weight_start"].as_f64().unwrap_or(10.0) as f32,
+                        1.0,
+                        1.0,
+                    ],
                 };
-                (None, Some(side), p["lr"].as_f64().unwrap_or(0.08) as f32, [0.9, 0.999])
+                (
+                    None,
+                    Some(side),
+                    p["lr"].as_f64().unwrap_or(0.08) as f32,
+                    [0.9, 0.999],
+                )
             }
         };
         let session = GraphSession::open_tuned(&bundle, kind.graph(), tuning)?;
         let vars = initial_latent(&bundle, seed)?;
         let adam = Adam::new(vars.data.len(), lr, betas[0], betas[1]);
-        Ok(StepBench { kind, session, vars, adam, light, transfer, projection, seed, iteration: 0, pipeline: false })
+        Ok(StepBench {
+            kind,
+            session,
+            vars,
+            adam,
+            light,
+            transfer,
+            projection,
+            seed,
+            iteration: 0,
+            pipeline: false,
+        })
     }
 
-    fn forward(bundle: &Bundle, tuning: &SessionTuning, name: &str, inputs: &[(&str, Input<'_>)]) -> anyhow::Result<Outputs> {
+    fn forward(
+        bundle: &Bundle,
+        tuning: &SessionTuning,
+        name: &str,
+        inputs: &[(&str, Input<'_>)],
+    ) -> anyhow::Result<Outputs> {
         bundle.graph(name)?;
         GraphSession::open_tuned(bundle, name, tuning)?.run(inputs)
     }
 
     fn zeros_like_input(bundle: &Bundle, graph: &str, input: &str) -> anyhow::Result<ArrayD<f32>> {
         let g = bundle.graph(graph)?;
-        let t = g.inputs.iter().find(|i| i.name == input).with_context(|| format!("{graph} has no input {input}"))?;
+        let t = g
+            .inputs
+            .iter()
+            .find(|i| i.name == input)
+            .with_context(|| format!("{graph} has no input {input}"))?;
         let shape: Vec<usize> = t.shape.iter().map(|&d| d as usize).collect();
         let n: usize = shape.iter().product();
         let mut rng = sampling::rng(17, 600, n as u64);
-        Ok(ArrayD::from_shape_vec(shape, sampling::normal_vec(&mut rng, n).into_iter().map(f32::abs).collect())?)
+        Ok(ArrayD::from_shape_vec(
+            shape,
+            sampling::normal_vec(&mut rng, n)
+                .into_iter()
+                .map(f32::abs)
+                .collect(),
+        )?)
     }
 
     fn pseudo_maps(res: usize, seed: u64) -> Array4<f32> {
         let mut rng = sampling::rng(seed, 601, 0);
-        let v: Vec<f32> = sampling::normal_vec(&mut rng, 9 * res * res).into_iter().map(|x| 0.6 * x.tanh()).collect();
+        let v: Vec<f32> = sampling::normal_vec(&mut rng, 9 * res * res)
+            .into_iter()
+            .map(|x| 0.6 * x.tanh())
+            .collect();
         Array4::from_shape_vec((1, 9, res, res), v).expect("maps shape")
     }
 
     /// This iteration's style inputs (transfer only), as the engine computes them.
     pub fn style_step(&self, it: u64) -> Option<StyleStep> {
-        self.transfer.as_ref().map(|t| t.style.step(self.seed, STAGE_TRANSFER, it))
+        self.transfer
+            .as_ref()
+            .map(|t| t.style.step(self.seed, STAGE_TRANSFER, it))
     }
 
     /// One optimisation step: style inputs, graph run, gradient, Adam.
@@ -287,18 +419,30 @@ impl StepBench {
         let t1 = Instant::now();
         let seed = self.seed;
         let mut out = if self.pipeline && self.transfer.is_some() {
-            let (session, vars, light, proj) = (&mut self.session, &self.vars, &self.light, self.projection.as_ref());
+            let (session, vars, light, proj) = (
+                &mut self.session,
+                &self.vars,
+                &self.light,
+                self.projection.as_ref(),
+            );
             let transfer = self.transfer.as_ref();
             let (out, next) = std::thread::scope(|s| {
                 let problem = &transfer.expect("transfer").style;
                 let h = s.spawn(move || problem.step(seed, STAGE_TRANSFER, it + 1));
-                let out = build_inputs(vars, light, transfer, proj, style.as_ref()).and_then(|i| session.run(&i));
+                let out = build_inputs(vars, light, transfer, proj, style.as_ref())
+                    .and_then(|i| session.run(&i));
                 (out, h.join().expect("prefetch thread"))
             });
             self.transfer.as_mut().expect("transfer").prefetched = Some(next);
             out?
         } else {
-            let inputs = build_inputs(&self.vars, &self.light, self.transfer.as_ref(), self.projection.as_ref(), style.as_ref())?;
+            let inputs = build_inputs(
+                &self.vars,
+                &self.light,
+                self.transfer.as_ref(),
+                self.projection.as_ref(),
+                style.as_ref(),
+            )?;
             self.session.run(&inputs)?
         };
         let t2 = Instant::now();
@@ -324,7 +468,13 @@ impl StepBench {
         let style = self.style_step(self.iteration);
         let mut index = Vec::new();
         {
-            let inputs = build_inputs(&self.vars, &self.light, self.transfer.as_ref(), self.projection.as_ref(), style.as_ref())?;
+            let inputs = build_inputs(
+                &self.vars,
+                &self.light,
+                self.transfer.as_ref(),
+                self.projection.as_ref(),
+                style.as_ref(),
+            )?;
             for (name, v) in &inputs {
                 let file = format!("{name}.bin");
                 let mut f = std::io::BufWriter::new(std::fs::File::create(dir.join(&file))?);
@@ -342,7 +492,9 @@ impl StepBench {
                         ("int64", a.shape().to_vec())
                     }
                 };
-                index.push(serde_json::json!({"name": name, "dtype": dtype, "shape": shape, "file": file}));
+                index.push(
+                    serde_json::json!({"name": name, "dtype": dtype, "shape": shape, "file": file}),
+                );
             }
         }
         // Not graph inputs: the target features and sampled target positions of every slot, so
@@ -350,11 +502,15 @@ impl StepBench {
         // whole map, so the positions are `arange`).
         if let Some(t) = &self.transfer {
             for (k, f) in t.style.targets[0].iter().enumerate() {
-                let mut w = std::io::BufWriter::new(std::fs::File::create(dir.join(format!("tgt_feat_{k}.bin")))?);
+                let mut w = std::io::BufWriter::new(std::fs::File::create(
+                    dir.join(format!("tgt_feat_{k}.bin")),
+                )?);
                 for x in &f.data {
                     w.write_all(&x.to_le_bytes())?;
                 }
-                let mut w = std::io::BufWriter::new(std::fs::File::create(dir.join(format!("tgt_idx_{k}.bin")))?);
+                let mut w = std::io::BufWriter::new(std::fs::File::create(
+                    dir.join(format!("tgt_idx_{k}.bin")),
+                )?);
                 for i in 0..f.positions as i64 {
                     w.write_all(&i.to_le_bytes())?;
                 }
@@ -362,7 +518,13 @@ impl StepBench {
                 index.push(serde_json::json!({"name": format!("tgt_idx_{k}"), "dtype": "int64", "shape": [f.positions], "file": format!("tgt_idx_{k}.bin"), "graph_input": false}));
             }
         }
-        let inputs = build_inputs(&self.vars, &self.light, self.transfer.as_ref(), self.projection.as_ref(), style.as_ref())?;
+        let inputs = build_inputs(
+            &self.vars,
+            &self.light,
+            self.transfer.as_ref(),
+            self.projection.as_ref(),
+            style.as_ref(),
+        )?;
         let out = self.session.run(&inputs)?;
         let loss = out.scalar("loss")?;
         let doc = serde_json::json!({"graph": self.kind.graph(), "iteration": self.iteration, "ort_loss": loss, "inputs": index});
@@ -386,7 +548,10 @@ fn build_inputs<'a>(
         inputs.extend(style.context("style inputs")?.inputs()?);
         inputs.push(("style_weight", Input::f32(&t.sw, &[1])?));
         inputs.push(("content_weight", Input::f32(&t.cw, &[1])?));
-        inputs.push(("style_layer_weights", Input::f32(&t.layer_w, &[t.layer_w.len()])?));
+        inputs.push((
+            "style_layer_weights",
+            Input::f32(&t.layer_w, &[t.layer_w.len()])?,
+        ));
     }
     if let Some(p) = projection {
         inputs.push(("target_maps", view4(&p.target_maps)));
@@ -404,6 +569,10 @@ fn build_inputs<'a>(
 pub fn peak_rss_kib() -> u64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
         .unwrap_or(0)
 }

@@ -18,11 +18,15 @@ impl Checkpoint {
     /// Write to `path` through a temporary file and a rename, so a kill at any moment leaves
     /// either the old or the new checkpoint, never a torn one.
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        let lens: BTreeMap<&String, usize> = self.arrays.iter().map(|(k, v)| (k, v.len())).collect();
+        let lens: BTreeMap<&String, usize> =
+            self.arrays.iter().map(|(k, v)| (k, v.len())).collect();
         let header = serde_json::to_vec(&serde_json::json!({"meta": self.meta, "arrays": lens}))?;
         let tmp = path.with_extension("tmp");
         {
-            let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?);
+            let mut f = std::io::BufWriter::new(
+                std::fs::File::create(&tmp)
+                    .with_context(|| format!("creating {}", tmp.display()))?,
+            );
             f.write_all(MAGIC)?;
             f.write_all(&(header.len() as u64).to_le_bytes())?;
             f.write_all(&header)?;
@@ -33,7 +37,8 @@ impl Checkpoint {
             }
             f.into_inner().map_err(|e| e.into_error())?.sync_all()?;
         }
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
+        std::fs::rename(&tmp, path)
+            .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
         Ok(())
     }
 
@@ -43,16 +48,30 @@ impl Checkpoint {
             bail!("{} is not a checkpoint", path.display());
         }
         let hlen = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
-        let header: serde_json::Value = serde_json::from_slice(bytes.get(16..16 + hlen).context("truncated checkpoint header")?)?;
+        let header: serde_json::Value = serde_json::from_slice(
+            bytes
+                .get(16..16 + hlen)
+                .context("truncated checkpoint header")?,
+        )?;
         let lens: BTreeMap<String, usize> = serde_json::from_value(header["arrays"].clone())?;
         let mut pos = 16 + hlen;
         let mut arrays = BTreeMap::new();
         for (name, n) in lens {
-            let raw = bytes.get(pos..pos + 4 * n).with_context(|| format!("checkpoint array {name} truncated"))?;
-            arrays.insert(name, raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect());
+            let raw = bytes
+                .get(pos..pos + 4 * n)
+                .with_context(|| format!("checkpoint array {name} truncated"))?;
+            arrays.insert(
+                name,
+                raw.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                    .collect(),
+            );
             pos += 4 * n;
         }
-        Ok(Checkpoint { meta: header["meta"].clone(), arrays })
+        Ok(Checkpoint {
+            meta: header["meta"].clone(),
+            arrays,
+        })
     }
 }
 
@@ -67,7 +86,10 @@ mod tests {
         let mut arrays = BTreeMap::new();
         arrays.insert("a".to_string(), vec![1.0, -2.5, f32::MAX]);
         arrays.insert("b".to_string(), vec![]);
-        let c = Checkpoint { meta: serde_json::json!({"stage": "transfer", "iteration": 7}), arrays };
+        let c = Checkpoint {
+            meta: serde_json::json!({"stage": "transfer", "iteration": 7}),
+            arrays,
+        };
         c.save(&p).unwrap();
         assert_eq!(Checkpoint::load(&p).unwrap(), c);
         std::fs::write(&p, b"MTCKPT1\n\xff\xff").unwrap();

@@ -6,7 +6,9 @@ use std::path::Path;
 use anyhow::Context;
 use ndarray::Array4;
 
-use crate::material::{self, DecodeLimits, LabelMap, MapInputs, NormalConvention, RawImage, Sampling};
+use crate::material::{
+    self, DecodeLimits, LabelMap, MapInputs, NormalConvention, RawImage, Sampling,
+};
 
 pub struct JobInputs {
     pub albedo: Option<RawImage>,
@@ -20,7 +22,12 @@ pub struct JobInputs {
 
 /// An input reduced to the working side while decoding: a worker holds every input of a job at
 /// once, so full-size photos would cost the sum of their full sizes in f32.
-fn read_as(dir: &Path, name: &str, limits: &DecodeLimits, sampling: Sampling) -> anyhow::Result<Option<RawImage>> {
+fn read_as(
+    dir: &Path,
+    name: &str,
+    limits: &DecodeLimits,
+    sampling: Sampling,
+) -> anyhow::Result<Option<RawImage>> {
     let path = dir.join(name);
     if !path.exists() {
         return Ok(None);
@@ -39,11 +46,16 @@ fn read_mask(dir: &Path, name: &str, limits: &DecodeLimits) -> anyhow::Result<Op
 }
 
 impl JobInputs {
-    pub fn load(dir: &Path, num_targets: usize, limits: &DecodeLimits) -> anyhow::Result<JobInputs> {
+    pub fn load(
+        dir: &Path,
+        num_targets: usize,
+        limits: &DecodeLimits,
+    ) -> anyhow::Result<JobInputs> {
         let mut targets = Vec::new();
         let mut target_masks = BTreeMap::new();
         for i in 0..num_targets.max(1) {
-            let t = read(dir, &format!("target{i}"), limits)?.with_context(|| format!("input target{i} is missing"))?;
+            let t = read(dir, &format!("target{i}"), limits)?
+                .with_context(|| format!("input target{i} is missing"))?;
             targets.push(t);
             if let Some(m) = read_mask(dir, &format!("target_mask{i}"), limits)? {
                 target_masks.insert(i, m);

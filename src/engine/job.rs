@@ -45,7 +45,9 @@ fn non_tiling_maps(inputs: &JobInputs, spec: &ResolvedSpec, res: usize) -> [bool
     }
     let judge_res = spec.refine.map_or(res, |r| r.resolution as usize);
     let maps = inputs.maps(judge_res, spec.normals.input);
-    MAP_CHANNELS.map(|(lo, hi)| material::seam_z(&maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned()) >= SEAM_Z_TILES)
+    MAP_CHANNELS.map(|(lo, hi)| {
+        material::seam_z(&maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned()) >= SEAM_Z_TILES
+    })
 }
 
 /// The engine behind `JobRunner`: owns its ORT sessions (opened on first use) for the life of
@@ -99,7 +101,12 @@ pub fn to4(a: ArrayD<f32>) -> anyhow::Result<Array4<f32>> {
 
 impl EngineRunner {
     pub fn new(bundle: Arc<Bundle>, tuning: SessionTuning) -> anyhow::Result<EngineRunner> {
-        let mut r = EngineRunner { bundle, tuning, sessions: HashMap::new(), limits: DecodeLimits::default() };
+        let mut r = EngineRunner {
+            bundle,
+            tuning,
+            sessions: HashMap::new(),
+            limits: DecodeLimits::default(),
+        };
         // Open the generator now: a worker whose runtime does not work says so before any job.
         let g = r.checkout("generator")?;
         r.checkin(g);
@@ -125,11 +132,17 @@ impl EngineRunner {
         out
     }
 
-    pub fn render(&mut self, maps: &Array4<f32>, light: &LightInputs) -> anyhow::Result<Array4<f32>> {
+    pub fn render(
+        &mut self,
+        maps: &Array4<f32>,
+        light: &LightInputs,
+    ) -> anyhow::Result<Array4<f32>> {
         let res = maps.shape()[3];
         let mut inputs = vec![("maps", view4(maps))];
         inputs.extend(light.inputs());
-        to4(self.forward(&format!("render_{res}"), &inputs)?.take("image")?)
+        to4(self
+            .forward(&format!("render_{res}"), &inputs)?
+            .take("image")?)
     }
 
     pub fn generate(&mut self, latent: &Variables) -> anyhow::Result<Array4<f32>> {
@@ -181,7 +194,11 @@ struct JobRun<'a> {
 }
 
 impl<'a> JobRun<'a> {
-    fn new(eng: &'a mut EngineRunner, ctx: &'a JobContext, ctl: &'a dyn JobControl) -> anyhow::Result<JobRun<'a>> {
+    fn new(
+        eng: &'a mut EngineRunner,
+        ctx: &'a JobContext,
+        ctl: &'a dyn JobControl,
+    ) -> anyhow::Result<JobRun<'a>> {
         let spec = ctx.spec.clone();
         let inputs = JobInputs::load(&ctx.input_dir, spec.num_targets as usize, &eng.limits)?;
         let resume = if ctx.checkpoint_path.exists() {
@@ -195,7 +212,10 @@ impl<'a> JobRun<'a> {
         } else {
             None
         };
-        let summaries = resume.as_ref().and_then(|r| r.summaries.as_object().cloned()).unwrap_or_default();
+        let summaries = resume
+            .as_ref()
+            .and_then(|r| r.summaries.as_object().cloned())
+            .unwrap_or_default();
         let periodic = non_tiling_maps(&inputs, &spec, eng.bundle.info.resolution);
         Ok(JobRun {
             periodic,
@@ -230,7 +250,11 @@ impl<'a> JobRun<'a> {
                 } else {
                     self.latent_shell()
                 };
-                let r = if resume_stage <= STAGE_TRANSFER { Some(self.transfer_latent(&input_maps, projected)?) } else { None };
+                let r = if resume_stage <= STAGE_TRANSFER {
+                    Some(self.transfer_latent(&input_maps, projected)?)
+                } else {
+                    None
+                };
                 match r {
                     Some(r) if r.canceled => return Ok(RunOutcome::Canceled),
                     Some(r) => {
@@ -258,13 +282,20 @@ impl<'a> JobRun<'a> {
         // Stage 3: optional per-pixel refinement at the refinement resolution.
         let maps = if let Some(refine) = self.spec.refine {
             let rres = self.eng.bundle.info.refine_resolution;
-            anyhow::ensure!(refine.resolution as usize == rres, "the bundle refines at {rres} px only");
+            anyhow::ensure!(
+                refine.resolution as usize == rres,
+                "the bundle refines at {rres} px only"
+            );
             // Circular bilinear doubling keeps the result tileable on the way up.
             let mut start = maps;
             while start.shape()[3] < rres {
                 start = material::upsample2x_circular(&start);
             }
-            anyhow::ensure!(start.shape()[3] == rres, "refine resolution {rres} is not a power-of-two multiple of {}", self.res);
+            anyhow::ensure!(
+                start.shape()[3] == rres,
+                "refine resolution {rres} is not a power-of-two multiple of {}",
+                self.res
+            );
             let reference = self.pixel_start(&self.prepared_maps(rres))?;
             let r = self.pixel_stage(&reference, start, STAGE_REFINE)?;
             if r.canceled {
@@ -276,7 +307,12 @@ impl<'a> JobRun<'a> {
             maps
         };
 
-        self.ctl.progress(&Progress { phase: Phase::Writing, iteration: 0, total: 0, losses: BTreeMap::new() });
+        self.ctl.progress(&Progress {
+            phase: Phase::Writing,
+            iteration: 0,
+            total: 0,
+            losses: BTreeMap::new(),
+        });
         let out = JobOutputs {
             dir: &self.ctx.output_dir,
             maps: &maps,
@@ -288,11 +324,21 @@ impl<'a> JobRun<'a> {
         report["stages"] = serde_json::Value::Object(self.summaries.clone());
         report["wall_seconds"] = serde_json::json!(self.started.elapsed().as_secs_f64());
         report["bundle"] = serde_json::json!(self.eng.bundle.info.name);
-        std::fs::write(self.ctx.output_dir.join("report.json"), serde_json::to_vec_pretty(&report)?)?;
+        std::fs::write(
+            self.ctx.output_dir.join("report.json"),
+            serde_json::to_vec_pretty(&report)?,
+        )?;
         let mut files = files;
-        files.push(crate::jobs::runner::ResultFile { name: "report.json".into(), media_type: "application/json".into(), kind: "report".into() });
+        files.push(crate::jobs::runner::ResultFile {
+            name: "report.json".into(),
+            media_type: "application/json".into(),
+            kind: "report".into(),
+        });
         let _ = std::fs::remove_file(&self.ctx.checkpoint_path);
-        Ok(RunOutcome::Completed { files, summary: report })
+        Ok(RunOutcome::Completed {
+            files,
+            summary: report,
+        })
     }
 
     // -- inputs as the optimisation sees them ------------------------------------------------
@@ -304,7 +350,8 @@ impl<'a> JobRun<'a> {
             for (&(lo, hi), _) in MAP_CHANNELS.iter().zip(self.periodic).filter(|(_, p)| *p) {
                 let part = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
                 let periodic = material::periodic_component(&part).mapv(|v| v.clamp(-1.0, 1.0));
-                maps.slice_mut(ndarray::s![.., lo..hi, .., ..]).assign(&periodic);
+                maps.slice_mut(ndarray::s![.., lo..hi, .., ..])
+                    .assign(&periodic);
             }
             material::renormalize_normals(&mut maps);
         }
@@ -338,23 +385,46 @@ impl<'a> JobRun<'a> {
         }
         let res = maps.dim().3;
         let pixels = |img: &Array4<f32>, region: &[bool]| -> Vec<[f32; 3]> {
-            (0..res * res).filter(|&i| region[i]).map(|i| [0, 1, 2].map(|c| img[[0, c, i / res, i % res]])).collect()
+            (0..res * res)
+                .filter(|&i| region[i])
+                .map(|i| [0, 1, 2].map(|c| img[[0, c, i / res, i % res]]))
+                .collect()
         };
         if self.spec.rules.is_empty() {
             let photo = self.target_image(0, res)?;
             let all = vec![true; res * res];
-            material::match_albedo(&mut out, &all, material::lab_stats(pixels(&photo, &all).into_iter()));
+            material::match_albedo(
+                &mut out,
+                &all,
+                material::lab_stats(pixels(&photo, &all).into_iter()),
+            );
             return Ok(out);
         }
-        let mat = self.inputs.material_mask.clone().context("rules need a material_mask")?;
+        let mat = self
+            .inputs
+            .material_mask
+            .clone()
+            .context("rules need a material_mask")?;
         for rule in self.spec.rules.clone() {
             let t = rule.target as usize;
-            let tmask = self.inputs.target_masks.get(&t).with_context(|| format!("rule needs target_mask{t}"))?;
-            let target_region = tmask.resize_nearest(res as u32, res as u32).erode(rule.target_label, 1);
-            let material_region = mat.resize_nearest(res as u32, res as u32).erode(rule.material_label, 1);
+            let tmask = self
+                .inputs
+                .target_masks
+                .get(&t)
+                .with_context(|| format!("rule needs target_mask{t}"))?;
+            let target_region = tmask
+                .resize_nearest(res as u32, res as u32)
+                .erode(rule.target_label, 1);
+            let material_region = mat
+                .resize_nearest(res as u32, res as u32)
+                .erode(rule.material_label, 1);
             if target_region.iter().any(|&b| b) && material_region.iter().any(|&b| b) {
                 let photo = self.target_image(t, res)?;
-                material::match_albedo(&mut out, &material_region, material::lab_stats(pixels(&photo, &target_region).into_iter()));
+                material::match_albedo(
+                    &mut out,
+                    &material_region,
+                    material::lab_stats(pixels(&photo, &target_region).into_iter()),
+                );
             }
         }
         Ok(out)
@@ -363,7 +433,11 @@ impl<'a> JobRun<'a> {
     /// A latent with the bundle's shapes; values come from a checkpoint.
     fn latent_shell(&self) -> Variables {
         let lat = &self.eng.bundle.info.latent;
-        let mut parts = vec![(lat.w_plus.name.clone(), dims(&lat.w_plus.shape), vec![0.0; numel(&lat.w_plus.shape)])];
+        let mut parts = vec![(
+            lat.w_plus.name.clone(),
+            dims(&lat.w_plus.shape),
+            vec![0.0; numel(&lat.w_plus.shape)],
+        )];
         for n in &lat.noise {
             parts.push((n.name.clone(), dims(&n.shape), vec![0.0; numel(&n.shape)]));
         }
@@ -372,10 +446,18 @@ impl<'a> JobRun<'a> {
 
     fn initial_latent(&self) -> anyhow::Result<Variables> {
         let lat = &self.eng.bundle.info.latent;
-        let mut parts = vec![(lat.w_plus.name.clone(), dims(&lat.w_plus.shape), self.eng.bundle.latent_init()?)];
+        let mut parts = vec![(
+            lat.w_plus.name.clone(),
+            dims(&lat.w_plus.shape),
+            self.eng.bundle.latent_init()?,
+        )];
         let mut rng = sampling::rng(self.spec.seed, STAGE_NOISE_INIT, 0);
         for n in &lat.noise {
-            parts.push((n.name.clone(), dims(&n.shape), sampling::normal_vec(&mut rng, numel(&n.shape))));
+            parts.push((
+                n.name.clone(),
+                dims(&n.shape),
+                sampling::normal_vec(&mut rng, numel(&n.shape)),
+            ));
         }
         Ok(Variables::new(parts))
     }
@@ -390,7 +472,14 @@ impl<'a> JobRun<'a> {
         fin.extend(point.inputs());
         let targets = self.eng.forward("projection_features", &fin)?;
         let mut session = self.eng.checkout("projection")?;
-        let target_names: Vec<String> = self.eng.bundle.graph("projection_features")?.outputs.iter().map(|o| o.name.clone()).collect();
+        let target_names: Vec<String> = self
+            .eng
+            .bundle
+            .graph("projection_features")?
+            .outputs
+            .iter()
+            .map(|o| o.name.clone())
+            .collect();
         let vgg_w = [p.vgg_weight];
         let render_w = [p.render_weight];
         let light = &self.light.clone();
@@ -406,7 +495,11 @@ impl<'a> JobRun<'a> {
             Some(p.early_stop_loss),
             |vars, it| {
                 // Normal weight annealed linearly from start to end over the stage.
-                let t = if iterations > 1 { it as f32 / (iterations - 1) as f32 } else { 1.0 };
+                let t = if iterations > 1 {
+                    it as f32 / (iterations - 1) as f32
+                } else {
+                    1.0
+                };
                 let wn = p.normal_weight_start + (p.normal_weight_end - p.normal_weight_start) * t;
                 let map_w = [1.0, wn, 1.0, 1.0];
                 let mut inputs = vars.inputs()?;
@@ -426,50 +519,116 @@ impl<'a> JobRun<'a> {
         result
     }
 
-    fn transfer_latent(&mut self, input_maps: &Array4<f32>, start: Variables) -> anyhow::Result<StageResult> {
+    fn transfer_latent(
+        &mut self,
+        input_maps: &Array4<f32>,
+        start: Variables,
+    ) -> anyhow::Result<StageResult> {
         let res = self.res;
-        let content = self.eng.forward(&format!("content_features_{res}"), &[("maps", view4(input_maps))])?.take("content")?;
+        let content = self
+            .eng
+            .forward(
+                &format!("content_features_{res}"),
+                &[("maps", view4(input_maps))],
+            )?
+            .take("content")?;
         let slots = self.eng.bundle.info.style_slots.clone();
         let style = self.style_problem(res, &slots)?;
-        let graph = self.eng.bundle.rule_variant("transfer_", self.spec.loss.as_str(), style.rules.len())?;
+        let graph = self.eng.bundle.rule_variant(
+            "transfer_",
+            self.spec.loss.as_str(),
+            style.rules.len(),
+        )?;
         let rules = self.eng.bundle.graph(&graph)?.max_rules.unwrap_or(1);
-        let style = StyleProblem { graph_rules: rules, ..style };
+        let style = StyleProblem {
+            graph_rules: rules,
+            ..style
+        };
         let mut session = self.eng.checkout(&graph)?;
         let t = self.spec.transfer.clone();
         let w = self.spec.weights.clone();
         let (sw, cw) = ([w.style], [w.content]);
         let light = &self.light.clone();
         let seed = self.spec.seed;
-        let result = self.optimise("transfer", Phase::Transfer, STAGE_TRANSFER, start, t.iterations, t.lr, t.betas, None, |vars, it| {
-            let step = style.step(seed, STAGE_TRANSFER, it as u64);
-            let mut inputs = vars.inputs()?;
-            inputs.extend(light.inputs());
-            inputs.push(("content_target", Input::F32(content.view())));
-            inputs.extend(step.inputs()?);
-            inputs.extend(loss_weight_inputs(&sw, &cw, &w.style_layers)?);
-            session.run(&inputs)
-        }, |_| {});
+        let result = self.optimise(
+            "transfer",
+            Phase::Transfer,
+            STAGE_TRANSFER,
+            start,
+            t.iterations,
+            t.lr,
+            t.betas,
+            None,
+            |vars, it| {
+                let step = style.step(seed, STAGE_TRANSFER, it as u64);
+                let mut inputs = vars.inputs()?;
+                inputs.extend(light.inputs());
+                inputs.push(("content_target", Input::F32(content.view())));
+                inputs.extend(step.inputs()?);
+                inputs.extend(loss_weight_inputs(&sw, &cw, &w.style_layers)?);
+                session.run(&inputs)
+            },
+            |_| {},
+        );
         self.eng.checkin(session);
         result
     }
 
     /// Per-pixel optimisation of the maps: the `pixel` prior at the generator resolution
     /// (`stage` = transfer) or the refinement at the refinement resolution.
-    fn pixel_stage(&mut self, reference: &Array4<f32>, start: Array4<f32>, stage: u64) -> anyhow::Result<StageResult> {
+    fn pixel_stage(
+        &mut self,
+        reference: &Array4<f32>,
+        start: Array4<f32>,
+        stage: u64,
+    ) -> anyhow::Result<StageResult> {
         let res = start.shape()[3];
         let (prefix, phase, name, iterations, lr, betas) = if stage == STAGE_REFINE {
-            let r = self.spec.refine.context("refine stage without refine parameters")?;
-            ("refine_", Phase::Refine, "refine", r.iterations, r.lr, [0.9, 0.999])
+            let r = self
+                .spec
+                .refine
+                .context("refine stage without refine parameters")?;
+            (
+                "refine_",
+                Phase::Refine,
+                "refine",
+                r.iterations,
+                r.lr,
+                [0.9, 0.999],
+            )
         } else {
             let t = &self.spec.transfer;
-            ("pixel_", Phase::Transfer, "transfer", t.iterations, t.lr, t.betas)
+            (
+                "pixel_",
+                Phase::Transfer,
+                "transfer",
+                t.iterations,
+                t.lr,
+                t.betas,
+            )
         };
-        let content = self.eng.forward(&format!("content_features_circular_{res}"), &[("maps", view4(reference))])?.take("content")?;
-        let slots = if res == self.res { self.eng.bundle.info.style_slots.clone() } else { self.eng.bundle.info.refine_style_slots.clone() };
+        let content = self
+            .eng
+            .forward(
+                &format!("content_features_circular_{res}"),
+                &[("maps", view4(reference))],
+            )?
+            .take("content")?;
+        let slots = if res == self.res {
+            self.eng.bundle.info.style_slots.clone()
+        } else {
+            self.eng.bundle.info.refine_style_slots.clone()
+        };
         let style = self.style_problem(res, &slots)?;
-        let graph = self.eng.bundle.rule_variant(prefix, self.spec.loss.as_str(), style.rules.len())?;
+        let graph =
+            self.eng
+                .bundle
+                .rule_variant(prefix, self.spec.loss.as_str(), style.rules.len())?;
         let rules = self.eng.bundle.graph(&graph)?.max_rules.unwrap_or(1);
-        let style = StyleProblem { graph_rules: rules, ..style };
+        let style = StyleProblem {
+            graph_rules: rules,
+            ..style
+        };
         let mut session = self.eng.checkout(&graph)?;
         let w = self.spec.weights.clone();
         let (sw, cw, rw, smw) = ([w.style], [w.content], [w.reference], [w.normal_smoothness]);
@@ -480,30 +639,49 @@ impl<'a> JobRun<'a> {
         let plane = res * res;
         // The specular map is not optimised per pixel: under one light a photo cannot tell F0
         // from albedo, and a free per-channel F0 paints coloured highlights.
-        let specular: Vec<f32> = start.slice(ndarray::s![0, 6..9, .., ..]).iter().copied().collect();
-        let vars = Variables::new(vec![("maps".into(), shape, start.into_raw_vec_and_offset().0)]);
-        let result = self.optimise(name, phase, stage, vars, iterations, lr, betas, None, |vars, it| {
-            // A new origin each step, so no pixel is always next to the rendering's border.
-            let shift = WrapShift::draw(seed, stage, it as u64, res, multiple);
-            let step = style.step_in_view(seed, stage, it as u64, Some(shift));
-            let shift = shift.input();
-            let mut inputs = vars.inputs()?;
-            inputs.push(("reference_maps", view4(reference)));
-            inputs.extend(light.inputs());
-            inputs.push(("content_target", Input::F32(content.view())));
-            inputs.extend(step.inputs()?);
-            inputs.extend(loss_weight_inputs(&sw, &cw, &w.style_layers)?);
-            inputs.push(("reference_weight", Input::f32(&rw, &[1])?));
-            inputs.push(("smooth_weight", Input::f32(&smw, &[1])?));
-            inputs.push(("shift", Input::i64(&shift, &[2])?));
-            session.run(&inputs)
-        }, |x| {
-            // Maps stay in their value range.
-            for v in x.iter_mut() {
-                *v = v.clamp(-1.0, 1.0);
-            }
-            x[6 * plane..9 * plane].copy_from_slice(&specular);
-        });
+        let specular: Vec<f32> = start
+            .slice(ndarray::s![0, 6..9, .., ..])
+            .iter()
+            .copied()
+            .collect();
+        let vars = Variables::new(vec![(
+            "maps".into(),
+            shape,
+            start.into_raw_vec_and_offset().0,
+        )]);
+        let result = self.optimise(
+            name,
+            phase,
+            stage,
+            vars,
+            iterations,
+            lr,
+            betas,
+            None,
+            |vars, it| {
+                // A new origin each step, so no pixel is always next to the rendering's border.
+                let shift = WrapShift::draw(seed, stage, it as u64, res, multiple);
+                let step = style.step_in_view(seed, stage, it as u64, Some(shift));
+                let shift = shift.input();
+                let mut inputs = vars.inputs()?;
+                inputs.push(("reference_maps", view4(reference)));
+                inputs.extend(light.inputs());
+                inputs.push(("content_target", Input::F32(content.view())));
+                inputs.extend(step.inputs()?);
+                inputs.extend(loss_weight_inputs(&sw, &cw, &w.style_layers)?);
+                inputs.push(("reference_weight", Input::f32(&rw, &[1])?));
+                inputs.push(("smooth_weight", Input::f32(&smw, &[1])?));
+                inputs.push(("shift", Input::i64(&shift, &[2])?));
+                session.run(&inputs)
+            },
+            |x| {
+                // Maps stay in their value range.
+                for v in x.iter_mut() {
+                    *v = v.clamp(-1.0, 1.0);
+                }
+                x[6 * plane..9 * plane].copy_from_slice(&specular);
+            },
+        );
         self.eng.checkin(session);
         result
     }
@@ -513,11 +691,17 @@ impl<'a> JobRun<'a> {
         let mut targets = Vec::new();
         for t in 0..self.inputs.targets.len() {
             let img = self.target_image(t, res)?;
-            let mut out = self.eng.forward(&format!("style_features_{res}"), &[("image", view4(&img))])?;
+            let mut out = self
+                .eng
+                .forward(&format!("style_features_{res}"), &[("image", view4(&img))])?;
             let mut per_slot = Vec::new();
             for s in slots {
                 let a = out.take(&format!("style_{}", s.index))?;
-                per_slot.push(SlotFeatures { channels: s.channels, positions: s.height * s.width, data: a.into_raw_vec_and_offset().0 });
+                per_slot.push(SlotFeatures {
+                    channels: s.channels,
+                    positions: s.height * s.width,
+                    data: a.into_raw_vec_and_offset().0,
+                });
             }
             targets.push(per_slot);
         }
@@ -526,25 +710,55 @@ impl<'a> JobRun<'a> {
         if self.spec.rules.is_empty() {
             rules.push(RuleRegions {
                 target: 0,
-                regions: slots.iter().map(|s| {
-                    let all: Vec<i64> = (0..(s.height * s.width) as i64).collect();
-                    Some((all.clone(), all))
-                }).collect(),
+                regions: slots
+                    .iter()
+                    .map(|s| {
+                        let all: Vec<i64> = (0..(s.height * s.width) as i64).collect();
+                        Some((all.clone(), all))
+                    })
+                    .collect(),
             });
         } else {
-            let mat = self.inputs.material_mask.as_ref().context("rules need a material_mask")?;
+            let mat = self
+                .inputs
+                .material_mask
+                .as_ref()
+                .context("rules need a material_mask")?;
             for rule in &self.spec.rules {
                 let t = rule.target as usize;
-                let tmask = self.inputs.target_masks.get(&t).with_context(|| format!("rule needs target_mask{t}"))?;
-                let regions = slots.iter().map(|s| {
-                    let m = mat.region_indices(rule.material_label, s.width as u32, s.height as u32, kernel);
-                    let g = tmask.region_indices(rule.target_label, s.width as u32, s.height as u32, kernel);
-                    (!m.is_empty() && !g.is_empty()).then_some((m, g))
-                }).collect();
+                let tmask = self
+                    .inputs
+                    .target_masks
+                    .get(&t)
+                    .with_context(|| format!("rule needs target_mask{t}"))?;
+                let regions = slots
+                    .iter()
+                    .map(|s| {
+                        let m = mat.region_indices(
+                            rule.material_label,
+                            s.width as u32,
+                            s.height as u32,
+                            kernel,
+                        );
+                        let g = tmask.region_indices(
+                            rule.target_label,
+                            s.width as u32,
+                            s.height as u32,
+                            kernel,
+                        );
+                        (!m.is_empty() && !g.is_empty()).then_some((m, g))
+                    })
+                    .collect();
                 rules.push(RuleRegions { target: t, regions });
             }
         }
-        Ok(StyleProblem { slots: slots.to_vec(), targets, rules, graph_rules: 1, sort_targets: self.spec.loss == LossKind::Wasserstein })
+        Ok(StyleProblem {
+            slots: slots.to_vec(),
+            targets,
+            rules,
+            graph_rules: 1,
+            sort_targets: self.spec.loss == LossKind::Wasserstein,
+        })
     }
 
     /// The optimisation loop shared by every stage: Adam, best iterate, progress, previews,
@@ -566,14 +780,24 @@ impl<'a> JobRun<'a> {
         let mut vars = start;
         // Maps optimised per pixel share one second moment (see `Adam::shared`); latents do not.
         let per_pixel = vars.names.len() == 1 && vars.names[0] == "maps";
-        let mut adam = if per_pixel { Adam::shared(vars.data.len(), lr, betas[0], betas[1]) } else { Adam::new(vars.data.len(), lr, betas[0], betas[1]) };
+        let mut adam = if per_pixel {
+            Adam::shared(vars.data.len(), lr, betas[0], betas[1])
+        } else {
+            Adam::new(vars.data.len(), lr, betas[0], betas[1])
+        };
         let mut best = vars.data.clone();
         let mut best_loss = f32::INFINITY;
         let mut first: BTreeMap<String, f32> = BTreeMap::new();
         let mut it0 = 0;
         if let Some(r) = self.resume.take_if(|r| r.stage == stage) {
-            anyhow::ensure!(r.vars.len() == vars.data.len(), "checkpoint does not fit this stage");
-            anyhow::ensure!(r.v.len() == adam.v.len(), "checkpoint's optimiser state does not fit this stage");
+            anyhow::ensure!(
+                r.vars.len() == vars.data.len(),
+                "checkpoint does not fit this stage"
+            );
+            anyhow::ensure!(
+                r.v.len() == adam.v.len(),
+                "checkpoint's optimiser state does not fit this stage"
+            );
             vars.data = r.vars;
             adam.m = r.m;
             adam.v = r.v;
@@ -591,7 +815,11 @@ impl<'a> JobRun<'a> {
         while it < iterations {
             if self.ctl.is_canceled() {
                 self.save(stage, it, &vars, &adam, &best, best_loss, &first)?;
-                return Ok(StageResult { best: vars, summary: serde_json::Value::Null, canceled: true });
+                return Ok(StageResult {
+                    best: vars,
+                    summary: serde_json::Value::Null,
+                    canceled: true,
+                });
             }
             let mut out = eval(&vars, it)?;
             let loss = out.scalar("loss")?;
@@ -607,7 +835,12 @@ impl<'a> JobRun<'a> {
             adam.update(&mut vars.data, &grad);
             project(&mut vars.data);
             it += 1;
-            self.ctl.progress(&Progress { phase, iteration: it, total: iterations, losses: last.clone() });
+            self.ctl.progress(&Progress {
+                phase,
+                iteration: it,
+                total: iterations,
+                losses: last.clone(),
+            });
             let every = self.spec.preview_every;
             if every > 0 && (it % every == 0 || it == iterations) {
                 self.preview(name, it, &vars)?;
@@ -642,11 +875,19 @@ impl<'a> JobRun<'a> {
         });
         // The next stage starts from here; a checkpoint at its iteration 0 follows.
         self.summaries.insert(name.to_string(), summary.clone());
-        Ok(StageResult { best: best_vars, summary, canceled: false })
+        Ok(StageResult {
+            best: best_vars,
+            summary,
+            canceled: false,
+        })
     }
 
     fn preview(&mut self, name: &str, it: u32, vars: &Variables) -> anyhow::Result<()> {
-        let maps = if vars.names.len() == 1 && vars.names[0] == "maps" { maps_of(vars)? } else { self.eng.generate(vars)? };
+        let maps = if vars.names.len() == 1 && vars.names[0] == "maps" {
+            maps_of(vars)?
+        } else {
+            self.eng.generate(vars)?
+        };
         let img = self.eng.render(&maps, &self.light)?;
         let file = format!("previews/{name}_{it:04}.png");
         let path = self.ctx.output_dir.join(&file);
@@ -658,7 +899,16 @@ impl<'a> JobRun<'a> {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn save(&self, stage: u64, it: u32, vars: &Variables, adam: &Adam, best: &[f32], best_loss: f32, first: &BTreeMap<String, f32>) -> anyhow::Result<()> {
+    fn save(
+        &self,
+        stage: u64,
+        it: u32,
+        vars: &Variables,
+        adam: &Adam,
+        best: &[f32],
+        best_loss: f32,
+        first: &BTreeMap<String, f32>,
+    ) -> anyhow::Result<()> {
         let mut arrays = BTreeMap::new();
         arrays.insert("vars".to_string(), vars.data.clone());
         arrays.insert("m".to_string(), adam.m.clone());
@@ -676,14 +926,23 @@ impl<'a> JobRun<'a> {
 fn load_resume(path: &std::path::Path) -> anyhow::Result<Resume> {
     let mut c = Checkpoint::load(path)?;
     let m = &c.meta;
-    let get = |k: &str| m.get(k).with_context(|| format!("checkpoint meta lacks {k}"));
+    let get = |k: &str| {
+        m.get(k)
+            .with_context(|| format!("checkpoint meta lacks {k}"))
+    };
     Ok(Resume {
         stage: get("stage")?.as_u64().context("stage")?,
         iteration: get("iteration")?.as_u64().context("iteration")? as u32,
         adam_step: get("adam_step")?.as_u64().context("adam_step")? as u32,
-        best_loss: m.get("best_loss").and_then(|v| v.as_f64()).map_or(f32::INFINITY, |v| v as f32),
+        best_loss: m
+            .get("best_loss")
+            .and_then(|v| v.as_f64())
+            .map_or(f32::INFINITY, |v| v as f32),
         first_losses: serde_json::from_value(get("first_losses")?.clone())?,
-        summaries: m.get("summaries").cloned().unwrap_or(serde_json::Value::Null),
+        summaries: m
+            .get("summaries")
+            .cloned()
+            .unwrap_or(serde_json::Value::Null),
         vars: c.arrays.remove("vars").context("vars")?,
         m: c.arrays.remove("m").context("m")?,
         v: c.arrays.remove("v").context("v")?,
@@ -692,7 +951,11 @@ fn load_resume(path: &std::path::Path) -> anyhow::Result<Resume> {
 }
 
 /// The loss weights every transfer and per-pixel graph takes.
-fn loss_weight_inputs<'w>(style: &'w [f32; 1], content: &'w [f32; 1], layers: &'w [f32]) -> anyhow::Result<[(&'static str, Input<'w>); 3]> {
+fn loss_weight_inputs<'w>(
+    style: &'w [f32; 1],
+    content: &'w [f32; 1],
+    layers: &'w [f32],
+) -> anyhow::Result<[(&'static str, Input<'w>); 3]> {
     Ok([
         ("style_weight", Input::f32(style, &[1])?),
         ("content_weight", Input::f32(content, &[1])?),
@@ -701,7 +964,11 @@ fn loss_weight_inputs<'w>(style: &'w [f32; 1], content: &'w [f32; 1], layers: &'
 }
 
 fn scalar_terms(out: &Outputs) -> BTreeMap<String, f32> {
-    out.0.iter().filter(|(k, a)| !k.starts_with("grad_") && a.ndim() == 0).map(|(k, a)| (k.clone(), a.iter().next().copied().unwrap_or(f32::NAN))).collect()
+    out.0
+        .iter()
+        .filter(|(k, a)| !k.starts_with("grad_") && a.ndim() == 0)
+        .map(|(k, a)| (k.clone(), a.iter().next().copied().unwrap_or(f32::NAN)))
+        .collect()
 }
 
 fn maps_of(v: &Variables) -> anyhow::Result<Array4<f32>> {

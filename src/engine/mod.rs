@@ -21,7 +21,11 @@ use crate::runtime::{Bundle, SessionTuning};
 
 /// What each worker thread calls once to get its own runner (its own ORT sessions).
 /// `limits` are the decode limits the API validated uploads with, so a job it accepted decodes.
-pub fn runner_factory(bundle: Arc<Bundle>, tuning: SessionTuning, limits: DecodeLimits) -> anyhow::Result<RunnerFactory> {
+pub fn runner_factory(
+    bundle: Arc<Bundle>,
+    tuning: SessionTuning,
+    limits: DecodeLimits,
+) -> anyhow::Result<RunnerFactory> {
     crate::runtime::ort_env::init()?;
     Ok(Arc::new(move || {
         let mut runner = EngineRunner::new(bundle.clone(), tuning.clone())?;

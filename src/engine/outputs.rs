@@ -29,24 +29,45 @@ fn write(dir: &Path, name: &str, bytes: &[u8]) -> anyhow::Result<()> {
 /// A light that shades every pixel alike (directional, camera far away), so the rendering of a
 /// tileable material tiles too and a 2x2 tiling shows only the material's own seams.
 fn seam_light() -> LightInputs {
-    LightInputs { pos: [0.3, 0.4, 1.0], cam: [0.0, 0.0, 1.0e4], power: [2.5; 3], size: [1.0], kind: [1.0] }
+    LightInputs {
+        pos: [0.3, 0.4, 1.0],
+        cam: [0.0, 0.0, 1.0e4],
+        power: [2.5; 3],
+        size: [1.0],
+        kind: [1.0],
+    }
 }
 
-pub fn write_all(eng: &mut EngineRunner, o: &Outputs) -> anyhow::Result<(Vec<ResultFile>, serde_json::Value)> {
+pub fn write_all(
+    eng: &mut EngineRunner,
+    o: &Outputs,
+) -> anyhow::Result<(Vec<ResultFile>, serde_json::Value)> {
     let mut files = Vec::new();
     for &format in &o.spec.formats {
         for (name, bytes) in material::encode_maps(o.maps, o.spec.normals.output, format)? {
             write(o.dir, &name, &bytes)?;
-            files.push(ResultFile { name, media_type: format.content_type().into(), kind: "map".into() });
+            files.push(ResultFile {
+                name,
+                media_type: format.content_type().into(),
+                kind: "map".into(),
+            });
         }
     }
     let render_out = eng.render(o.maps, o.light)?;
     let render_in = eng.render(o.input_maps, o.light)?;
     let flat = eng.render(o.maps, &seam_light())?;
     let tiled = material::tile2x2(&flat);
-    for (name, img) in [("render_output.png", &render_out), ("render_input.png", &render_in), ("render_tiled.png", &tiled)] {
+    for (name, img) in [
+        ("render_output.png", &render_out),
+        ("render_input.png", &render_in),
+        ("render_tiled.png", &tiled),
+    ] {
         write(o.dir, name, &material::try_encode_rgb_png8(img)?)?;
-        files.push(ResultFile { name: name.into(), media_type: "image/png".into(), kind: "render".into() });
+        files.push(ResultFile {
+            name: name.into(),
+            media_type: "image/png".into(),
+            kind: "render".into(),
+        });
     }
     let mut previews: Vec<String> = std::fs::read_dir(o.dir.join("previews"))?
         .filter_map(|e| e.ok())
@@ -55,7 +76,11 @@ pub fn write_all(eng: &mut EngineRunner, o: &Outputs) -> anyhow::Result<(Vec<Res
         .collect();
     previews.sort();
     for p in previews {
-        files.push(ResultFile { name: format!("previews/{p}"), media_type: "image/png".into(), kind: "preview".into() });
+        files.push(ResultFile {
+            name: format!("previews/{p}"),
+            media_type: "image/png".into(),
+            kind: "preview".into(),
+        });
     }
     let report = serde_json::json!({
         "resolution": o.maps.shape()[3],
@@ -77,5 +102,9 @@ pub fn write_all(eng: &mut EngineRunner, o: &Outputs) -> anyhow::Result<(Vec<Res
 
 fn mean_abs_diff(a: &Array4<f32>, b: &Array4<f32>) -> f32 {
     let n = a.len().max(1) as f32;
-    a.iter().zip(b.iter()).map(|(x, y)| (x - y).abs()).sum::<f32>() / n
+    a.iter()
+        .zip(b.iter())
+        .map(|(x, y)| (x - y).abs())
+        .sum::<f32>()
+        / n
 }

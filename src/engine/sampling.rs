@@ -8,20 +8,28 @@ use rand_distr::StandardNormal;
 /// The stream for one purpose of one iteration of one stage.
 pub fn rng(seed: u64, stage: u64, iteration: u64) -> ChaCha8Rng {
     // SplitMix-style mixing keeps nearby (stage, iteration) pairs far apart.
-    let mut z = seed ^ stage.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ iteration.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    let mut z = seed
+        ^ stage.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ iteration.wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 30)).wrapping_mul(0x94D0_49BB_1331_11EB);
     ChaCha8Rng::seed_from_u64(z ^ (z >> 31))
 }
 
 pub fn normal_vec(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
-    (0..n).map(|_| rng.sample::<f32, _>(StandardNormal)).collect()
+    (0..n)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect()
 }
 
 /// `dim` unit directions of dimension `dim`, as the columns of a row-major `[dim, dim]` matrix.
 pub fn directions(rng: &mut ChaCha8Rng, dim: usize) -> Vec<f32> {
     let mut d = normal_vec(rng, dim * dim);
     for col in 0..dim {
-        let norm = (0..dim).map(|r| d[r * dim + col].powi(2)).sum::<f32>().sqrt().max(1e-12);
+        let norm = (0..dim)
+            .map(|r| d[r * dim + col].powi(2))
+            .sum::<f32>()
+            .sqrt()
+            .max(1e-12);
         for r in 0..dim {
             d[r * dim + col] /= norm;
         }
@@ -35,7 +43,9 @@ pub fn resample(rng: &mut ChaCha8Rng, region: &[i64], n: usize) -> Vec<i64> {
     if region.len() == n {
         return region.to_vec();
     }
-    (0..n).map(|_| region[rng.random_range(0..region.len())]).collect()
+    (0..n)
+        .map(|_| region[rng.random_range(0..region.len())])
+        .collect()
 }
 
 #[cfg(test)]

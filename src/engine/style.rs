@@ -46,12 +46,22 @@ pub struct WrapShift {
 
 impl WrapShift {
     /// Uniform over the multiples of `multiple` below `resolution`, from the step's own stream.
-    pub fn draw(seed: u64, stage: u64, iteration: u64, resolution: usize, multiple: usize) -> WrapShift {
+    pub fn draw(
+        seed: u64,
+        stage: u64,
+        iteration: u64,
+        resolution: usize,
+        multiple: usize,
+    ) -> WrapShift {
         let mut rng = sampling::rng(seed, stage * 64 + 63, iteration);
         let multiple = multiple.max(1);
         let cells = (resolution / multiple).max(1);
         let mut pick = || rng.random_range(0..cells) * multiple;
-        WrapShift { rows: pick(), cols: pick(), resolution }
+        WrapShift {
+            rows: pick(),
+            cols: pick(),
+            resolution,
+        }
     }
 
     /// The graph input `shift`.
@@ -103,9 +113,22 @@ impl StyleProblem {
 
     /// `step`, with the material sample indices given as positions in the `shift`ed view of a
     /// per-pixel graph.
-    pub fn step_in_view(&self, seed: u64, stage: u64, iteration: u64, shift: Option<WrapShift>) -> StyleStep {
+    pub fn step_in_view(
+        &self,
+        seed: u64,
+        stage: u64,
+        iteration: u64,
+        shift: Option<WrapShift>,
+    ) -> StyleStep {
         let r = self.graph_rules;
-        let mut out = StyleStep { names: vec![], dirs: vec![], mat_idx: vec![], tgt_proj: vec![], rule_w: vec![], shapes: vec![] };
+        let mut out = StyleStep {
+            names: vec![],
+            dirs: vec![],
+            mat_idx: vec![],
+            tgt_proj: vec![],
+            rule_w: vec![],
+            shapes: vec![],
+        };
         for (k, slot) in self.slots.iter().enumerate() {
             let c = slot.channels;
             let n = slot.samples;
@@ -116,7 +139,9 @@ impl StyleProblem {
             let mut rule_w = vec![0f32; r];
             let dirs_view = ArrayView2::from_shape((c, c), &dirs).expect("square directions");
             for (ri, rule) in self.rules.iter().enumerate() {
-                let Some((mat_region, tgt_region)) = &rule.regions[k] else { continue };
+                let Some((mat_region, tgt_region)) = &rule.regions[k] else {
+                    continue;
+                };
                 let feats = &self.targets[rule.target][k];
                 let dst_idx = &mut mat_idx[ri * n..(ri + 1) * n];
                 dst_idx.copy_from_slice(&sampling::resample(&mut rng, mat_region, n));
@@ -126,17 +151,23 @@ impl StyleProblem {
                     }
                 }
                 let tgt_idx = sampling::resample(&mut rng, tgt_region, n);
-                let f = ArrayView2::from_shape((feats.channels, feats.positions), &feats.data).expect("target features");
+                let f = ArrayView2::from_shape((feats.channels, feats.positions), &feats.data)
+                    .expect("target features");
                 let dst = &mut tgt_proj[ri * c * n..(ri + 1) * c * n];
                 // Project the sampled target positions, [C, C]^T x [C, n], straight into the
                 // input buffer. A region that is the whole map in order needs no gather.
-                let whole = tgt_idx.len() == feats.positions && tgt_idx.iter().enumerate().all(|(i, &v)| v == i as i64);
+                let whole = tgt_idx.len() == feats.positions
+                    && tgt_idx.iter().enumerate().all(|(i, &v)| v == i as i64);
                 {
-                    let mut out = ArrayViewMut2::from_shape((c, n), &mut *dst).expect("projection rows");
+                    let mut out =
+                        ArrayViewMut2::from_shape((c, n), &mut *dst).expect("projection rows");
                     if whole {
                         general_mat_mul(1.0, &dirs_view.t(), &f, 0.0, &mut out);
                     } else {
-                        let gathered = f.select(Axis(1), &tgt_idx.iter().map(|&i| i as usize).collect::<Vec<_>>());
+                        let gathered = f.select(
+                            Axis(1),
+                            &tgt_idx.iter().map(|&i| i as usize).collect::<Vec<_>>(),
+                        );
                         general_mat_mul(1.0, &dirs_view.t(), &gathered, 0.0, &mut out);
                     }
                 }
@@ -148,8 +179,14 @@ impl StyleProblem {
                 }
                 rule_w[ri] = 1.0;
             }
-            out.names.push([format!("dirs_{k}"), format!("mat_idx_{k}"), format!("tgt_proj_{k}"), format!("rule_weight_{k}")]);
-            out.shapes.push([vec![c, c], vec![r, n], vec![r, c, n], vec![r]]);
+            out.names.push([
+                format!("dirs_{k}"),
+                format!("mat_idx_{k}"),
+                format!("tgt_proj_{k}"),
+                format!("rule_weight_{k}"),
+            ]);
+            out.shapes
+                .push([vec![c, c], vec![r, n], vec![r, c, n], vec![r]]);
             out.dirs.push(dirs);
             out.mat_idx.push(mat_idx);
             out.tgt_proj.push(tgt_proj);
@@ -174,7 +211,11 @@ pub fn sort_f32(row: &mut [f32], scratch: &mut Vec<u32>) {
         b ^ ((((b as i32) >> 31) as u32) | 0x8000_0000)
     };
     let unkey = |k: u32| {
-        let b = if k & 0x8000_0000 != 0 { k ^ 0x8000_0000 } else { !k };
+        let b = if k & 0x8000_0000 != 0 {
+            k ^ 0x8000_0000
+        } else {
+            !k
+        };
         f32::from_bits(b)
     };
     let mut a: Vec<u32> = row.iter().map(|&x| key(x)).collect();
@@ -219,7 +260,15 @@ mod tests {
     use super::*;
 
     fn slot(c: usize, hw: usize) -> SlotInfo {
-        SlotInfo { index: 0, scale: 1, layer: "relu1_1".into(), channels: c, height: hw, width: hw, samples: hw * hw }
+        SlotInfo {
+            index: 0,
+            scale: 1,
+            layer: "relu1_1".into(),
+            channels: c,
+            height: hw,
+            width: hw,
+            samples: hw * hw,
+        }
     }
 
     #[test]
@@ -229,8 +278,15 @@ mod tests {
         let full: Vec<i64> = (0..16).collect();
         let p = StyleProblem {
             slots: vec![s],
-            targets: vec![vec![SlotFeatures { channels: 3, positions: 16, data }]],
-            rules: vec![RuleRegions { target: 0, regions: vec![Some((full.clone(), vec![1, 2, 3]))] }],
+            targets: vec![vec![SlotFeatures {
+                channels: 3,
+                positions: 16,
+                data,
+            }]],
+            rules: vec![RuleRegions {
+                target: 0,
+                regions: vec![Some((full.clone(), vec![1, 2, 3]))],
+            }],
             graph_rules: 2,
             sort_targets: true,
         };
@@ -249,9 +305,15 @@ mod tests {
     #[test]
     fn wrap_shift_maps_material_positions_into_the_view() {
         // An 8x8 map viewed from origin (4, 6): material pixel (y, x) sits at (y - 4, x - 6) mod 8.
-        let v = WrapShift { rows: 4, cols: 6, resolution: 8 };
+        let v = WrapShift {
+            rows: 4,
+            cols: 6,
+            resolution: 8,
+        };
         let material: Vec<usize> = (0..64).collect();
-        let view: Vec<usize> = (0..64).map(|p| material[((p / 8 + 4) % 8) * 8 + (p % 8 + 6) % 8]).collect();
+        let view: Vec<usize> = (0..64)
+            .map(|p| material[((p / 8 + 4) % 8) * 8 + (p % 8 + 6) % 8])
+            .collect();
         for q in 0..64i64 {
             assert_eq!(view[v.to_view(q, 8, 8) as usize], q as usize);
         }
@@ -259,7 +321,9 @@ mod tests {
         assert_eq!(v.to_view(0, 2, 2), 3);
         // Draws are multiples of the cell, reproducible, and not all the same.
         let draws: Vec<WrapShift> = (0..20).map(|i| WrapShift::draw(7, 2, i, 64, 8)).collect();
-        assert!(draws.iter().all(|d| d.rows % 8 == 0 && d.cols % 8 == 0 && d.rows < 64 && d.cols < 64));
+        assert!(draws
+            .iter()
+            .all(|d| d.rows % 8 == 0 && d.cols % 8 == 0 && d.rows < 64 && d.cols < 64));
         assert_eq!(draws[3], WrapShift::draw(7, 2, 3, 64, 8));
         assert!(draws.iter().any(|d| *d != draws[0]));
     }
@@ -269,12 +333,23 @@ mod tests {
         let full: Vec<i64> = (0..16).collect();
         let p = StyleProblem {
             slots: vec![slot(2, 4)],
-            targets: vec![vec![SlotFeatures { channels: 2, positions: 16, data: (0..32).map(|i| i as f32).collect() }]],
-            rules: vec![RuleRegions { target: 0, regions: vec![Some((vec![5, 6], full))] }],
+            targets: vec![vec![SlotFeatures {
+                channels: 2,
+                positions: 16,
+                data: (0..32).map(|i| i as f32).collect(),
+            }]],
+            rules: vec![RuleRegions {
+                target: 0,
+                regions: vec![Some((vec![5, 6], full))],
+            }],
             graph_rules: 1,
             sort_targets: true,
         };
-        let view = WrapShift { rows: 4, cols: 0, resolution: 16 }; // one cell of the 4x4 slot
+        let view = WrapShift {
+            rows: 4,
+            cols: 0,
+            resolution: 16,
+        }; // one cell of the 4x4 slot
         let (a, b) = (p.step(1, 2, 3), p.step_in_view(1, 2, 3, Some(view)));
         assert_eq!(a.tgt_proj, b.tgt_proj);
         assert_eq!(a.dirs, b.dirs);
@@ -287,7 +362,10 @@ mod tests {
         let mut rng = sampling::rng(1, 2, 3);
         let mut scratch = Vec::new();
         for n in [0usize, 1, 7, 511, 512, 4096, 16384] {
-            let mut v: Vec<f32> = sampling::normal_vec(&mut rng, n).into_iter().map(|x| x * 1e3).collect();
+            let mut v: Vec<f32> = sampling::normal_vec(&mut rng, n)
+                .into_iter()
+                .map(|x| x * 1e3)
+                .collect();
             if n > 10 {
                 v[3] = -0.0;
                 v[4] = 0.0;
@@ -298,7 +376,11 @@ mod tests {
             let mut want = v.clone();
             want.sort_unstable_by(f32::total_cmp);
             sort_f32(&mut v, &mut scratch);
-            assert_eq!(v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), want.iter().map(|x| x.to_bits()).collect::<Vec<_>>(), "n = {n}");
+            assert_eq!(
+                v.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                want.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                "n = {n}"
+            );
         }
     }
 }

@@ -15,9 +15,18 @@ pub struct Variables {
 
 impl Variables {
     pub fn new(parts: Vec<(String, Vec<usize>, Vec<f32>)>) -> Variables {
-        let mut v = Variables { names: vec![], shapes: vec![], offsets: vec![], data: vec![] };
+        let mut v = Variables {
+            names: vec![],
+            shapes: vec![],
+            offsets: vec![],
+            data: vec![],
+        };
         for (name, shape, data) in parts {
-            assert_eq!(shape.iter().product::<usize>(), data.len(), "variable {name}");
+            assert_eq!(
+                shape.iter().product::<usize>(),
+                data.len(),
+                "variable {name}"
+            );
             v.offsets.push(v.data.len());
             v.names.push(name);
             v.shapes.push(shape);
@@ -32,20 +41,37 @@ impl Variables {
     }
 
     pub fn part_by_name(&self, name: &str) -> Option<&[f32]> {
-        self.names.iter().position(|n| n == name).map(|i| self.part(i))
+        self.names
+            .iter()
+            .position(|n| n == name)
+            .map(|i| self.part(i))
     }
 
     /// Graph inputs for every variable.
     pub fn inputs(&self) -> anyhow::Result<Vec<(&str, Input<'_>)>> {
-        (0..self.names.len()).map(|i| Ok((self.names[i].as_str(), Input::f32(self.part(i), &self.shapes[i])?))).collect()
+        (0..self.names.len())
+            .map(|i| {
+                Ok((
+                    self.names[i].as_str(),
+                    Input::f32(self.part(i), &self.shapes[i])?,
+                ))
+            })
+            .collect()
     }
 
     /// `grad_<name>` of every variable from a step's outputs, concatenated in variable order.
     pub fn gradient(&self, outputs: &mut Outputs) -> anyhow::Result<Vec<f32>> {
         let mut g = Vec::with_capacity(self.data.len());
         for (i, name) in self.names.iter().enumerate() {
-            let a = outputs.take(&format!("grad_{name}")).with_context(|| format!("gradient of {name}"))?;
-            anyhow::ensure!(a.len() == self.part(i).len(), "gradient of {name} has {} values, expected {}", a.len(), self.part(i).len());
+            let a = outputs
+                .take(&format!("grad_{name}"))
+                .with_context(|| format!("gradient of {name}"))?;
+            anyhow::ensure!(
+                a.len() == self.part(i).len(),
+                "gradient of {name} has {} values, expected {}",
+                a.len(),
+                self.part(i).len()
+            );
             g.extend(a.iter().copied());
         }
         // A non-finite gradient would poison Adam's moments for good; zero it and let the loss say so.

@@ -440,7 +440,9 @@ pub fn resolve(
     if spec.seed.is_some_and(|s| s > MAX_SEED) {
         return Err(SpecError::invalid(
             "spec.seed",
-            format!("must be at most 2^53 - 1 = {MAX_SEED}, so every JSON client reads it back exactly"),
+            format!(
+                "must be at most 2^53 - 1 = {MAX_SEED}, so every JSON client reads it back exactly"
+            ),
         ));
     }
 
@@ -920,12 +922,28 @@ mod tests {
     fn refine_by_default_applies_only_when_the_spec_is_silent() {
         let mut d = defaults();
         d.refine_by_default = true;
-        let run = |json: &str| resolve(&parse(json.as_bytes()).unwrap(), &d, &one_target(), || 7).unwrap();
-        assert_eq!(run("{}").refine.map(|r| (r.iterations, r.resolution)), Some((100, 256)));
+        let run = |json: &str| {
+            resolve(&parse(json.as_bytes()).unwrap(), &d, &one_target(), || 7).unwrap()
+        };
+        assert_eq!(
+            run("{}").refine.map(|r| (r.iterations, r.resolution)),
+            Some((100, 256))
+        );
         assert_eq!(run(r#"{"refine": null}"#).refine, None, "null turns it off");
-        assert_eq!(run(r#"{"refine": {"iterations": 3}}"#).refine.unwrap().iterations, 3);
+        assert_eq!(
+            run(r#"{"refine": {"iterations": 3}}"#)
+                .refine
+                .unwrap()
+                .iterations,
+            3
+        );
         // Without the flag, silence means off and null is accepted.
-        assert_eq!(resolve_json(r#"{"refine": null}"#, &one_target()).unwrap().refine, None);
+        assert_eq!(
+            resolve_json(r#"{"refine": null}"#, &one_target())
+                .unwrap()
+                .refine,
+            None
+        );
     }
 
     #[test]

@@ -25,7 +25,9 @@ pub fn periodic_component(t: &Array4<f32>) -> Array4<f32> {
     let denom: Vec<f32> = (0..h * w)
         .map(|i| {
             let (q, r) = ((i / w) as f32, (i % w) as f32);
-            2.0 * (std::f32::consts::TAU * q / h as f32).cos() + 2.0 * (std::f32::consts::TAU * r / w as f32).cos() - 4.0
+            2.0 * (std::f32::consts::TAU * q / h as f32).cos()
+                + 2.0 * (std::f32::consts::TAU * r / w as f32).cos()
+                - 4.0
         })
         .collect();
     let data = out.as_slice_mut().expect("standard layout");
@@ -56,7 +58,13 @@ pub fn periodic_component(t: &Array4<f32>) -> Array4<f32> {
     out
 }
 
-fn fft2(v: &mut [Complex32], w: usize, h: usize, rows: &dyn rustfft::Fft<f32>, cols: &dyn rustfft::Fft<f32>) {
+fn fft2(
+    v: &mut [Complex32],
+    w: usize,
+    h: usize,
+    rows: &dyn rustfft::Fft<f32>,
+    cols: &dyn rustfft::Fft<f32>,
+) {
     for row in v.chunks_exact_mut(w) {
         rows.process(row);
     }
@@ -109,7 +117,9 @@ fn quadratic_fit(values: &[f32], res: usize) -> Vec<f32> {
 /// basis is centred on the grid).
 fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> [f64; 6] {
     for col in 0..6 {
-        let piv = (col..6).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs())).unwrap_or(col);
+        let piv = (col..6)
+            .max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))
+            .unwrap_or(col);
         a.swap(col, piv);
         b.swap(col, piv);
         let d = a[col][col];
@@ -127,7 +137,11 @@ fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> [f64; 6] {
     let mut x = [0.0f64; 6];
     for r in (0..6).rev() {
         let s: f64 = (r + 1..6).map(|c| a[r][c] * x[c]).sum();
-        x[r] = if a[r][r].abs() < 1e-12 { 0.0 } else { (b[r] - s) / a[r][r] };
+        x[r] = if a[r][r].abs() < 1e-12 {
+            0.0
+        } else {
+            (b[r] - s) / a[r][r]
+        };
     }
     x
 }
@@ -140,14 +154,30 @@ fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> [f64; 6] {
 pub fn relight_photo(photo: &Array4<f32>, flat_render: &Array4<f32>) -> Array4<f32> {
     let res = photo.dim().3;
     assert_eq!(photo.dim(), (1, 3, res, res), "photo must be [1, 3, R, R]");
-    assert_eq!(flat_render.dim(), photo.dim(), "flat rendering must match the photo");
-    let lin = |a: &Array4<f32>, c: usize, i: usize| decode_gamma(a[[0, c, i / res, i % res]].clamp(0.0, 1.0));
+    assert_eq!(
+        flat_render.dim(),
+        photo.dim(),
+        "flat rendering must match the photo"
+    );
+    let lin = |a: &Array4<f32>, c: usize, i: usize| {
+        decode_gamma(a[[0, c, i / res, i % res]].clamp(0.0, 1.0))
+    };
     let n = res * res;
     let eps = 1e-4f32;
-    let log_photo: Vec<f32> = (0..n).map(|i| (luminance(lin(photo, 0, i), lin(photo, 1, i), lin(photo, 2, i)) + eps).ln()).collect();
+    let log_photo: Vec<f32> = (0..n)
+        .map(|i| (luminance(lin(photo, 0, i), lin(photo, 1, i), lin(photo, 2, i)) + eps).ln())
+        .collect();
     let own = quadratic_fit(&log_photo, res);
     let own_mean = own.iter().sum::<f32>() / n as f32;
-    let render_lum: Vec<f32> = (0..n).map(|i| luminance(lin(flat_render, 0, i), lin(flat_render, 1, i), lin(flat_render, 2, i)) + eps).collect();
+    let render_lum: Vec<f32> = (0..n)
+        .map(|i| {
+            luminance(
+                lin(flat_render, 0, i),
+                lin(flat_render, 1, i),
+                lin(flat_render, 2, i),
+            ) + eps
+        })
+        .collect();
     let render_mean = render_lum.iter().sum::<f32>() / n as f32;
     let mut out = Array4::<f32>::zeros((1, 3, res, res));
     for i in 0..n {
@@ -228,12 +258,17 @@ pub fn lab_stats(pixels: impl Iterator<Item = [f32; 3]>) -> ([f32; 3], [f32; 3])
 pub fn match_albedo(maps: &mut Array4<f32>, region: &[bool], to: ([f32; 3], [f32; 3])) {
     let (h, w) = (maps.dim().2, maps.dim().3);
     assert_eq!(region.len(), h * w, "region must cover the maps");
-    let albedo = |m: &Array4<f32>, i: usize| [0, 1, 2].map(|c| (m[[0, c, i / w, i % w]] + 1.0) * 0.5);
+    let albedo =
+        |m: &Array4<f32>, i: usize| [0, 1, 2].map(|c| (m[[0, c, i / w, i % w]] + 1.0) * 0.5);
     let from = lab_stats((0..h * w).filter(|&i| region[i]).map(|i| albedo(maps, i)));
     for i in (0..h * w).filter(|&i| region[i]) {
         let lab = srgb_to_lab(albedo(maps, i));
         let moved: [f32; 3] = [0, 1, 2].map(|c| {
-            let gain = if from.1[c] > 1e-3 { to.1[c] / from.1[c] } else { 1.0 };
+            let gain = if from.1[c] > 1e-3 {
+                to.1[c] / from.1[c]
+            } else {
+                1.0
+            };
             (lab[c] - from.0[c]) * gain + to.0[c]
         });
         let rgb = lab_to_srgb(moved);
@@ -250,7 +285,11 @@ mod tests {
     fn ramp(res: usize) -> Array4<f32> {
         Array4::from_shape_fn((1, 2, res, res), |(_, c, y, x)| {
             let v = (x as f32 / res as f32) * 0.8 + (y as f32 / res as f32) * 0.3;
-            v + if c == 1 { ((x * 7 + y * 3) % 5) as f32 * 0.05 } else { 0.0 }
+            v + if c == 1 {
+                ((x * 7 + y * 3) % 5) as f32 * 0.05
+            } else {
+                0.0
+            }
         })
     }
 
@@ -262,7 +301,11 @@ mod tests {
             for y in 0..h {
                 for x in 0..w {
                     let d = (t[[0, ch, y, (x + 1) % w]] - t[[0, ch, y, x]]).abs();
-                    if x == w - 1 { wrap = wrap.max(d) } else { inner = inner.max(d) }
+                    if x == w - 1 {
+                        wrap = wrap.max(d)
+                    } else {
+                        inner = inner.max(d)
+                    }
                 }
             }
         }
@@ -277,10 +320,16 @@ mod tests {
         assert!(seam_excess(&p) < 1.5, "{}", seam_excess(&p));
         // The fine pattern that channel 1 has on top of channel 0's ramp (steps of 0.05) survives:
         // neighbouring pixels differ by what they did; only the smooth ramp went.
-        for (y, x) in [(8, 9), (10, 20), (16, 16), (20, 5)] {  // inside: the smooth part is largest at the borders
+        for (y, x) in [(8, 9), (10, 20), (16, 16), (20, 5)] {
+            // inside: the smooth part is largest at the borders
             let detail = |a: &Array4<f32>, x: usize| a[[0, 1, y, x]] - a[[0, 0, y, x]];
             let step = |a: &Array4<f32>| detail(a, x + 1) - detail(a, x);
-            assert!((step(&p) - step(&t)).abs() < 0.02, "{y},{x}: {} vs {}", step(&p), step(&t));
+            assert!(
+                (step(&p) - step(&t)).abs() < 0.02,
+                "{y},{x}: {} vs {}",
+                step(&p),
+                step(&t)
+            );
         }
         // A map that already tiles changes little (the engine leaves such maps alone anyway).
         let q = periodic_component(&p);
@@ -291,16 +340,34 @@ mod tests {
     fn lab_round_trip_and_match() {
         for rgb in [[0.2, 0.5, 0.7], [0.9, 0.1, 0.3], [0.5, 0.5, 0.5]] {
             let back = lab_to_srgb(srgb_to_lab(rgb));
-            assert!(rgb.iter().zip(back).all(|(a, b)| (a - b).abs() < 1e-3), "{rgb:?} -> {back:?}");
+            assert!(
+                rgb.iter().zip(back).all(|(a, b)| (a - b).abs() < 1e-3),
+                "{rgb:?} -> {back:?}"
+            );
         }
-        let mut maps = Array4::from_shape_fn((1, 9, 8, 8), |(_, c, y, x)| if c < 3 { -0.6 + 0.02 * (x + y) as f32 } else { 0.0 });
+        let mut maps = Array4::from_shape_fn((1, 9, 8, 8), |(_, c, y, x)| {
+            if c < 3 {
+                -0.6 + 0.02 * (x + y) as f32
+            } else {
+                0.0
+            }
+        });
         let target = lab_stats([[0.8, 0.6, 0.4], [0.7, 0.5, 0.3]].into_iter());
         match_albedo(&mut maps, &[true; 64], target);
-        let got = lab_stats((0..64).map(|i| [0, 1, 2].map(|c| (maps[[0, c, i / 8, i % 8]] + 1.0) * 0.5)));
+        let got =
+            lab_stats((0..64).map(|i| [0, 1, 2].map(|c| (maps[[0, c, i / 8, i % 8]] + 1.0) * 0.5)));
         for c in 0..3 {
-            assert!((got.0[c] - target.0[c]).abs() < 0.5, "mean {c}: {:?} vs {:?}", got.0, target.0);
+            assert!(
+                (got.0[c] - target.0[c]).abs() < 0.5,
+                "mean {c}: {:?} vs {:?}",
+                got.0,
+                target.0
+            );
         }
-        assert!(maps.iter().skip(3 * 64).all(|&v| v == 0.0), "only the albedo changes");
+        assert!(
+            maps.iter().skip(3 * 64).all(|&v| v == 0.0),
+            "only the albedo changes"
+        );
     }
 
     #[test]
@@ -311,14 +378,24 @@ mod tests {
             (-(dx * dx + dy * dy) * k).exp()
         };
         let texture = |y: usize, x: usize| 0.35 + 0.1 * (((x / 4 + y / 4) % 2) as f32);
-        let photo = Array4::from_shape_fn((1, 3, res, res), |(_, _, y, x)| encode_gamma(decode_gamma(texture(y, x)) * falloff(y, x, 6.0) * 1.5));
-        let flat = Array4::from_shape_fn((1, 3, res, res), |(_, _, y, x)| encode_gamma(0.2 * falloff(y, x, 2.0)));
+        let photo = Array4::from_shape_fn((1, 3, res, res), |(_, _, y, x)| {
+            encode_gamma(decode_gamma(texture(y, x)) * falloff(y, x, 6.0) * 1.5)
+        });
+        let flat = Array4::from_shape_fn((1, 3, res, res), |(_, _, y, x)| {
+            encode_gamma(0.2 * falloff(y, x, 2.0))
+        });
         let out = relight_photo(&photo, &flat);
         // The relit photo divided by the renderer's falloff is the texture up to one gain.
-        let ratio = |y: usize, x: usize| decode_gamma(out[[0, 0, y, x]]) / (decode_gamma(texture(y, x)) * falloff(y, x, 2.0));
+        let ratio = |y: usize, x: usize| {
+            decode_gamma(out[[0, 0, y, x]]) / (decode_gamma(texture(y, x)) * falloff(y, x, 2.0))
+        };
         let r0 = ratio(16, 16);
         for (y, x) in [(0, 0), (31, 31), (0, 31), (8, 20)] {
-            assert!((ratio(y, x) / r0 - 1.0).abs() < 0.08, "{y},{x}: {}", ratio(y, x) / r0);
+            assert!(
+                (ratio(y, x) / r0 - 1.0).abs() < 0.08,
+                "{y},{x}: {}",
+                ratio(y, x) / r0
+            );
         }
     }
 }

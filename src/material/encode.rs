@@ -607,13 +607,20 @@ mod tests {
         let n = 64;
         let tex = crate::material::convert::tests::tileable_texture(n, n);
         let tileable = Array4::from_shape_vec((1, 1, n, n), tex).unwrap();
-        assert!(seam_z(&tileable).abs() < 3.0, "tileable: {}", seam_z(&tileable));
+        assert!(
+            seam_z(&tileable).abs() < 3.0,
+            "tileable: {}",
+            seam_z(&tileable)
+        );
         // Periodic stripes with an edge exactly on the border: a high ratio, an ordinary z.
-        let stripes = Array4::from_shape_fn((1, 1, n, n), |(_, _, y, x)| ((x / 4) % 2) as f32 + 0.01 * ((y * 7 + x * 3) % 5) as f32);
+        let stripes = Array4::from_shape_fn((1, 1, n, n), |(_, _, y, x)| {
+            ((x / 4) % 2) as f32 + 0.01 * ((y * 7 + x * 3) % 5) as f32
+        });
         assert!(seam_ratio(&stripes) > 3.0);
         assert!(seam_z(&stripes) < 3.0, "stripes: {}", seam_z(&stripes));
         // A ramp jumps at the seam.
-        let ramp = Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
+        let ramp =
+            Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
         assert!(seam_z(&ramp) > 10.0);
         assert_eq!(seam_z(&Array4::from_elem((1, 3, 8, 8), 0.4)), 0.0);
     }

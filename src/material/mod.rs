@@ -10,12 +10,12 @@ pub mod labels;
 #[cfg(test)]
 mod tests;
 
-pub use appearance::{match_albedo, lab_stats, periodic_component, relight_photo};
+pub use appearance::{lab_stats, match_albedo, periodic_component, relight_photo};
 pub use convert::{
     image_tensor, maps_tensor, renormalize_normals, resize_maps, upsample2x_circular,
     validate_inputs, Edge, MapInputs, NormalConvention,
 };
-pub use decode::{decode, decode_as, declared_bytes, DecodeLimits, RawImage, Sampling};
+pub use decode::{declared_bytes, decode, decode_as, DecodeLimits, RawImage, Sampling};
 pub use encode::{
     encode_maps, encode_rgb_png8, seam_ratio, seam_z, tile2x2, try_encode_rgb_png8, MapFormat,
 };

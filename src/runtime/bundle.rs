@@ -91,24 +91,44 @@ pub struct Bundle {
 impl Bundle {
     pub fn load(dir: &Path) -> anyhow::Result<Bundle> {
         let path = dir.join("manifest.json");
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("reading the bundle manifest {} (build bundles with `make bundles`)", path.display()))?;
-        let manifest: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        let info: ManifestInfo =
-            serde_json::from_value(manifest.clone()).with_context(|| format!("{} does not follow the manifest format", path.display()))?;
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!(
+                "reading the bundle manifest {} (build bundles with `make bundles`)",
+                path.display()
+            )
+        })?;
+        let manifest: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let info: ManifestInfo = serde_json::from_value(manifest.clone())
+            .with_context(|| format!("{} does not follow the manifest format", path.display()))?;
         if info.format_version != FORMAT_VERSION {
-            bail!("bundle {} has manifest format {}, this build reads format {FORMAT_VERSION}", dir.display(), info.format_version);
+            bail!(
+                "bundle {} has manifest format {}, this build reads format {FORMAT_VERSION}",
+                dir.display(),
+                info.format_version
+            );
         }
         for (name, g) in &info.graphs {
             if !dir.join(&g.file).is_file() {
-                bail!("bundle {}: graph {name} lists {}, which is missing", dir.display(), g.file);
+                bail!(
+                    "bundle {}: graph {name} lists {}, which is missing",
+                    dir.display(),
+                    g.file
+                );
             }
         }
-        Ok(Bundle { dir: dir.to_path_buf(), manifest, info })
+        Ok(Bundle {
+            dir: dir.to_path_buf(),
+            manifest,
+            info,
+        })
     }
 
     pub fn graph(&self, name: &str) -> anyhow::Result<&GraphInfo> {
-        self.info.graphs.get(name).with_context(|| format!("bundle {} has no graph `{name}`", self.info.name))
+        self.info
+            .graphs
+            .get(name)
+            .with_context(|| format!("bundle {} has no graph `{name}`", self.info.name))
     }
 
     /// The initial W+ (mean W repeated), row-major `[1, L, S]`.
@@ -117,9 +137,17 @@ impl Bundle {
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
         let want: i64 = self.info.latent.w_plus.shape.iter().product();
         if bytes.len() != want as usize * 4 {
-            bail!("{} holds {} bytes, expected {} floats", path.display(), bytes.len(), want);
+            bail!(
+                "{} holds {} bytes, expected {} floats",
+                path.display(),
+                bytes.len(),
+                want
+            );
         }
-        Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect())
     }
 
     /// The transfer-rule variant to use for `rules` rules: the smallest graph that takes them.
@@ -131,6 +159,11 @@ impl Bundle {
             .filter_map(|(n, g)| g.max_rules.filter(|&m| m >= rules).map(|m| (m, n.clone())))
             .min()
             .map(|(_, n)| n)
-            .with_context(|| format!("bundle {} has no `{prefix}` graph for loss {loss} with {rules} rules", self.info.name))
+            .with_context(|| {
+                format!(
+                    "bundle {} has no `{prefix}` graph for loss {loss} with {rules} rules",
+                    self.info.name
+                )
+            })
     }
 }

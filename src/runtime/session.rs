@@ -20,10 +20,16 @@ pub enum Input<'a> {
 impl<'a> Input<'a> {
     /// A float input from a flat slice and a shape.
     pub fn f32(data: &'a [f32], shape: &[usize]) -> anyhow::Result<Input<'a>> {
-        Ok(Input::F32(ArrayViewD::from_shape(IxDyn(shape), data).context("input shape does not match its data")?))
+        Ok(Input::F32(
+            ArrayViewD::from_shape(IxDyn(shape), data)
+                .context("input shape does not match its data")?,
+        ))
     }
     pub fn i64(data: &'a [i64], shape: &[usize]) -> anyhow::Result<Input<'a>> {
-        Ok(Input::I64(ArrayViewD::from_shape(IxDyn(shape), data).context("input shape does not match its data")?))
+        Ok(Input::I64(
+            ArrayViewD::from_shape(IxDyn(shape), data)
+                .context("input shape does not match its data")?,
+        ))
     }
 }
 
@@ -32,10 +38,15 @@ pub struct Outputs(pub HashMap<String, ArrayD<f32>>);
 
 impl Outputs {
     pub fn take(&mut self, name: &str) -> anyhow::Result<ArrayD<f32>> {
-        self.0.remove(name).ok_or_else(|| anyhow!("graph output `{name}` missing"))
+        self.0
+            .remove(name)
+            .ok_or_else(|| anyhow!("graph output `{name}` missing"))
     }
     pub fn scalar(&self, name: &str) -> anyhow::Result<f32> {
-        self.0.get(name).and_then(|a| a.iter().next().copied()).ok_or_else(|| anyhow!("graph output `{name}` missing"))
+        self.0
+            .get(name)
+            .and_then(|a| a.iter().next().copied())
+            .ok_or_else(|| anyhow!("graph output `{name}` missing"))
     }
 }
 
@@ -52,7 +63,9 @@ pub struct GraphSession {
 pub enum Device {
     #[default]
     Cpu,
-    Cuda { device_id: i32 },
+    Cuda {
+        device_id: i32,
+    },
 }
 
 impl std::str::FromStr for Device {
@@ -112,25 +125,40 @@ impl SessionTuning {
 }
 
 #[cfg(feature = "cuda")]
-fn with_device(builder: ort::session::builder::SessionBuilder, device: Device) -> anyhow::Result<ort::session::builder::SessionBuilder> {
+fn with_device(
+    builder: ort::session::builder::SessionBuilder,
+    device: Device,
+) -> anyhow::Result<ort::session::builder::SessionBuilder> {
     match device {
         Device::Cpu => Ok(builder),
         Device::Cuda { device_id } => builder
-            .with_execution_providers([ort::ep::CUDA::default().with_device_id(device_id).build().error_on_failure()])
+            .with_execution_providers([ort::ep::CUDA::default()
+                .with_device_id(device_id)
+                .build()
+                .error_on_failure()])
             .map_err(|x| anyhow!("the CUDA execution provider is not available: {x}")),
     }
 }
 
 #[cfg(not(feature = "cuda"))]
-fn with_device(builder: ort::session::builder::SessionBuilder, device: Device) -> anyhow::Result<ort::session::builder::SessionBuilder> {
+fn with_device(
+    builder: ort::session::builder::SessionBuilder,
+    device: Device,
+) -> anyhow::Result<ort::session::builder::SessionBuilder> {
     match device {
         Device::Cpu => Ok(builder),
-        Device::Cuda { .. } => anyhow::bail!("device {device}: this build has no CUDA support (cargo build --features cuda)"),
+        Device::Cuda { .. } => anyhow::bail!(
+            "device {device}: this build has no CUDA support (cargo build --features cuda)"
+        ),
     }
 }
 
 impl GraphSession {
-    pub fn open_tuned(bundle: &Bundle, name: &str, tuning: &SessionTuning) -> anyhow::Result<GraphSession> {
+    pub fn open_tuned(
+        bundle: &Bundle,
+        name: &str,
+        tuning: &SessionTuning,
+    ) -> anyhow::Result<GraphSession> {
         let info = bundle.graph(name)?.clone();
         let env = ort_env::environment()?;
         let path = bundle.dir.join(&info.file);
@@ -153,14 +181,20 @@ impl GraphSession {
             .with_memory_pattern(tuning.memory_pattern)
             .map_err(|x| anyhow!(x.to_string()))?;
         if let Some(p) = &tuning.profile {
-            builder = builder.with_profiling(p).map_err(|x| anyhow!(x.to_string()))?;
+            builder = builder
+                .with_profiling(p)
+                .map_err(|x| anyhow!(x.to_string()))?;
         }
         builder = with_device(builder, tuning.device)?;
         let session = builder
             .commit_from_file(&path)
             .map_err(|x| anyhow!(x.to_string()))
             .with_context(|| format!("loading graph {name} from {}", path.display()))?;
-        Ok(GraphSession { name: name.to_string(), info, session })
+        Ok(GraphSession {
+            name: name.to_string(),
+            info,
+            session,
+        })
     }
 
     /// Run with every input of the graph given by name (extra names are an error too: they
@@ -176,12 +210,27 @@ impl GraphSession {
                 Input::F32(a) => a.shape().to_vec(),
                 Input::I64(a) => a.shape().to_vec(),
             };
-            if shape.len() != spec.shape.len() || shape.iter().zip(&spec.shape).any(|(&a, &b)| b >= 0 && a as i64 != b) {
-                bail!("graph {}: input `{}` has shape {:?}, the manifest says {:?}", self.name, spec.name, shape, spec.shape);
+            if shape.len() != spec.shape.len()
+                || shape
+                    .iter()
+                    .zip(&spec.shape)
+                    .any(|(&a, &b)| b >= 0 && a as i64 != b)
+            {
+                bail!(
+                    "graph {}: input `{}` has shape {:?}, the manifest says {:?}",
+                    self.name,
+                    spec.name,
+                    shape,
+                    spec.shape
+                );
             }
             let value: ort::session::SessionInputValue = match v {
-                Input::F32(a) => TensorRef::from_array_view(a.view()).map_err(|e| anyhow!(e.to_string()))?.into(),
-                Input::I64(a) => TensorRef::from_array_view(a.view()).map_err(|e| anyhow!(e.to_string()))?.into(),
+                Input::F32(a) => TensorRef::from_array_view(a.view())
+                    .map_err(|e| anyhow!(e.to_string()))?
+                    .into(),
+                Input::I64(a) => TensorRef::from_array_view(a.view())
+                    .map_err(|e| anyhow!(e.to_string()))?
+                    .into(),
             };
             values.push((spec.name.clone(), value));
         }
@@ -190,7 +239,10 @@ impl GraphSession {
             let extra: Vec<&&str> = given.keys().filter(|k| !known.contains(k)).collect();
             bail!("graph {}: unknown inputs {:?}", self.name, extra);
         }
-        let outputs = self.session.run(values).map_err(|e| anyhow!("graph {}: {e}", self.name))?;
+        let outputs = self
+            .session
+            .run(values)
+            .map_err(|e| anyhow!("graph {}: {e}", self.name))?;
         let mut out = HashMap::with_capacity(self.info.outputs.len());
         for spec in &self.info.outputs {
             let arr = outputs[spec.name.as_str()]
