@@ -644,6 +644,8 @@ impl<'a> JobRun<'a> {
             .iter()
             .copied()
             .collect();
+        // No normal leans further than the input's steepest (within 0.7..0.95): see `limit_tilt`.
+        let max_tilt = material::steepest_tilt(reference).clamp(0.7, 0.95);
         let vars = Variables::new(vec![(
             "maps".into(),
             shape,
@@ -679,6 +681,8 @@ impl<'a> JobRun<'a> {
                 for v in x.iter_mut() {
                     *v = v.clamp(-1.0, 1.0);
                 }
+                let (nx, ny) = x[3 * plane..5 * plane].split_at_mut(plane);
+                material::limit_tilt(nx, ny, max_tilt);
                 x[6 * plane..9 * plane].copy_from_slice(&specular);
             },
         );

@@ -562,9 +562,49 @@ pub fn renormalize_normals(maps: &mut Array4<f32>) {
     }
 }
 
+/// The largest tilt `|(n_x, n_y)|` of a maps tensor's normals.
+pub fn steepest_tilt(maps: &Array4<f32>) -> f32 {
+    let nx = maps.slice(ndarray::s![.., 3, .., ..]);
+    let ny = maps.slice(ndarray::s![.., 4, .., ..]);
+    nx.iter()
+        .zip(ny.iter())
+        .map(|(x, y)| (x * x + y * y).sqrt())
+        .filter(|t| t.is_finite())
+        .fold(0.0, f32::max)
+}
+
+/// Pulls every normal whose tilt `|(n_x, n_y)|` exceeds `radius` back onto that circle.
+///
+/// A normal at the horizon renders black and, since the renderer clamps `n_z` there, gets no
+/// gradient that could raise it again: without a limit a per-pixel stage leaves such pixels
+/// behind as black dots.
+pub fn limit_tilt(nx: &mut [f32], ny: &mut [f32], radius: f32) {
+    for (x, y) in nx.iter_mut().zip(ny.iter_mut()) {
+        let t = (*x * *x + *y * *y).sqrt();
+        if t > radius {
+            *x *= radius / t;
+            *y *= radius / t;
+        }
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+
+    #[test]
+    fn tilt_is_limited_to_the_radius_and_keeps_its_direction() {
+        let (mut nx, mut ny) = (vec![0.9, 0.1, -0.8], vec![0.9, 0.2, 0.0]);
+        limit_tilt(&mut nx, &mut ny, 0.8);
+        assert!(((nx[0] * nx[0] + ny[0] * ny[0]).sqrt() - 0.8).abs() < 1e-6);
+        assert!((nx[0] - ny[0]).abs() < 1e-6, "direction kept");
+        assert_eq!((nx[1], ny[1]), (0.1, 0.2), "inside the circle: unchanged");
+        assert_eq!((nx[2], ny[2]), (-0.8, 0.0), "on the circle: unchanged");
+        let mut maps = Array4::<f32>::zeros((1, 9, 2, 2));
+        maps[[0, 3, 1, 0]] = 0.6;
+        maps[[0, 4, 1, 0]] = -0.8;
+        assert!((steepest_tilt(&maps) - 1.0).abs() < 1e-6);
+    }
     use crate::material::encode::seam_ratio;
 
     fn raw(w: u32, h: u32, channels: u8, data: Vec<f32>) -> RawImage {

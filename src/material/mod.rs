@@ -12,8 +12,8 @@ mod tests;
 
 pub use appearance::{lab_stats, match_albedo, periodic_component, relight_photo};
 pub use convert::{
-    image_tensor, maps_tensor, renormalize_normals, resize_maps, upsample2x_circular,
-    validate_inputs, Edge, MapInputs, NormalConvention,
+    image_tensor, limit_tilt, maps_tensor, renormalize_normals, resize_maps, steepest_tilt,
+    upsample2x_circular, validate_inputs, Edge, MapInputs, NormalConvention,
 };
 pub use decode::{declared_bytes, decode, decode_as, DecodeLimits, RawImage, Sampling};
 pub use encode::{
