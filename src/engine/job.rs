@@ -393,11 +393,11 @@ impl<'a> JobRun<'a> {
         if self.spec.rules.is_empty() {
             let photo = self.target_image(0, res)?;
             let all = vec![true; res * res];
-            material::match_albedo(
-                &mut out,
-                &all,
-                material::lab_stats(pixels(&photo, &all).into_iter()),
-            );
+            let to = material::lab_stats(pixels(&photo, &all).into_iter());
+            material::match_albedo(&mut out, &all, to);
+            let rendered = self.eng.render(&out, &self.light)?;
+            let seen = material::lab_stats(pixels(&rendered, &all).into_iter());
+            material::match_albedo(&mut out, &all, material::correct_for_shading(to, seen));
             return Ok(out);
         }
         let mat = self
@@ -405,6 +405,7 @@ impl<'a> JobRun<'a> {
             .material_mask
             .clone()
             .context("rules need a material_mask")?;
+        let mut matches = Vec::new();
         for rule in self.spec.rules.clone() {
             let t = rule.target as usize;
             let tmask = self
@@ -420,12 +421,21 @@ impl<'a> JobRun<'a> {
                 .erode(rule.material_label, 1);
             if target_region.iter().any(|&b| b) && material_region.iter().any(|&b| b) {
                 let photo = self.target_image(t, res)?;
-                material::match_albedo(
-                    &mut out,
-                    &material_region,
+                matches.push((
+                    material_region.clone(),
                     material::lab_stats(pixels(&photo, &target_region).into_iter()),
-                );
+                ));
             }
+        }
+        for (region, to) in &matches {
+            material::match_albedo(&mut out, region, *to);
+        }
+        // The photo shows albedo times shading: correct each region by how its rendering
+        // under the job's light misses the photo's colours.
+        let rendered = self.eng.render(&out, &self.light)?;
+        for (region, to) in &matches {
+            let seen = material::lab_stats(pixels(&rendered, region).into_iter());
+            material::match_albedo(&mut out, region, material::correct_for_shading(*to, seen));
         }
         Ok(out)
     }

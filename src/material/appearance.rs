@@ -278,9 +278,40 @@ pub fn match_albedo(maps: &mut Array4<f32>, region: &[bool], to: ([f32; 3], [f32
     }
 }
 
+/// Lab statistics for an albedo whose rendering should show `photo`, given that the albedo
+/// `albedo` (matched to `photo`) renders with `rendered`: the mean moves by what the rendering
+/// misses, the spread scales by it (the gain kept within 0.5..2, so a rendering with almost no
+/// spread cannot blow the albedo's up).
+pub fn correct_for_shading(
+    photo: ([f32; 3], [f32; 3]),
+    rendered: ([f32; 3], [f32; 3]),
+) -> ([f32; 3], [f32; 3]) {
+    let mean = [0, 1, 2].map(|c| photo.0[c] + (photo.0[c] - rendered.0[c]));
+    let std = [0, 1, 2].map(|c| {
+        let gain = if rendered.1[c] > 1e-3 {
+            (photo.1[c] / rendered.1[c]).clamp(0.5, 2.0)
+        } else {
+            1.0
+        };
+        photo.1[c] * gain
+    });
+    (mean, std)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shading_correction_moves_by_what_the_rendering_misses() {
+        let photo = ([40.0, 5.0, 10.0], [8.0, 2.0, 3.0]);
+        let rendered = ([50.0, 4.0, 10.0], [4.0, 0.0, 12.0]);
+        let (mean, std) = correct_for_shading(photo, rendered);
+        assert_eq!(mean, [30.0, 6.0, 10.0]);
+        // twice the photo's spread where the rendering shows half; a flat channel keeps its
+        // spread; the gain is kept at 0.5 when the rendering shows four times the photo's
+        assert_eq!(std, [16.0, 2.0, 1.5]);
+    }
 
     fn ramp(res: usize) -> Array4<f32> {
         Array4::from_shape_fn((1, 2, res, res), |(_, c, y, x)| {

@@ -10,7 +10,9 @@ pub mod labels;
 #[cfg(test)]
 mod tests;
 
-pub use appearance::{lab_stats, match_albedo, periodic_component, relight_photo};
+pub use appearance::{
+    correct_for_shading, lab_stats, match_albedo, periodic_component, relight_photo,
+};
 pub use convert::{
     image_tensor, limit_tilt, maps_tensor, renormalize_normals, resize_maps, steepest_tilt,
     upsample2x_circular, validate_inputs, Edge, MapInputs, NormalConvention,
