@@ -313,15 +313,16 @@ fn prepared_inputs_tile_and_start_from_the_photos_colours() {
         z_off > 3.0 && z_on < 3.0,
         "seam z without / with prepare.tileable: {z_off} / {z_on}"
     );
-    // The albedo moved towards the photo's colours (gravel: grey; the input: red).
+    // The rendering took the photo's colours (gravel: grey; the input: red), and closer than
+    // an albedo matched to the photo alone would: the match corrects for the light's shading.
     let photo = mean_rgb(&repo().join("tests/fixtures/material/gravel_128.png"));
     let dist = |m: [f64; 3]| m.iter().zip(photo).map(|(a, b)| (a - b).abs()).sum::<f64>();
     let (d_on, d_off) = (
-        dist(mean_rgb(&ctx_on.output_dir.join("albedo.png"))),
-        dist(mean_rgb(&ctx_off.output_dir.join("albedo.png"))),
+        dist(mean_rgb(&ctx_on.output_dir.join("render_output.png"))),
+        dist(mean_rgb(&ctx_off.output_dir.join("render_output.png"))),
     );
     assert!(
-        d_on < 0.5 * d_off,
-        "albedo mean distance to the photo with / without match_colour: {d_on} / {d_off}"
+        d_on < 0.25 * d_off,
+        "rendering's mean distance to the photo with / without match_colour: {d_on} / {d_off}"
     );
 }

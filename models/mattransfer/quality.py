@@ -219,9 +219,26 @@ def seam_z(plane_stack: np.ndarray) -> float:
     return max(z(cols), z(rows))
 
 
+def seam_excess(plane_stack: np.ndarray) -> float:
+    """The wrap-around step over the largest interior step, per axis, the larger (the service's
+    `seam_excess`): above 1 the seam is a jump like none inside the map; at most 1 it is no stronger
+    than the map's own lines, such as a grout line on the border, which seam z counts as a seam."""
+    cols = np.abs(np.roll(plane_stack, -1, axis=-1) - plane_stack).mean(axis=(0, 1))
+    rows = np.abs(np.roll(plane_stack, -1, axis=-2) - plane_stack).mean(axis=(0, 2))
+    return float(max((d[-1] + 1e-9) / (d[:-1].max() + 1e-9) for d in (cols, rows)))
+
+
+MAP_SLICES = (slice(0, 3), slice(3, 5), slice(5, 6))  # albedo, normal, roughness
+
+
 def maps_seam_z(maps: np.ndarray) -> float:
     """The largest seam z of the albedo, normal and roughness maps."""
-    return max(seam_z(maps[s]) for s in (slice(0, 3), slice(3, 5), slice(5, 6)))
+    return max(seam_z(maps[s]) for s in MAP_SLICES)
+
+
+def maps_seam_excess(maps: np.ndarray) -> float:
+    """The largest seam excess of the albedo, normal and roughness maps."""
+    return max(seam_excess(maps[s]) for s in MAP_SLICES)
 
 
 def falloff(rgb: np.ndarray) -> float:
@@ -297,6 +314,7 @@ def score_case(case: Path, out: Path, light: str = "point") -> tuple[dict[str, A
               "texture": {k: texture(v) for k, v in images.items()},
               "structure": structure(inp, output), "structure_colour_match": structure(inp, matched),
               "seam_z": {"output": maps_seam_z(output), "input": maps_seam_z(inp)},
+              "seam_excess": {"output": maps_seam_excess(output), "input": maps_seam_excess(inp)},
               "falloff": {"photo": falloff(photos[0]), "input_albedo": falloff((inp[0:3] + 1) / 2),
                           "output_albedo": falloff((output[0:3] + 1) / 2)}}
     images["photo"] = photos[0]
@@ -332,14 +350,16 @@ def sheet(images: dict[str, np.ndarray], path: Path, title: str) -> None:
 
 # -- report ---------------------------------------------------------------------------------
 def markdown(results: dict[str, Any]) -> str:
-    lines = ["| case | variant | texture: input | colour match | output | structure | seam z (input -> output) | s |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | variant | texture: input | colour match | output | structure | seam z (input -> output) "
+             "| seam excess (input -> output) | s |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for case, variants in results["cases"].items():
         for name, r in variants.items():
-            t = r["texture"]
+            t, excess, nan = r["texture"], r.get("seam_excess", {}), float("nan")
             lines.append(f"| {case} | {name} | {t['input']:.2f} | {t['colour match']:.2f} | **{t['output']:.2f}** | "
                          f"{r['structure']['mean']:.2f} | {r['seam_z']['input']:.1f} -> {r['seam_z']['output']:.1f} | "
-                         f"{r.get('wall_seconds', float('nan')):.0f} |")
+                         f"{excess.get('input', nan):.2f} -> {excess.get('output', nan):.2f} | "
+                         f"{r.get('wall_seconds', nan):.0f} |")
     return "\n".join(lines) + "\n"
 
 

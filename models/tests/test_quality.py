@@ -50,6 +50,11 @@ def test_structure_and_seam_measures():
     ramp = np.broadcast_to(np.linspace(-1, 1, 64, dtype=np.float32), (9, 64, 64)).copy()
     assert quality.maps_seam_z(ramp) > 3  # the ramp jumps from 1 back to -1 at the wrap
     assert abs(quality.maps_seam_z(maps)) < 3  # noise tiles
+    assert quality.maps_seam_excess(ramp) > 10
+    # Lines every 32 px, one on the border: seam z flags the wrap, the excess does not.
+    line = np.arange(64) % 32 == 0
+    grid = np.broadcast_to(np.where(line[None, :] | line[:, None], 1.0, 0.2), (9, 64, 64)).astype(np.float32)
+    assert quality.maps_seam_z(grid) > 3 and quality.maps_seam_excess(grid) <= 1.0
 
 
 def test_colour_match_moves_the_albedo_to_the_photos_lab_statistics():

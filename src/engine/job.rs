@@ -35,10 +35,12 @@ const SEAM_Z_TILES: f32 = 3.0;
 /// Channels of albedo, normal, roughness and specular in a maps tensor.
 const MAP_CHANNELS: [(usize, usize); 4] = [(0, 3), (3, 5), (5, 6), (6, 9)];
 
-/// With `prepare.tileable`: which maps do not tile (seam z of 3 or more). A map that tiles is left
-/// as it is: its periodic component would only add a faint ramp, which for a normal map can be as
-/// strong as its own low frequencies. Judged once, at the job's output resolution, so the 64 px
-/// stage and the refinement treat the same maps the same way.
+/// With `prepare.tileable`: which maps do not tile: a seam z of 3 or more, and a wrap-around step
+/// larger than every step inside the map (`seam_excess` above 1). A map that tiles is left as it
+/// is: its periodic component turns the wrap's mean jump into a ramp across the whole map, for a
+/// normal map a tilt of the whole surface (a grout line cut in half along the border tilted the
+/// edges of a tile sample by 0.38 in n_x). Judged once, at the job's output resolution, so the
+/// 64 px stage and the refinement treat the same maps the same way.
 fn non_tiling_maps(inputs: &JobInputs, spec: &ResolvedSpec, res: usize) -> [bool; 4] {
     if !spec.prepare.tileable {
         return [false; 4];
@@ -46,7 +48,8 @@ fn non_tiling_maps(inputs: &JobInputs, spec: &ResolvedSpec, res: usize) -> [bool
     let judge_res = spec.refine.map_or(res, |r| r.resolution as usize);
     let maps = inputs.maps(judge_res, spec.normals.input);
     MAP_CHANNELS.map(|(lo, hi)| {
-        material::seam_z(&maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned()) >= SEAM_Z_TILES
+        let map = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
+        material::seam_z(&map) >= SEAM_Z_TILES && material::seam_excess(&map) > 1.0
     })
 }
 

@@ -359,11 +359,43 @@ pub fn seam_ratio(img: &Array4<f32>) -> f32 {
 /// Unlike [`seam_ratio`], structure that happens to lie on the border (a mortar line) does not
 /// count as a seam: a tileable image gives |z| below about 3, a seam gives much more.
 pub fn seam_z(img: &Array4<f32>) -> f32 {
+    let Some((cols, rows)) = boundary_steps(img) else {
+        return 0.0;
+    };
+    let z = |d: &[f64]| {
+        let (inner, seam) = d.split_at(d.len() - 1);
+        let mean = inner.iter().sum::<f64>() / inner.len() as f64;
+        let var = inner.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (inner.len() - 1) as f64;
+        // The epsilon makes a constant image count as seamless.
+        (seam[0] - mean) / (var.sqrt() + 1e-9 * (1.0 + mean))
+    };
+    z(&cols).max(z(&rows)) as f32
+}
+
+/// The wrap-around step over the largest step between neighbouring interior columns (rows), the
+/// larger of the two axes. Above 1 the seam is a jump like none inside the map; at most 1 it is no
+/// stronger than the map's own lines (a grout line that happens to lie on the border), which a
+/// high seam z alone cannot tell apart.
+pub fn seam_excess(img: &Array4<f32>) -> f32 {
+    let Some((cols, rows)) = boundary_steps(img) else {
+        return 0.0;
+    };
+    let excess = |d: &[f64]| {
+        let (inner, seam) = d.split_at(d.len() - 1);
+        let largest = inner.iter().copied().fold(0.0, f64::max);
+        (seam[0] + 1e-9) / (largest + 1e-9)
+    };
+    excess(&cols).max(excess(&rows)) as f32
+}
+
+/// Summed absolute steps across each column boundary x | x+1 and row boundary, the last of each
+/// the wrap-around one; `None` below 3x3.
+fn boundary_steps(img: &Array4<f32>) -> Option<(Vec<f64>, Vec<f64>)> {
     let (n, c, h, w) = img.dim();
     if h < 3 || w < 3 {
-        return 0.0;
+        return None;
     }
-    let mut cols = vec![0f64; w]; // boundary x | x+1, the last one wraps
+    let mut cols = vec![0f64; w];
     let mut rows = vec![0f64; h];
     for b in 0..n {
         for ch in 0..c {
@@ -376,19 +408,30 @@ pub fn seam_z(img: &Array4<f32>) -> f32 {
             }
         }
     }
-    let z = |d: &[f64]| {
-        let (inner, seam) = d.split_at(d.len() - 1);
-        let mean = inner.iter().sum::<f64>() / inner.len() as f64;
-        let var = inner.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (inner.len() - 1) as f64;
-        // The epsilon makes a constant image count as seamless.
-        (seam[0] - mean) / (var.sqrt() + 1e-9 * (1.0 + mean))
-    };
-    z(&cols).max(z(&rows)) as f32
+    Some((cols, rows))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn seam_excess_tells_a_jump_from_a_line_on_the_border() {
+        let n = 64;
+        // A ramp jumps back at the wrap: a step like none inside.
+        let ramp = Array4::from_shape_fn((1, 1, n, n), |(_, _, _, x)| x as f32 / n as f32);
+        assert!(seam_excess(&ramp) > 10.0, "{}", seam_excess(&ramp));
+        // Lines every 32 px, one of them on the border: the wrap is one line among others.
+        let grid = Array4::from_shape_fn((1, 1, n, n), |(_, _, y, x)| {
+            if x % 32 == 0 || y % 32 == 0 {
+                1.0
+            } else {
+                0.2
+            }
+        });
+        assert!(seam_z(&grid) >= 3.0, "z flags it: {}", seam_z(&grid));
+        assert!(seam_excess(&grid) <= 1.0, "{}", seam_excess(&grid));
+    }
     use crate::material::convert::{maps_tensor, MapInputs};
     use crate::material::decode::{decode, DecodeLimits, RawImage};
 

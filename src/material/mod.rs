@@ -19,7 +19,8 @@ pub use convert::{
 };
 pub use decode::{declared_bytes, decode, decode_as, DecodeLimits, RawImage, Sampling};
 pub use encode::{
-    encode_maps, encode_rgb_png8, seam_ratio, seam_z, tile2x2, try_encode_rgb_png8, MapFormat,
+    encode_maps, encode_rgb_png8, seam_excess, seam_ratio, seam_z, tile2x2, try_encode_rgb_png8,
+    MapFormat,
 };
 pub use error::MaterialError;
 pub use labels::{erosion_kernel, LabelMap};
