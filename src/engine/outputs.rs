@@ -95,6 +95,11 @@ pub fn write_all(
             "rendering": material::seam_z(&flat),
             "input_maps": material::seam_z(o.input_maps),
         },
+        "seam_excess": {
+            "maps": material::seam_excess(o.maps),
+            "rendering": material::seam_excess(&flat),
+            "input_maps": material::seam_excess(o.input_maps),
+        },
         "render_l1_input_vs_output": mean_abs_diff(&render_in, &render_out),
     });
     Ok((files, report))
