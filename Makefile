@@ -34,6 +34,8 @@ test-python: $(PY)
 
 lint: $(PY)
 	cd models && ../$(VENV)/bin/ruff check .
+	$(CARGO) fmt --check
+	$(CARGO) clippy --all-targets -- -D warnings
 
 test-rust: $(PY)
 	$(CARGO) test

@@ -418,22 +418,21 @@ impl StepBench {
         };
         let t1 = Instant::now();
         let seed = self.seed;
-        let mut out = if self.pipeline && self.transfer.is_some() {
+        let mut out = if let (true, Some(transfer)) = (self.pipeline, self.transfer.as_mut()) {
             let (session, vars, light, proj) = (
                 &mut self.session,
                 &self.vars,
                 &self.light,
                 self.projection.as_ref(),
             );
-            let transfer = self.transfer.as_ref();
             let (out, next) = std::thread::scope(|s| {
-                let problem = &transfer.expect("transfer").style;
+                let problem = &transfer.style;
                 let h = s.spawn(move || problem.step(seed, STAGE_TRANSFER, it + 1));
-                let out = build_inputs(vars, light, transfer, proj, style.as_ref())
+                let out = build_inputs(vars, light, Some(&*transfer), proj, style.as_ref())
                     .and_then(|i| session.run(&i));
                 (out, h.join().expect("prefetch thread"))
             });
-            self.transfer.as_mut().expect("transfer").prefetched = Some(next);
+            transfer.prefetched = Some(next);
             out?
         } else {
             let inputs = build_inputs(

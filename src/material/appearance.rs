@@ -126,10 +126,11 @@ fn solve6(mut a: [[f64; 6]; 6], mut b: [f64; 6]) -> [f64; 6] {
         if d.abs() < 1e-12 {
             continue;
         }
+        let pivot = a[col];
         for r in col + 1..6 {
             let f = a[r][col] / d;
-            for c in col..6 {
-                a[r][c] -= f * a[col][c];
+            for (x, p) in a[r][col..].iter_mut().zip(&pivot[col..]) {
+                *x -= f * p;
             }
             b[r] -= f * b[col];
         }
