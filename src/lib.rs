@@ -4,6 +4,7 @@
 pub mod api;
 pub mod config;
 pub mod engine;
+pub mod job;
 pub mod jobs;
 pub mod material;
 pub mod runtime;

@@ -647,11 +647,11 @@ async fn finished_jobs_expire_after_their_ttl() {
 async fn store_transitions_are_checked() {
     let dir = tempfile::tempdir().unwrap();
     let store = Store::open(&dir.path().join("db.sqlite3")).unwrap();
-    let defaults = material_transfer::jobs::Defaults::from_manifest(&inproc::manifest()).unwrap();
-    let spec = material_transfer::jobs::spec::resolve(
+    let defaults = material_transfer::job::Defaults::from_manifest(&inproc::manifest()).unwrap();
+    let spec = material_transfer::job::spec::resolve(
         &Default::default(),
         &defaults,
-        &material_transfer::jobs::spec::InputSummary {
+        &material_transfer::job::spec::InputSummary {
             num_targets: 1,
             ..Default::default()
         },

@@ -7,9 +7,8 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 
 use material_transfer::engine::runner_factory;
-use material_transfer::jobs::runner::{JobContext, JobControl, Progress, RunOutcome};
-use material_transfer::jobs::spec::{self, Defaults, InputSummary};
-use material_transfer::jobs::state::Phase;
+use material_transfer::job::spec::{self, Defaults, InputSummary};
+use material_transfer::job::{JobContext, JobControl, Phase, Progress, RunOutcome};
 use material_transfer::runtime::{Bundle, SessionTuning};
 
 fn repo() -> PathBuf {

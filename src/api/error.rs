@@ -4,8 +4,8 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
+use crate::job::spec::SpecErrorKind;
 use crate::jobs::intake::IntakeError;
-use crate::jobs::spec::SpecErrorKind;
 use crate::jobs::{JobState, ServiceError};
 use crate::material::MaterialError;
 

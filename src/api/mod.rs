@@ -25,7 +25,8 @@ pub use access::{Access, ApiKeys, Caller};
 pub use conn::ConnLimits;
 pub use error::{ApiError, ErrorBody, ERROR_CODES};
 
-use crate::jobs::{Defaults, JobService};
+use crate::job::Defaults;
+use crate::jobs::JobService;
 use crate::material::DecodeLimits;
 
 /// Limits applied to submissions.

@@ -4,9 +4,9 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::jobs::spec::ResolvedSpec;
+use crate::job::{Phase, ResolvedSpec};
 use crate::jobs::store::{now_ms, rfc3339, JobError, JobRecord};
-use crate::jobs::{JobState, Phase};
+use crate::jobs::JobState;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct JobResource {

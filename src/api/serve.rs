@@ -8,7 +8,8 @@ use anyhow::Context;
 
 use super::{router, Access, ApiKeys, AppState, Limits};
 use crate::config::ServeArgs;
-use crate::jobs::{Defaults, JobService, RunnerFactory, ServiceConfig};
+use crate::job::{Defaults, RunnerFactory};
+use crate::jobs::{JobService, ServiceConfig};
 use crate::runtime::Bundle;
 
 /// A factory whose every call fails with `why`: the server still starts, answers validation

@@ -15,9 +15,8 @@ use super::outputs::{self, Outputs as JobOutputs};
 use super::sampling;
 use super::style::{RuleRegions, SlotFeatures, StyleProblem, WrapShift};
 use super::variables::Variables;
-use crate::jobs::runner::{JobContext, JobControl, JobRunner, Progress, RunOutcome};
-use crate::jobs::spec::{LightKind, LossKind, PriorKind, ResolvedSpec};
-use crate::jobs::state::Phase;
+use crate::job::spec::{LightKind, LossKind, PriorKind, ResolvedSpec};
+use crate::job::{JobContext, JobControl, JobRunner, Phase, Progress, RunOutcome};
 use crate::material::{self, erosion_kernel, DecodeLimits};
 use crate::runtime::{Bundle, GraphSession, Input, Outputs, SessionTuning, SlotInfo};
 
@@ -73,7 +72,7 @@ pub struct LightInputs {
 }
 
 impl LightInputs {
-    pub fn from_spec(l: &crate::jobs::spec::Light) -> LightInputs {
+    pub fn from_spec(l: &crate::job::spec::Light) -> LightInputs {
         LightInputs {
             pos: l.position,
             cam: l.camera,
@@ -332,7 +331,7 @@ impl<'a> JobRun<'a> {
             serde_json::to_vec_pretty(&report)?,
         )?;
         let mut files = files;
-        files.push(crate::jobs::runner::ResultFile {
+        files.push(crate::job::ResultFile {
             name: "report.json".into(),
             media_type: "application/json".into(),
             kind: "report".into(),

@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 pub use job::EngineRunner;
 
-use crate::jobs::runner::{JobRunner, RunnerFactory};
+use crate::job::{JobRunner, RunnerFactory};
 use crate::material::DecodeLimits;
 use crate::runtime::{Bundle, SessionTuning};
 

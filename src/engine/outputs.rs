@@ -6,8 +6,7 @@ use std::path::Path;
 use ndarray::Array4;
 
 use super::job::{EngineRunner, LightInputs};
-use crate::jobs::runner::ResultFile;
-use crate::jobs::spec::ResolvedSpec;
+use crate::job::{ResolvedSpec, ResultFile};
 use crate::material::{self, MapFormat};
 
 pub struct Outputs<'a> {

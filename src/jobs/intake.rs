@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use bytes::Bytes;
 
-use super::spec::{self, Defaults, InputSummary, ResolvedSpec, SpecError};
+use crate::job::spec::{self, Defaults, InputSummary, ResolvedSpec, SpecError};
 use crate::material::{self, DecodeLimits, LabelMap, MapInputs, MaterialError, Sampling};
 
 /// Most target photos one job may have; far above what the bundle's rule variants can use.

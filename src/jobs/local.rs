@@ -10,10 +10,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Map, Value};
 
 use super::intake::{self, Upload, MAP_FIELDS};
-use super::runner::{JobContext, JobControl, Progress, RunOutcome};
-use super::spec::{Defaults, ResolvedSpec};
-use super::state::Phase;
 use crate::config::RunArgs;
+use crate::job::{Defaults, JobContext, JobControl, Phase, Progress, ResolvedSpec, RunOutcome};
 use crate::runtime::Bundle;
 
 const IMAGE_EXTENSIONS: [&str; 6] = ["png", "jpg", "jpeg", "bmp", "exr", "tga"];

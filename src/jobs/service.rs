@@ -13,11 +13,11 @@ use tokio_util::sync::CancellationToken;
 use super::intake::ValidatedJob;
 use super::layout::DataLayout;
 use super::queue::JobQueue;
-use super::runner::RunnerFactory;
 use super::state::JobState;
 use super::storage::StorageHealth;
 use super::store::{now_ms, JobRecord, Store, StoreError, TransitionUpdate};
 use super::worker::{self, WorkerStatus};
+use crate::job::RunnerFactory;
 
 #[derive(Debug, Clone)]
 pub struct ServiceConfig {

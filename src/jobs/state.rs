@@ -1,4 +1,4 @@
-//! The life cycle of a job: its states, its phases, and the one function that allows a transition.
+//! The life cycle of a job: its states and the one function that allows a transition.
 
 use serde::{Deserialize, Serialize};
 
@@ -85,56 +85,6 @@ pub struct IllegalTransition {
     pub to: JobState,
 }
 
-/// What a running job is doing. Reported by the engine through progress events.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Phase {
-    /// Waiting for a worker.
-    Queued,
-    /// Fitting the generator's latent to the input maps.
-    Projection,
-    /// Optimising towards the look of the target photos.
-    Transfer,
-    /// Optional per-pixel refinement at the higher resolution.
-    Refine,
-    /// Encoding and writing the output files.
-    Writing,
-    /// Finished (whatever the outcome).
-    Done,
-}
-
-impl Phase {
-    pub const ALL: [Phase; 6] = [
-        Phase::Queued,
-        Phase::Projection,
-        Phase::Transfer,
-        Phase::Refine,
-        Phase::Writing,
-        Phase::Done,
-    ];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Phase::Queued => "queued",
-            Phase::Projection => "projection",
-            Phase::Transfer => "transfer",
-            Phase::Refine => "refine",
-            Phase::Writing => "writing",
-            Phase::Done => "done",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Phase> {
-        Phase::ALL.into_iter().find(|p| p.as_str() == s)
-    }
-}
-
-impl std::fmt::Display for Phase {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,10 +103,6 @@ mod tests {
         for s in JobState::ALL {
             assert_eq!(JobState::parse(s.as_str()), Some(s));
             assert_eq!(serde_json::to_value(s).unwrap(), s.as_str());
-        }
-        for p in Phase::ALL {
-            assert_eq!(Phase::parse(p.as_str()), Some(p));
-            assert_eq!(serde_json::to_value(p).unwrap(), p.as_str());
         }
     }
 

@@ -10,9 +10,8 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use tokio::sync::watch;
 
-use super::runner::{Progress, ResultFile};
-use super::spec::ResolvedSpec;
-use super::state::{IllegalTransition, JobState, Phase};
+use super::state::{IllegalTransition, JobState};
+use crate::job::{Phase, Progress, ResolvedSpec, ResultFile};
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS jobs (

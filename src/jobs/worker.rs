@@ -8,11 +8,13 @@ use serde::Serialize;
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
-use super::runner::{JobContext, JobControl, JobRunner, Progress, RunOutcome, RunnerFactory};
 use super::service::Shared;
-use super::spec::{PriorKind, ResolvedSpec};
-use super::state::{JobState, Phase};
+use super::state::JobState;
 use super::store::{EventKind, JobError, StoreError, TransitionUpdate};
+use crate::job::spec::PriorKind;
+use crate::job::{
+    JobContext, JobControl, JobRunner, Phase, Progress, ResolvedSpec, RunOutcome, RunnerFactory,
+};
 
 /// At most this many progress writes (and events) per second per job.
 const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);

@@ -11,10 +11,11 @@ use axum::http::{HeaderMap, Method, Request, StatusCode};
 use axum::Router;
 use http_body_util::BodyExt;
 use material_transfer::api::{self, Access, AppState, Limits};
-use material_transfer::jobs::runner::{
-    JobContext, JobControl, JobRunner, Progress, ResultFile, RunOutcome, RunnerFactory,
+use material_transfer::job::{
+    Defaults, JobContext, JobControl, JobRunner, Phase, Progress, ResultFile, RunOutcome,
+    RunnerFactory,
 };
-use material_transfer::jobs::{Defaults, JobService, Phase, ServiceConfig};
+use material_transfer::jobs::{JobService, ServiceConfig};
 use material_transfer::material::DecodeLimits;
 use serde_json::{json, Value};
 use tower::ServiceExt;

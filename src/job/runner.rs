@@ -1,13 +1,12 @@
 //! The interface between the job system and the engine: what a runner gets, how it reports, what it returns.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use super::progress::Progress;
 use super::spec::ResolvedSpec;
-use super::state::Phase;
 
 /// Everything one run of a job needs. Inputs are the raw uploaded bytes, stored without an
 /// extension under their canonical names (`albedo`, `normal`, `roughness`, `specular`, `target0`,
@@ -31,17 +30,6 @@ pub trait JobControl: Sync {
     fn progress(&self, p: &Progress);
     /// A preview file (relative to `output_dir`) has been written completely.
     fn preview_ready(&self, file: &str);
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Progress {
-    pub phase: Phase,
-    /// Iterations done in this phase.
-    pub iteration: u32,
-    /// Iterations this phase will run.
-    pub total: u32,
-    /// Latest loss terms by name (`loss`, `style`, `content`, ...).
-    pub losses: BTreeMap<String, f32>,
 }
 
 /// One output file.
