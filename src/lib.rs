@@ -2,7 +2,7 @@
 //! the latent code of a tileable generator inside ONNX Runtime.
 
 pub mod api;
-pub mod config;
+pub mod cli;
 pub mod engine;
 pub mod job;
 pub mod jobs;

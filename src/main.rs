@@ -1,3 +1,3 @@
 fn main() -> std::process::ExitCode {
-    material_transfer::config::main()
+    material_transfer::cli::main()
 }

@@ -7,7 +7,6 @@ mod events;
 mod files;
 mod jobs;
 pub mod resource;
-pub mod serve;
 mod system;
 
 use std::sync::Arc;

@@ -1,4 +1,5 @@
-//! `material-transfer serve`: load the bundle, start the job service, bind, serve until SIGTERM/ctrl-c, shut down gracefully.
+//! `material-transfer serve`: load the bundle, build the runner factory, start the job service,
+//! bind, serve the router until SIGTERM/ctrl-c, shut down gracefully.
 
 use std::io::Write;
 use std::sync::Arc;
@@ -6,11 +7,10 @@ use std::time::Duration;
 
 use anyhow::Context;
 
-use super::{router, Access, ApiKeys, AppState, Limits};
-use crate::config::ServeArgs;
-use crate::job::{Defaults, RunnerFactory};
+use super::args::ServeArgs;
+use crate::api::{router, Access, ApiKeys, AppState, Limits};
+use crate::job::RunnerFactory;
 use crate::jobs::{JobService, ServiceConfig};
-use crate::runtime::Bundle;
 
 /// A factory whose every call fails with `why`: the server still starts, answers validation
 /// errors and explains the problem in `/ready` instead of exiting.
@@ -19,16 +19,13 @@ fn failing_factory(why: String) -> RunnerFactory {
 }
 
 pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
-    let bundle = Bundle::load(&args.engine.bundle)
-        .with_context(|| format!("loading the bundle {}", args.engine.bundle.display()))?;
-    let mut defaults = Defaults::from_manifest(&bundle.manifest)
-        .with_context(|| format!("reading the defaults of {}", args.engine.bundle.display()))?;
-    if let Some(every) = args.engine.preview_every {
-        defaults.preview_every = every;
-    }
+    let super::Loaded {
+        bundle,
+        defaults,
+        decode,
+    } = super::load(&args.engine)?;
     let manifest = bundle.manifest.clone();
     let threads = args.engine.threads_per_worker(args.workers);
-    let decode = args.engine.decode_limits_for(&manifest);
     let access = Access {
         keys: match &args.api_keys {
             Some(path) => Some(ApiKeys::load(path)?),
@@ -108,7 +105,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         // Ends event streams too, so open SSE connections do not hold the shutdown up.
         on_signal.begin_shutdown();
     };
-    super::conn::serve(
+    crate::api::conn::serve(
         listener,
         router(app),
         args.conn_limits(),

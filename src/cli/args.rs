@@ -1,33 +1,14 @@
-//! Command line and environment configuration (`serve` and `run`), and the dispatch to them.
+//! The command line and environment options of `serve` and `run` (`clap` derive with `MT_...`
+//! variables).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::{Args, Parser, Subcommand};
+use clap::Args;
 
 use crate::material::DecodeLimits;
 use crate::runtime::{Device, SessionTuning};
-
-#[derive(Debug, Parser)]
-#[command(
-    name = "material-transfer",
-    version,
-    about = "Make PBR material maps take on the look of photos"
-)]
-pub struct Cli {
-    #[command(subcommand)]
-    pub command: Command,
-}
-
-#[derive(Debug, Subcommand)]
-pub enum Command {
-    /// Run the HTTP service.
-    Serve(ServeArgs),
-    /// Run one job locally, with a progress bar, and write its outputs to a folder.
-    Run(RunArgs),
-}
 
 /// Options shared by `serve` and `run`.
 #[derive(Debug, Clone, Args)]
@@ -220,47 +201,4 @@ pub struct RunArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-}
-
-fn init_tracing(default_filter: &str) {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter));
-    // Logs go to stderr: stdout carries only the `listening on` line (serve) or the results (run).
-    use std::io::IsTerminal;
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .try_init();
-}
-
-/// Entry point of the binary.
-pub fn main() -> ExitCode {
-    let cli = Cli::parse();
-    match cli.command {
-        Command::Serve(args) => {
-            init_tracing("info,tower_http=warn");
-            let rt = match tokio::runtime::Builder::new_multi_thread()
-                .enable_all()
-                .build()
-            {
-                Ok(rt) => rt,
-                Err(e) => {
-                    eprintln!("error: cannot start the async runtime: {e}");
-                    return ExitCode::FAILURE;
-                }
-            };
-            match rt.block_on(crate::api::serve::serve(args)) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("error: {e:#}");
-                    ExitCode::FAILURE
-                }
-            }
-        }
-        Command::Run(args) => {
-            init_tracing("warn");
-            crate::jobs::local::run(args)
-        }
-    }
 }
