@@ -8,6 +8,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::variables::Variables;
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Adam {
     pub lr: f32,
@@ -39,6 +41,16 @@ impl Adam {
         Adam {
             v: vec![0.0; 1],
             ..Adam::new(n, lr, beta1, beta2)
+        }
+    }
+
+    /// The Adam of a stage: maps optimised per pixel share one second moment (see the module
+    /// comment); latents do not.
+    pub fn for_variables(vars: &Variables, lr: f32, betas: [f32; 2]) -> Adam {
+        if vars.is_maps() {
+            Adam::shared(vars.data.len(), lr, betas[0], betas[1])
+        } else {
+            Adam::new(vars.data.len(), lr, betas[0], betas[1])
         }
     }
 

@@ -5,7 +5,8 @@ use std::path::Path;
 
 use ndarray::Array4;
 
-use super::job::{EngineRunner, LightInputs};
+use super::graphs::Graphs;
+use super::light::LightInputs;
 use crate::job::{ResolvedSpec, ResultFile};
 use crate::material::{self, MapFormat};
 
@@ -38,7 +39,7 @@ fn seam_light() -> LightInputs {
 }
 
 pub fn write_all(
-    eng: &mut EngineRunner,
+    eng: &mut Graphs,
     o: &Outputs,
 ) -> anyhow::Result<(Vec<ResultFile>, serde_json::Value)> {
     let mut files = Vec::new();

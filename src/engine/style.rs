@@ -7,7 +7,8 @@ use ndarray::{ArrayView2, ArrayViewMut2, Axis};
 use rand::Rng;
 
 use super::sampling;
-use crate::runtime::{Input, SlotInfo};
+use crate::job::spec::LossKind;
+use crate::runtime::{Bundle, Input, Outputs, SlotInfo};
 
 /// One target's features at one slot, `[C, h*w]` row-major.
 pub struct SlotFeatures {
@@ -22,6 +23,42 @@ pub struct RuleRegions {
     /// Per slot: material positions and target positions; `None` when either is empty after
     /// erosion (the rule then contributes nothing at that slot).
     pub regions: Vec<Option<(Vec<i64>, Vec<i64>)>>,
+}
+
+impl SlotFeatures {
+    /// One target's features per slot, from a `style_features` run.
+    pub fn from_outputs(
+        out: &mut Outputs,
+        slots: &[SlotInfo],
+    ) -> anyhow::Result<Vec<SlotFeatures>> {
+        slots
+            .iter()
+            .map(|s| {
+                let a = out.take(&format!("style_{}", s.index))?;
+                Ok(SlotFeatures {
+                    channels: s.channels,
+                    positions: s.height * s.width,
+                    data: a.into_raw_vec_and_offset().0,
+                })
+            })
+            .collect()
+    }
+}
+
+impl RuleRegions {
+    /// The rule of a job without rules: the whole material takes the look of all of `target`.
+    pub fn whole(target: usize, slots: &[SlotInfo]) -> RuleRegions {
+        RuleRegions {
+            target,
+            regions: slots
+                .iter()
+                .map(|s| {
+                    let all: Vec<i64> = (0..(s.height * s.width) as i64).collect();
+                    Some((all.clone(), all))
+                })
+                .collect(),
+        }
+    }
 }
 
 pub struct StyleProblem {
@@ -105,6 +142,21 @@ impl StyleStep {
 }
 
 impl StyleProblem {
+    /// The problem as `graph` takes it: the rules padded to the graph's, the target projections
+    /// sorted for the sliced Wasserstein loss (Cramér merges and sorts itself).
+    pub fn for_graph(
+        self,
+        bundle: &Bundle,
+        graph: &str,
+        loss: LossKind,
+    ) -> anyhow::Result<StyleProblem> {
+        Ok(StyleProblem {
+            graph_rules: bundle.graph(graph)?.max_rules.unwrap_or(1),
+            sort_targets: loss == LossKind::Wasserstein,
+            ..self
+        })
+    }
+
     /// Draw this step's directions and samples from (seed, stage, iteration) and project the
     /// targets. The same three numbers always give the same step.
     pub fn step(&self, seed: u64, stage: u64, iteration: u64) -> StyleStep {

@@ -2,6 +2,7 @@
 //! vector, so Adam and checkpoints see a single buffer while graphs see named tensors.
 
 use anyhow::Context;
+use ndarray::{Array4, ArrayD, IxDyn};
 
 use crate::runtime::{Input, Outputs};
 
@@ -33,6 +34,31 @@ impl Variables {
             v.data.extend(data);
         }
         v
+    }
+
+    /// The maps themselves as the one variable (per-pixel stages).
+    pub fn maps(maps: Array4<f32>) -> Variables {
+        let shape = maps.shape().to_vec();
+        Variables::new(vec![(
+            "maps".into(),
+            shape,
+            maps.into_raw_vec_and_offset().0,
+        )])
+    }
+
+    /// Whether these are the maps themselves rather than a latent.
+    pub fn is_maps(&self) -> bool {
+        self.names.len() == 1 && self.names[0] == "maps"
+    }
+
+    /// The `maps` variable as a maps tensor.
+    pub fn to_maps(&self) -> anyhow::Result<Array4<f32>> {
+        let data = self
+            .part_by_name("maps")
+            .context("no maps variable")?
+            .to_vec();
+        let s = &self.shapes[0];
+        Ok(ArrayD::from_shape_vec(IxDyn(s), data)?.into_dimensionality()?)
     }
 
     pub fn part(&self, i: usize) -> &[f32] {

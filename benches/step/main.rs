@@ -1,7 +1,7 @@
 //! `cargo bench --bench step -- --bundle DIR --step transfer|projection [options]`
 //!
-//! Times the engine's optimisation step through the Rust code path (`engine::bench::StepBench`:
-//! style inputs, ORT run, gradient gather, Adam) and prints one JSON line `BENCH_JSON {...}`
+//! Times the engine's optimisation step, the `engine::step::Step` a job's stage runs
+//! (`bench.rs`: varying inputs, ORT run, gradient gather, Adam), and prints one JSON line `BENCH_JSON {...}`
 //! with every step time, the per-phase medians and the process's peak RSS (VmHWM). Driven by
 //! `deploy/bench.sh` (`make bench`), which runs each configuration in its own process so the
 //! peak memory belongs to that configuration alone.
@@ -16,7 +16,10 @@ use std::path::PathBuf;
 use std::sync::{Arc, Barrier};
 use std::time::Instant;
 
-use material_transfer::engine::bench::{peak_rss_kib, StepBench, StepKind, StepTiming};
+mod bench;
+
+use bench::{peak_rss_kib, StepBench, StepKind, StepTiming};
+use material_transfer::engine::step::Step;
 use material_transfer::runtime::{Bundle, SessionTuning};
 
 struct Args {
@@ -89,22 +92,12 @@ fn median(v: &[f64]) -> f64 {
     }
 }
 
-fn main() -> anyhow::Result<()> {
-    let a = parse()?;
-    let bundle = Arc::new(Bundle::load(&a.bundle)?);
-    let t_open = Instant::now();
-    let mut benches = Vec::new();
-    for w in 0..a.workers {
-        let mut b = StepBench::new(bundle.clone(), a.step, &a.tuning, a.seed + w as u64)?;
-        b.pipeline = a.pipeline;
-        benches.push(b);
-    }
-    let open_s = t_open.elapsed().as_secs_f64();
-    if let Some(dir) = &a.dump {
-        benches[0].dump_inputs(dir)?;
-    }
+/// Every worker's step timings after warm-up, and the longest worker's wall time.
+fn time_workers<S: Step + Send + Sync>(
+    benches: &mut [StepBench<S>],
+    a: &Args,
+) -> anyhow::Result<(Vec<StepTiming>, f64)> {
     let barrier = Arc::new(Barrier::new(a.workers));
-    let t0 = Instant::now();
     let results: Vec<anyhow::Result<(Vec<StepTiming>, f64)>> = std::thread::scope(|s| {
         let handles: Vec<_> = benches
             .iter_mut()
@@ -130,7 +123,6 @@ fn main() -> anyhow::Result<()> {
             .map(|h| h.join().expect("worker thread"))
             .collect()
     });
-    let _ = t0;
     let mut all: Vec<StepTiming> = Vec::new();
     let mut wall: f64 = 0.0;
     for r in results {
@@ -138,13 +130,54 @@ fn main() -> anyhow::Result<()> {
         wall = wall.max(w);
         all.extend(t);
     }
+    Ok((all, wall))
+}
+
+/// The steps of every worker (each its own sessions and seed), dumped and timed; also the
+/// graph they run and the seconds it took to open them.
+fn bench<S: Step + Send + Sync>(
+    a: &Args,
+    open: impl Fn(u64) -> anyhow::Result<StepBench<S>>,
+    extra: impl FnOnce(&S, &std::path::Path) -> anyhow::Result<Vec<serde_json::Value>>,
+) -> anyhow::Result<(String, f64, Vec<StepTiming>, f64)> {
+    let t_open = Instant::now();
+    let mut benches = Vec::new();
+    for w in 0..a.workers {
+        let mut b = open(a.seed + w as u64)?;
+        b.pipeline = a.pipeline;
+        benches.push(b);
+    }
+    let open_s = t_open.elapsed().as_secs_f64();
+    if let Some(dir) = &a.dump {
+        benches[0].dump_inputs(dir, extra)?;
+    }
+    let graph = benches[0].step.graph().to_string();
+    let (all, wall) = time_workers(&mut benches, a)?;
+    Ok((graph, open_s, all, wall))
+}
+
+fn main() -> anyhow::Result<()> {
+    let a = parse()?;
+    let bundle = Arc::new(Bundle::load(&a.bundle)?);
+    let (graph, open_s, all, wall) = match a.step {
+        StepKind::Transfer => bench(
+            &a,
+            |seed| bench::transfer(&bundle, &a.tuning, seed),
+            bench::dump_style_targets,
+        )?,
+        StepKind::Projection => bench(
+            &a,
+            |seed| bench::projection(&bundle, &a.tuning, seed),
+            |_, _| Ok(Vec::new()),
+        )?,
+    };
     let totals: Vec<f64> = all.iter().map(|t| t.total_s).collect();
     let pick = |f: fn(&StepTiming) -> f64| median(&all.iter().map(f).collect::<Vec<_>>());
     let doc = serde_json::json!({
         "label": a.label,
         "bundle": bundle.info.name,
         "resolution": bundle.info.resolution,
-        "step": a.step.graph(),
+        "step": graph,
         "workers": a.workers,
         "threads": a.tuning.intra_threads,
         "pipeline": a.pipeline,

@@ -1,0 +1,280 @@
+//! One job's run: its stages in order (projection and transfer on the latent, or transfer per
+//! pixel; then the optional refinement), resumed from a checkpoint, and its outputs written.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use anyhow::Context;
+use ndarray::Array4;
+
+use super::checkpoint::Resume;
+use super::graphs::{view4, Graphs};
+use super::inputs::JobInputs;
+use super::latent;
+use super::optimise::{StagePlan, StageResult};
+use super::outputs::{self, Outputs as JobOutputs};
+use super::prepare::Prepared;
+use super::step::{PixelStep, PixelTargets, ProjectionStep, Stage, TransferStep};
+use super::variables::Variables;
+use crate::job::spec::PriorKind;
+use crate::job::{JobContext, JobControl, Phase, Progress, ResultFile, RunOutcome};
+use crate::material::{self, DecodeLimits};
+
+pub(super) struct JobRun<'a> {
+    pub(super) graphs: &'a mut Graphs,
+    pub(super) ctx: &'a JobContext,
+    pub(super) ctl: &'a dyn JobControl,
+    pub(super) prepared: Prepared<'a>,
+    /// The generator resolution.
+    res: usize,
+    pub(super) resume: Option<Resume>,
+    /// Summaries of the stages done so far, by stage name.
+    pub(super) summaries: serde_json::Map<String, serde_json::Value>,
+    started: Instant,
+}
+
+impl<'a> JobRun<'a> {
+    pub(super) fn new(
+        graphs: &'a mut Graphs,
+        limits: &DecodeLimits,
+        ctx: &'a JobContext,
+        ctl: &'a dyn JobControl,
+    ) -> anyhow::Result<JobRun<'a>> {
+        let spec = &ctx.spec;
+        let inputs = JobInputs::load(&ctx.input_dir, spec.num_targets as usize, limits)?;
+        let resume = if ctx.checkpoint_path.exists() {
+            match Resume::load(&ctx.checkpoint_path) {
+                Ok(r) => Some(r),
+                Err(e) => {
+                    tracing::warn!(job = %ctx.id, error = %e, "checkpoint unreadable, starting over");
+                    None
+                }
+            }
+        } else {
+            None
+        };
+        let summaries = resume
+            .as_ref()
+            .and_then(|r| r.summaries.as_object().cloned())
+            .unwrap_or_default();
+        let res = graphs.bundle.info.resolution;
+        Ok(JobRun {
+            prepared: Prepared::new(inputs, spec, res),
+            res,
+            graphs,
+            ctx,
+            ctl,
+            resume,
+            summaries,
+            started: Instant::now(),
+        })
+    }
+
+    pub(super) fn run(mut self) -> anyhow::Result<RunOutcome> {
+        let spec = &self.ctx.spec;
+        std::fs::create_dir_all(self.ctx.output_dir.join("previews"))?;
+        let input_maps = self.prepared.maps(self.res);
+        let resume_stage = self.resume.as_ref().map_or(0, |r| r.stage);
+
+        // Stage 1 and 2: the result at the generator resolution.
+        let maps = match spec.prior {
+            PriorKind::Gan => {
+                let projected = if resume_stage <= Stage::Projection.id() {
+                    let r = self.projection(&input_maps)?;
+                    if r.canceled {
+                        return Ok(RunOutcome::Canceled);
+                    }
+                    self.summaries.insert("projection".into(), r.summary);
+                    r.best
+                } else {
+                    latent::shell(&self.graphs.bundle)
+                };
+                let r = if resume_stage <= Stage::Transfer.id() {
+                    Some(self.transfer_latent(&input_maps, projected)?)
+                } else {
+                    None
+                };
+                match r {
+                    Some(r) if r.canceled => return Ok(RunOutcome::Canceled),
+                    Some(r) => {
+                        self.summaries.insert("transfer".into(), r.summary);
+                        self.graphs.generate(&r.best)?
+                    }
+                    None => Array4::zeros((1, 9, self.res, self.res)), // replaced by the refine checkpoint
+                }
+            }
+            PriorKind::Pixel => {
+                if resume_stage <= Stage::Transfer.id() {
+                    let start = self.prepared.pixel_start(self.graphs, &input_maps)?;
+                    let r = self.pixel_stage(&start, start.clone(), Stage::Transfer)?;
+                    if r.canceled {
+                        return Ok(RunOutcome::Canceled);
+                    }
+                    self.summaries.insert("transfer".into(), r.summary);
+                    r.best.to_maps()?
+                } else {
+                    Array4::zeros((1, 9, self.res, self.res))
+                }
+            }
+        };
+
+        // Stage 3: optional per-pixel refinement at the refinement resolution.
+        let maps = if let Some(refine) = spec.refine {
+            let rres = self.graphs.bundle.info.refine_resolution;
+            anyhow::ensure!(
+                refine.resolution as usize == rres,
+                "the bundle refines at {rres} px only"
+            );
+            // Circular bilinear doubling keeps the result tileable on the way up.
+            let mut start = maps;
+            while start.shape()[3] < rres {
+                start = material::upsample2x_circular(&start);
+            }
+            anyhow::ensure!(
+                start.shape()[3] == rres,
+                "refine resolution {rres} is not a power-of-two multiple of {}",
+                self.res
+            );
+            let prepared = self.prepared.maps(rres);
+            let reference = self.prepared.pixel_start(self.graphs, &prepared)?;
+            let r = self.pixel_stage(&reference, start, Stage::Refine)?;
+            if r.canceled {
+                return Ok(RunOutcome::Canceled);
+            }
+            self.summaries.insert("refine".into(), r.summary);
+            r.best.to_maps()?
+        } else {
+            maps
+        };
+
+        self.ctl.progress(&Progress {
+            phase: Phase::Writing,
+            iteration: 0,
+            total: 0,
+            losses: BTreeMap::new(),
+        });
+        let out = JobOutputs {
+            dir: &self.ctx.output_dir,
+            maps: &maps,
+            input_maps: &self.prepared.input_maps(maps.shape()[3]),
+            spec,
+            light: &self.prepared.light,
+        };
+        let (mut files, mut report) = outputs::write_all(self.graphs, &out)?;
+        report["stages"] = serde_json::Value::Object(self.summaries.clone());
+        report["wall_seconds"] = serde_json::json!(self.started.elapsed().as_secs_f64());
+        report["bundle"] = serde_json::json!(self.graphs.bundle.info.name);
+        std::fs::write(
+            self.ctx.output_dir.join("report.json"),
+            serde_json::to_vec_pretty(&report)?,
+        )?;
+        files.push(ResultFile {
+            name: "report.json".into(),
+            media_type: "application/json".into(),
+            kind: "report".into(),
+        });
+        let _ = std::fs::remove_file(&self.ctx.checkpoint_path);
+        Ok(RunOutcome::Completed {
+            files,
+            summary: report,
+        })
+    }
+
+    /// The latent fitted to the input maps, from the bundle's mean W+ and noise from the seed.
+    fn projection(&mut self, input_maps: &Array4<f32>) -> anyhow::Result<StageResult> {
+        let spec = &self.ctx.spec;
+        let start = latent::initial(&self.graphs.bundle, spec.seed)?;
+        // Constant targets of the projection loss.
+        let mut fin = vec![("maps", view4(input_maps))];
+        fin.extend(self.prepared.light.inputs());
+        let targets = self.graphs.forward("projection_features", &fin)?;
+        let step = ProjectionStep::new(input_maps.clone(), targets, spec);
+        let p = &spec.projection;
+        let plan = StagePlan {
+            stage: Stage::Projection,
+            iterations: p.iterations,
+            lr: p.lr,
+            betas: [0.9, 0.999],
+            early_stop: Some(p.early_stop_loss),
+        };
+        self.optimise(&plan, &step, start)
+    }
+
+    /// The transfer on the latent, from the projected one.
+    fn transfer_latent(
+        &mut self,
+        input_maps: &Array4<f32>,
+        start: Variables,
+    ) -> anyhow::Result<StageResult> {
+        let spec = &self.ctx.spec;
+        let res = self.res;
+        let content = self
+            .graphs
+            .forward(
+                &format!("content_features_{res}"),
+                &[("maps", view4(input_maps))],
+            )?
+            .take("content")?;
+        let slots = self.graphs.bundle.info.style_slots.clone();
+        let style = self.prepared.style_problem(self.graphs, res, &slots)?;
+        let step = TransferStep::new(&self.graphs.bundle, spec, content, style)?;
+        let t = &spec.transfer;
+        let plan = StagePlan {
+            stage: Stage::Transfer,
+            iterations: t.iterations,
+            lr: t.lr,
+            betas: t.betas,
+            early_stop: None,
+        };
+        self.optimise(&plan, &step, start)
+    }
+
+    /// Per-pixel optimisation of the maps from `start`, held to `reference`: the `pixel` prior
+    /// at the generator resolution (`stage` = transfer) or the refinement at the refinement
+    /// resolution.
+    fn pixel_stage(
+        &mut self,
+        reference: &Array4<f32>,
+        start: Array4<f32>,
+        stage: Stage,
+    ) -> anyhow::Result<StageResult> {
+        let spec = &self.ctx.spec;
+        let res = start.shape()[3];
+        let (iterations, lr, betas) = if stage == Stage::Refine {
+            let r = spec
+                .refine
+                .context("refine stage without refine parameters")?;
+            (r.iterations, r.lr, [0.9, 0.999])
+        } else {
+            let t = &spec.transfer;
+            (t.iterations, t.lr, t.betas)
+        };
+        let content = self
+            .graphs
+            .forward(
+                &format!("content_features_circular_{res}"),
+                &[("maps", view4(reference))],
+            )?
+            .take("content")?;
+        let slots = if res == self.res {
+            self.graphs.bundle.info.style_slots.clone()
+        } else {
+            self.graphs.bundle.info.refine_style_slots.clone()
+        };
+        let style = self.prepared.style_problem(self.graphs, res, &slots)?;
+        let targets = PixelTargets {
+            reference: reference.clone(),
+            content,
+            style,
+        };
+        let step = PixelStep::new(&self.graphs.bundle, stage, spec, targets, &start)?;
+        let plan = StagePlan {
+            stage,
+            iterations,
+            lr,
+            betas,
+            early_stop: None,
+        };
+        self.optimise(&plan, &step, Variables::maps(start))
+    }
+}
