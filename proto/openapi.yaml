@@ -333,32 +333,35 @@ components:
 
     ErrorCode:
       description: |
-        Stable machine-readable codes (HTTP status in brackets):
-        invalid_spec (422) a spec value is wrong or out of range, or rules do not fit the masks;
-        unknown_field (422) an unknown upload field or spec key;
-        missing_field (422) a required upload is missing (a target, a mask a rule needs);
-        duplicate_field (422) the same upload twice;
-        invalid_multipart (400) the multipart body is malformed;
-        unsupported_media_type (415) the body is not multipart/form-data;
-        unknown_format (415) an upload is not a PNG, JPEG, BMP or OpenEXR image;
-        invalid_image (422) a corrupt or truncated image;
-        unsupported_image (422) a readable image that cannot be used (e.g. a grayscale normal map);
-        image_too_large (413) declared dimensions over the limit (decompression bombs);
-        payload_too_large (413) the body is over --max-upload-bytes;
-        invalid_query (400) a bad query parameter or Last-Event-ID;
-        queue_full (429) retry after Retry-After seconds;
-        job_not_found (404); file_not_found (404); route_not_found (404); method_not_allowed (405);
-        job_not_finished (409) the job is still queued or running;
-        conflict (409) the request does not fit the job's state (e.g. cancel a succeeded job);
-        shutting_down (503);
-        storage_unavailable (503) the data folder or database was replaced or cannot be written (see /ready);
-        invalid_request (400) a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors);
-        request_timeout (408) the body arrived slower than --min-body-rate;
-        too_many_connections (503) the server holds --max-connections connections;
-        unauthorized (401) no API key or an unknown one (servers started with --api-keys);
-        origin_not_allowed (403) a browser request from an origin not in --allowed-origins;
-        host_not_allowed (421) a Host not in --allowed-hosts (loopback servers accept only loopback names);
-        internal_error (500).
+        Stable machine-readable codes with their HTTP status (`src/error_code.rs` holds the same table):
+        invalid_spec (422): a spec value is wrong or out of range, or rules do not fit the masks.
+        unknown_field (422): an unknown upload field or spec key.
+        missing_field (422): a required upload is missing (a target, a mask a rule needs).
+        duplicate_field (422): the same upload twice.
+        invalid_multipart (400): the multipart body is malformed.
+        unsupported_media_type (415): the body is not multipart/form-data.
+        unknown_format (415): an upload is not a PNG, JPEG, BMP or OpenEXR image.
+        invalid_image (422): a corrupt or truncated image.
+        unsupported_image (422): a readable image that cannot be used (e.g. a grayscale normal map).
+        image_too_large (413): declared dimensions over the limit (decompression bombs).
+        payload_too_large (413): the body is over --max-upload-bytes.
+        invalid_query (400): a bad query parameter or Last-Event-ID.
+        queue_full (429): retry after Retry-After seconds.
+        job_not_found (404): no such job (or not this API key's).
+        file_not_found (404): the job has no such file.
+        route_not_found (404): no such route.
+        method_not_allowed (405): the route does not take this method.
+        job_not_finished (409): the job is still queued or running.
+        conflict (409): the request does not fit the job's state (e.g. cancel a succeeded job).
+        shutting_down (503): the server is stopping; retry after Retry-After seconds.
+        storage_unavailable (503): the data folder or database was replaced or cannot be written (see /ready).
+        invalid_request (400): a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors).
+        request_timeout (408): the body arrived slower than --min-body-rate.
+        too_many_connections (503): the server holds --max-connections connections.
+        unauthorized (401): no API key or an unknown one (servers started with --api-keys).
+        origin_not_allowed (403): a browser request from an origin not in --allowed-origins.
+        host_not_allowed (421): a Host not in --allowed-hosts (loopback servers accept only loopback names).
+        internal_error (500): a fault of the server (for a job: the engine crashed on it).
       type: string
       enum:
         - invalid_spec
@@ -447,7 +450,14 @@ components:
       additionalProperties: false
       required: [code, message]
       properties:
-        code: {type: string, description: "`engine_error`, `internal_error` or `storage_error`."}
+        code:
+          type: string
+          description: |
+            Why the job failed:
+            internal_error: a fault of the server (for a job: the engine crashed on it).
+            engine_error: the engine could not run the job: an ONNX Runtime fault, or inputs or a spec that do not fit the bundle.
+            storage_error: the job's files or its outcome could not be read or written.
+          enum: [internal_error, engine_error, storage_error]
         message: {type: string}
 
     JobList:

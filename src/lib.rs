@@ -4,6 +4,7 @@
 pub mod api;
 pub mod cli;
 pub mod engine;
+pub mod error_code;
 pub mod job;
 pub mod jobs;
 pub mod material;

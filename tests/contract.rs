@@ -7,7 +7,8 @@ use std::collections::BTreeSet;
 use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
 use common::inproc::{parse_sse, Options, TestApp};
-use material_transfer::api::{ApiError, ERROR_CODES, ROUTES};
+use material_transfer::api::{ApiError, ROUTES};
+use material_transfer::error_code::ErrorCode;
 use serde_json::{json, Value};
 
 const METHODS: [&str; 5] = ["GET", "POST", "PUT", "DELETE", "PATCH"];
@@ -111,28 +112,38 @@ async fn router_serves_exactly_the_documented_operations() {
         .expect_error(404, "route_not_found", None);
 }
 
-#[test]
-fn error_codes_match_the_document() {
-    let doc = openapi();
-    let documented: Vec<&str> = doc["components"]["schemas"]["ErrorCode"]["enum"]
+/// The strings of a schema's `enum`.
+fn enum_of(schema: &Value) -> Vec<&str> {
+    schema["enum"]
         .as_array()
         .unwrap()
         .iter()
         .map(|v| v.as_str().unwrap())
-        .collect();
+        .collect()
+}
+
+#[test]
+fn error_codes_match_the_document() {
+    let doc = openapi();
+    let schema = &doc["components"]["schemas"]["ErrorCode"];
+    let table: Vec<&str> = ErrorCode::http().map(|c| c.as_str()).collect();
     assert_eq!(
-        documented, ERROR_CODES,
-        "ErrorCode enum in proto/openapi.yaml vs api::ERROR_CODES"
+        enum_of(schema),
+        table,
+        "ErrorCode enum in proto/openapi.yaml vs the HTTP codes of src/error_code.rs"
     );
-    let description = doc["components"]["schemas"]["ErrorCode"]["description"]
-        .as_str()
-        .unwrap();
+    let mut want = String::from(
+        "Stable machine-readable codes with their HTTP status (`src/error_code.rs` holds the same table):\n",
+    );
+    for c in ErrorCode::http() {
+        want += &format!("{c} ({}): {}.\n", c.status().unwrap(), c.meaning());
+    }
+    assert_eq!(
+        schema["description"].as_str().unwrap(),
+        want,
+        "the ErrorCode description of proto/openapi.yaml should be the table:\n{want}"
+    );
     for e in ApiError::examples() {
-        let status = e.status().as_u16();
-        let entry = format!("{} ({status})", e.code());
-        let listed = description.contains(&entry)
-            || description.contains(&format!("{} ({status}", e.code()));
-        assert!(listed, "the ErrorCode description should say `{entry}`");
         validate(
             &doc,
             &serde_json::to_value(e.body()).unwrap(),
@@ -140,6 +151,27 @@ fn error_codes_match_the_document() {
             "Error",
         );
     }
+}
+
+#[test]
+fn job_failure_codes_match_the_document() {
+    let doc = openapi();
+    let schema = &doc["components"]["schemas"]["JobError"]["properties"]["code"];
+    let table: Vec<&str> = ErrorCode::job_failures().map(|c| c.as_str()).collect();
+    assert_eq!(
+        enum_of(schema),
+        table,
+        "JobError.code enum in proto/openapi.yaml vs the job failure codes of src/error_code.rs"
+    );
+    let mut want = String::from("Why the job failed:\n");
+    for c in ErrorCode::job_failures() {
+        want += &format!("{c}: {}.\n", c.meaning());
+    }
+    assert_eq!(
+        schema["description"].as_str().unwrap(),
+        want,
+        "the JobError.code description of proto/openapi.yaml should be the table:\n{want}"
+    );
 }
 
 #[tokio::test]

@@ -7,8 +7,9 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 
 use material_transfer::engine::runner_factory;
+use material_transfer::error_code::ErrorCode;
 use material_transfer::job::spec::{self, Defaults, InputSummary};
-use material_transfer::job::{JobContext, JobControl, Phase, Progress, RunOutcome};
+use material_transfer::job::{JobContext, JobControl, Phase, Progress, RunError, RunOutcome};
 use material_transfer::runtime::{Bundle, SessionTuning};
 
 fn repo() -> PathBuf {
@@ -103,11 +104,15 @@ fn context(bundle: &Bundle, root: &Path, spec_json: &str, masks: bool) -> JobCon
     }
 }
 
-fn run(bundle: &Arc<Bundle>, ctx: &JobContext, ctl: &Recorder) -> RunOutcome {
+fn try_run(bundle: &Arc<Bundle>, ctx: &JobContext, ctl: &Recorder) -> Result<RunOutcome, RunError> {
     let factory =
         runner_factory(bundle.clone(), SessionTuning::new(1), Default::default()).unwrap();
     let mut runner = factory().unwrap();
-    runner.run(ctx, ctl).unwrap()
+    runner.run(ctx, ctl)
+}
+
+fn run(bundle: &Arc<Bundle>, ctx: &JobContext, ctl: &Recorder) -> RunOutcome {
+    try_run(bundle, ctx, ctl).unwrap()
 }
 
 const SPEC: &str = r#"{"projection": {"iterations": 12}, "transfer": {"iterations": 25, "lr": 0.05}, "seed": 3, "preview_every": 10,
@@ -324,4 +329,53 @@ fn prepared_inputs_tile_and_start_from_the_photos_colours() {
         d_on < 0.25 * d_off,
         "rendering's mean distance to the photo with / without match_colour: {d_on} / {d_off}"
     );
+}
+
+#[test]
+fn failures_say_whose_fault_they_are() {
+    let Some(bundle) = tiny() else { return };
+    let fast = r#"{"projection": {"iterations": 2}, "transfer": {"iterations": 2}, "refine": null,
+                   "labels": {"0": [0, 255], "255": [0, 0]}, "num_targets": 1, "seed": 1}"#;
+
+    // A rule whose target mask is gone by the time the job runs: the inputs' fault.
+    let tmp = tempfile::tempdir().unwrap();
+    let ctx = context(&bundle, tmp.path(), fast, true);
+    std::fs::remove_file(ctx.input_dir.join("target_mask0")).unwrap();
+    let err = try_run(&bundle, &ctx, &Recorder::default())
+        .err()
+        .expect("fails");
+    assert!(matches!(err, RunError::Input(_)), "{err:?}");
+    assert_eq!(err.code(), ErrorCode::EngineError);
+    assert!(err.to_string().contains("rule needs target_mask0"), "{err}");
+
+    // Outputs that cannot be written (their folder is a file): a storage fault.
+    let tmp = tempfile::tempdir().unwrap();
+    let mut ctx = context(&bundle, tmp.path(), fast, true);
+    std::fs::write(tmp.path().join("not_a_folder"), b"").unwrap();
+    ctx.output_dir = tmp.path().join("not_a_folder");
+    let err = try_run(&bundle, &ctx, &Recorder::default())
+        .err()
+        .expect("fails");
+    assert!(matches!(err, RunError::Storage(_)), "{err:?}");
+    assert_eq!(err.code(), ErrorCode::StorageError);
+
+    // A graph the bundle cannot run (inputs it does not take): the engine's fault.
+    let tmp = tempfile::tempdir().unwrap();
+    let ctx = context(&bundle, tmp.path(), fast, true);
+    let broken = tmp.path().join("bundle");
+    std::fs::create_dir_all(&broken).unwrap();
+    for entry in std::fs::read_dir(&bundle.dir).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, broken.join(path.file_name().unwrap())).unwrap();
+    }
+    let mut manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(broken.join("manifest.json")).unwrap()).unwrap();
+    manifest["graphs"]["projection"]["inputs"][0]["name"] = "no_such_input".into();
+    std::fs::write(broken.join("manifest.json"), manifest.to_string()).unwrap();
+    let broken = Arc::new(Bundle::load(&broken).unwrap());
+    let err = try_run(&broken, &ctx, &Recorder::default())
+        .err()
+        .expect("fails");
+    assert!(matches!(err, RunError::Engine(_)), "{err:?}");
+    assert_eq!(err.code(), ErrorCode::EngineError);
 }

@@ -213,7 +213,7 @@ impl Sources {
             graph_rules: 1,
             sort_targets: true,
         };
-        TransferStep::new(&bundle, &self.spec, content, style)
+        Ok(TransferStep::new(&bundle, &self.spec, content, style)?)
     }
 
     /// The projection step towards the input maps.

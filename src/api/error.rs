@@ -4,6 +4,7 @@ use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 
+use crate::error_code::ErrorCode;
 use crate::job::spec::SpecErrorKind;
 use crate::jobs::intake::IntakeError;
 use crate::jobs::{JobState, ServiceError};
@@ -72,39 +73,6 @@ pub enum ApiError {
     Internal(String),
 }
 
-/// Every `code` the API can answer with. `proto/openapi.yaml` lists the same set; a test
-/// keeps them equal. Never rename one: clients switch on them.
-pub const ERROR_CODES: &[&str] = &[
-    "invalid_spec",
-    "unknown_field",
-    "missing_field",
-    "duplicate_field",
-    "invalid_multipart",
-    "unsupported_media_type",
-    "unknown_format",
-    "invalid_image",
-    "unsupported_image",
-    "image_too_large",
-    "payload_too_large",
-    "invalid_query",
-    "queue_full",
-    "job_not_found",
-    "file_not_found",
-    "route_not_found",
-    "method_not_allowed",
-    "job_not_finished",
-    "conflict",
-    "shutting_down",
-    "storage_unavailable",
-    "invalid_request",
-    "request_timeout",
-    "too_many_connections",
-    "unauthorized",
-    "origin_not_allowed",
-    "host_not_allowed",
-    "internal_error",
-];
-
 /// Longest client-supplied text (a field name, a path, an id) echoed back in an error.
 pub const MAX_ECHO_CHARS: usize = 64;
 
@@ -128,72 +96,50 @@ pub struct ErrorBody {
 }
 
 impl ApiError {
-    pub fn code(&self) -> &'static str {
+    /// The row of the error-code table (`crate::error_code`) this error answers with.
+    pub fn error_code(&self) -> ErrorCode {
         match self {
-            ApiError::InvalidSpec { .. } => "invalid_spec",
-            ApiError::UnknownField { .. } => "unknown_field",
-            ApiError::MissingField { .. } => "missing_field",
-            ApiError::DuplicateField { .. } => "duplicate_field",
-            ApiError::InvalidMultipart(_) => "invalid_multipart",
-            ApiError::UnsupportedMediaType(_) => "unsupported_media_type",
-            ApiError::UnknownFormat { .. } => "unknown_format",
-            ApiError::InvalidImage { .. } => "invalid_image",
-            ApiError::UnsupportedImage { .. } => "unsupported_image",
-            ApiError::ImageTooLarge { .. } => "image_too_large",
-            ApiError::PayloadTooLarge { .. } => "payload_too_large",
-            ApiError::InvalidQuery { .. } => "invalid_query",
-            ApiError::QueueFull { .. } => "queue_full",
-            ApiError::JobNotFound(_) => "job_not_found",
-            ApiError::FileNotFound { .. } => "file_not_found",
-            ApiError::RouteNotFound(_) => "route_not_found",
-            ApiError::MethodNotAllowed { .. } => "method_not_allowed",
-            ApiError::JobNotFinished(_) => "job_not_finished",
-            ApiError::Conflict(_) => "conflict",
-            ApiError::ShuttingDown => "shutting_down",
-            ApiError::StorageUnavailable(_) => "storage_unavailable",
-            ApiError::InvalidRequest(_) => "invalid_request",
-            ApiError::RequestTimeout(_) => "request_timeout",
-            ApiError::TooManyConnections { .. } => "too_many_connections",
-            ApiError::Unauthorized(_) => "unauthorized",
-            ApiError::OriginNotAllowed(_) => "origin_not_allowed",
-            ApiError::HostNotAllowed(_) => "host_not_allowed",
-            ApiError::Internal(_) => "internal_error",
+            ApiError::InvalidSpec { .. } => ErrorCode::InvalidSpec,
+            ApiError::UnknownField { .. } => ErrorCode::UnknownField,
+            ApiError::MissingField { .. } => ErrorCode::MissingField,
+            ApiError::DuplicateField { .. } => ErrorCode::DuplicateField,
+            ApiError::InvalidMultipart(_) => ErrorCode::InvalidMultipart,
+            ApiError::UnsupportedMediaType(_) => ErrorCode::UnsupportedMediaType,
+            ApiError::UnknownFormat { .. } => ErrorCode::UnknownFormat,
+            ApiError::InvalidImage { .. } => ErrorCode::InvalidImage,
+            ApiError::UnsupportedImage { .. } => ErrorCode::UnsupportedImage,
+            ApiError::ImageTooLarge { .. } => ErrorCode::ImageTooLarge,
+            ApiError::PayloadTooLarge { .. } => ErrorCode::PayloadTooLarge,
+            ApiError::InvalidQuery { .. } => ErrorCode::InvalidQuery,
+            ApiError::QueueFull { .. } => ErrorCode::QueueFull,
+            ApiError::JobNotFound(_) => ErrorCode::JobNotFound,
+            ApiError::FileNotFound { .. } => ErrorCode::FileNotFound,
+            ApiError::RouteNotFound(_) => ErrorCode::RouteNotFound,
+            ApiError::MethodNotAllowed { .. } => ErrorCode::MethodNotAllowed,
+            ApiError::JobNotFinished(_) => ErrorCode::JobNotFinished,
+            ApiError::Conflict(_) => ErrorCode::Conflict,
+            ApiError::ShuttingDown => ErrorCode::ShuttingDown,
+            ApiError::StorageUnavailable(_) => ErrorCode::StorageUnavailable,
+            ApiError::InvalidRequest(_) => ErrorCode::InvalidRequest,
+            ApiError::RequestTimeout(_) => ErrorCode::RequestTimeout,
+            ApiError::TooManyConnections { .. } => ErrorCode::TooManyConnections,
+            ApiError::Unauthorized(_) => ErrorCode::Unauthorized,
+            ApiError::OriginNotAllowed(_) => ErrorCode::OriginNotAllowed,
+            ApiError::HostNotAllowed(_) => ErrorCode::HostNotAllowed,
+            ApiError::Internal(_) => ErrorCode::InternalError,
         }
     }
 
+    pub fn code(&self) -> &'static str {
+        self.error_code().as_str()
+    }
+
+    /// The table's status of the code (every code an `ApiError` maps to has one; a test checks).
     pub fn status(&self) -> StatusCode {
-        match self {
-            ApiError::InvalidSpec { .. }
-            | ApiError::UnknownField { .. }
-            | ApiError::MissingField { .. }
-            | ApiError::DuplicateField { .. }
-            | ApiError::InvalidImage { .. }
-            | ApiError::UnsupportedImage { .. } => StatusCode::UNPROCESSABLE_ENTITY,
-            ApiError::InvalidMultipart(_)
-            | ApiError::InvalidQuery { .. }
-            | ApiError::InvalidRequest(_) => StatusCode::BAD_REQUEST,
-            ApiError::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
-            ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
-            ApiError::OriginNotAllowed(_) => StatusCode::FORBIDDEN,
-            ApiError::HostNotAllowed(_) => StatusCode::MISDIRECTED_REQUEST,
-            ApiError::StorageUnavailable(_) | ApiError::TooManyConnections { .. } => {
-                StatusCode::SERVICE_UNAVAILABLE
-            }
-            ApiError::UnsupportedMediaType(_) | ApiError::UnknownFormat { .. } => {
-                StatusCode::UNSUPPORTED_MEDIA_TYPE
-            }
-            ApiError::ImageTooLarge { .. } | ApiError::PayloadTooLarge { .. } => {
-                StatusCode::PAYLOAD_TOO_LARGE
-            }
-            ApiError::QueueFull { .. } => StatusCode::TOO_MANY_REQUESTS,
-            ApiError::JobNotFound(_)
-            | ApiError::FileNotFound { .. }
-            | ApiError::RouteNotFound(_) => StatusCode::NOT_FOUND,
-            ApiError::MethodNotAllowed { .. } => StatusCode::METHOD_NOT_ALLOWED,
-            ApiError::JobNotFinished(_) | ApiError::Conflict(_) => StatusCode::CONFLICT,
-            ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
-            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
-        }
+        self.error_code()
+            .status()
+            .and_then(|s| StatusCode::from_u16(s).ok())
+            .unwrap_or(StatusCode::INTERNAL_SERVER_ERROR)
     }
 
     pub fn field(&self) -> Option<&str> {
@@ -439,16 +385,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn every_code_has_an_example_and_the_table_is_complete() {
-        let mut from_examples: Vec<&str> = ApiError::examples().iter().map(|e| e.code()).collect();
-        from_examples.sort();
-        let mut table = ERROR_CODES.to_vec();
-        table.sort();
+    fn the_examples_cover_every_http_code_of_the_table() {
+        let mut from_examples: Vec<ErrorCode> = ApiError::examples()
+            .iter()
+            .map(|e| e.error_code())
+            .collect();
+        from_examples.sort_by_key(|c| c.as_str());
+        from_examples.dedup();
+        let mut table: Vec<ErrorCode> = ErrorCode::http().collect();
+        table.sort_by_key(|c| c.as_str());
         assert_eq!(from_examples, table);
         for e in ApiError::examples() {
-            assert!(
-                e.status().is_client_error() || e.status().is_server_error(),
-                "{e:?}"
+            assert_eq!(
+                Some(e.status().as_u16()),
+                e.error_code().status(),
+                "{e:?}: the status comes from the table"
             );
         }
     }

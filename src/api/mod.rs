@@ -22,7 +22,7 @@ use axum::Router;
 
 pub use access::{Access, ApiKeys, Caller};
 pub use conn::ConnLimits;
-pub use error::{ApiError, ErrorBody, ERROR_CODES};
+pub use error::{ApiError, ErrorBody};
 
 use crate::job::Defaults;
 use crate::jobs::JobService;

@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::Context;
 use ndarray::Array4;
 
+use crate::job::{Fault, RunError};
 use crate::material::{
     self, DecodeLimits, LabelMap, MapInputs, NormalConvention, RawImage, Sampling,
 };
@@ -21,27 +22,33 @@ pub struct JobInputs {
 }
 
 /// An input reduced to the working side while decoding: a worker holds every input of a job at
-/// once, so full-size photos would cost the sum of their full sizes in f32.
+/// once, so full-size photos would cost the sum of their full sizes in f32. A file that cannot
+/// be read is a storage fault; one that does not decode is the input's (intake decoded it with
+/// other limits, or it was stored by another version).
 fn read_as(
     dir: &Path,
     name: &str,
     limits: &DecodeLimits,
     sampling: Sampling,
-) -> anyhow::Result<Option<RawImage>> {
+) -> Result<Option<RawImage>, RunError> {
     let path = dir.join(name);
     if !path.exists() {
         return Ok(None);
     }
-    let bytes = std::fs::read(&path).with_context(|| format!("reading the input {name}"))?;
-    Ok(Some(material::decode_as(&bytes, name, limits, sampling)?))
+    let bytes = std::fs::read(&path)
+        .with_context(|| format!("reading the input {name}"))
+        .storage_fault()?;
+    Ok(Some(
+        material::decode_as(&bytes, name, limits, sampling).input_fault()?,
+    ))
 }
 
-fn read(dir: &Path, name: &str, limits: &DecodeLimits) -> anyhow::Result<Option<RawImage>> {
+fn read(dir: &Path, name: &str, limits: &DecodeLimits) -> Result<Option<RawImage>, RunError> {
     read_as(dir, name, limits, Sampling::Area)
 }
 
 /// Label masks keep one pixel of each block: a mean would invent labels.
-fn read_mask(dir: &Path, name: &str, limits: &DecodeLimits) -> anyhow::Result<Option<LabelMap>> {
+fn read_mask(dir: &Path, name: &str, limits: &DecodeLimits) -> Result<Option<LabelMap>, RunError> {
     Ok(read_as(dir, name, limits, Sampling::Nearest)?.map(|m| LabelMap::from_image(&m)))
 }
 
@@ -50,12 +57,13 @@ impl JobInputs {
         dir: &Path,
         num_targets: usize,
         limits: &DecodeLimits,
-    ) -> anyhow::Result<JobInputs> {
+    ) -> Result<JobInputs, RunError> {
         let mut targets = Vec::new();
         let mut target_masks = BTreeMap::new();
         for i in 0..num_targets.max(1) {
             let t = read(dir, &format!("target{i}"), limits)?
-                .with_context(|| format!("input target{i} is missing"))?;
+                .with_context(|| format!("input target{i} is missing"))
+                .storage_fault()?;
             targets.push(t);
             if let Some(m) = read_mask(dir, &format!("target_mask{i}"), limits)? {
                 target_masks.insert(i, m);

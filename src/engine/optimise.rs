@@ -4,14 +4,14 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use anyhow::bail;
+use anyhow::anyhow;
 
 use super::adam::Adam;
 use super::checkpoint::StageState;
 use super::run::JobRun;
 use super::step::{Stage, Step};
 use super::variables::Variables;
-use crate::job::Progress;
+use crate::job::{Fault, Progress, RunError};
 use crate::material;
 use crate::runtime::{GraphSession, Outputs};
 
@@ -52,7 +52,7 @@ impl JobRun<'_> {
         plan: &StagePlan,
         step: &S,
         start: Variables,
-    ) -> anyhow::Result<StageResult> {
+    ) -> Result<StageResult, RunError> {
         let mut session = self.graphs.checkout(step.graph())?;
         let result = self.iterate(plan, step, &mut session, start);
         self.graphs.checkin(session);
@@ -65,7 +65,7 @@ impl JobRun<'_> {
         step: &S,
         session: &mut GraphSession,
         start: Variables,
-    ) -> anyhow::Result<StageResult> {
+    ) -> Result<StageResult, RunError> {
         let (name, stage) = (plan.stage.name(), plan.stage.id());
         let mut st = StageState {
             adam: Adam::for_variables(&start, plan.lr, plan.betas),
@@ -86,7 +86,8 @@ impl JobRun<'_> {
         let mut stopped_early = false;
         while it < plan.iterations {
             if self.ctl.is_canceled() {
-                st.save(checkpoint, stage, it, &self.summaries)?;
+                st.save(checkpoint, stage, it, &self.summaries)
+                    .storage_fault()?;
                 return Ok(StageResult {
                     best: st.vars,
                     summary: serde_json::Value::Null,
@@ -117,7 +118,8 @@ impl JobRun<'_> {
                 self.preview(name, it, &st.vars)?;
             }
             if it % CHECKPOINT_EVERY == 0 && it < plan.iterations {
-                st.save(checkpoint, stage, it, &self.summaries)?;
+                st.save(checkpoint, stage, it, &self.summaries)
+                    .storage_fault()?;
             }
             if plan.early_stop.is_some_and(|e| loss < e) {
                 stopped_early = true;
@@ -126,7 +128,7 @@ impl JobRun<'_> {
         }
         if !st.best_loss.is_finite() {
             if plan.iterations > 0 {
-                bail!("{name}: the loss was never finite");
+                return Err(anyhow!("{name}: the loss was never finite").into());
             }
             st.best.copy_from_slice(&st.vars.data);
         }
@@ -154,7 +156,7 @@ impl JobRun<'_> {
     }
 
     /// A rendering of the current iterate under the job's light, in `previews/`.
-    fn preview(&mut self, name: &str, it: u32, vars: &Variables) -> anyhow::Result<()> {
+    fn preview(&mut self, name: &str, it: u32, vars: &Variables) -> Result<(), RunError> {
         let maps = if vars.is_maps() {
             vars.to_maps()?
         } else {
@@ -164,7 +166,8 @@ impl JobRun<'_> {
         let file = format!("previews/{name}_{it:04}.png");
         let path = self.ctx.output_dir.join(&file);
         let tmp = path.with_extension("tmp");
-        std::fs::write(&tmp, material::try_encode_rgb_png8(&img)?)?;
+        let png = material::try_encode_rgb_png8(&img).map_err(anyhow::Error::from)?;
+        std::fs::write(&tmp, png)?;
         std::fs::rename(&tmp, &path)?;
         self.ctl.preview_ready(&file);
         Ok(())

@@ -7,7 +7,7 @@ use ndarray::Array4;
 
 use super::graphs::Graphs;
 use super::light::LightInputs;
-use crate::job::{ResolvedSpec, ResultFile};
+use crate::job::{ResolvedSpec, ResultFile, RunError};
 use crate::material::{self, MapFormat};
 
 pub struct Outputs<'a> {
@@ -18,7 +18,7 @@ pub struct Outputs<'a> {
     pub light: &'a LightInputs,
 }
 
-fn write(dir: &Path, name: &str, bytes: &[u8]) -> anyhow::Result<()> {
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), RunError> {
     let path = dir.join(name);
     let tmp = path.with_extension("part");
     std::fs::write(&tmp, bytes)?;
@@ -41,10 +41,12 @@ fn seam_light() -> LightInputs {
 pub fn write_all(
     eng: &mut Graphs,
     o: &Outputs,
-) -> anyhow::Result<(Vec<ResultFile>, serde_json::Value)> {
+) -> Result<(Vec<ResultFile>, serde_json::Value), RunError> {
     let mut files = Vec::new();
     for &format in &o.spec.formats {
-        for (name, bytes) in material::encode_maps(o.maps, o.spec.normals.output, format)? {
+        let encoded = material::encode_maps(o.maps, o.spec.normals.output, format)
+            .map_err(anyhow::Error::from)?;
+        for (name, bytes) in encoded {
             write(o.dir, &name, &bytes)?;
             files.push(ResultFile {
                 name,
@@ -62,7 +64,8 @@ pub fn write_all(
         ("render_input.png", &render_in),
         ("render_tiled.png", &tiled),
     ] {
-        write(o.dir, name, &material::try_encode_rgb_png8(img)?)?;
+        let png = material::try_encode_rgb_png8(img).map_err(anyhow::Error::from)?;
+        write(o.dir, name, &png)?;
         files.push(ResultFile {
             name: name.into(),
             media_type: "image/png".into(),

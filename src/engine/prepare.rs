@@ -9,8 +9,8 @@ use super::graphs::{view4, Graphs};
 use super::inputs::JobInputs;
 use super::light::LightInputs;
 use super::style::{RuleRegions, SlotFeatures, StyleProblem};
-use crate::job::ResolvedSpec;
-use crate::material::{self, erosion_kernel};
+use crate::job::{Fault, ResolvedSpec, RunError};
+use crate::material::{self, erosion_kernel, LabelMap};
 use crate::runtime::SlotInfo;
 
 /// Seam z from which a map counts as not tileable (an ordinary pixel boundary stays below it).
@@ -106,7 +106,7 @@ impl<'a> Prepared<'a> {
         &self,
         graphs: &mut Graphs,
         maps: &Array4<f32>,
-    ) -> anyhow::Result<Array4<f32>> {
+    ) -> Result<Array4<f32>, RunError> {
         let mut out = maps.clone();
         if !self.spec.prepare.match_colour {
             return Ok(out);
@@ -128,19 +128,11 @@ impl<'a> Prepared<'a> {
             material::match_albedo(&mut out, &all, material::correct_for_shading(to, seen));
             return Ok(out);
         }
-        let mat = self
-            .inputs
-            .material_mask
-            .as_ref()
-            .context("rules need a material_mask")?;
+        let mat = self.material_mask()?;
         let mut matches = Vec::new();
         for rule in &self.spec.rules {
             let t = rule.target as usize;
-            let tmask = self
-                .inputs
-                .target_masks
-                .get(&t)
-                .with_context(|| format!("rule needs target_mask{t}"))?;
+            let tmask = self.target_mask(t)?;
             let target_region = tmask
                 .resize_nearest(res as u32, res as u32)
                 .erode(rule.target_label, 1);
@@ -168,6 +160,23 @@ impl<'a> Prepared<'a> {
         Ok(out)
     }
 
+    /// The material's label map, which rules need (intake checks it is there).
+    fn material_mask(&self) -> Result<&LabelMap, RunError> {
+        self.inputs
+            .material_mask
+            .as_ref()
+            .context("rules need a material_mask")
+            .input_fault()
+    }
+
+    fn target_mask(&self, t: usize) -> Result<&LabelMap, RunError> {
+        self.inputs
+            .target_masks
+            .get(&t)
+            .with_context(|| format!("rule needs target_mask{t}"))
+            .input_fault()
+    }
+
     /// The style side at `res`: every photo's features at `slots`, and each rule's eroded
     /// regions at every slot.
     pub fn style_problem(
@@ -175,7 +184,7 @@ impl<'a> Prepared<'a> {
         graphs: &mut Graphs,
         res: usize,
         slots: &[SlotInfo],
-    ) -> anyhow::Result<StyleProblem> {
+    ) -> Result<StyleProblem, RunError> {
         let mut targets = Vec::new();
         for t in 0..self.inputs.targets.len() {
             let img = self.target_image(graphs, t, res)?;
@@ -188,18 +197,10 @@ impl<'a> Prepared<'a> {
         if self.spec.rules.is_empty() {
             rules.push(RuleRegions::whole(0, slots));
         } else {
-            let mat = self
-                .inputs
-                .material_mask
-                .as_ref()
-                .context("rules need a material_mask")?;
+            let mat = self.material_mask()?;
             for rule in &self.spec.rules {
                 let t = rule.target as usize;
-                let tmask = self
-                    .inputs
-                    .target_masks
-                    .get(&t)
-                    .with_context(|| format!("rule needs target_mask{t}"))?;
+                let tmask = self.target_mask(t)?;
                 let regions = slots
                     .iter()
                     .map(|s| {

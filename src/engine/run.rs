@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use anyhow::Context;
+use anyhow::{anyhow, Context};
 use ndarray::Array4;
 
 use super::checkpoint::Resume;
@@ -17,7 +17,9 @@ use super::prepare::Prepared;
 use super::step::{PixelStep, PixelTargets, ProjectionStep, Stage, TransferStep};
 use super::variables::Variables;
 use crate::job::spec::PriorKind;
-use crate::job::{JobContext, JobControl, Phase, Progress, ResultFile, RunOutcome};
+use crate::job::{
+    Fault, JobContext, JobControl, Phase, Progress, ResultFile, RunError, RunOutcome,
+};
 use crate::material::{self, DecodeLimits};
 
 pub(super) struct JobRun<'a> {
@@ -39,7 +41,7 @@ impl<'a> JobRun<'a> {
         limits: &DecodeLimits,
         ctx: &'a JobContext,
         ctl: &'a dyn JobControl,
-    ) -> anyhow::Result<JobRun<'a>> {
+    ) -> Result<JobRun<'a>, RunError> {
         let spec = &ctx.spec;
         let inputs = JobInputs::load(&ctx.input_dir, spec.num_targets as usize, limits)?;
         let resume = if ctx.checkpoint_path.exists() {
@@ -70,7 +72,7 @@ impl<'a> JobRun<'a> {
         })
     }
 
-    pub(super) fn run(mut self) -> anyhow::Result<RunOutcome> {
+    pub(super) fn run(mut self) -> Result<RunOutcome, RunError> {
         let spec = &self.ctx.spec;
         std::fs::create_dir_all(self.ctx.output_dir.join("previews"))?;
         let input_maps = self.prepared.maps(self.res);
@@ -121,20 +123,22 @@ impl<'a> JobRun<'a> {
         // Stage 3: optional per-pixel refinement at the refinement resolution.
         let maps = if let Some(refine) = spec.refine {
             let rres = self.graphs.bundle.info.refine_resolution;
-            anyhow::ensure!(
-                refine.resolution as usize == rres,
-                "the bundle refines at {rres} px only"
-            );
+            if refine.resolution as usize != rres {
+                return Err(RunError::Input(anyhow!(
+                    "the bundle refines at {rres} px only"
+                )));
+            }
             // Circular bilinear doubling keeps the result tileable on the way up.
             let mut start = maps;
             while start.shape()[3] < rres {
                 start = material::upsample2x_circular(&start);
             }
-            anyhow::ensure!(
-                start.shape()[3] == rres,
-                "refine resolution {rres} is not a power-of-two multiple of {}",
-                self.res
-            );
+            if start.shape()[3] != rres {
+                return Err(RunError::Input(anyhow!(
+                    "refine resolution {rres} is not a power-of-two multiple of {}",
+                    self.res
+                )));
+            }
             let prepared = self.prepared.maps(rres);
             let reference = self.prepared.pixel_start(self.graphs, &prepared)?;
             let r = self.pixel_stage(&reference, start, Stage::Refine)?;
@@ -164,10 +168,8 @@ impl<'a> JobRun<'a> {
         report["stages"] = serde_json::Value::Object(self.summaries.clone());
         report["wall_seconds"] = serde_json::json!(self.started.elapsed().as_secs_f64());
         report["bundle"] = serde_json::json!(self.graphs.bundle.info.name);
-        std::fs::write(
-            self.ctx.output_dir.join("report.json"),
-            serde_json::to_vec_pretty(&report)?,
-        )?;
+        let report_json = serde_json::to_vec_pretty(&report).map_err(anyhow::Error::from)?;
+        std::fs::write(self.ctx.output_dir.join("report.json"), report_json)?;
         files.push(ResultFile {
             name: "report.json".into(),
             media_type: "application/json".into(),
@@ -181,7 +183,7 @@ impl<'a> JobRun<'a> {
     }
 
     /// The latent fitted to the input maps, from the bundle's mean W+ and noise from the seed.
-    fn projection(&mut self, input_maps: &Array4<f32>) -> anyhow::Result<StageResult> {
+    fn projection(&mut self, input_maps: &Array4<f32>) -> Result<StageResult, RunError> {
         let spec = &self.ctx.spec;
         let start = latent::initial(&self.graphs.bundle, spec.seed)?;
         // Constant targets of the projection loss.
@@ -205,7 +207,7 @@ impl<'a> JobRun<'a> {
         &mut self,
         input_maps: &Array4<f32>,
         start: Variables,
-    ) -> anyhow::Result<StageResult> {
+    ) -> Result<StageResult, RunError> {
         let spec = &self.ctx.spec;
         let res = self.res;
         let content = self
@@ -237,13 +239,14 @@ impl<'a> JobRun<'a> {
         reference: &Array4<f32>,
         start: Array4<f32>,
         stage: Stage,
-    ) -> anyhow::Result<StageResult> {
+    ) -> Result<StageResult, RunError> {
         let spec = &self.ctx.spec;
         let res = start.shape()[3];
         let (iterations, lr, betas) = if stage == Stage::Refine {
             let r = spec
                 .refine
-                .context("refine stage without refine parameters")?;
+                .context("refine stage without refine parameters")
+                .input_fault()?;
             (r.iterations, r.lr, [0.9, 0.999])
         } else {
             let t = &spec.transfer;

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use super::graphs::Graphs;
 use super::run::JobRun;
-use crate::job::{JobContext, JobControl, JobRunner, RunOutcome, RunnerFactory};
+use crate::job::{JobContext, JobControl, JobRunner, RunError, RunOutcome, RunnerFactory};
 use crate::material::DecodeLimits;
 use crate::runtime::{Bundle, SessionTuning};
 
@@ -29,7 +29,7 @@ impl EngineRunner {
 }
 
 impl JobRunner for EngineRunner {
-    fn run(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> anyhow::Result<RunOutcome> {
+    fn run(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> Result<RunOutcome, RunError> {
         JobRun::new(&mut self.graphs, &self.limits, ctx, ctl)?.run()
     }
 }

@@ -6,5 +6,7 @@ pub mod runner;
 pub mod spec;
 
 pub use progress::{Phase, Progress};
-pub use runner::{JobContext, JobControl, JobRunner, ResultFile, RunOutcome, RunnerFactory};
+pub use runner::{
+    Fault, JobContext, JobControl, JobRunner, ResultFile, RunError, RunOutcome, RunnerFactory,
+};
 pub use spec::{Defaults, ResolvedSpec};

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use super::progress::Progress;
 use super::spec::ResolvedSpec;
+use crate::error_code::ErrorCode;
 
 /// Everything one run of a job needs. Inputs are the raw uploaded bytes, stored without an
 /// extension under their canonical names (`albedo`, `normal`, `roughness`, `specular`, `target0`,
@@ -50,10 +51,75 @@ pub enum RunOutcome {
     Canceled,
 }
 
+/// Why a run failed, by whose fault: each kind is one job failure code. The message is the
+/// whole error chain.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The inputs or the spec do not fit in a way only the run can see: a rule's mask that is
+    /// not there, a spec resolved against another bundle (after a restart on a new one).
+    #[error("{0:#}")]
+    Input(anyhow::Error),
+    /// ONNX Runtime or a graph failed, or the optimisation went wrong (a loss never finite).
+    #[error("{0:#}")]
+    Engine(anyhow::Error),
+    /// The job's files could not be read or written (inputs, checkpoints, previews, outputs).
+    #[error("{0:#}")]
+    Storage(anyhow::Error),
+}
+
+impl RunError {
+    /// The code the job fails with.
+    pub fn code(&self) -> ErrorCode {
+        match self {
+            RunError::Input(_) | RunError::Engine(_) => ErrorCode::EngineError,
+            RunError::Storage(_) => ErrorCode::StorageError,
+        }
+    }
+
+    /// Whose fault, for the logs.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RunError::Input(_) => "input",
+            RunError::Engine(_) => "engine",
+            RunError::Storage(_) => "storage",
+        }
+    }
+}
+
+/// An error no call site classified is the engine's.
+impl From<anyhow::Error> for RunError {
+    fn from(e: anyhow::Error) -> RunError {
+        RunError::Engine(e)
+    }
+}
+
+/// A file operation's failure is a storage fault.
+impl From<std::io::Error> for RunError {
+    fn from(e: std::io::Error) -> RunError {
+        RunError::Storage(e.into())
+    }
+}
+
+/// Classifies the error of a result at the place that knows whose fault it is.
+pub trait Fault<T> {
+    fn input_fault(self) -> Result<T, RunError>;
+    fn storage_fault(self) -> Result<T, RunError>;
+}
+
+impl<T, E: Into<anyhow::Error>> Fault<T> for Result<T, E> {
+    fn input_fault(self) -> Result<T, RunError> {
+        self.map_err(|e| RunError::Input(e.into()))
+    }
+
+    fn storage_fault(self) -> Result<T, RunError> {
+        self.map_err(|e| RunError::Storage(e.into()))
+    }
+}
+
 /// One job's optimisation. A worker thread owns its runner for its whole life (sessions are
 /// expensive to build and `Session::run` needs `&mut`), so `run` takes `&mut self`.
 pub trait JobRunner {
-    fn run(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> anyhow::Result<RunOutcome>;
+    fn run(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> Result<RunOutcome, RunError>;
 }
 
 /// Builds a runner; called once by each worker thread, on that thread.

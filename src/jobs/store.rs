@@ -11,6 +11,7 @@ use serde_json::{json, Value};
 use tokio::sync::watch;
 
 use super::state::{IllegalTransition, JobState};
+use crate::error_code::ErrorCode;
 use crate::job::{Phase, Progress, ResolvedSpec, ResultFile};
 
 const SCHEMA: &str = "
@@ -56,9 +57,9 @@ pub struct JobError {
 
 impl JobError {
     /// `message` is shown to clients: server paths in it are cut to their last component.
-    pub fn new(code: &str, message: &str) -> JobError {
+    pub fn new(code: ErrorCode, message: &str) -> JobError {
         JobError {
-            code: code.into(),
+            code: code.as_str().into(),
             message: without_paths(message),
         }
     }

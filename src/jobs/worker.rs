@@ -11,6 +11,7 @@ use tokio_util::sync::CancellationToken;
 use super::service::Shared;
 use super::state::JobState;
 use super::store::{EventKind, JobError, StoreError, TransitionUpdate};
+use crate::error_code::ErrorCode;
 use crate::job::spec::PriorKind;
 use crate::job::{
     JobContext, JobControl, JobRunner, Phase, Progress, ResolvedSpec, RunOutcome, RunnerFactory,
@@ -133,7 +134,7 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
     let token = shared.token(id);
     if let Some(why) = shared.storage.replaced() {
         // Its results could not be found after a restart: end it rather than run it.
-        fail(shared, id, "storage_error", why);
+        fail(shared, id, ErrorCode::StorageError, why);
         return true;
     }
     if let Err(e) = record(shared, id, JobState::Running, |_| {
@@ -154,7 +155,7 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
         fail(
             shared,
             id,
-            "storage_error",
+            ErrorCode::StorageError,
             format!("cannot create the output directory: {e}"),
         );
         return true;
@@ -183,8 +184,8 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
                 // The error is most likely the interruption itself.
                 stopped(shared, id, &token);
             } else {
-                tracing::warn!("job failed: {e:#}");
-                fail(shared, id, "engine_error", format!("{e:#}"));
+                tracing::warn!(fault = e.kind(), "job failed: {e}");
+                fail(shared, id, e.code(), e.to_string());
             }
         }
         Err(panic) => {
@@ -197,7 +198,7 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
             fail(
                 shared,
                 id,
-                "internal_error",
+                ErrorCode::InternalError,
                 format!("the engine crashed on this job ({what})"),
             );
             healthy = false;
@@ -247,11 +248,11 @@ fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
 
 /// Record the job as failed. When storage refuses the first attempt, the failure is recorded
 /// as `storage_error` once storage works again (the original message kept).
-fn fail(shared: &Shared, id: &str, code: &str, message: String) {
+fn fail(shared: &Shared, id: &str, code: ErrorCode, message: String) {
     let update = |retried: bool| {
-        let error = if retried && code != "storage_error" {
+        let error = if retried && code != ErrorCode::StorageError {
             JobError::new(
-                "storage_error",
+                ErrorCode::StorageError,
                 &format!("the job failed and storage failed while recording it: {message}"),
             )
         } else {

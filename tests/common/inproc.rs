@@ -12,7 +12,7 @@ use axum::Router;
 use http_body_util::BodyExt;
 use material_transfer::api::{self, Access, AppState, Limits};
 use material_transfer::job::{
-    Defaults, JobContext, JobControl, JobRunner, Phase, Progress, ResultFile, RunOutcome,
+    Defaults, JobContext, JobControl, JobRunner, Phase, Progress, ResultFile, RunError, RunOutcome,
     RunnerFactory,
 };
 use material_transfer::jobs::{JobService, ServiceConfig};
@@ -114,10 +114,17 @@ pub fn fake_factory(script: Arc<Script>) -> RunnerFactory {
 }
 
 impl JobRunner for FakeRunner {
+    /// Every failure of the fake is an engine fault.
+    fn run(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> Result<RunOutcome, RunError> {
+        self.count(ctx, ctl).map_err(RunError::Engine)
+    }
+}
+
+impl FakeRunner {
     /// Counts iterations over projection then transfer, writing the count as its checkpoint so a
     /// resumed run continues where it stopped; writes a preview every `preview_every`, then a
     /// map and a report.
-    fn run(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> anyhow::Result<RunOutcome> {
+    fn count(&mut self, ctx: &JobContext, ctl: &dyn JobControl) -> anyhow::Result<RunOutcome> {
         let s = &self.script;
         s.runs.fetch_add(1, Ordering::SeqCst);
         anyhow::ensure!(

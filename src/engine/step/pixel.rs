@@ -8,7 +8,7 @@ use crate::engine::graphs::view4;
 use crate::engine::light::LightInputs;
 use crate::engine::style::{StyleProblem, StyleStep, WrapShift};
 use crate::engine::variables::Variables;
-use crate::job::ResolvedSpec;
+use crate::job::{Fault, ResolvedSpec, RunError};
 use crate::material;
 use crate::runtime::{Bundle, Input};
 
@@ -55,13 +55,16 @@ impl PixelStep {
         spec: &ResolvedSpec,
         targets: PixelTargets,
         start: &Array4<f32>,
-    ) -> anyhow::Result<PixelStep> {
+    ) -> Result<PixelStep, RunError> {
         let prefix = if stage == Stage::Refine {
             "refine_"
         } else {
             "pixel_"
         };
-        let graph = bundle.rule_variant(prefix, spec.loss.as_str(), targets.style.rules.len())?;
+        // A spec that asks for more rules than the bundle's graphs take, or another loss.
+        let graph = bundle
+            .rule_variant(prefix, spec.loss.as_str(), targets.style.rules.len())
+            .input_fault()?;
         let style = targets.style.for_graph(bundle, &graph, spec.loss)?;
         // The specular map is not optimised per pixel: under one light a photo cannot tell F0
         // from albedo, and a free per-channel F0 paints coloured highlights.

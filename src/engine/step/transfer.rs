@@ -7,7 +7,7 @@ use super::{Stage, Step, StyleWeights};
 use crate::engine::light::LightInputs;
 use crate::engine::style::{StyleProblem, StyleStep};
 use crate::engine::variables::Variables;
-use crate::job::ResolvedSpec;
+use crate::job::{Fault, ResolvedSpec, RunError};
 use crate::runtime::{Bundle, Input};
 
 pub struct TransferStep {
@@ -27,8 +27,11 @@ impl TransferStep {
         spec: &ResolvedSpec,
         content: ArrayD<f32>,
         style: StyleProblem,
-    ) -> anyhow::Result<TransferStep> {
-        let graph = bundle.rule_variant("transfer_", spec.loss.as_str(), style.rules.len())?;
+    ) -> Result<TransferStep, RunError> {
+        // A spec that asks for more rules than the bundle's graphs take, or another loss.
+        let graph = bundle
+            .rule_variant("transfer_", spec.loss.as_str(), style.rules.len())
+            .input_fault()?;
         let style = style.for_graph(bundle, &graph, spec.loss)?;
         Ok(TransferStep {
             graph,
