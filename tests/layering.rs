@@ -1,0 +1,215 @@
+//! The library's modules import one way: each top-level module of `src/` may use only the
+//! modules below it in `LAYERS`, so the job system never reaches into the HTTP layer, the engine
+//! never into the job system, and the runtime and map I/O into neither.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+/// Top to bottom; a module may import the modules of later rows, never of its own or an
+/// earlier one (`runtime` and `material` sit side by side).
+const LAYERS: &[&[&str]] = &[
+    &["cli"],
+    &["api"],
+    &["jobs"],
+    &["engine"],
+    &["job"],
+    &["runtime", "material"],
+    &["error_code"],
+];
+
+fn rank(module: &str) -> Option<usize> {
+    LAYERS.iter().position(|row| row.contains(&module))
+}
+
+/// A file's module path below the crate root: `src/engine/step/pixel.rs` -> engine, step, pixel.
+fn module_path(src: &Path, file: &Path) -> Vec<String> {
+    let rel = file.strip_prefix(src).unwrap().with_extension("");
+    let mut parts: Vec<String> = rel
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect();
+    if parts.last().is_some_and(|p| p == "mod") {
+        parts.pop();
+    }
+    parts
+}
+
+/// `line` without its comment and the contents of its string literals.
+fn code_of(line: &str) -> String {
+    let mut out = String::new();
+    let (mut in_str, mut escaped) = (false, false);
+    let mut chars = line.chars().peekable();
+    while let Some(c) = chars.next() {
+        if in_str {
+            match c {
+                _ if escaped => escaped = false,
+                '\\' => escaped = true,
+                '"' => in_str = false,
+                _ => {}
+            }
+            continue;
+        }
+        match c {
+            '"' => in_str = true,
+            '/' if chars.peek() == Some(&'/') => break,
+            _ => out.push(c),
+        }
+    }
+    out
+}
+
+fn name_at(tail: &str) -> String {
+    tail.chars()
+        .take_while(|c| c.is_alphanumeric() || *c == '_')
+        .collect()
+}
+
+/// The top-level modules a file's code names, through `crate::x` or through enough `super::`
+/// to climb to the crate root (counting the inline modules it is written in).
+fn imports(module: &[String], text: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    let mut braces = 0usize;
+    // Brace depth at which each enclosing inline `mod x {` opened.
+    let mut inline: Vec<usize> = Vec::new();
+    for line in text.lines() {
+        let code = code_of(line);
+        let depth = module.len() + inline.len();
+        let mut rest = code.as_str();
+        while let Some(i) = rest.find("crate::") {
+            rest = &rest[i + "crate::".len()..];
+            out.insert(name_at(rest));
+        }
+        let mut rest = code.as_str();
+        while let Some(i) = rest.find("super::") {
+            rest = &rest[i..];
+            let mut ups = 0;
+            while let Some(t) = rest.strip_prefix("super::") {
+                ups += 1;
+                rest = t;
+            }
+            if ups >= depth {
+                out.insert(name_at(rest));
+            }
+        }
+        let trimmed = code.trim_start();
+        let opens_mod = (trimmed.starts_with("mod ") || trimmed.starts_with("pub mod "))
+            && trimmed.trim_end().ends_with('{');
+        if opens_mod {
+            inline.push(braces);
+        }
+        for c in code.chars() {
+            match c {
+                '{' => braces += 1,
+                '}' => {
+                    braces = braces.saturating_sub(1);
+                    if inline.last() == Some(&braces) {
+                        inline.pop();
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    out
+}
+
+/// Every import that goes up or sideways, as `file: module -> module`.
+fn violations(files: &[(Vec<String>, String)]) -> Vec<String> {
+    let mut bad = Vec::new();
+    for (module, text) in files {
+        let Some(own) = rank(&module[0]) else {
+            bad.push(format!(
+                "{}: `{}` is not in LAYERS",
+                module.join("::"),
+                module[0]
+            ));
+            continue;
+        };
+        for used in imports(module, text) {
+            if used == module[0] {
+                continue;
+            }
+            match rank(&used) {
+                Some(r) if r > own => {}
+                _ => bad.push(format!("{}: {} -> {used}", module.join("::"), module[0])),
+            }
+        }
+    }
+    bad
+}
+
+fn rust_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            rust_files(&path, out);
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(path);
+        }
+    }
+}
+
+#[test]
+fn imports_run_one_way() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut paths = Vec::new();
+    rust_files(&src, &mut paths);
+    let files: Vec<(Vec<String>, String)> = paths
+        .iter()
+        .map(|p| (module_path(&src, p), std::fs::read_to_string(p).unwrap()))
+        // The crate root and the binary put the modules together.
+        .filter(|(m, _)| m != &["lib"] && m != &["main"])
+        .collect();
+    assert!(files.len() > 40, "found only {} files", files.len());
+    let bad = violations(&files);
+    assert!(
+        bad.is_empty(),
+        "imports against LAYERS:\n  {}",
+        bad.join("\n  ")
+    );
+}
+
+#[test]
+fn the_check_sees_upward_and_sideways_imports() {
+    let file = |m: &str, text: &str| {
+        (
+            m.split("::").map(str::to_string).collect::<Vec<_>>(),
+            text.to_string(),
+        )
+    };
+    let files = [
+        file("engine::run", "use crate::jobs::store::Store;"),
+        file(
+            "jobs::worker",
+            "let a = crate::api::ApiError::ShuttingDown;",
+        ),
+        file("runtime::session", "use crate::engine::Graphs;"),
+        file("material", "use crate::runtime::Bundle;"),
+        file(
+            "engine::step::pixel",
+            "use super::super::super::api::router;",
+        ),
+        // Allowed: downward, within the module, and in comments.
+        file(
+            "api::jobs",
+            "use crate::jobs::JobService; use crate::error_code::ErrorCode;",
+        ),
+        file("engine::step::pixel", "use super::super::graphs::view4;"),
+        file("job::spec", "// unlike crate::jobs::intake"),
+        file("job::spec", "let s = \"crate::jobs\";"),
+        file("error_code", "mod tests {\n    use super::*;\n}"),
+        // From a top-level file, one `super` is the crate root.
+        file("error_code", "use super::api::ApiError;"),
+    ];
+    assert_eq!(
+        violations(&files),
+        [
+            "engine::run: engine -> jobs",
+            "jobs::worker: jobs -> api",
+            "runtime::session: runtime -> engine",
+            "material: material -> runtime",
+            "engine::step::pixel: engine -> api",
+            "error_code: error_code -> api",
+        ]
+    );
+}
