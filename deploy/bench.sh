@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# make bench: the engine's optimisation steps (Rust code path, benches/step.rs) against the
+# make bench: the engine's optimisation steps (the jobs' own Step, benches/step/) against the
 # PyTorch eager reference of the same steps on the same inputs, at the default bundle's
 # resolution and at 512 px with the research topology; a matmul peak; ORT profiles; the
 # engine settings; jobs/hour vs workers. Writes docs/benchmark.md (the generated part) and prints
@@ -62,7 +62,7 @@ for l in sys.stdin:
   > "$OUT/step_exe"
 fi
 STEP=$(tail -1 "$OUT/step_exe")
-[ -x "$STEP" ] || { echo "bench: could not build benches/step.rs (cargo build --release --bench step)" >&2; exit 1; }
+[ -x "$STEP" ] || { echo "bench: could not build benches/step (cargo build --release --bench step)" >&2; exit 1; }
 
 engine() { # label bundle step [extra args...]
   local label=$1 bundle=$2 step=$3; shift 3

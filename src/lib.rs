@@ -1,5 +1,10 @@
 //! material-transfer: make existing PBR material maps take on the look of photos by optimising
-//! the latent code of a tileable generator inside ONNX Runtime.
+//! the maps per pixel or the latent code of a tileable generator inside ONNX Runtime.
+//!
+//! `cli` puts the program together; below it the HTTP layer (`api`), the job system (`jobs`),
+//! the engine (`engine`), what a job is to the engine (`job`), ONNX Runtime (`runtime`), map
+//! and photo I/O (`material`, beside `runtime`) and the error-code table (`error_code`); each
+//! imports only modules further down that list (`tests/layering.rs`).
 
 pub mod api;
 pub mod cli;

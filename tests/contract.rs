@@ -174,6 +174,55 @@ fn job_failure_codes_match_the_document() {
     );
 }
 
+/// The `snake_case` words in backticks of `text` (codes, not header names).
+fn backticked_codes(text: &str) -> Vec<String> {
+    text.split('`')
+        .skip(1)
+        .step_by(2)
+        .filter(|w| !w.is_empty() && w.bytes().all(|b| b.is_ascii_lowercase() || b == b'_'))
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn the_api_reference_lists_every_code_under_its_status() {
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/api.md")).unwrap();
+    let errors = &text[text.find("## Errors").expect("docs/api.md has ## Errors")..];
+    let errors = &errors[..errors[3..].find("\n## ").map_or(errors.len(), |i| i + 3)];
+    let mut documented = std::collections::BTreeMap::new();
+    for line in errors.lines() {
+        let cells: Vec<&str> = line.split('|').map(str::trim).collect();
+        if let [_, status, codes, _] = cells[..] {
+            if let Ok(status) = status.parse::<u16>() {
+                for code in backticked_codes(codes) {
+                    documented.insert(code, Some(status));
+                }
+            }
+        }
+    }
+    let mut want = std::collections::BTreeMap::new();
+    for c in ErrorCode::http() {
+        want.insert(c.as_str().to_string(), c.status());
+    }
+    assert_eq!(
+        documented, want,
+        "the status table of docs/api.md vs src/error_code.rs"
+    );
+    let job_line = errors
+        .lines()
+        .find(|l| l.starts_with("A failed job's `error.code`"))
+        .expect("docs/api.md says which codes a failed job has");
+    let mut listed = backticked_codes(&errors[errors.find(job_line).unwrap()..]);
+    listed.retain(|w| ErrorCode::ALL.iter().any(|c| c.as_str() == w));
+    listed.sort();
+    let mut job: Vec<String> = ErrorCode::job_failures()
+        .map(|c| c.as_str().to_string())
+        .collect();
+    job.sort();
+    assert_eq!(listed, job, "the job failure codes of docs/api.md");
+}
+
 #[tokio::test]
 async fn responses_validate_against_the_schemas() {
     let doc = openapi();
