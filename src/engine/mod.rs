@@ -10,7 +10,7 @@ pub mod latent;
 pub mod light;
 mod optimise;
 pub mod outputs;
-pub mod prepare;
+mod prepare;
 mod run;
 mod runner;
 pub mod sampling;
