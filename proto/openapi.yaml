@@ -168,7 +168,7 @@ paths:
       - name: after
         in: query
         description: Same as `Last-Event-ID`, for clients that cannot set headers.
-        schema: {type: integer}
+        schema: {type: integer, format: int64}
     get:
       tags: [jobs]
       operationId: jobEvents
@@ -183,7 +183,17 @@ paths:
           description: The event stream.
           content:
             text/event-stream:
-              schema: {$ref: "#/components/schemas/Event"}
+              # Before OpenAPI 3.2 the schema describes each event of the stream; `data` holds the Event.
+              schema:
+                type: object
+                required: [id, event, data]
+                properties:
+                  id: {type: string, description: "The `Event`'s id."}
+                  event: {$ref: "#/components/schemas/EventKind"}
+                  data:
+                    type: string
+                    contentMediaType: application/json
+                    contentSchema: {$ref: "#/components/schemas/Event"}
         "400": {$ref: "#/components/responses/Error"}
         "404": {$ref: "#/components/responses/Error"}
 

@@ -316,13 +316,15 @@ fn reduce_samples<T: Copy + Into<f32>>(
         Sampling::Area => {
             // Row by row into one accumulator row: memory stays at one output row.
             let mut acc = vec![0f32; ow * c];
-            let norm = scale / (k * k) as f32;
+            // A side shorter than k (a long, thin strip) is one block of that side's length.
+            let (bw, bh) = (k.min(w), k.min(h));
+            let norm = scale / (bw * bh) as f32;
             for oy in 0..oh {
                 acc.iter_mut().for_each(|v| *v = 0.0);
-                for y in oy * k..(oy * k + k).min(h) {
+                for y in oy * k..oy * k + bh {
                     let row = &raw[y * w * c..(y + 1) * w * c];
                     for ox in 0..ow {
-                        for x in ox * k..ox * k + k {
+                        for x in ox * k..ox * k + bw {
                             for ch in 0..c {
                                 acc[ox * c + ch] += row[x * c + ch].into();
                             }
@@ -1122,6 +1124,35 @@ pub(crate) mod tests {
             declared_bytes(&png8(70, 40, ExtendedColorType::L8, &raw), "a", &lim).unwrap(),
             (70, 40, 2800)
         );
+    }
+
+    #[test]
+    fn a_strip_thinner_than_the_reduction_factor_is_reduced_too() {
+        let lim = DecodeLimits {
+            working_side: Some(16),
+            ..DecodeLimits::default()
+        };
+        // 2x260 by a factor 16: one column of 16, each the mean of a 2x16 block.
+        let raw: Vec<u8> = (0..2 * 260)
+            .map(|i| if i % 2 == 0 { 0 } else { 255 })
+            .collect();
+        for sampling in [Sampling::Area, Sampling::Nearest] {
+            let img = decode_as(
+                &png8(2, 260, ExtendedColorType::L8, &raw),
+                "t",
+                &lim,
+                sampling,
+            )
+            .unwrap();
+            assert_eq!((img.width, img.height), (1, 16));
+            if sampling == Sampling::Area {
+                assert!(
+                    img.data.iter().all(|v| (v - 0.5).abs() < 1e-6),
+                    "{:?}",
+                    img.data
+                );
+            }
+        }
     }
 
     #[test]
