@@ -1,7 +1,6 @@
 //! End to end, as a user would: the real binary on a free port with the tiny bundle, driven with
 //! curl. A single-target job and a two-target job with label maps, streamed and polled to the
-//! end, results downloaded and checked; a cancel; a kill -9 in the middle of a job and a restart
-//! that resumes it.
+//! end, results downloaded and checked; a cancel. kill -9 and resume: `e2e_kill9.rs`.
 
 mod common;
 
@@ -231,40 +230,4 @@ fn cancel_stops_a_running_job() {
         204
     );
     assert_eq!(server.curl(&[], &format!("/jobs/{id}")).status, 404);
-}
-
-#[test]
-fn kill_9_mid_job_then_restart_resumes_from_the_checkpoint() {
-    let Some(bundle) = tiny_bundle() else { return };
-    let data = tempfile::tempdir().unwrap();
-    let mut server = Server::start_in(&bundle, data.path(), &[]);
-    let id = submit(&server, &[
-        ("spec", r#"{"projection": {"iterations": 5}, "transfer": {"iterations": 400}, "seed": 4};type=application/json"#.into()),
-        ("albedo", at(fixture("brick_128.png"))),
-        ("target", at(fixture("gravel_128.png"))),
-    ]);
-    server.poll_json(&format!("/jobs/{id}"), LONG, |v| {
-        v["phase"] == "transfer" && v["progress"]["iteration"].as_u64() >= Some(25)
-    });
-    server.kill9();
-    let checkpoint = data.path().join("jobs").join(&id).join("checkpoint.bin");
-    assert!(
-        checkpoint.exists(),
-        "no checkpoint at {}",
-        checkpoint.display()
-    );
-
-    let server = Server::start_in(&bundle, data.path(), &[]);
-    let job = wait_terminal(&server, &id);
-    assert_eq!(job["state"], "succeeded", "{job}\n{}", server.log());
-    let report = server
-        .curl(&[], &format!("/jobs/{id}/files/report.json"))
-        .json();
-    let t = &report["stages"]["transfer"];
-    // Resumed, not restarted: this run did fewer than all 400 iterations.
-    let this_run = t["iterations_this_run"].as_u64().unwrap();
-    assert!(
-        this_run < 400 && t["iterations"].as_u64() == Some(400),
-        "{t}"
-    );
 }
