@@ -6,7 +6,7 @@ PIP := $(VENV)/bin/pip
 CARGO ?= cargo
 BUNDLE ?= models/bundles/default
 
-.PHONY: venv build demo test test-python test-rust lint bundles bench clean
+.PHONY: venv build demo test test-python test-rust test-api lint bundles bench fuzz clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -23,11 +23,29 @@ build: $(PY)
 demo: build
 	bash deploy/demo.sh
 
-# Rust first: the Python quality test drives the service binary that `cargo test` builds.
+# Rust first: the API property run and the Python quality test drive the service binary that
+# `cargo test` builds.
 test: $(PY)
 	$(MAKE) lint
 	$(MAKE) test-rust
+	$(MAKE) test-api
 	$(MAKE) test-python
+
+# schemathesis over proto/openapi.yaml against the real server (docs/testing.md).
+test-api: $(VENV)/.schemathesis
+	$(PY) -m pytest -q -p no:cacheprovider tests/schemathesis
+
+$(VENV)/.schemathesis: tests/schemathesis/requirements.txt | $(PY)
+	$(PIP) install --quiet -r tests/schemathesis/requirements.txt
+	touch $@
+
+# libFuzzer on each fuzz target for FUZZ_SECONDS; needs nightly Rust and cargo-fuzz (docs/testing.md).
+FUZZ_SECONDS ?= 60
+fuzz:
+	for t in spec image; do \
+		mkdir -p fuzz/corpus/$$t && \
+		$(CARGO) +nightly fuzz run $$t fuzz/corpus/$$t fuzz/seeds/$$t -- -max_total_time=$(FUZZ_SECONDS) || exit 1; \
+	done
 
 test-python: $(PY)
 	cd models && ../$(PY) -m pytest

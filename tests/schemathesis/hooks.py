@@ -27,7 +27,8 @@ def error_body_is_code_and_message(ctx, response, case):
     try:
         body = json.loads(response.content)
     except ValueError as e:
-        raise AssertionError(f"a {response.status_code} whose body is not JSON ({e}): {response.content[:200]!r}") from e
+        status, head = response.status_code, response.content[:200]
+        raise AssertionError(f"a {status} whose body is not JSON ({e}): {head!r}") from e
     assert isinstance(body, dict), f"a {response.status_code} whose body is not an object: {body!r}"
     assert body.get("code") in CODES, f"`code` {body.get('code')!r} is not in the contract's ErrorCode"
     assert isinstance(body.get("message"), str) and body["message"], f"no `message`: {body!r}"

@@ -3,14 +3,15 @@
 schemathesis generates valid and invalid requests for every operation of proto/openapi.yaml (its
 coverage, fuzzing and stateful phases). No answer may be a 5xx, answers must match the document
 (status codes, media types, schemas, headers), and every 4xx must be the `Error` body
-`{code, message}` (hooks.py). A second run points the job ids at a finished job, so file names,
-event ids and cancels reach real data.
+`{code, message}` (hooks.py). A second run does the same on a server with API keys; a third
+points the job ids at a finished job, so file names, event ids and cancels reach real data.
 
-Bounded: `MT_SCHEMATHESIS_EXAMPLES` cases per operation and phase (default 30). The seed is printed;
+Bounded: `MT_SCHEMATHESIS_EXAMPLES` cases per operation and phase (default 50). The seed is printed;
 `MT_SCHEMATHESIS_SEED` repeats a run.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import random
@@ -28,7 +29,7 @@ SPEC = REPO / "proto" / "openapi.yaml"
 TINY_BUNDLE = REPO / "models" / "bundles" / "tiny"
 FIXTURES = REPO / "tests" / "fixtures" / "material"
 SCHEMATHESIS = Path(sys.executable).with_name("schemathesis")
-EXAMPLES = int(os.environ.get("MT_SCHEMATHESIS_EXAMPLES", "30"))
+EXAMPLES = int(os.environ.get("MT_SCHEMATHESIS_EXAMPLES", "50"))
 # Positive-data acceptance assumes any schema-valid request succeeds; an upload is schema-valid
 # as any bytes, and opaque cursors, grayscale normal maps and the like are rightly refused.
 EXCLUDED_CHECKS = "positive_data_acceptance"
@@ -45,18 +46,19 @@ def service_binary() -> Path:
 class Server:
     """`material-transfer serve` on a free port, stopped with SIGTERM."""
 
-    def __init__(self, data_dir: Path, log: Path):
+    def __init__(self, data_dir: Path, log: Path, extra: tuple[str, ...] = (), headers: dict | None = None):
         self.log = log
+        self.headers = headers or {}
         env = {**os.environ, "MT_INTRA_SPINNING": "false", "RUST_LOG": "info"}
         self.proc = subprocess.Popen(
             [str(service_binary()), "serve", "--bundle", str(TINY_BUNDLE), "--data-dir", str(data_dir),
-             "--bind", "127.0.0.1:0", "--workers", "1", "--intra-threads", "1"],
+             "--bind", "127.0.0.1:0", "--workers", "1", "--intra-threads", "1", *extra],
             stdout=subprocess.PIPE, stderr=log.open("w"), stdin=subprocess.DEVNULL, text=True, env=env)
         line = self.proc.stdout.readline()
         assert line.startswith("listening on "), f"the server did not start: {line!r}\n{log.read_text()}"
         self.base = line.split()[-1]
         deadline = time.monotonic() + 120
-        while requests.get(f"{self.base}/ready", timeout=10).status_code != 200:
+        while requests.get(f"{self.base}/ready", headers=self.headers, timeout=10).status_code != 200:
             assert time.monotonic() < deadline, f"not ready in time:\n{log.read_text()}"
             time.sleep(0.2)
 
@@ -69,16 +71,30 @@ class Server:
             self.proc.wait()
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
+def serve(tmp_path_factory, extra: tuple[str, ...] = (), headers: dict | None = None):
     if not (TINY_BUNDLE / "manifest.json").exists():
         pytest.skip("tiny bundle not exported")
     root = tmp_path_factory.mktemp("api")
-    s = Server(root / "data", root / "server.log")
+    s = Server(root / "data", root / "server.log", extra, headers)
     yield s
     s.stop()
     log = s.log.read_text()
     assert "panicked" not in log, f"the server panicked:\n{log}"
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    yield from serve(tmp_path_factory)
+
+
+KEY = "attack-test-key"
+
+
+@pytest.fixture(scope="module")
+def keyed_server(tmp_path_factory):
+    keys = tmp_path_factory.mktemp("keys") / "api-keys"
+    keys.write_text(f"tester {hashlib.sha256(KEY.encode()).hexdigest()}\n")
+    yield from serve(tmp_path_factory, ("--api-keys", str(keys)), {"Authorization": f"Bearer {KEY}"})
 
 
 def finished_job(base: str) -> str:
@@ -125,6 +141,13 @@ def run_schemathesis(base: str, work: Path, name: str, extra: list[str], config:
 
 def test_no_server_errors_and_every_error_is_code_and_message(server, tmp_path):
     r = run_schemathesis(server.base, tmp_path, "all-operations", [])
+    assert r["operations"]["tested"] == r["operations"]["total"]
+
+
+def test_the_same_with_api_keys(keyed_server, tmp_path):
+    # With a key every operation behaves as without keys; `ignored_auth` sends requests without it
+    # and expects a 401 `Error`.
+    r = run_schemathesis(keyed_server.base, tmp_path, "api-keys", ["--header", f"Authorization: Bearer {KEY}"])
     assert r["operations"]["tested"] == r["operations"]["total"]
 
 
