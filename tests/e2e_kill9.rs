@@ -11,8 +11,6 @@ use std::time::{Duration, Instant};
 use common::{tiny_bundle, Server};
 
 const LONG: Duration = Duration::from_secs(300);
-/// Kill points per run.
-const TRIALS: usize = 3;
 /// The stages in order with their iterations (the tiny bundle, GAN prior, refined).
 const STAGES: [(&str, u64); 3] = [("projection", 20), ("transfer", 60), ("refine", 20)];
 /// Previews land in the outputs too, so a resume that rewrote or lost one is caught.
@@ -121,33 +119,30 @@ fn kill_seed() -> u64 {
 /// The engine writes a checkpoint every this many iterations of a stage.
 const CHECKPOINT_EVERY: u64 = 10;
 
-/// Whether `point` (iterations over all stages) is past a checkpoint of its stage.
-fn after_a_checkpoint(point: u64) -> bool {
-    let mut start = 0;
-    for (_, n) in STAGES {
-        if point < start + n {
-            return point - start >= CHECKPOINT_EVERY;
-        }
-        start += n;
-    }
-    false
-}
-
-/// Distinct kill points in 1..total, in the order drawn; the first is past a checkpoint of its
-/// stage, so at least one trial resumes from a checkpoint rather than restarting a stage.
+/// Kill points (iterations over all stages): one past the first checkpoint of each stage, so
+/// every stage's resume from its own checkpoint is tried, then one anywhere in 1..total.
 fn kill_points(seed: u64, total: u64) -> Vec<u64> {
     let mut state = seed | 1;
-    let mut points = Vec::new();
-    while points.len() < TRIALS {
+    let mut draw = |n: u64| {
         state ^= state << 13;
         state ^= state >> 7;
         state ^= state << 17;
-        let p = 1 + state % (total - 1);
-        if !points.contains(&p) && (!points.is_empty() || after_a_checkpoint(p)) {
+        state % n
+    };
+    let mut points = Vec::new();
+    let mut start = 0;
+    for (_, n) in STAGES {
+        // A few iterations short of the stage's end: the kill lands a little after the point.
+        points.push(start + CHECKPOINT_EVERY + draw(n - CHECKPOINT_EVERY - 4));
+        start += n;
+    }
+    loop {
+        let p = 1 + draw(total - 1);
+        if !points.contains(&p) {
             points.push(p);
+            return points;
         }
     }
-    points
 }
 
 #[test]

@@ -650,6 +650,14 @@ impl<'a> JobRun<'a> {
         let multiple = self.eng.bundle.info.sampling.pixel_shift_multiple;
         let shape = start.shape().to_vec();
         let plane = res * res;
+        // Resuming this stage, `start` is a placeholder (the previous stage did not run again);
+        // the checkpoint holds the maps, the specular kept below included.
+        let start = match self.resume.as_ref().filter(|r| r.stage == stage) {
+            Some(r) if r.vars.len() == start.len() => {
+                Array4::from_shape_vec(start.raw_dim(), r.vars.clone())?
+            }
+            _ => start,
+        };
         // The specular map is not optimised per pixel: under one light a photo cannot tell F0
         // from albedo, and a free per-channel F0 paints coloured highlights.
         let specular: Vec<f32> = start
