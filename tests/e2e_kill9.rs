@@ -132,8 +132,9 @@ fn kill_points(seed: u64, total: u64) -> Vec<u64> {
     let mut points = Vec::new();
     let mut start = 0;
     for (_, n) in STAGES {
-        // A few iterations short of the stage's end: the kill lands a little after the point.
-        points.push(start + CHECKPOINT_EVERY + draw(n - CHECKPOINT_EVERY - 4));
+        // Past the checkpoint's own iteration (progress reports it before the checkpoint is
+        // written), and a few short of the stage's end: the kill lands a little after the point.
+        points.push(start + CHECKPOINT_EVERY + 1 + draw(n - CHECKPOINT_EVERY - 5));
         start += n;
     }
     loop {
@@ -193,10 +194,11 @@ fn kill_9_at_random_points_then_resume_gives_the_uninterrupted_result() {
         if at["state"] != "succeeded" {
             assert!(job["attempts"].as_u64() >= Some(2), "not resumed: {job}");
         }
-        // Past a checkpoint the stage goes on from it instead of starting over.
+        // Past a checkpoint the stage goes on from it instead of starting over. Iteration 10 is
+        // reported before its checkpoint is written; iteration 11 only after.
         let phase = at["phase"].as_str().unwrap_or("");
         let it = at["progress"]["iteration"].as_u64().unwrap_or(0);
-        let from_checkpoint = STAGES.iter().any(|s| s.0 == phase) && it >= CHECKPOINT_EVERY;
+        let from_checkpoint = STAGES.iter().any(|s| s.0 == phase) && it > CHECKPOINT_EVERY;
         if from_checkpoint {
             let stage = &report["stages"][phase];
             assert!(
