@@ -226,7 +226,7 @@ fn image_decoder_corpus_and_mutations() {
 #[test]
 fn the_checks_fail_on_what_a_broken_service_would_do() {
     use material_transfer::api::ApiError;
-    use material_transfer::jobs::spec::{self, InputSummary};
+    use material_transfer::job::spec::{self, InputSummary};
     init();
     let fails = |f: &dyn Fn()| std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).is_err();
     // An untrusted input answered with a 5xx.

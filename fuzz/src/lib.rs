@@ -6,10 +6,11 @@ use std::cell::Cell;
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::OnceLock;
 
-use material_transfer::api::{ApiError, ERROR_CODES};
+use material_transfer::api::ApiError;
+use material_transfer::error_code::ErrorCode;
+use material_transfer::job::spec::{self, Defaults, InputSummary, SpecError, MAX_SEED};
+use material_transfer::job::ResolvedSpec;
 use material_transfer::jobs::intake::IntakeError;
-use material_transfer::jobs::spec::{self, Defaults, InputSummary, SpecError, MAX_SEED};
-use material_transfer::jobs::ResolvedSpec;
 use material_transfer::material::{
     self, erosion_kernel, DecodeLimits, LabelMap, MapInputs, MaterialError, NormalConvention,
     RawImage, Sampling,
@@ -62,7 +63,10 @@ pub fn check_api_error(e: ApiError, input: &str) {
         "{status} for {input}: {json} (untrusted input must give a 4xx)"
     );
     let code = json["code"].as_str().expect("code is a string");
-    assert!(ERROR_CODES.contains(&code), "code {code} not in the table");
+    assert!(
+        ErrorCode::http().any(|c| c.as_str() == code),
+        "code {code} not in the table"
+    );
     assert!(
         json["message"].as_str().is_some_and(|m| !m.is_empty()),
         "no message: {json}"

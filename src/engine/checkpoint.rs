@@ -130,6 +130,11 @@ pub struct Resume {
 }
 
 impl Resume {
+    /// The checkpoint's maps (or latent), in the variables' order.
+    pub fn vars(&self) -> &[f32] {
+        &self.vars
+    }
+
     pub fn load(path: &Path) -> anyhow::Result<Resume> {
         let mut c = Checkpoint::load(path)?;
         let m = &c.meta;

@@ -273,8 +273,8 @@ impl<'a> JobRun<'a> {
         // Resuming this stage, `start` is a placeholder (the previous stage did not run again);
         // the checkpoint holds the maps, the specular that the step keeps included.
         let start = match self.resume.as_ref().filter(|r| r.stage == stage.id()) {
-            Some(r) if r.vars.len() == start.len() => {
-                Array4::from_shape_vec(start.raw_dim(), r.vars.clone())
+            Some(r) if r.vars().len() == start.len() => {
+                Array4::from_shape_vec(start.raw_dim(), r.vars().to_vec())
                     .map_err(anyhow::Error::from)?
             }
             _ => start,
