@@ -141,10 +141,8 @@ impl<'a> Prepared<'a> {
                 .erode(rule.material_label, 1);
             if target_region.iter().any(|&b| b) && material_region.iter().any(|&b| b) {
                 let photo = self.target_image(graphs, t, res)?;
-                matches.push((
-                    material_region.clone(),
-                    material::lab_stats(pixels(&photo, &target_region).into_iter()),
-                ));
+                let to = material::lab_stats(pixels(&photo, &target_region).into_iter());
+                matches.push((material_region, to));
             }
         }
         for (region, to) in &matches {
