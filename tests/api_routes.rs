@@ -343,6 +343,9 @@ async fn list_filters_and_paginates() {
     app.get("/jobs?state=done")
         .await
         .expect_error(400, "invalid_query", Some("state"));
+    app.get("/jobs?state=")
+        .await
+        .expect_error(400, "invalid_query", Some("state"));
     app.get("/jobs?limit=0")
         .await
         .expect_error(400, "invalid_query", Some("limit"));

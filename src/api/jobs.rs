@@ -158,8 +158,9 @@ pub(super) async fn list(
             e.body_text()
         ),
     })?;
+    // An empty `state=` is not a state: the contract's enum has no empty value.
     let state = match q.state.as_deref() {
-        None | Some("") => None,
+        None => None,
         Some(s) => Some(JobState::parse(s).ok_or_else(|| ApiError::InvalidQuery {
             field: "state".into(),
             message: format!(
