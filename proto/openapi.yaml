@@ -414,8 +414,8 @@ components:
     Job:
       type: object
       additionalProperties: false
-      required: [id, state, phase, progress, losses, eta_seconds, queue_position, attempts, created_at,
-                 started_at, finished_at, updated_at, error, spec, links]
+      required: [id, state, phase, progress, losses, eta_seconds, queue_position, attempts, replica,
+                 created_at, started_at, finished_at, updated_at, error, spec, links]
       properties:
         id: {type: string}
         state: {$ref: "#/components/schemas/JobState"}
@@ -434,7 +434,12 @@ components:
           additionalProperties: {type: number}
         eta_seconds: {type: [number, "null"], description: Estimated seconds left (running jobs).}
         queue_position: {type: [integer, "null"], description: Jobs ahead in the queue (queued jobs).}
-        attempts: {type: integer, minimum: 0, description: Times a worker started the job (> 1 after a resume).}
+        attempts: {type: integer, minimum: 0, description: Times a worker started the job (> 1 after a resume or a takeover).}
+        replica:
+          type: [string, "null"]
+          description: >-
+            The replica (`--replica-id`) that runs or ran the job's latest attempt, with the
+            PostgreSQL store; null with the embedded store and before the job first ran.
         created_at: {type: string, format: date-time}
         started_at: {type: [string, "null"], format: date-time}
         finished_at: {type: [string, "null"], format: date-time}

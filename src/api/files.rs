@@ -14,6 +14,7 @@ use super::access::Caller;
 use super::jobs::load;
 use super::resource::{ResultFileView, ResultResource};
 use super::{ApiError, ApiPath, AppState};
+use crate::jobs::files::OutputBody;
 use crate::jobs::{JobRecord, JobState};
 
 /// Results exist only for succeeded jobs; say why otherwise.
@@ -35,16 +36,18 @@ pub(super) async fn result(
 ) -> Result<Json<ResultResource>, ApiError> {
     let job = load(&app, &caller, &id)?;
     require_succeeded(&job)?;
-    let out = app.service().layout().outputs(&id);
+    let names = job.files.iter().map(|f| f.name.clone()).collect();
+    let sizes = app.service().files().output_sizes(&id, names).await;
     let files = job
         .files
         .iter()
-        .map(|f| ResultFileView {
+        .zip(sizes)
+        .map(|(f, bytes)| ResultFileView {
             name: f.name.clone(),
             media_type: f.media_type.clone(),
             kind: f.kind.clone(),
             url: format!("/jobs/{id}/files/{}", f.name),
-            bytes: std::fs::metadata(out.join(&f.name)).ok().map(|m| m.len()),
+            bytes,
         })
         .collect();
     Ok(Json(ResultResource {
@@ -117,23 +120,42 @@ pub(super) async fn file(
         name: name.clone(),
     };
     let rel = safe_relative(&name).ok_or_else(not_found)?;
-    let path = app.service().layout().outputs(&id).join(rel);
-    if !tokio::fs::metadata(&path)
+    let rel: Vec<String> = rel
+        .components()
+        .map(|c| c.as_os_str().to_string_lossy().to_string())
+        .collect();
+    let rel = rel.join("/");
+    let body = app
+        .service()
+        .files()
+        .output(&id, &rel)
         .await
-        .map(|m| m.is_file())
-        .unwrap_or(false)
-    {
-        return Err(not_found());
-    }
+        .ok_or_else(not_found)?;
     let media_type = job
         .files
         .iter()
         .find(|f| f.name == name)
         .map(|f| f.media_type.clone());
     let media_type = media_type.unwrap_or_else(|| media_type_for(&name).to_string());
-    send_file(&path, &media_type, None)
-        .await
-        .map_err(|_| not_found())
+    match body {
+        OutputBody::File(path) => send_file(&path, &media_type, None)
+            .await
+            .map_err(|_| not_found()),
+        OutputBody::Bytes(bytes) => Ok(send_bytes(bytes, &media_type)),
+    }
+}
+
+fn send_bytes(bytes: bytes::Bytes, media_type: &str) -> Response {
+    let len = bytes.len() as u64;
+    let mut resp = Body::from(bytes).into_response();
+    let h = resp.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_str(media_type)
+            .unwrap_or(HeaderValue::from_static("application/octet-stream")),
+    );
+    h.insert(header::CONTENT_LENGTH, HeaderValue::from(len));
+    resp
 }
 
 pub(super) async fn result_zip(
@@ -143,10 +165,14 @@ pub(super) async fn result_zip(
 ) -> Result<Response, ApiError> {
     let job = load(&app, &caller, &id)?;
     require_succeeded(&job)?;
-    let layout = app.service().layout().clone();
-    let zip_path = layout.result_zip(&id);
+    let files = app.service().files();
+    let zip_path = files.result_zip(&id);
     if !zip_path.is_file() {
-        let (outputs, target) = (layout.outputs(&id), zip_path.clone());
+        let outputs = files
+            .outputs_folder(&id)
+            .await
+            .map_err(|e| ApiError::Internal(format!("reading the outputs: {e:#}")))?;
+        let target = zip_path.clone();
         tokio::task::spawn_blocking(move || write_zip(&outputs, &target))
             .await
             .map_err(|e| ApiError::Internal(format!("zip task: {e}")))?

@@ -17,8 +17,9 @@ use crate::jobs::{JobRecord, JobState, ServiceError};
 
 /// The job, if `caller` may see it: another key's job is "not found", like a job that does
 /// not exist, so ids of others' jobs cannot even be confirmed.
-/// Store lookups are indexed single-row queries on a local SQLite file (well under a
-/// millisecond), so handlers make them inline rather than hopping to the blocking pool.
+/// Store lookups are indexed single-row queries (well under a millisecond on a local SQLite
+/// file or a nearby PostgreSQL), so handlers make them inline rather than hopping to the
+/// blocking pool.
 pub(super) fn load(app: &AppState, caller: &Caller, id: &str) -> Result<JobRecord, ApiError> {
     app.service()
         .store()
@@ -29,7 +30,12 @@ pub(super) fn load(app: &AppState, caller: &Caller, id: &str) -> Result<JobRecor
 }
 
 pub(super) fn resource(app: &AppState, rec: &JobRecord) -> JobResource {
-    JobResource::new(rec, app.service().queue_position(&rec.id))
+    let position = if rec.state == JobState::Queued {
+        app.service().queue_position(&rec.id)
+    } else {
+        None
+    };
+    JobResource::new(rec, position)
 }
 
 async fn blocking<T: Send + 'static>(

@@ -21,6 +21,8 @@ pub struct JobResource {
     /// Jobs ahead of this one in the queue (queued jobs only).
     pub queue_position: Option<usize>,
     pub attempts: u32,
+    /// The replica that runs or ran the latest attempt (null with the embedded store).
+    pub replica: Option<String>,
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
@@ -85,6 +87,7 @@ impl JobResource {
                 None
             },
             attempts: rec.attempts,
+            replica: rec.replica.clone(),
             created_at: rfc3339(rec.created_ms),
             started_at: rec.started_ms.map(rfc3339),
             finished_at: rec.finished_ms.map(rfc3339),

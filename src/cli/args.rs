@@ -84,9 +84,32 @@ impl EngineArgs {
 pub struct ServeArgs {
     #[command(flatten)]
     pub engine: EngineArgs,
-    /// Where jobs, their inputs, outputs and checkpoints are kept.
+    /// Where jobs, their inputs, outputs and checkpoints are kept. With `--store postgres://...`
+    /// it holds this replica's cache of the jobs it runs (`cache/<replica>`) and, unless
+    /// `--files` says otherwise, the job files of all replicas (`files/`).
     #[arg(long, env = "MT_DATA_DIR", default_value = "data")]
     pub data_dir: PathBuf,
+    /// Where jobs, events and the queue are kept: `sqlite` (the embedded default, a database in
+    /// the data folder, one server) or `postgres://user:password@host:port/db`, shared by any
+    /// number of replicas.
+    #[arg(long, env = "MT_STORE", default_value = "sqlite")]
+    pub store: String,
+    /// With the PostgreSQL store: where job files go, shared by every replica: a folder
+    /// (default `<data-dir>/files`; on several hosts a shared mount) or an object store URL
+    /// (`s3://bucket/prefix`, `gs://...`, `az://...`, credentials from the usual environment
+    /// variables; a build with `--features cloud`).
+    #[arg(long, env = "MT_FILES")]
+    pub files: Option<String>,
+    /// With the PostgreSQL store: this replica's name, unique among the replicas (default: the
+    /// host name and a random suffix). A replica restarted with its name takes its
+    /// interrupted jobs back at once instead of after their lease.
+    #[arg(long, env = "MT_REPLICA_ID")]
+    pub replica_id: Option<String>,
+    /// With the PostgreSQL store: seconds a running job stays with its replica without a
+    /// heartbeat (renewed every third of it); then another replica takes it over and resumes
+    /// it from its last checkpoint.
+    #[arg(long, env = "MT_LEASE_SECS", default_value_t = 30, value_parser = clap::value_parser!(u64).range(1..))]
+    pub lease_secs: u64,
     /// Address to listen on; port 0 picks a free port (the chosen one is printed).
     #[arg(long, env = "MT_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
@@ -152,6 +175,39 @@ pub struct ServeArgs {
 }
 
 impl ServeArgs {
+    /// The shared store's settings, or `None` for the embedded one.
+    pub fn cluster(&self) -> anyhow::Result<Option<crate::jobs::ClusterConfig>> {
+        let store = self.store.trim();
+        if store == "sqlite" {
+            if self.files.is_some() || self.replica_id.is_some() {
+                anyhow::bail!(
+                    "--files and --replica-id need the shared store (--store postgres://...)"
+                );
+            }
+            return Ok(None);
+        }
+        if !(store.starts_with("postgres://") || store.starts_with("postgresql://")) {
+            anyhow::bail!(
+                "--store takes `sqlite` or a `postgres://user:password@host:port/db` URL"
+            );
+        }
+        let files = match &self.files {
+            Some(f) => f.clone(),
+            None => self.data_dir.join("files").display().to_string(),
+        };
+        let replica = match &self.replica_id {
+            Some(r) if !r.trim().is_empty() => r.trim().to_string(),
+            Some(_) => anyhow::bail!("--replica-id must not be empty"),
+            None => default_replica_id(),
+        };
+        Ok(Some(crate::jobs::ClusterConfig {
+            database_url: store.to_string(),
+            files,
+            replica,
+            lease: Duration::from_secs(self.lease_secs),
+        }))
+    }
+
     pub fn job_ttl(&self) -> Option<Duration> {
         (self.job_ttl_secs > 0).then(|| Duration::from_secs(self.job_ttl_secs))
     }
@@ -201,4 +257,16 @@ pub struct RunArgs {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
+}
+
+/// The host name and a random suffix: unique per process, readable in logs.
+fn default_replica_id() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "replica".into());
+    let suffix = uuid::Uuid::new_v4().simple().to_string();
+    format!("{host}-{}", &suffix[..6])
 }

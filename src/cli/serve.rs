@@ -49,6 +49,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             failing_factory(format!("{e:#}"))
         }
     };
+    let cluster = args.cluster()?;
     let service = JobService::start(
         ServiceConfig {
             data_dir: args.data_dir.clone(),
@@ -57,6 +58,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             job_ttl: args.job_ttl(),
             retry_after_secs: args.retry_after_secs,
             stop_wait: Duration::from_secs(10),
+            cluster: cluster.clone(),
         },
         factory,
     )?;
@@ -79,6 +81,9 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
     println!("listening on http://{addr}");
     std::io::stdout().flush().ok();
     tracing::info!(%addr, workers = args.workers, intra_threads = threads, device = %args.engine.device, data_dir = %args.data_dir.display(), api_keys = keys, "serving");
+    if let Some(c) = &cluster {
+        tracing::info!(replica = %c.replica, files = %c.files, lease_secs = c.lease.as_secs(), "sharing jobs with the other replicas of the PostgreSQL store");
+    }
     tokio::spawn(
         service
             .clone()

@@ -1,8 +1,12 @@
-//! The job system: life cycle, intake, persistence, queue, worker threads, cancellation and recovery.
+//! The job system: life cycle, intake, persistence (embedded SQLite or shared PostgreSQL), job
+//! files, queue, worker threads, cancellation, leases and recovery.
 
+pub mod bridge;
+pub mod files;
 pub mod intake;
 pub mod layout;
 pub mod local;
+pub mod pg;
 pub mod queue;
 pub mod service;
 pub mod state;
@@ -10,7 +14,7 @@ pub mod storage;
 pub mod store;
 pub mod worker;
 
-pub use service::{JobService, ServiceConfig, ServiceError};
+pub use service::{ClusterConfig, JobService, ServiceConfig, ServiceError};
 pub use state::JobState;
-pub use store::{EventKind, JobRecord};
+pub use store::{EventKind, JobRecord, JobStore};
 pub use worker::WorkerStatus;

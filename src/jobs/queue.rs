@@ -1,7 +1,14 @@
-//! The bounded queue of job ids waiting for a worker; workers block on it from their own threads.
+//! The queue of jobs waiting for a worker; workers block on it from their own threads. With the
+//! embedded store it is a bounded queue of ids in the process; with the shared store it is the
+//! database's queued jobs, claimed under a lease (`jobs/pg.rs`).
 
 use std::collections::VecDeque;
-use std::sync::{Condvar, Mutex, MutexGuard};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::Duration;
+
+use super::pg::{Claim, PgStore};
+use super::storage::StorageHealth;
 
 struct Inner {
     items: VecDeque<String>,
@@ -128,6 +135,133 @@ impl JobQueue {
     /// Position (0 = next) of a waiting job.
     pub fn position(&self, id: &str) -> Option<usize> {
         self.lock().items.iter().position(|x| x == id)
+    }
+}
+
+/// The queue the service and its workers use.
+pub(crate) enum Queue {
+    Local(JobQueue),
+    Shared(SharedQueue),
+}
+
+/// What a worker takes off the queue.
+pub(crate) enum Next {
+    /// A queued job's id (the worker starts it).
+    Queued(String),
+    /// A job already claimed for this replica and running under its lease.
+    Claimed(Claim),
+}
+
+/// A place held for a new submission.
+pub(crate) enum Reservation<'a> {
+    Local(Slot<'a>),
+    /// The database counts the job once it is inserted; its insert wakes the workers.
+    Shared,
+}
+
+impl Reservation<'_> {
+    pub fn push(self, id: String) {
+        if let Reservation::Local(slot) = self {
+            slot.push(id);
+        }
+    }
+}
+
+/// The shared store's queued jobs, claimed by this replica's workers.
+pub(crate) struct SharedQueue {
+    store: Arc<PgStore>,
+    capacity: usize,
+    closed: AtomicBool,
+    /// How often an idle worker looks for work without a notification (expired leases
+    /// notify nobody).
+    poll: Duration,
+}
+
+impl SharedQueue {
+    pub fn new(store: Arc<PgStore>, capacity: usize) -> SharedQueue {
+        let poll = (store.lease() / 4).clamp(Duration::from_millis(100), Duration::from_secs(1));
+        SharedQueue {
+            store,
+            capacity,
+            closed: AtomicBool::new(false),
+            poll,
+        }
+    }
+
+    pub fn store(&self) -> &Arc<PgStore> {
+        &self.store
+    }
+}
+
+impl Queue {
+    /// Hold a place for a new job, or say the queue is full (with the shared store, counted
+    /// over every replica's submissions).
+    pub fn reserve(&self) -> Result<Reservation<'_>, QueueFull> {
+        match self {
+            Queue::Local(q) => q.reserve().map(Reservation::Local),
+            Queue::Shared(q) => match q.store.queued() {
+                Ok(n) if n >= q.capacity => Err(QueueFull {
+                    capacity: q.capacity,
+                }),
+                // A database that cannot count will refuse the insert too, with its own error.
+                _ => Ok(Reservation::Shared),
+            },
+        }
+    }
+
+    pub fn push_unbounded(&self, id: String) {
+        if let Queue::Local(q) = self {
+            q.push_unbounded(id);
+        }
+    }
+
+    /// Take a queued job out (it was canceled). The shared queue needs nothing: a canceled
+    /// job is no longer `queued` in the database.
+    pub fn remove(&self, id: &str) -> bool {
+        match self {
+            Queue::Local(q) => q.remove(id),
+            Queue::Shared(_) => false,
+        }
+    }
+
+    pub fn position(&self, id: &str) -> Option<usize> {
+        match self {
+            Queue::Local(q) => q.position(id),
+            Queue::Shared(q) => q.store.position(id).ok().flatten(),
+        }
+    }
+
+    pub fn close(&self) {
+        match self {
+            Queue::Local(q) => q.close(),
+            Queue::Shared(q) => {
+                q.closed.store(true, Ordering::SeqCst);
+                q.store.bell().ring();
+            }
+        }
+    }
+
+    /// Block until there is a job for this worker; `None` once the queue is closed.
+    pub fn next(&self, storage: &StorageHealth) -> Option<Next> {
+        let q = match self {
+            Queue::Local(q) => return q.pop().map(Next::Queued),
+            Queue::Shared(q) => q,
+        };
+        loop {
+            if q.closed.load(Ordering::SeqCst) {
+                return None;
+            }
+            let seen = q.store.bell().count();
+            match q.store.claim() {
+                Ok(Some(claim)) => {
+                    storage.write_worked();
+                    return Some(Next::Claimed(claim));
+                }
+                Ok(None) => storage.write_worked(),
+                Err(e) => storage.write_failed(format!("jobs cannot be claimed: {e:#}")),
+            }
+            q.store.bell().wait(seen, q.poll);
+        }
     }
 }
 

@@ -10,12 +10,15 @@ use anyhow::Context;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
+use super::bridge::Bridge;
+use super::files::JobFiles;
 use super::intake::ValidatedJob;
 use super::layout::DataLayout;
-use super::queue::JobQueue;
+use super::pg::PgStore;
+use super::queue::{JobQueue, Queue, SharedQueue};
 use super::state::JobState;
 use super::storage::StorageHealth;
-use super::store::{now_ms, JobRecord, Store, StoreError, TransitionUpdate};
+use super::store::{now_ms, JobRecord, JobStore, Store, StoreError, TransitionUpdate};
 use super::worker::{self, WorkerStatus};
 use crate::job::RunnerFactory;
 
@@ -31,13 +34,32 @@ pub struct ServiceConfig {
     /// How long deleting a just-canceled job waits for its runner to stop (it checks every
     /// iteration) before answering "still stopping".
     pub stop_wait: Duration,
+    /// `None`: the embedded store (SQLite and the files in `data_dir`). `Some`: the store
+    /// shared by replicas.
+    pub cluster: Option<ClusterConfig>,
+}
+
+/// The shared store: jobs, events and the queue in PostgreSQL, files in an object store.
+#[derive(Debug, Clone)]
+pub struct ClusterConfig {
+    /// `postgres://user:password@host:port/database`
+    pub database_url: String,
+    /// Where job files go: an object store URL or a folder that every replica sees.
+    pub files: String,
+    /// This replica's name, unique among the replicas; it holds the leases of the jobs it runs.
+    pub replica: String,
+    /// How long a running job stays this replica's without a heartbeat; after that any
+    /// replica takes it over.
+    pub lease: Duration,
 }
 
 /// Everything the service shares with its worker threads.
 pub(crate) struct Shared {
-    pub store: Store,
-    pub queue: JobQueue,
-    pub layout: DataLayout,
+    pub store: Arc<dyn JobStore>,
+    pub queue: Queue,
+    pub files: JobFiles,
+    /// This replica's name with the shared store.
+    pub replica: Option<String>,
     /// Cancellation of queued and running jobs, by id.
     tokens: Mutex<HashMap<String, CancellationToken>>,
     /// Set once at shutdown: running jobs stop at their next iteration and go back to queued.
@@ -62,6 +84,34 @@ impl Shared {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .contains_key(id)
+    }
+
+    /// Cancel the job's work here. With the shared store only a job running on this replica
+    /// has a token; the others' replicas notice the cancel through their lease.
+    pub fn cancel_token(&self, id: &str) {
+        match self.queue {
+            Queue::Local(_) => self.token(id).cancel(),
+            Queue::Shared(_) => {
+                if let Some(t) = self
+                    .tokens
+                    .lock()
+                    .unwrap_or_else(|p| p.into_inner())
+                    .get(id)
+                {
+                    t.cancel();
+                }
+            }
+        }
+    }
+
+    /// Ids of the jobs this process is working on.
+    pub fn active(&self) -> Vec<String> {
+        self.tokens
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .keys()
+            .cloned()
+            .collect()
     }
 
     pub fn forget_token(&self, id: &str) {
@@ -100,6 +150,9 @@ impl From<StoreError> for ServiceError {
         match e {
             StoreError::NotFound(id) => ServiceError::NotFound(id),
             StoreError::Illegal(t) => ServiceError::AlreadyFinished(t.from),
+            StoreError::LeaseLost(id) => {
+                ServiceError::Storage(anyhow::anyhow!("job `{id}` is held by another replica"))
+            }
             StoreError::Db(e) => ServiceError::Storage(e),
         }
     }
@@ -115,16 +168,53 @@ impl JobService {
     /// Open the data directory, re-queue what was queued or running at the last stop, and start
     /// the workers (each builds its runner with `factory`).
     pub fn start(cfg: ServiceConfig, factory: RunnerFactory) -> anyhow::Result<Arc<JobService>> {
-        let layout = DataLayout::create(&cfg.data_dir)
-            .with_context(|| format!("creating the data directory {}", cfg.data_dir.display()))?;
-        let store = Store::open(&layout.database())?;
-        let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
-            .context("reading the identity of the data directory")?;
         let workers = cfg.workers.max(1);
+        let capacity = cfg.queue_capacity.max(1);
+        let (store, queue, files, storage, replica): (Arc<dyn JobStore>, _, _, _, _) =
+            match &cfg.cluster {
+                None => {
+                    let layout = DataLayout::create(&cfg.data_dir).with_context(|| {
+                        format!("creating the data directory {}", cfg.data_dir.display())
+                    })?;
+                    let store = Store::open(&layout.database())?;
+                    let storage =
+                        StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
+                            .context("reading the identity of the data directory")?;
+                    (
+                        Arc::new(store),
+                        Queue::Local(JobQueue::new(capacity)),
+                        JobFiles::Folder(layout),
+                        storage,
+                        None,
+                    )
+                }
+                Some(c) => {
+                    // The data folder holds only this replica's cache of staged jobs.
+                    let cache_dir = cfg.data_dir.join("cache").join(&c.replica);
+                    let cache = DataLayout::create(&cache_dir).with_context(|| {
+                        format!("creating the cache directory {}", cache_dir.display())
+                    })?;
+                    let _ = std::fs::remove_dir_all(cache.jobs_dir());
+                    let cache = DataLayout::create(&cache_dir)?;
+                    let bridge = Arc::new(Bridge::new("mt-store")?);
+                    let pg = PgStore::open(&c.database_url, &c.replica, c.lease, bridge.clone())?;
+                    let objects = super::files::open_object_store(&c.files)?;
+                    let storage = StorageHealth::new(&[cache.root().to_path_buf()])
+                        .context("reading the identity of the cache directory")?;
+                    (
+                        pg.clone(),
+                        Queue::Shared(SharedQueue::new(pg, capacity)),
+                        JobFiles::objects(objects, cache, bridge),
+                        storage,
+                        Some(c.replica.clone()),
+                    )
+                }
+            };
         let shared = Arc::new(Shared {
             store,
-            queue: JobQueue::new(cfg.queue_capacity.max(1)),
-            layout,
+            queue,
+            files,
+            replica,
             tokens: Mutex::new(HashMap::new()),
             shutdown: CancellationToken::new(),
             health: watch::channel(vec![WorkerStatus::Starting; workers]).0,
@@ -144,6 +234,9 @@ impl JobService {
             shared.queue.push_unbounded(id);
         }
         let mut handles = Vec::new();
+        if let Queue::Shared(q) = &shared.queue {
+            handles.push(spawn_heartbeat(shared.clone(), q.store().clone())?);
+        }
         for i in 0..workers {
             handles.push(
                 worker::spawn(i, shared.clone(), factory.clone())
@@ -157,12 +250,22 @@ impl JobService {
         }))
     }
 
-    pub fn store(&self) -> &Store {
-        &self.shared.store
+    pub fn store(&self) -> &dyn JobStore {
+        self.shared.store.as_ref()
     }
 
+    /// The local folder of job files: the data folder, or this replica's cache.
     pub fn layout(&self) -> &DataLayout {
-        &self.shared.layout
+        self.shared.files.layout()
+    }
+
+    pub fn files(&self) -> &JobFiles {
+        &self.shared.files
+    }
+
+    /// This replica's name, with the shared store.
+    pub fn replica(&self) -> Option<&str> {
+        self.shared.replica.as_deref()
     }
 
     pub fn config(&self) -> &ServiceConfig {
@@ -236,26 +339,20 @@ impl JobService {
                 retry_after_secs: self.cfg.retry_after_secs,
             })?;
         let id = uuid::Uuid::new_v4().to_string();
-        let inputs = self.shared.layout.inputs(&id);
-        let write = || -> std::io::Result<()> {
-            std::fs::create_dir_all(&inputs)?;
-            std::fs::create_dir_all(self.shared.layout.outputs(&id))?;
-            for (name, bytes) in &job.inputs {
-                std::fs::write(inputs.join(name), bytes)?;
-            }
-            Ok(())
-        };
-        if let Err(e) = write() {
-            let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
+        if let Err(e) = self.shared.files.store_inputs(&id, &job.inputs) {
+            let _ = self.shared.files.remove(&id);
+            let why = match e.downcast_ref::<std::io::Error>() {
+                Some(io) => io.kind().to_string(),
+                None => format!("{e:#}"),
+            };
             return Err(ServiceError::StorageUnavailable(format!(
-                "the uploads could not be stored ({}); retry later",
-                e.kind()
+                "the uploads could not be stored ({why}); retry later"
             )));
         }
         let rec = match self.shared.store.insert(&id, &job.spec, owner) {
             Ok(r) => r,
             Err(e) => {
-                let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
+                let _ = self.shared.files.remove(&id);
                 if let StoreError::Db(e) = &e {
                     self.shared
                         .storage
@@ -284,7 +381,7 @@ impl JobService {
                 ..Default::default()
             },
         )?;
-        self.shared.token(id).cancel();
+        self.shared.cancel_token(id);
         if self.shared.queue.remove(id) {
             self.shared.forget_token(id);
         }
@@ -319,11 +416,8 @@ impl JobService {
     }
 
     fn remove_files(&self, id: &str) {
-        let dir = self.shared.layout.job_dir(id);
-        if let Err(e) = std::fs::remove_dir_all(&dir) {
-            if e.kind() != std::io::ErrorKind::NotFound {
-                tracing::warn!(job = %id, "could not remove {}: {e}", dir.display());
-            }
+        if let Err(e) = self.shared.files.remove(id) {
+            tracing::warn!(job = %id, "could not remove the job's files: {e:#}");
         }
     }
 
@@ -340,7 +434,7 @@ impl JobService {
                 n += 1;
             }
         }
-        if let Ok(entries) = std::fs::read_dir(self.shared.layout.jobs_dir()) {
+        if let Ok(entries) = std::fs::read_dir(self.layout().jobs_dir()) {
             for entry in entries.flatten() {
                 let name = entry.file_name().to_string_lossy().to_string();
                 let old = entry
@@ -407,4 +501,48 @@ impl Drop for JobService {
         self.shared.shutdown.cancel();
         self.shared.queue.close();
     }
+}
+
+/// With the shared store: renew the leases of the jobs this replica runs, a third of a lease
+/// apart, and stop the work on a job whose lease was lost (canceled elsewhere, or taken over
+/// after this replica failed to renew in time). Runs until shutdown, and then until the
+/// workers have let go of their jobs (they checkpoint and re-queue them under the lease).
+fn spawn_heartbeat(shared: Arc<Shared>, store: Arc<PgStore>) -> anyhow::Result<JoinHandle<()>> {
+    let every = store.lease() / 3;
+    let handle = std::thread::Builder::new()
+        .name("lease-heartbeat".into())
+        .spawn(move || {
+            let mut failing = false;
+            loop {
+                let deadline = Instant::now() + every;
+                while Instant::now() < deadline {
+                    if shared.shutdown.is_cancelled() && shared.active().is_empty() {
+                        return;
+                    }
+                    std::thread::sleep(every.min(Duration::from_millis(50)));
+                }
+                match store.renew(shared.active()) {
+                    Ok(lost) => {
+                        if failing {
+                            tracing::info!("leases renewed again");
+                            failing = false;
+                        }
+                        for id in lost {
+                            if shared.is_active(&id) {
+                                tracing::warn!(job = %id, "lease lost (canceled, or taken over by another replica); stopping the work here");
+                                shared.cancel_token(&id);
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        if !failing {
+                            tracing::error!("cannot renew leases: {e:#}; the jobs are taken over by another replica if this lasts past the lease");
+                            failing = true;
+                        }
+                    }
+                }
+            }
+        })
+        .context("starting the lease heartbeat")?;
+    Ok(handle)
 }

@@ -1,4 +1,6 @@
-//! SQLite persistence of jobs and their events (WAL), with state changes checked and atomic.
+//! Persistence of jobs and their events: the store interface the job system uses
+//! (`JobStore`), the types both stores share, and the embedded SQLite store (WAL), with state
+//! changes checked and atomic. The shared PostgreSQL store is `jobs/pg.rs`.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -115,6 +117,9 @@ pub struct JobRecord {
     pub updated_ms: i64,
     /// Name of the API key that submitted the job (`None` on a server without keys).
     pub owner: Option<String>,
+    /// The replica that runs or ran the job's latest attempt (`None` with the embedded store,
+    /// where one server runs everything).
+    pub replica: Option<String>,
 }
 
 /// The kinds of event a job emits, in the order a client sees them.
@@ -182,6 +187,10 @@ pub enum StoreError {
     NotFound(String),
     #[error(transparent)]
     Illegal(#[from] IllegalTransition),
+    /// Another replica took the running job over (this one's lease on it expired): its
+    /// changes are refused so two replicas never both record an outcome.
+    #[error("job `{0}` is no longer held by this replica (its lease expired and another replica took it over)")]
+    LeaseLost(String),
     #[error("database: {0:#}")]
     Db(#[from] anyhow::Error),
 }
@@ -202,6 +211,139 @@ pub fn rfc3339(ms: i64) -> String {
         .unwrap_or(time::OffsetDateTime::UNIX_EPOCH);
     t.format(&time::format_description::well_known::Rfc3339)
         .unwrap_or_default()
+}
+
+/// What the job system asks of its store, implemented by the embedded SQLite store (`Store`)
+/// and the shared PostgreSQL one (`jobs::pg::PgStore`). Calls block the calling thread for
+/// one short query or transaction.
+pub trait JobStore: Send + Sync {
+    /// Insert a new queued job and its first event.
+    fn insert(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+    ) -> Result<JobRecord, StoreError>;
+    fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError>;
+    /// Jobs newest first, optionally of one state and one owner, strictly older than
+    /// `before_seq`.
+    fn list(
+        &self,
+        state: Option<JobState>,
+        owner: Option<&str>,
+        before_seq: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<JobRecord>, StoreError>;
+    /// Change a job's state through `JobState::transition`, atomically with its side fields and
+    /// its events (`state`, plus `end` when the new state is terminal).
+    fn transition(
+        &self,
+        id: &str,
+        to: JobState,
+        update: TransitionUpdate,
+    ) -> Result<JobRecord, StoreError>;
+    /// Record progress of a running job; with `event`, also append a progress event. Returns
+    /// false (and writes nothing) when the job is no longer running here.
+    fn progress(
+        &self,
+        id: &str,
+        p: &Progress,
+        eta_secs: Option<f64>,
+        event: bool,
+    ) -> Result<bool, StoreError>;
+    /// Append an event with no state change (previews), only while the job runs here.
+    fn event_if_running(&self, id: &str, kind: EventKind, data: Value)
+        -> Result<bool, StoreError>;
+    /// Events of a job with id greater than `after`, oldest first.
+    fn events_after(
+        &self,
+        job_id: &str,
+        after: i64,
+        limit: u32,
+    ) -> Result<Vec<EventRecord>, StoreError>;
+    /// Jobs to put in the in-process queue at start, oldest first (the embedded store re-queues
+    /// what was running; a shared store is the queue itself and returns none).
+    fn recover(&self) -> Result<Vec<String>, StoreError>;
+    /// Terminal jobs that finished before `before_ms`.
+    fn expired(&self, before_ms: i64) -> Result<Vec<String>, StoreError>;
+    /// Remove a job and its events. The caller removes its files.
+    fn delete(&self, id: &str) -> Result<bool, StoreError>;
+    /// Wakes (with the id of a recent event) whenever an event may have been appended.
+    fn subscribe(&self) -> watch::Receiver<i64>;
+    /// Make every write fail or work again: a storage-fault drill for tests and operators.
+    #[doc(hidden)]
+    fn set_query_only(&self, on: bool) -> Result<(), StoreError>;
+}
+
+impl JobStore for Store {
+    fn insert(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+    ) -> Result<JobRecord, StoreError> {
+        Store::insert(self, id, spec, owner)
+    }
+    fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        Store::get(self, id)
+    }
+    fn list(
+        &self,
+        state: Option<JobState>,
+        owner: Option<&str>,
+        before_seq: Option<i64>,
+        limit: u32,
+    ) -> Result<Vec<JobRecord>, StoreError> {
+        Store::list(self, state, owner, before_seq, limit)
+    }
+    fn transition(
+        &self,
+        id: &str,
+        to: JobState,
+        update: TransitionUpdate,
+    ) -> Result<JobRecord, StoreError> {
+        Store::transition(self, id, to, update)
+    }
+    fn progress(
+        &self,
+        id: &str,
+        p: &Progress,
+        eta_secs: Option<f64>,
+        event: bool,
+    ) -> Result<bool, StoreError> {
+        Store::progress(self, id, p, eta_secs, event)
+    }
+    fn event_if_running(
+        &self,
+        id: &str,
+        kind: EventKind,
+        data: Value,
+    ) -> Result<bool, StoreError> {
+        Store::event_if_running(self, id, kind, data)
+    }
+    fn events_after(
+        &self,
+        job_id: &str,
+        after: i64,
+        limit: u32,
+    ) -> Result<Vec<EventRecord>, StoreError> {
+        Store::events_after(self, job_id, after, limit)
+    }
+    fn recover(&self) -> Result<Vec<String>, StoreError> {
+        Store::recover(self)
+    }
+    fn expired(&self, before_ms: i64) -> Result<Vec<String>, StoreError> {
+        Store::expired(self, before_ms)
+    }
+    fn delete(&self, id: &str) -> Result<bool, StoreError> {
+        Store::delete(self, id)
+    }
+    fn subscribe(&self) -> watch::Receiver<i64> {
+        Store::subscribe(self)
+    }
+    fn set_query_only(&self, on: bool) -> Result<(), StoreError> {
+        Store::set_query_only(self, on)
+    }
 }
 
 /// The job database. Queries are short and indexed, so one connection behind a mutex is plenty;
@@ -394,16 +536,10 @@ impl Store {
                 params![id, summary.to_string()],
             )?;
         }
-        let mut data = json!({"state": to.as_str(), "phase": phase.as_str()});
-        if let Some(reason) = &update.reason {
-            data["reason"] = json!(reason);
-        }
+        let data = state_event(to, phase, update.reason.as_deref());
         let mut last = append(&tx, id, EventKind::State, data, now)?;
         if to.is_terminal() {
-            let mut end = json!({"state": to.as_str()});
-            if let Some(e) = &update.error {
-                end["error"] = json!(e);
-            }
+            let end = end_event(to, update.error.as_ref());
             last = append(&tx, id, EventKind::End, end, now)?;
         }
         tx.commit()?;
@@ -435,13 +571,7 @@ impl Store {
         )?;
         let mut ev = None;
         if n == 1 && event {
-            // f32 -> shortest decimal -> f64, so events show 0.14 rather than 0.14000000059604645.
-            let losses: serde_json::Map<String, Value> = finite_losses(&p.losses)
-                .into_iter()
-                .map(|(k, v)| (k, json!(v.to_string().parse::<f64>().unwrap_or(v as f64))))
-                .collect();
-            let data = json!({"phase": p.phase, "iteration": p.iteration, "total": p.total,
-                              "losses": losses, "eta_seconds": eta_secs});
+            let data = progress_event(p, eta_secs);
             ev = Some(append(&tx, id, EventKind::Progress, data, now)?);
         }
         tx.commit()?;
@@ -499,20 +629,7 @@ impl Store {
         let mut out = Vec::new();
         for row in rows {
             let (id, job_id, kind, data, created) = row?;
-            let kind = EventKind::parse(&kind);
-            let mut body =
-                json!({"id": id, "job_id": job_id, "kind": kind.as_str(), "at": rfc3339(created)});
-            if let (Some(obj), Ok(Value::Object(fields))) =
-                (body.as_object_mut(), serde_json::from_str::<Value>(&data))
-            {
-                obj.extend(fields);
-            }
-            out.push(EventRecord {
-                id,
-                job_id,
-                kind,
-                data: body,
-            });
+            out.push(event_record(id, job_id, &kind, &data, created));
         }
         Ok(out)
     }
@@ -572,8 +689,61 @@ impl Store {
     }
 }
 
+/// The body of a `state` event.
+pub(crate) fn state_event(to: JobState, phase: Phase, reason: Option<&str>) -> Value {
+    let mut data = json!({"state": to.as_str(), "phase": phase.as_str()});
+    if let Some(reason) = reason {
+        data["reason"] = json!(reason);
+    }
+    data
+}
+
+/// The body of the `end` event of a job that reached the terminal state `to`.
+pub(crate) fn end_event(to: JobState, error: Option<&JobError>) -> Value {
+    let mut end = json!({"state": to.as_str()});
+    if let Some(e) = error {
+        end["error"] = json!(e);
+    }
+    end
+}
+
+/// The body of a `progress` event.
+pub(crate) fn progress_event(p: &Progress, eta_secs: Option<f64>) -> Value {
+    // f32 -> shortest decimal -> f64, so events show 0.14 rather than 0.14000000059604645.
+    let losses: serde_json::Map<String, Value> = finite_losses(&p.losses)
+        .into_iter()
+        .map(|(k, v)| (k, json!(v.to_string().parse::<f64>().unwrap_or(v as f64))))
+        .collect();
+    json!({"phase": p.phase, "iteration": p.iteration, "total": p.total,
+           "losses": losses, "eta_seconds": eta_secs})
+}
+
+/// A stored event as clients see it: `id`, `job_id`, `kind`, `at` and the stored fields.
+pub(crate) fn event_record(
+    id: i64,
+    job_id: String,
+    kind: &str,
+    data: &str,
+    created_ms: i64,
+) -> EventRecord {
+    let kind = EventKind::parse(kind);
+    let mut body =
+        json!({"id": id, "job_id": job_id, "kind": kind.as_str(), "at": rfc3339(created_ms)});
+    if let (Some(obj), Ok(Value::Object(fields))) =
+        (body.as_object_mut(), serde_json::from_str::<Value>(data))
+    {
+        obj.extend(fields);
+    }
+    EventRecord {
+        id,
+        job_id,
+        kind,
+        data: body,
+    }
+}
+
 /// JSON has no NaN or infinity: such loss values are dropped rather than breaking the body.
-fn finite_losses(l: &BTreeMap<String, f32>) -> BTreeMap<String, f32> {
+pub(crate) fn finite_losses(l: &BTreeMap<String, f32>) -> BTreeMap<String, f32> {
     l.iter()
         .filter(|(_, v)| v.is_finite())
         .map(|(k, v)| (k.clone(), *v))
@@ -600,47 +770,88 @@ const COLUMNS: &str =
 
 /// Row -> record; the outer error is SQLite's, the inner one a column we cannot interpret.
 fn from_row(r: &Row<'_>) -> rusqlite::Result<anyhow::Result<JobRecord>> {
-    let id: String = r.get(1)?;
-    let state: String = r.get(2)?;
-    let phase: String = r.get(3)?;
-    let losses: String = r.get(6)?;
-    let spec: String = r.get(8)?;
-    let error_code: Option<String> = r.get(9)?;
-    let error_message: Option<String> = r.get(10)?;
-    let files: String = r.get(11)?;
-    let summary: Option<String> = r.get(12)?;
-    let (seq, iteration, total, eta_secs, attempts) =
-        (r.get(0)?, r.get(4)?, r.get(5)?, r.get(7)?, r.get(13)?);
-    let (created_ms, started_ms, finished_ms, updated_ms) =
-        (r.get(14)?, r.get(15)?, r.get(16)?, r.get(17)?);
-    let owner: Option<String> = r.get(18)?;
-    Ok((|| {
+    let raw = RawJob {
+        seq: r.get(0)?,
+        id: r.get(1)?,
+        state: r.get(2)?,
+        phase: r.get(3)?,
+        iteration: r.get(4)?,
+        total: r.get(5)?,
+        losses: r.get(6)?,
+        eta_secs: r.get(7)?,
+        spec: r.get(8)?,
+        error_code: r.get(9)?,
+        error_message: r.get(10)?,
+        files: r.get(11)?,
+        summary: r.get(12)?,
+        attempts: r.get(13)?,
+        created_ms: r.get(14)?,
+        started_ms: r.get(15)?,
+        finished_ms: r.get(16)?,
+        updated_ms: r.get(17)?,
+        owner: r.get(18)?,
+        replica: None,
+    };
+    Ok(raw.into_record())
+}
+
+/// A job row as both databases store it (JSON fields as text).
+pub(crate) struct RawJob {
+    pub seq: i64,
+    pub id: String,
+    pub state: String,
+    pub phase: String,
+    pub iteration: u32,
+    pub total: u32,
+    pub losses: String,
+    pub eta_secs: Option<f64>,
+    pub spec: String,
+    pub error_code: Option<String>,
+    pub error_message: Option<String>,
+    pub files: String,
+    pub summary: Option<String>,
+    pub attempts: u32,
+    pub created_ms: i64,
+    pub started_ms: Option<i64>,
+    pub finished_ms: Option<i64>,
+    pub updated_ms: i64,
+    pub owner: Option<String>,
+    pub replica: Option<String>,
+}
+
+impl RawJob {
+    pub(crate) fn into_record(self) -> anyhow::Result<JobRecord> {
+        let id = self.id;
+        let (state, phase) = (self.state, self.phase);
         Ok(JobRecord {
-            seq,
+            seq: self.seq,
             state: JobState::parse(&state)
                 .with_context(|| format!("job {id}: unknown state `{state}`"))?,
             phase: Phase::parse(&phase)
                 .with_context(|| format!("job {id}: unknown phase `{phase}`"))?,
-            iteration,
-            total,
-            losses: serde_json::from_str(&losses).with_context(|| format!("job {id}: losses"))?,
-            eta_secs,
-            spec: serde_json::from_str(&spec).with_context(|| format!("job {id}: spec"))?,
-            error: error_code.map(|code| JobError {
+            iteration: self.iteration,
+            total: self.total,
+            losses: serde_json::from_str(&self.losses)
+                .with_context(|| format!("job {id}: losses"))?,
+            eta_secs: self.eta_secs,
+            spec: serde_json::from_str(&self.spec).with_context(|| format!("job {id}: spec"))?,
+            error: self.error_code.map(|code| JobError {
                 code,
-                message: error_message.unwrap_or_default(),
+                message: self.error_message.unwrap_or_default(),
             }),
-            files: serde_json::from_str(&files).with_context(|| format!("job {id}: files"))?,
-            summary: summary.and_then(|s| serde_json::from_str(&s).ok()),
-            attempts,
-            created_ms,
-            started_ms,
-            finished_ms,
-            updated_ms,
-            owner,
+            files: serde_json::from_str(&self.files)
+                .with_context(|| format!("job {id}: files"))?,
+            summary: self.summary.and_then(|s| serde_json::from_str(&s).ok()),
+            attempts: self.attempts,
+            created_ms: self.created_ms,
+            started_ms: self.started_ms,
+            finished_ms: self.finished_ms,
+            updated_ms: self.updated_ms,
+            owner: self.owner,
+            replica: self.replica,
             id,
         })
-    })())
+    }
 }
 
 #[cfg(test)]

@@ -8,9 +8,11 @@ use serde::Serialize;
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
+use super::files::Staged;
+use super::queue::Next;
 use super::service::Shared;
 use super::state::JobState;
-use super::store::{EventKind, JobError, StoreError, TransitionUpdate};
+use super::store::{EventKind, JobError, JobRecord, StoreError, TransitionUpdate};
 use crate::error_code::ErrorCode;
 use crate::job::spec::PriorKind;
 use crate::job::{
@@ -100,10 +102,18 @@ fn worker_main(index: usize, shared: &Shared, factory: &RunnerFactory) {
     let Some(mut runner) = build(index, shared, factory) else {
         return;
     };
-    while let Some(id) = shared.queue.pop() {
+    while let Some(next) = shared.queue.next(&shared.storage) {
+        let id = match &next {
+            Next::Queued(id) => id.clone(),
+            Next::Claimed(c) => {
+                // Held from the claim on, so the heartbeat renews the lease at once.
+                shared.token(&c.job.id);
+                c.job.id.clone()
+            }
+        };
         set_status(shared, index, WorkerStatus::Busy { job_id: id.clone() });
         let span = tracing::info_span!("job", id = %id, worker = index);
-        let healthy = span.in_scope(|| run_job(shared, runner.as_mut(), &id));
+        let healthy = span.in_scope(|| run_job(shared, runner.as_mut(), next));
         shared.forget_token(&id);
         if !healthy {
             // A runner that panicked may hold broken state: build a fresh one so the next job
@@ -118,55 +128,98 @@ fn worker_main(index: usize, shared: &Shared, factory: &RunnerFactory) {
     set_status(shared, index, WorkerStatus::Stopped);
 }
 
-/// Run one job to an outcome. Returns false when the runner panicked.
-fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
+/// The job a worker took, started: recorded as running (the embedded queue hands out ids) or
+/// already running under this replica's lease (the shared queue claims). `None` when there is
+/// nothing to run.
+fn start(shared: &Shared, next: Next) -> Option<JobRecord> {
+    let id = match next {
+        Next::Claimed(claim) => {
+            match &claim.taken_from {
+                Some(old) => tracing::info!(
+                    attempt = claim.job.attempts,
+                    from = %old,
+                    "job taken over after its replica's lease expired"
+                ),
+                None => tracing::info!(attempt = claim.job.attempts, "job started"),
+            }
+            return Some(claim.job);
+        }
+        Next::Queued(id) => id,
+    };
+    let id = id.as_str();
     let job = match shared.store.get(id) {
         Ok(Some(j)) => j,
-        Ok(None) => return true, // deleted while waiting
+        Ok(None) => return None, // deleted while waiting
         Err(e) => {
             tracing::error!("cannot load the job: {e}");
-            return true;
+            return None;
         }
     };
     if job.state != JobState::Queued {
-        return true; // canceled while waiting
+        return None; // canceled while waiting
     }
-    let token = shared.token(id);
+    shared.token(id);
     if let Some(why) = shared.storage.replaced() {
         // Its results could not be found after a restart: end it rather than run it.
         fail(shared, id, ErrorCode::StorageError, why);
-        return true;
+        return None;
     }
     if let Err(e) = record(shared, id, JobState::Running, |_| {
         TransitionUpdate::default()
     }) {
         tracing::info!("not started: {e}");
-        return true;
+        return None;
     }
     tracing::info!(attempt = job.attempts + 1, "job started");
+    Some(job)
+}
+
+/// Run one job to an outcome. Returns false when the runner panicked.
+fn run_job(shared: &Shared, runner: &mut dyn JobRunner, next: Next) -> bool {
+    let Some(job) = start(shared, next) else {
+        return true;
+    };
+    let id = job.id.as_str();
+    let token = shared.token(id);
+    let staged = match shared.files.stage(id) {
+        Ok(s) => s,
+        Err(e) => {
+            fail(shared, id, ErrorCode::StorageError, format!("{e:#}"));
+            shared.files.unstage(id);
+            return true;
+        }
+    };
     let ctx = JobContext {
         id: id.to_string(),
         spec: job.spec.clone(),
-        input_dir: shared.layout.inputs(id),
-        output_dir: shared.layout.outputs(id),
-        checkpoint_path: shared.layout.checkpoint(id),
+        input_dir: staged.input_dir.clone(),
+        output_dir: staged.output_dir.clone(),
+        checkpoint_path: staged.checkpoint_path.clone(),
     };
-    if let Err(e) = std::fs::create_dir_all(&ctx.output_dir) {
-        fail(
-            shared,
-            id,
-            ErrorCode::StorageError,
-            format!("cannot create the output directory: {e}"),
-        );
-        return true;
-    }
-    let ctl = Control::new(shared, id, token.clone(), &job.spec);
+    let ctl = Control::new(shared, id, token.clone(), &job.spec, &staged);
     let started = Instant::now();
     let outcome = catch_unwind(AssertUnwindSafe(|| runner.run(&ctx, &ctl)));
     let elapsed = started.elapsed().as_secs_f64();
     let mut healthy = true;
+    if !matches!(outcome, Ok(Ok(RunOutcome::Completed { .. }))) && !token.is_cancelled() {
+        // Interrupted (shutdown) or failed: the replica that runs it next resumes from here.
+        if let Err(e) = shared.files.sync_checkpoint(id, &staged) {
+            tracing::warn!("the last checkpoint could not be stored: {e:#}");
+        }
+    }
     match outcome {
         Ok(Ok(RunOutcome::Completed { files, summary })) => {
+            if let Err(e) = shared.files.publish_outputs(id, &staged) {
+                tracing::warn!("job finished but its outputs could not be stored: {e:#}");
+                fail(
+                    shared,
+                    id,
+                    ErrorCode::StorageError,
+                    format!("the outputs could not be stored: {e:#}"),
+                );
+                shared.files.unstage(id);
+                return true;
+            }
             let update = |_| TransitionUpdate {
                 files: Some(files.clone()),
                 summary: Some(summary.clone()),
@@ -204,6 +257,7 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
             healthy = false;
         }
     }
+    shared.files.unstage(id);
     healthy
 }
 
@@ -319,6 +373,7 @@ struct Control<'a> {
     shared: &'a Shared,
     id: &'a str,
     token: CancellationToken,
+    staged: &'a Staged,
     /// Iterations of each phase planned by the spec, to estimate the phases still to come.
     plan: Vec<(Phase, u32)>,
     clock: Mutex<Clock>,
@@ -334,7 +389,13 @@ struct Clock {
 }
 
 impl<'a> Control<'a> {
-    fn new(shared: &'a Shared, id: &'a str, token: CancellationToken, spec: &ResolvedSpec) -> Self {
+    fn new(
+        shared: &'a Shared,
+        id: &'a str,
+        token: CancellationToken,
+        spec: &ResolvedSpec,
+        staged: &'a Staged,
+    ) -> Self {
         let mut plan = Vec::new();
         if spec.prior == PriorKind::Gan {
             plan.push((Phase::Projection, spec.projection.iterations));
@@ -353,6 +414,7 @@ impl<'a> Control<'a> {
             shared,
             id,
             token,
+            staged,
             plan,
             clock: Mutex::new(clock),
         }
@@ -399,15 +461,29 @@ impl JobControl for Control<'_> {
         drop(c);
         // A failing disk is reported once (and in /ready), not at every progress report.
         match self.shared.store.progress(self.id, p, eta, true) {
-            Ok(_) => self.shared.storage.write_worked(),
+            Ok(running) => {
+                self.shared.storage.write_worked();
+                if !running {
+                    // Canceled, or (shared store) taken over by another replica: stop here.
+                    self.token.cancel();
+                }
+            }
             Err(e) => self
                 .shared
                 .storage
                 .write_failed(format!("progress cannot be stored: {e:#}")),
         }
+        // With an object store, the checkpoint written since the last report goes up now.
+        if let Err(e) = self.shared.files.sync_checkpoint(self.id, self.staged) {
+            tracing::warn!("checkpoint not stored: {e:#}");
+        }
     }
 
     fn preview_ready(&self, file: &str) {
+        if let Err(e) = self.shared.files.publish(self.id, self.staged, file) {
+            tracing::warn!("preview not stored: {e:#}");
+            return;
+        }
         let data = json!({"file": file, "url": format!("/jobs/{}/files/{}", self.id, file)});
         if let Err(e) = self
             .shared

@@ -376,6 +376,7 @@ pub fn config(dir: &Path, opts: &Options) -> ServiceConfig {
         job_ttl: opts.job_ttl,
         retry_after_secs: 7,
         stop_wait: Duration::from_millis(200),
+        cluster: None,
     }
 }
 

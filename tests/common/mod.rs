@@ -5,6 +5,7 @@
 
 pub mod fixtures;
 pub mod inproc;
+pub mod pg;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
