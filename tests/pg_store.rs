@@ -59,7 +59,10 @@ fn claims_leases_fencing_takeover_and_notifications() {
 
     // Oldest first, each job to one replica only.
     let c1 = a.claim().unwrap().expect("a claims j1");
-    assert_eq!((c1.job.id.as_str(), c1.job.state), ("j1", JobState::Running));
+    assert_eq!(
+        (c1.job.id.as_str(), c1.job.state),
+        ("j1", JobState::Running)
+    );
     assert_eq!(c1.job.replica.as_deref(), Some("a"));
     assert_eq!(c1.taken_from, None);
     let c2 = b.claim().unwrap().expect("b claims j2");
@@ -105,7 +108,8 @@ fn claims_leases_fencing_takeover_and_notifications() {
         .build()
         .unwrap();
     // The timeout only keeps a broken build from hanging the suite.
-    let woke = rt.block_on(async { tokio::time::timeout(Duration::from_secs(60), rx.changed()).await });
+    let woke =
+        rt.block_on(async { tokio::time::timeout(Duration::from_secs(60), rx.changed()).await });
     assert!(
         matches!(woke, Ok(Ok(()))),
         "no wake-up for the other replica's events"
@@ -130,4 +134,28 @@ fn claims_leases_fencing_takeover_and_notifications() {
     assert!(b.delete("j1").unwrap());
     assert!(a.get("j1").unwrap().is_none());
     assert!(a.events_after("j1", 0, 10).unwrap().is_empty());
+
+    // A job whose replica keeps dying is failed after MAX_TAKEOVERS takeovers, not retried
+    // forever.
+    b.insert("j3", &spec, None).unwrap();
+    let first = b.claim().unwrap().expect("b claims j3");
+    assert_eq!(first.job.id, "j3");
+    for n in 1..=material_transfer::jobs::pg::MAX_TAKEOVERS {
+        std::thread::sleep(Duration::from_millis(400));
+        let again = b.claim().unwrap().expect("taken over again");
+        assert_eq!(
+            (again.job.id.as_str(), again.job.attempts),
+            ("j3", n as u32 + 1)
+        );
+    }
+    std::thread::sleep(Duration::from_millis(400));
+    assert!(
+        b.claim().unwrap().is_none(),
+        "a job past its takeovers is not claimed"
+    );
+    let failed = a.get("j3").unwrap().unwrap();
+    assert_eq!(failed.state, JobState::Failed);
+    assert_eq!(failed.error.unwrap().code, "internal_error");
+    let last = a.events_after("j3", 0, 100).unwrap();
+    assert_eq!(last.last().unwrap().kind.as_str(), "end");
 }

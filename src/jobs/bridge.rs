@@ -23,7 +23,10 @@ impl Bridge {
     }
 
     pub fn handle(&self) -> &Handle {
-        self.rt.as_ref().expect("the bridge runtime lives until drop").handle()
+        self.rt
+            .as_ref()
+            .expect("the bridge runtime lives until drop")
+            .handle()
     }
 
     /// Run `fut` on the bridge's runtime and wait for it here. Blocks the calling thread (like

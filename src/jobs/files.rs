@@ -59,25 +59,32 @@ fn object(id: &str, rel: &str) -> ObjectPath {
 /// local folder path.
 pub fn open_object_store(spec: &str) -> anyhow::Result<Arc<dyn ObjectStore>> {
     if spec.contains("://") {
-        let url = url::Url::parse(spec).with_context(|| format!("--files `{spec}` is not a URL"))?;
+        let url =
+            url::Url::parse(spec).with_context(|| format!("--files `{spec}` is not a URL"))?;
         if url.scheme() == "file" {
             let path = url
                 .to_file_path()
                 .map_err(|_| anyhow::anyhow!("--files `{spec}`: not a local path"))?;
             return local_store(&path);
         }
-        let (store, prefix) = object_store::parse_url_opts(&url, std::env::vars())
-            .with_context(|| {
+        let (store, prefix) =
+            object_store::parse_url_opts(&url, std::env::vars()).with_context(|| {
                 format!(
                     "--files `{spec}`: this build supports file:// and local paths{}",
-                    if cfg!(feature = "cloud") { ", s3://, gs://, az://" } else { " (S3, GCS and Azure need `--features cloud`)" }
+                    if cfg!(feature = "cloud") {
+                        ", s3://, gs://, az://"
+                    } else {
+                        " (S3, GCS and Azure need `--features cloud`)"
+                    }
                 )
             })?;
         let store: Arc<dyn ObjectStore> = Arc::from(store);
         if prefix.as_ref().is_empty() {
             return Ok(store);
         }
-        return Ok(Arc::new(object_store::prefix::PrefixStore::new(store, prefix)));
+        return Ok(Arc::new(object_store::prefix::PrefixStore::new(
+            store, prefix,
+        )));
     }
     local_store(Path::new(spec))
 }
@@ -205,7 +212,10 @@ impl JobFiles {
         })?;
         for (rel, bytes) in objects {
             // Names come from this service's own uploads; anything else is not staged.
-            if rel.split('/').any(|c| c.is_empty() || c == "." || c == "..") {
+            if rel
+                .split('/')
+                .any(|c| c.is_empty() || c == "." || c == "..")
+            {
                 continue;
             }
             let path = dir.join(&rel);

@@ -23,8 +23,9 @@ use super::bridge::Bridge;
 use super::state::JobState;
 use super::store::{
     end_event, event_record, finite_losses, now_ms, progress_event, state_event, EventKind,
-    EventRecord, JobRecord, JobStore, RawJob, StoreError, TransitionUpdate,
+    EventRecord, JobError, JobRecord, JobStore, RawJob, StoreError, TransitionUpdate,
 };
+use crate::error_code::ErrorCode;
 use crate::job::{Phase, Progress, ResolvedSpec};
 
 const SCHEMA: &str = "
@@ -51,7 +52,9 @@ CREATE TABLE IF NOT EXISTS jobs (
     -- The replica of the latest attempt, and the lease of a running job.
     replica       TEXT,
     lease_owner   TEXT,
-    lease_until   TIMESTAMPTZ
+    lease_until   TIMESTAMPTZ,
+    -- Times the job was taken over from a replica that stopped while running it.
+    takeovers     INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs(state, seq);
 CREATE TABLE IF NOT EXISTS events (
@@ -75,6 +78,10 @@ const COLUMNS: &str =
 /// How often event streams and idle workers look at the database when no notification came
 /// (the listening connection was lost, or a lease expired, which notifies nobody).
 const POLL: Duration = Duration::from_secs(1);
+
+/// A job whose replicas keep dying while they run it (a crash in the engine, memory
+/// exhaustion) fails after this many takeovers instead of taking replica after replica down.
+pub const MAX_TAKEOVERS: i32 = 3;
 
 type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
 
@@ -140,6 +147,13 @@ impl Bell {
             .wait_timeout_while(g, timeout, |n| *n == seen)
             .map_err(|p| p.into_inner());
     }
+}
+
+enum Claimed {
+    Nothing,
+    /// A job taken over too often, failed instead.
+    GaveUp(String),
+    Job(String, Option<String>),
 }
 
 /// A job this replica just claimed, now `running` under its lease.
@@ -208,10 +222,11 @@ impl PgStore {
             store.bell.clone(),
             store.stop.clone(),
         ));
-        store
-            .bridge
-            .handle()
-            .spawn(poll_events(store.conn.clone(), store.last_event.clone(), store.stop.clone()));
+        store.bridge.handle().spawn(poll_events(
+            store.conn.clone(),
+            store.last_event.clone(),
+            store.stop.clone(),
+        ));
         Ok(store)
     }
 
@@ -229,9 +244,7 @@ impl PgStore {
 
     fn call<T: Send + 'static>(
         &self,
-        f: impl for<'c> FnOnce(&'c mut Client) -> BoxFuture<'c, Result<T, StoreError>>
-            + Send
-            + 'static,
+        f: impl for<'c> FnOnce(&'c mut Client) -> BoxFuture<'c, Result<T, StoreError>> + Send + 'static,
     ) -> Result<T, StoreError> {
         let conn = self.conn.clone();
         self.bridge.wait(async move { conn.with(f).await })
@@ -243,13 +256,28 @@ impl PgStore {
 
     /// Claim the oldest queued job, or a running one whose lease expired, for this replica.
     pub fn claim(&self) -> Result<Option<Claim>, StoreError> {
+        loop {
+            match self.claim_once()? {
+                Claimed::Nothing => return Ok(None),
+                Claimed::GaveUp(id) => {
+                    tracing::warn!(job = %id, "job failed: its replicas stopped {MAX_TAKEOVERS} times while running it");
+                }
+                Claimed::Job(id, taken_from) => {
+                    let job = self.get(&id)?.ok_or(StoreError::NotFound(id))?;
+                    return Ok(Some(Claim { job, taken_from }));
+                }
+            }
+        }
+    }
+
+    fn claim_once(&self) -> Result<Claimed, StoreError> {
         let (me, lease) = (self.replica.clone(), self.lease_ms());
-        let claimed = self.call(move |c| {
+        self.call(move |c| {
             Box::pin(async move {
                 let tx = c.transaction().await.map_err(db)?;
                 let Some(row) = tx
                     .query_opt(
-                        "SELECT id, state, phase, lease_owner FROM jobs
+                        "SELECT id, state, phase, lease_owner, takeovers FROM jobs
                          WHERE state = 'queued' OR (state = 'running' AND lease_until < now())
                          ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED",
                         &[],
@@ -257,7 +285,7 @@ impl PgStore {
                     .await
                     .map_err(db)?
                 else {
-                    return Ok(None);
+                    return Ok(Claimed::Nothing);
                 };
                 let id: String = row.get(0);
                 let state: String = row.get(1);
@@ -272,12 +300,41 @@ impl PgStore {
                     }
                 };
                 let now = now_ms();
+                let takeovers: i32 = row.get(4);
+                if taken_from.is_some() && takeovers >= MAX_TAKEOVERS {
+                    let error = JobError::new(
+                        ErrorCode::InternalError,
+                        &format!(
+                            "the replicas running this job stopped {} times without finishing it (the last one: `{}`); it is not tried again",
+                            takeovers + 1,
+                            taken_from.as_deref().unwrap_or("")
+                        ),
+                    );
+                    JobState::Running.transition(JobState::Failed)?;
+                    tx.execute(
+                        "UPDATE jobs SET state = 'failed', updated_ms = $2, finished_ms = $2,
+                             eta_secs = NULL, error_code = $3, error_message = $4,
+                             lease_owner = NULL, lease_until = NULL
+                         WHERE id = $1",
+                        &[&id, &now, &error.code, &error.message],
+                    )
+                    .await
+                    .map_err(db)?;
+                    let phase = Phase::parse(&phase).unwrap_or(Phase::Queued);
+                    let data = state_event(JobState::Failed, phase, Some(&error.message));
+                    append(&tx, &id, EventKind::State, data, now).await?;
+                    let end = end_event(JobState::Failed, Some(&error));
+                    append(&tx, &id, EventKind::End, end, now).await?;
+                    tx.commit().await.map_err(db)?;
+                    return Ok(Claimed::GaveUp(id));
+                }
                 tx.execute(
                     "UPDATE jobs SET state = 'running', updated_ms = $2, started_ms = $2,
                          attempts = attempts + 1, replica = $3, lease_owner = $3,
-                         lease_until = now() + $4::float8 * interval '1 millisecond'
+                         lease_until = now() + $4::float8 * interval '1 millisecond',
+                         takeovers = takeovers + CASE WHEN $5 THEN 1 ELSE 0 END
                      WHERE id = $1",
-                    &[&id, &now, &me, &lease],
+                    &[&id, &now, &me, &lease, &taken_from.is_some()],
                 )
                 .await
                 .map_err(db)?;
@@ -290,14 +347,9 @@ impl PgStore {
                 let data = state_event(JobState::Running, phase, reason.as_deref());
                 append(&tx, &id, EventKind::State, data, now).await?;
                 tx.commit().await.map_err(db)?;
-                Ok(Some((id, taken_from)))
+                Ok(Claimed::Job(id, taken_from))
             })
-        })?;
-        let Some((id, taken_from)) = claimed else {
-            return Ok(None);
-        };
-        let job = self.get(&id)?.ok_or(StoreError::NotFound(id))?;
-        Ok(Some(Claim { job, taken_from }))
+        })
     }
 
     /// Extend this replica's leases on `ids`; returns those it no longer holds (canceled, or
@@ -364,7 +416,8 @@ impl Drop for PgStore {
 }
 
 fn parse_state(s: &str) -> Result<JobState, StoreError> {
-    JobState::parse(s).ok_or_else(|| StoreError::Db(anyhow::anyhow!("unknown state `{s}` in the database")))
+    JobState::parse(s)
+        .ok_or_else(|| StoreError::Db(anyhow::anyhow!("unknown state `{s}` in the database")))
 }
 
 /// The URL without its password, for messages.
@@ -640,12 +693,7 @@ impl JobStore for PgStore {
         })
     }
 
-    fn event_if_running(
-        &self,
-        id: &str,
-        kind: EventKind,
-        data: Value,
-    ) -> Result<bool, StoreError> {
+    fn event_if_running(&self, id: &str, kind: EventKind, data: Value) -> Result<bool, StoreError> {
         let (id, me) = (id.to_string(), self.replica.clone());
         self.call(move |c| {
             Box::pin(async move {
@@ -713,7 +761,10 @@ impl JobStore for PgStore {
             })
         })?;
         if n > 0 {
-            tracing::info!(jobs = n, "jobs this replica ran before it stopped are claimable again");
+            tracing::info!(
+                jobs = n,
+                "jobs this replica ran before it stopped are claimable again"
+            );
         }
         Ok(Vec::new())
     }

@@ -149,7 +149,7 @@ pub(crate) enum Next {
     /// A queued job's id (the worker starts it).
     Queued(String),
     /// A job already claimed for this replica and running under its lease.
-    Claimed(Claim),
+    Claimed(Box<Claim>),
 }
 
 /// A place held for a new submission.
@@ -255,7 +255,7 @@ impl Queue {
             match q.store.claim() {
                 Ok(Some(claim)) => {
                     storage.write_worked();
-                    return Some(Next::Claimed(claim));
+                    return Some(Next::Claimed(Box::new(claim)));
                 }
                 Ok(None) => storage.write_worked(),
                 Err(e) => storage.write_failed(format!("jobs cannot be claimed: {e:#}")),

@@ -170,46 +170,46 @@ impl JobService {
     pub fn start(cfg: ServiceConfig, factory: RunnerFactory) -> anyhow::Result<Arc<JobService>> {
         let workers = cfg.workers.max(1);
         let capacity = cfg.queue_capacity.max(1);
-        let (store, queue, files, storage, replica): (Arc<dyn JobStore>, _, _, _, _) =
-            match &cfg.cluster {
-                None => {
-                    let layout = DataLayout::create(&cfg.data_dir).with_context(|| {
-                        format!("creating the data directory {}", cfg.data_dir.display())
-                    })?;
-                    let store = Store::open(&layout.database())?;
-                    let storage =
-                        StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
-                            .context("reading the identity of the data directory")?;
-                    (
-                        Arc::new(store),
-                        Queue::Local(JobQueue::new(capacity)),
-                        JobFiles::Folder(layout),
-                        storage,
-                        None,
-                    )
-                }
-                Some(c) => {
-                    // The data folder holds only this replica's cache of staged jobs.
-                    let cache_dir = cfg.data_dir.join("cache").join(&c.replica);
-                    let cache = DataLayout::create(&cache_dir).with_context(|| {
-                        format!("creating the cache directory {}", cache_dir.display())
-                    })?;
-                    let _ = std::fs::remove_dir_all(cache.jobs_dir());
-                    let cache = DataLayout::create(&cache_dir)?;
-                    let bridge = Arc::new(Bridge::new("mt-store")?);
-                    let pg = PgStore::open(&c.database_url, &c.replica, c.lease, bridge.clone())?;
-                    let objects = super::files::open_object_store(&c.files)?;
-                    let storage = StorageHealth::new(&[cache.root().to_path_buf()])
-                        .context("reading the identity of the cache directory")?;
-                    (
-                        pg.clone(),
-                        Queue::Shared(SharedQueue::new(pg, capacity)),
-                        JobFiles::objects(objects, cache, bridge),
-                        storage,
-                        Some(c.replica.clone()),
-                    )
-                }
-            };
+        let (store, queue, files, storage, replica): (Arc<dyn JobStore>, _, _, _, _) = match &cfg
+            .cluster
+        {
+            None => {
+                let layout = DataLayout::create(&cfg.data_dir).with_context(|| {
+                    format!("creating the data directory {}", cfg.data_dir.display())
+                })?;
+                let store = Store::open(&layout.database())?;
+                let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
+                    .context("reading the identity of the data directory")?;
+                (
+                    Arc::new(store),
+                    Queue::Local(JobQueue::new(capacity)),
+                    JobFiles::Folder(layout),
+                    storage,
+                    None,
+                )
+            }
+            Some(c) => {
+                // The data folder holds only this replica's cache of staged jobs.
+                let cache_dir = cfg.data_dir.join("cache").join(&c.replica);
+                let cache = DataLayout::create(&cache_dir).with_context(|| {
+                    format!("creating the cache directory {}", cache_dir.display())
+                })?;
+                let _ = std::fs::remove_dir_all(cache.jobs_dir());
+                let cache = DataLayout::create(&cache_dir)?;
+                let bridge = Arc::new(Bridge::new("mt-store")?);
+                let pg = PgStore::open(&c.database_url, &c.replica, c.lease, bridge.clone())?;
+                let objects = super::files::open_object_store(&c.files)?;
+                let storage = StorageHealth::new(&[cache.root().to_path_buf()])
+                    .context("reading the identity of the cache directory")?;
+                (
+                    pg.clone(),
+                    Queue::Shared(SharedQueue::new(pg, capacity)),
+                    JobFiles::objects(objects, cache, bridge),
+                    storage,
+                    Some(c.replica.clone()),
+                )
+            }
+        };
         let shared = Arc::new(Shared {
             store,
             queue,

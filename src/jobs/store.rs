@@ -252,8 +252,7 @@ pub trait JobStore: Send + Sync {
         event: bool,
     ) -> Result<bool, StoreError>;
     /// Append an event with no state change (previews), only while the job runs here.
-    fn event_if_running(&self, id: &str, kind: EventKind, data: Value)
-        -> Result<bool, StoreError>;
+    fn event_if_running(&self, id: &str, kind: EventKind, data: Value) -> Result<bool, StoreError>;
     /// Events of a job with id greater than `after`, oldest first.
     fn events_after(
         &self,
@@ -313,12 +312,7 @@ impl JobStore for Store {
     ) -> Result<bool, StoreError> {
         Store::progress(self, id, p, eta_secs, event)
     }
-    fn event_if_running(
-        &self,
-        id: &str,
-        kind: EventKind,
-        data: Value,
-    ) -> Result<bool, StoreError> {
+    fn event_if_running(&self, id: &str, kind: EventKind, data: Value) -> Result<bool, StoreError> {
         Store::event_if_running(self, id, kind, data)
     }
     fn events_after(
@@ -839,8 +833,7 @@ impl RawJob {
                 code,
                 message: self.error_message.unwrap_or_default(),
             }),
-            files: serde_json::from_str(&self.files)
-                .with_context(|| format!("job {id}: files"))?,
+            files: serde_json::from_str(&self.files).with_context(|| format!("job {id}: files"))?,
             summary: self.summary.and_then(|s| serde_json::from_str(&s).ok()),
             attempts: self.attempts,
             created_ms: self.created_ms,
