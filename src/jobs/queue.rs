@@ -224,6 +224,14 @@ impl Queue {
         }
     }
 
+    /// Jobs waiting (with the shared store: for any replica; 0 when the database cannot say).
+    pub fn len(&self) -> usize {
+        match self {
+            Queue::Local(q) => q.len(),
+            Queue::Shared(q) => q.store.queued().unwrap_or(0),
+        }
+    }
+
     pub fn position(&self, id: &str) -> Option<usize> {
         match self {
             Queue::Local(q) => q.position(id),
