@@ -1,7 +1,7 @@
 //! The job service: submit, cancel, delete, recovery at startup, retention sweeps and shutdown, over the store, queue and workers.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -164,52 +164,71 @@ pub struct JobService {
     workers: Mutex<Vec<JoinHandle<()>>>,
 }
 
+/// What differs between the embedded store and the shared one.
+struct Parts {
+    store: Arc<dyn JobStore>,
+    queue: Queue,
+    files: JobFiles,
+    storage: StorageHealth,
+    replica: Option<String>,
+}
+
+impl Parts {
+    /// SQLite and the files in the data folder, the queue in the process.
+    fn embedded(data_dir: &Path, capacity: usize) -> anyhow::Result<Parts> {
+        let layout = DataLayout::create(data_dir)
+            .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
+        let store = Store::open(&layout.database())?;
+        let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
+            .context("reading the identity of the data directory")?;
+        Ok(Parts {
+            store: Arc::new(store),
+            queue: Queue::Local(JobQueue::new(capacity)),
+            files: JobFiles::Folder(layout),
+            storage,
+            replica: None,
+        })
+    }
+
+    /// PostgreSQL and an object store; the data folder holds only this replica's cache.
+    fn shared(data_dir: &Path, c: &ClusterConfig, capacity: usize) -> anyhow::Result<Parts> {
+        let cache_dir = data_dir.join("cache").join(&c.replica);
+        // What an earlier life of this replica staged is stale: jobs are staged afresh.
+        let _ = std::fs::remove_dir_all(cache_dir.join("jobs"));
+        let cache = DataLayout::create(&cache_dir)
+            .with_context(|| format!("creating the cache directory {}", cache_dir.display()))?;
+        let bridge = Arc::new(Bridge::new("mt-store")?);
+        let pg = PgStore::open(&c.database_url, &c.replica, c.lease, bridge.clone())?;
+        let objects = super::files::open_object_store(&c.files)?;
+        let storage = StorageHealth::new(&[cache.root().to_path_buf()])
+            .context("reading the identity of the cache directory")?;
+        Ok(Parts {
+            store: pg.clone(),
+            queue: Queue::Shared(SharedQueue::new(pg, capacity)),
+            files: JobFiles::objects(objects, cache, bridge),
+            storage,
+            replica: Some(c.replica.clone()),
+        })
+    }
+}
+
 impl JobService {
-    /// Open the data directory, re-queue what was queued or running at the last stop, and start
-    /// the workers (each builds its runner with `factory`).
+    /// Open the store (the data directory's, or the shared one), re-queue what was queued or
+    /// running at the last stop, and start the workers (each builds its runner with `factory`).
     pub fn start(cfg: ServiceConfig, factory: RunnerFactory) -> anyhow::Result<Arc<JobService>> {
         let workers = cfg.workers.max(1);
         let capacity = cfg.queue_capacity.max(1);
-        let (store, queue, files, storage, replica): (Arc<dyn JobStore>, _, _, _, _) = match &cfg
-            .cluster
-        {
-            None => {
-                let layout = DataLayout::create(&cfg.data_dir).with_context(|| {
-                    format!("creating the data directory {}", cfg.data_dir.display())
-                })?;
-                let store = Store::open(&layout.database())?;
-                let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
-                    .context("reading the identity of the data directory")?;
-                (
-                    Arc::new(store),
-                    Queue::Local(JobQueue::new(capacity)),
-                    JobFiles::Folder(layout),
-                    storage,
-                    None,
-                )
-            }
-            Some(c) => {
-                // The data folder holds only this replica's cache of staged jobs.
-                let cache_dir = cfg.data_dir.join("cache").join(&c.replica);
-                let cache = DataLayout::create(&cache_dir).with_context(|| {
-                    format!("creating the cache directory {}", cache_dir.display())
-                })?;
-                let _ = std::fs::remove_dir_all(cache.jobs_dir());
-                let cache = DataLayout::create(&cache_dir)?;
-                let bridge = Arc::new(Bridge::new("mt-store")?);
-                let pg = PgStore::open(&c.database_url, &c.replica, c.lease, bridge.clone())?;
-                let objects = super::files::open_object_store(&c.files)?;
-                let storage = StorageHealth::new(&[cache.root().to_path_buf()])
-                    .context("reading the identity of the cache directory")?;
-                (
-                    pg.clone(),
-                    Queue::Shared(SharedQueue::new(pg, capacity)),
-                    JobFiles::objects(objects, cache, bridge),
-                    storage,
-                    Some(c.replica.clone()),
-                )
-            }
+        let parts = match &cfg.cluster {
+            None => Parts::embedded(&cfg.data_dir, capacity)?,
+            Some(c) => Parts::shared(&cfg.data_dir, c, capacity)?,
         };
+        let Parts {
+            store,
+            queue,
+            files,
+            storage,
+            replica,
+        } = parts;
         let shared = Arc::new(Shared {
             store,
             queue,
