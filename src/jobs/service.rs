@@ -296,6 +296,11 @@ impl JobService {
         self.shared.health.subscribe()
     }
 
+    /// Jobs waiting for a worker (with the shared store: for any replica).
+    pub fn queue_depth(&self) -> usize {
+        self.shared.queue.len()
+    }
+
     /// Place (0 = next) of a queued job.
     pub fn queue_position(&self, id: &str) -> Option<usize> {
         self.shared.queue.position(id)
