@@ -529,13 +529,16 @@ impl Drop for JobService {
 
 /// With the shared store: renew the leases of the jobs this replica runs, a third of a lease
 /// apart, and stop the work on a job whose lease was lost (canceled elsewhere, or taken over
-/// after this replica failed to renew in time). Runs until shutdown, and then until the
-/// workers have let go of their jobs (they checkpoint and re-queue them under the lease).
+/// after this replica failed to renew in time). A replica that cannot renew for a whole lease
+/// stops its jobs too: another replica has taken them over by then, and the outcome here could
+/// not be recorded anyway. Runs until shutdown, and then until the workers have let go of their
+/// jobs (they checkpoint and re-queue them under the lease).
 fn spawn_heartbeat(shared: Arc<Shared>, store: Arc<PgStore>) -> anyhow::Result<JoinHandle<()>> {
     let every = store.lease() / 3;
     let handle = std::thread::Builder::new()
         .name("lease-heartbeat".into())
         .spawn(move || {
+            let mut renewed = Instant::now();
             let mut failing = false;
             loop {
                 let deadline = Instant::now() + every;
@@ -545,24 +548,30 @@ fn spawn_heartbeat(shared: Arc<Shared>, store: Arc<PgStore>) -> anyhow::Result<J
                     }
                     std::thread::sleep(every.min(Duration::from_millis(50)));
                 }
-                match store.renew(shared.active()) {
+                let lost = match store.renew(shared.active()) {
                     Ok(lost) => {
                         if failing {
                             tracing::info!("leases renewed again");
                             failing = false;
                         }
-                        for id in lost {
-                            if shared.is_active(&id) {
-                                tracing::warn!(job = %id, "lease lost (canceled, or taken over by another replica); stopping the work here");
-                                shared.cancel_token(&id);
-                            }
-                        }
+                        renewed = Instant::now();
+                        lost
                     }
                     Err(e) => {
                         if !failing {
-                            tracing::error!("cannot renew leases: {e:#}; the jobs are taken over by another replica if this lasts past the lease");
+                            tracing::error!("cannot renew leases: {e:#}; another replica takes the jobs over if this lasts a lease");
                             failing = true;
                         }
+                        if renewed.elapsed() < store.lease() {
+                            continue;
+                        }
+                        shared.active()
+                    }
+                };
+                for id in lost {
+                    if shared.is_active(&id) {
+                        tracing::warn!(job = %id, "lease lost (canceled, taken over by another replica, or not renewed in time); stopping the work here");
+                        shared.cancel_token(&id);
                     }
                 }
             }

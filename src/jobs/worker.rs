@@ -461,12 +461,13 @@ impl JobControl for Control<'_> {
         drop(c);
         // A failing disk is reported once (and in /ready), not at every progress report.
         match self.shared.store.progress(self.id, p, eta, true) {
-            Ok(running) => {
+            Ok(true) => self.shared.storage.write_worked(),
+            Ok(false) => {
+                // Canceled, or (shared store) taken over by another replica: stop here, and
+                // leave the job's files to whoever holds it now.
                 self.shared.storage.write_worked();
-                if !running {
-                    // Canceled, or (shared store) taken over by another replica: stop here.
-                    self.token.cancel();
-                }
+                self.token.cancel();
+                return;
             }
             Err(e) => self
                 .shared
