@@ -6,7 +6,7 @@ PIP := $(VENV)/bin/pip
 CARGO ?= cargo
 BUNDLE ?= models/bundles/default
 
-.PHONY: venv build demo test test-python test-rust test-api lint bundles bench fuzz clean
+.PHONY: venv build demo test test-python test-rust test-api test-browser lint bundles bench fuzz clean
 
 $(PY):
 	python3 -m venv $(VENV)
@@ -28,6 +28,7 @@ demo: build
 test: $(PY)
 	$(MAKE) lint
 	$(MAKE) test-rust
+	$(MAKE) test-browser
 	$(MAKE) test-api
 	$(MAKE) test-python
 
@@ -46,6 +47,11 @@ fuzz:
 		mkdir -p fuzz/corpus/$$t && \
 		$(CARGO) +nightly fuzz run $$t fuzz/corpus/$$t fuzz/seeds/$$t -- -max_total_time=$(FUZZ_SECONDS) || exit 1; \
 	done
+
+# The web page in headless Chromium (Debian's `chromium`) against the real server on the tiny
+# bundle; skipped without chromium, failing under CI=true. Screenshot and ZIP: target/browser-test.
+test-browser:
+	cd tests/browser && npm ci --no-audit --no-fund --silent && node --test page.test.mjs
 
 test-python: $(PY)
 	cd models && ../$(PY) -m pytest

@@ -29,6 +29,7 @@ tags:
   - name: jobs
   - name: results
   - name: service
+  - name: page
 
 paths:
   /jobs:
@@ -240,13 +241,15 @@ paths:
     get:
       tags: [results]
       operationId: jobFile
-      summary: One output file (maps, renderings, previews, report), with its content type
+      summary: One output file (maps, renderings, animation, previews, report), with its content type
       description: Previews can be fetched while the job runs.
       responses:
         "200":
           description: The file.
           content:
             image/png:
+              schema: {type: string, format: binary}
+            image/webp:
               schema: {type: string, format: binary}
             image/x-exr:
               schema: {type: string, format: binary}
@@ -305,6 +308,65 @@ paths:
                   models:
                     type: array
                     items: {$ref: "#/components/schemas/Model"}
+
+  # The web page (src/api/page.rs): public files, no API key; the page sends the typed key.
+  /:
+    get:
+      tags: [page]
+      operationId: page
+      summary: The web page
+      description: |
+        Drop maps and photos, pick the settings, follow the job's progress and previews, compare
+        input and output renderings and the 2x2 tiling, relight the output in the page, download
+        the ZIP. Plain HTML, CSS and JavaScript from the binary; its Content-Security-Policy
+        allows this server only.
+      security: []
+      responses:
+        "200":
+          description: The page.
+          headers:
+            Content-Security-Policy:
+              description: "`default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; connect-src 'self'; ...`"
+              schema: {type: string}
+          content:
+            text/html:
+              schema: {type: string}
+  /ui/app.js:
+    get:
+      tags: [page]
+      operationId: pageScript
+      summary: The page's script
+      security: []
+      responses:
+        "200":
+          description: JavaScript.
+          content:
+            text/javascript:
+              schema: {type: string}
+  /ui/render.js:
+    get:
+      tags: [page]
+      operationId: pageRenderer
+      summary: The page's renderer (the service's GGX model, on a 2D canvas)
+      security: []
+      responses:
+        "200":
+          description: JavaScript.
+          content:
+            text/javascript:
+              schema: {type: string}
+  /ui/app.css:
+    get:
+      tags: [page]
+      operationId: pageStyle
+      summary: The page's style sheet
+      security: []
+      responses:
+        "200":
+          description: CSS.
+          content:
+            text/css:
+              schema: {type: string}
 
 components:
   securitySchemes:
@@ -524,7 +586,10 @@ components:
             properties:
               name: {type: string}
               media_type: {type: string}
-              kind: {type: string, enum: [map, render, preview, report]}
+              kind:
+                type: string
+                description: "`animation`: the relit animation (`render_orbit.png`, an APNG, or `render_orbit.webp`); `frame`: its frames (`orbit/frame_000.png`, ...)."
+                enum: [map, render, animation, frame, preview, report]
               url: {type: string}
               bytes: {type: [integer, "null"]}
         zip: {type: string}
@@ -673,12 +738,29 @@ components:
             tileable: {type: boolean, description: "Input maps replaced by their periodic component (Moisan's periodic plus smooth decomposition), so the result tiles even when the input does not."}
             even_lighting: {type: boolean, description: "Each photo's own large-scale lighting (a quadratic fitted to its log luminance, e.g. a flash's bright centre) replaced by the falloff the renderer gives a uniform material, so it is not painted into the maps."}
             match_colour: {type: boolean, description: "Per-pixel stages start from, and are held to, the input with its albedo moved to the photo's CIELab mean and spread (per rule region)."}
+        animation:
+          description: >-
+            A relit animation of the result: `frames` renderings of the output maps (same renderer as
+            `render_output.png`) under the job's light orbiting the material's centre at the light's
+            height, one orbit in 4 s, as `render_orbit.png` (APNG) or `render_orbit.webp` plus
+            `orbit/frame_NNN.png`. Present (even `{}`) asks for it; absent or null: none.
+          oneOf:
+            - type: "null"
+            - type: object
+              additionalProperties: false
+              properties:
+                frames: {type: integer, minimum: 2, maximum: 360, default: 24}
+                format: {type: string, enum: [apng, webp], default: apng}
+                radius:
+                  type: number
+                  exclusiveMinimum: 0
+                  description: Distance of the orbit from the vertical axis through the material's centre (world units; a direction's horizontal part for a directional light). Default the light's own, at least half its height.
 
     ResolvedSpec:
       type: object
       additionalProperties: false
       description: The complete spec the job runs with (every default filled in), stored with the job.
-      required: [projection, transfer, refine, loss, prior, light, weights, rules, num_targets, seed, normals, formats, preview_every, prepare]
+      required: [projection, transfer, refine, loss, prior, light, weights, rules, num_targets, seed, normals, formats, preview_every, prepare, animation]
       properties:
         projection:
           type: object
@@ -763,3 +845,13 @@ components:
             tileable: {type: boolean}
             even_lighting: {type: boolean}
             match_colour: {type: boolean}
+        animation:
+          oneOf:
+            - type: "null"
+            - type: object
+              additionalProperties: false
+              required: [frames, format, radius]
+              properties:
+                frames: {type: integer}
+                format: {type: string, enum: [apng, webp]}
+                radius: {type: number}

@@ -999,3 +999,50 @@ async fn echoed_names_are_cut_short() {
     assert!(v["field"].as_str().unwrap().len() <= 70, "{v}");
     assert!(v["message"].as_str().unwrap().len() < 400, "{v}");
 }
+
+#[tokio::test]
+async fn the_page_is_served_without_a_key_with_its_types_and_csp() {
+    let app = TestApp::new(keyed(&format!("alice {}\n", sha256_hex("alice-key"))));
+    for (path, media_type, needle) in [
+        ("/", "text/html; charset=utf-8", "<title>material-transfer</title>"),
+        ("/ui/app.js", "text/javascript; charset=utf-8", "function submit()"),
+        ("/ui/render.js", "text/javascript; charset=utf-8", "MTRender"),
+        ("/ui/app.css", "text/css; charset=utf-8", ".panel"),
+    ] {
+        let r = app.get(path).await;
+        assert_eq!(r.status, StatusCode::OK, "{path}");
+        assert_eq!(r.headers["content-type"], media_type, "{path}");
+        assert!(r.text().contains(needle), "{path}");
+        let csp = r.headers["content-security-policy"].to_str().unwrap();
+        assert!(
+            csp.starts_with("default-src 'none'; script-src 'self';"),
+            "{csp}"
+        );
+        assert_eq!(r.headers["x-content-type-options"], "nosniff");
+    }
+    // Only the page is public; the API behind it still needs the key, and so do other paths
+    // under /ui/.
+    app.get("/models")
+        .await
+        .expect_error(401, "unauthorized", None);
+    app.get("/ui/other.js")
+        .await
+        .expect_error(401, "unauthorized", None);
+    assert_eq!(
+        as_key(&app, "alice-key", Method::GET, "/ui/other.js")
+            .await
+            .status,
+        StatusCode::NOT_FOUND
+    );
+    // The page loads nothing from elsewhere: every src and href is this server's.
+    let html = app.get("/").await.text();
+    for attr in ["src=\"", "href=\""] {
+        for part in html.split(attr).skip(1) {
+            let url = part.split('"').next().unwrap();
+            assert!(
+                url.starts_with('/') || url.starts_with('#'),
+                "{attr}{url}"
+            );
+        }
+    }
+}

@@ -75,6 +75,7 @@ pub fn media_type_for(name: &str) -> &'static str {
         "png" => "image/png",
         "jpg" | "jpeg" => "image/jpeg",
         "exr" => "image/x-exr",
+        "webp" => "image/webp",
         "json" => "application/json",
         "txt" | "log" => "text/plain; charset=utf-8",
         "zip" => "application/zip",
@@ -169,7 +170,7 @@ fn write_zip(dir: &FsPath, target: &FsPath) -> anyhow::Result<()> {
         // PNG and EXR are compressed already; deflating them again only costs time.
         let stored = matches!(
             media_type_for(rel),
-            "image/png" | "image/jpeg" | "image/x-exr"
+            "image/png" | "image/jpeg" | "image/x-exr" | "image/webp"
         );
         let method = if stored {
             zip::CompressionMethod::Stored

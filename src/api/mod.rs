@@ -6,6 +6,7 @@ pub mod error;
 mod events;
 mod files;
 mod jobs;
+pub mod page;
 pub mod resource;
 mod system;
 
@@ -121,6 +122,11 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("GET", "/health"),
     ("GET", "/ready"),
     ("GET", "/models"),
+    // The web page (`page.rs`).
+    ("GET", "/"),
+    ("GET", "/ui/app.js"),
+    ("GET", "/ui/render.js"),
+    ("GET", "/ui/app.css"),
 ];
 
 pub fn router(state: AppState) -> Router {
@@ -142,6 +148,7 @@ pub fn router(state: AppState) -> Router {
         .route("/health", get(system::health))
         .route("/ready", get(system::ready))
         .route("/models", get(system::models))
+        .merge(page_routes())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(
@@ -151,6 +158,14 @@ pub fn router(state: AppState) -> Router {
         .layer(axum::middleware::map_response(json_errors))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
+}
+
+fn page_routes() -> Router<AppState> {
+    Router::new()
+        .route("/", get(page::index))
+        .route("/ui/app.js", get(page::app_js))
+        .route("/ui/render.js", get(page::render_js))
+        .route("/ui/app.css", get(page::app_css))
 }
 
 /// Errors made below the handlers (extractor rejections, body limits) come as plain text or

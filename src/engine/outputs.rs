@@ -7,6 +7,7 @@ use ndarray::Array4;
 
 use super::graphs::Graphs;
 use super::light::LightInputs;
+use crate::job::spec::{Animation, AnimationFormat};
 use crate::job::{ResolvedSpec, ResultFile, RunError};
 use crate::material::{self, MapFormat};
 
@@ -72,6 +73,9 @@ pub fn write_all(
             kind: "render".into(),
         });
     }
+    if let Some(anim) = &o.spec.animation {
+        files.extend(write_animation(eng, o, anim)?);
+    }
     let mut previews: Vec<String> = std::fs::read_dir(o.dir.join("previews"))?
         .filter_map(|e| e.ok())
         .filter_map(|e| e.file_name().to_str().map(|s| s.to_string()))
@@ -106,6 +110,70 @@ pub fn write_all(
         "render_l1_input_vs_output": mean_abs_diff(&render_in, &render_out),
     });
     Ok((files, report))
+}
+
+/// One orbit of the light takes this long, whatever the number of frames.
+const ORBIT_MS: u32 = 4000;
+
+/// The job's light at frame `i` of `n`: the same height (z), `radius` from the vertical axis
+/// through the material's centre, starting at the light's own azimuth and turning
+/// counter-clockwise seen from the camera. A directional light's direction turns the same way.
+pub fn orbit_light(base: &LightInputs, radius: f32, i: u32, n: u32) -> LightInputs {
+    let [x, y, z] = base.pos;
+    let start = if x == 0.0 && y == 0.0 {
+        0.0
+    } else {
+        y.atan2(x)
+    };
+    let a = start + std::f32::consts::TAU * i as f32 / n.max(1) as f32;
+    LightInputs {
+        pos: [radius * a.cos(), radius * a.sin(), z],
+        ..base.clone()
+    }
+}
+
+/// The relit animation: every frame rendered with the same graph as `render_output.png`, written
+/// as `orbit/frame_NNN.png` and as one animated file.
+fn write_animation(
+    eng: &mut Graphs,
+    o: &Outputs,
+    anim: &Animation,
+) -> Result<Vec<ResultFile>, RunError> {
+    std::fs::create_dir_all(o.dir.join("orbit"))?;
+    let mut files = Vec::new();
+    let mut frames = Vec::with_capacity(anim.frames as usize);
+    for i in 0..anim.frames {
+        let frame = eng.render(o.maps, &orbit_light(o.light, anim.radius, i, anim.frames))?;
+        let name = format!("orbit/frame_{i:03}.png");
+        let png = material::try_encode_rgb_png8(&frame).map_err(anyhow::Error::from)?;
+        write(o.dir, &name, &png)?;
+        files.push(ResultFile {
+            name,
+            media_type: "image/png".into(),
+            kind: "frame".into(),
+        });
+        frames.push(frame);
+    }
+    let delay = u16::try_from(ORBIT_MS / anim.frames).unwrap_or(u16::MAX);
+    let (name, media_type, bytes) = match anim.format {
+        AnimationFormat::Apng => (
+            "render_orbit.png",
+            "image/png",
+            material::encode_apng(&frames, delay),
+        ),
+        AnimationFormat::Webp => (
+            "render_orbit.webp",
+            "image/webp",
+            material::encode_webp_animation(&frames, delay),
+        ),
+    };
+    write(o.dir, name, &bytes.map_err(anyhow::Error::from)?)?;
+    files.push(ResultFile {
+        name: name.into(),
+        media_type: media_type.into(),
+        kind: "animation".into(),
+    });
+    Ok(files)
 }
 
 fn mean_abs_diff(a: &Array4<f32>, b: &Array4<f32>) -> f32 {

@@ -39,7 +39,7 @@ pub struct ResultFile {
     /// Relative to `output_dir`, e.g. `albedo.png`, `previews/transfer_0050.png`.
     pub name: String,
     pub media_type: String,
-    /// `map`, `render`, `preview` or `report`.
+    /// `map`, `render`, `animation`, `frame`, `preview` or `report`.
     pub kind: String,
 }
 

@@ -37,6 +37,17 @@ pub struct JobSpec {
     pub outputs: Option<OutputsSpec>,
     pub preview_every: Option<u32>,
     pub prepare: Option<PrepareSpec>,
+    /// A relit animation of the result (the light orbiting the material); absent or null = none.
+    pub animation: Option<AnimationSpec>,
+}
+
+/// The user's `animation` object; present (even `{}`) asks for the animation.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnimationSpec {
+    pub frames: Option<u32>,
+    pub format: Option<AnimationFormat>,
+    pub radius: Option<f32>,
 }
 
 /// How the inputs are prepared before optimising (each defaults to the bundle's choice).
@@ -106,6 +117,40 @@ enum Power {
 
 // ---------------------------------------------------------------------------------------------
 // Shared value types (user spec, defaults and resolved spec).
+
+/// Container of the relit animation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AnimationFormat {
+    /// Animated PNG: lossless, shown by every browser, read by the `png` crate.
+    Apng,
+    /// Animated WebP (lossless frames).
+    Webp,
+}
+
+impl AnimationFormat {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AnimationFormat::Apng => "apng",
+            AnimationFormat::Webp => "webp",
+        }
+    }
+}
+
+/// The relit animation a job writes: `frames` renderings of the output under a light orbiting
+/// the material's centre at the job light's height, `radius` from the centre's vertical axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Animation {
+    pub frames: u32,
+    pub format: AnimationFormat,
+    pub radius: f32,
+}
+
+/// Frames of an animation when the spec does not say.
+pub const DEFAULT_ANIMATION_FRAMES: u32 = 24;
+/// Most frames: enough for a smooth orbit, few enough that the renderings stay a small part of
+/// a job.
+pub const MAX_ANIMATION_FRAMES: u32 = 360;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -297,6 +342,9 @@ pub struct ResolvedSpec {
     pub preview_every: u32,
     #[serde(default)]
     pub prepare: Prepare,
+    /// The relit animation, when asked for (absent in specs stored by older servers: none).
+    #[serde(default)]
+    pub animation: Option<Animation>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -539,6 +587,10 @@ pub fn resolve(
     };
 
     let (rules, num_targets) = resolve_rules(spec, defaults, inputs)?;
+    let animation = match &spec.animation {
+        None => None,
+        Some(a) => Some(resolve_animation(a, &light)?),
+    };
 
     Ok(ResolvedSpec {
         projection,
@@ -555,6 +607,36 @@ pub fn resolve(
         formats,
         preview_every,
         prepare: resolve_prepare(spec.prepare.as_ref(), defaults.prepare),
+        animation,
+    })
+}
+
+/// The orbit's radius defaults to the light's own distance from the vertical axis through the
+/// material's centre, and to at least half its height, so a light straight above still moves
+/// enough for the highlights to travel.
+fn resolve_animation(a: &AnimationSpec, light: &Light) -> Result<Animation, SpecError> {
+    let frames = a.frames.unwrap_or(DEFAULT_ANIMATION_FRAMES);
+    if !(2..=MAX_ANIMATION_FRAMES).contains(&frames) {
+        return Err(SpecError::invalid(
+            "spec.animation.frames",
+            format!("{frames} is out of range; use 2 to {MAX_ANIMATION_FRAMES}"),
+        ));
+    }
+    let [x, y, z] = light.position;
+    let radius = match a.radius {
+        Some(r) if !(r.is_finite() && r > 0.0) => {
+            return Err(SpecError::invalid(
+                "spec.animation.radius",
+                format!("{r} is out of range; the orbit's radius must be > 0"),
+            ))
+        }
+        Some(r) => r,
+        None => x.hypot(y).max(0.5 * z.abs()).max(f32::EPSILON),
+    };
+    Ok(Animation {
+        frames,
+        format: a.format.unwrap_or(AnimationFormat::Apng),
+        radius,
     })
 }
 
@@ -1069,8 +1151,54 @@ mod tests {
     }
 
     #[test]
+    fn animation_is_asked_for_by_presence() {
+        let run = |json: &str| resolve_json(json, &one_target()).map(|r| r.animation);
+        assert_eq!(run("{}").unwrap(), None);
+        assert_eq!(run(r#"{"animation": null}"#).unwrap(), None);
+        assert_eq!(
+            run(r#"{"animation": {}}"#).unwrap(),
+            Some(Animation {
+                frames: DEFAULT_ANIMATION_FRAMES,
+                format: AnimationFormat::Apng,
+                radius: 12.5
+            }),
+            "a point light straight above orbits at half its height"
+        );
+        let a = run(r#"{"light": "dir", "animation": {"frames": 8, "format": "webp"}}"#)
+            .unwrap()
+            .unwrap();
+        assert_eq!((a.frames, a.format, a.radius), (8, AnimationFormat::Webp, 0.5));
+        let a = run(r#"{"light": {"position": [3, 4, 2]}, "animation": {"radius": 7}}"#)
+            .unwrap()
+            .unwrap();
+        assert_eq!(a.radius, 7.0);
+        let a = run(r#"{"light": {"position": [3, 4, 2]}, "animation": {}}"#)
+            .unwrap()
+            .unwrap();
+        assert_eq!(a.radius, 5.0, "the light's own distance from the axis");
+        for (json, field) in [
+            (r#"{"animation": {"frames": 1}}"#, "spec.animation.frames"),
+            (r#"{"animation": {"frames": 361}}"#, "spec.animation.frames"),
+            (r#"{"animation": {"radius": 0}}"#, "spec.animation.radius"),
+            (r#"{"animation": {"format": "gif"}}"#, "spec.animation.format"),
+            (r#"{"animation": 3}"#, "spec.animation"),
+        ] {
+            assert_eq!(run(json).unwrap_err().field, field, "{json}");
+        }
+        let e = run(r#"{"animation": {"fps": 3}}"#).unwrap_err();
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            (SpecErrorKind::UnknownField, "spec.animation.fps")
+        );
+    }
+
+    #[test]
     fn resolved_spec_round_trips() {
-        let r = resolve_json(r#"{"refine": {"iterations": 5}}"#, &one_target()).unwrap();
+        let r = resolve_json(
+            r#"{"refine": {"iterations": 5}, "animation": {"frames": 3}}"#,
+            &one_target(),
+        )
+        .unwrap();
         let back: ResolvedSpec = serde_json::from_value(serde_json::to_value(&r).unwrap()).unwrap();
         assert_eq!(back, r);
     }

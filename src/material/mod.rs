@@ -1,5 +1,6 @@
 //! Material maps and photos: decoding, conversion to and from the model's tensors, encoding, label maps, tiling and seam metrics.
 
+pub mod animation;
 pub mod appearance;
 pub mod convert;
 pub mod decode;
@@ -10,6 +11,7 @@ pub mod labels;
 #[cfg(test)]
 mod tests;
 
+pub use animation::{encode_apng, encode_webp_animation};
 pub use appearance::{
     correct_for_shading, lab_stats, match_albedo, periodic_component, relight_photo,
 };
