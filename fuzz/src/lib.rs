@@ -125,6 +125,10 @@ pub fn check_resolved(r: &ResolvedSpec) {
     assert!(l.power.iter().all(|p| p.is_finite() && *p >= 0.0));
     assert!(l.size.is_finite() && l.size > 0.0);
     assert!(!r.formats.is_empty());
+    if let Some(a) = &r.animation {
+        assert!((2..=spec::MAX_ANIMATION_FRAMES).contains(&a.frames));
+        assert!(a.radius.is_finite() && a.radius > 0.0, "radius {}", a.radius);
+    }
     assert!(r.rules.len() <= defaults().max_rules as usize);
     for rule in &r.rules {
         assert!(rule.target < r.num_targets, "rule names a missing target");

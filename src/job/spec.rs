@@ -633,6 +633,12 @@ fn resolve_animation(a: &AnimationSpec, light: &Light) -> Result<Animation, Spec
         Some(r) => r,
         None => x.hypot(y).max(0.5 * z.abs()).max(f32::EPSILON),
     };
+    if !radius.is_finite() {
+        return Err(SpecError::invalid(
+            "spec.animation.radius",
+            "the light is too far out for a default orbit; give the radius",
+        ));
+    }
     Ok(Animation {
         frames,
         format: a.format.unwrap_or(AnimationFormat::Apng),

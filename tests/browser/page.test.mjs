@@ -119,7 +119,15 @@ test("the page runs a job, shows its progress and results, relights them and dow
     const page = await context.newPage();
     const problems = [];
     page.on("pageerror", (e) => problems.push(`page error: ${e.message}`));
-    page.on("console", (m) => { if (m.type() === "error") problems.push(`console: ${m.text()}`); });
+    // Failed loads are checked by their responses; Chromium also logs each one to the console.
+    page.on("console", (m) => {
+      if (m.type() === "error" && !m.text().startsWith("Failed to load resource")) problems.push(`console: ${m.text()}`);
+    });
+    let keyTyped = false;
+    page.on("response", (r) => {
+      // Before the key is typed the page's calls get 401, which it shows as "needs an API key".
+      if (r.status() >= 400 && (keyTyped || r.status() !== 401)) problems.push(`${r.status()} from ${r.url()}`);
+    });
     page.on("request", (r) => {
       const u = r.url();
       if (!u.startsWith(base) && !u.startsWith("blob:") && !u.startsWith("data:")) problems.push(`request to ${u}`);
@@ -127,6 +135,7 @@ test("the page runs a job, shows its progress and results, relights them and dow
 
     await page.goto(`${base}/`);
     await page.waitForSelector("#server-status.bad");
+    keyTyped = true;
     await page.fill("#api-key", KEY);
     await page.dispatchEvent("#api-key", "change");
     await page.waitForSelector("#server-status.ok");
@@ -222,13 +231,14 @@ test("the page runs a job, shows its progress and results, relights them and dow
     }
 
     // The screenshot: full size, and the comparison and relight regions show images, not blank.
+    await page.evaluate(() => window.scrollTo(0, 0));
     const shotPath = path.join(OUT, "page.png");
     const shot = await page.screenshot({ path: shotPath, fullPage: true });
-    const regions = {};
-    for (const id of ["render-input", "render-output", "render-tiled", "relight", "inputs"]) {
-      const b = await page.locator(`#${id}`).boundingBox();
-      regions[id] = [b.x, b.y, b.width, b.height].map(Math.round);
-    }
+    // Regions in page coordinates (the full-page screenshot's).
+    const regions = await page.evaluate((ids) => Object.fromEntries(ids.map((id) => {
+      const b = document.getElementById(id).getBoundingClientRect();
+      return [id, [b.x + window.scrollX, b.y + window.scrollY, b.width, b.height].map(Math.round)];
+    })), ["render-input", "render-output", "render-tiled", "relight", "inputs", "progress"]);
     const stats = await page.evaluate(async ([b64, regs]) => {
       const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
       const bmp = await createImageBitmap(new Blob([bytes], { type: "image/png" }));
