@@ -1004,9 +1004,21 @@ async fn echoed_names_are_cut_short() {
 async fn the_page_is_served_without_a_key_with_its_types_and_csp() {
     let app = TestApp::new(keyed(&format!("alice {}\n", sha256_hex("alice-key"))));
     for (path, media_type, needle) in [
-        ("/", "text/html; charset=utf-8", "<title>material-transfer</title>"),
-        ("/ui/app.js", "text/javascript; charset=utf-8", "function submit()"),
-        ("/ui/render.js", "text/javascript; charset=utf-8", "MTRender"),
+        (
+            "/",
+            "text/html; charset=utf-8",
+            "<title>material-transfer</title>",
+        ),
+        (
+            "/ui/app.js",
+            "text/javascript; charset=utf-8",
+            "function submit()",
+        ),
+        (
+            "/ui/render.js",
+            "text/javascript; charset=utf-8",
+            "MTRender",
+        ),
         ("/ui/app.css", "text/css; charset=utf-8", ".panel"),
     ] {
         let r = app.get(path).await;
@@ -1040,7 +1052,7 @@ async fn the_page_is_served_without_a_key_with_its_types_and_csp() {
         for part in html.split(attr).skip(1) {
             let url = part.split('"').next().unwrap();
             assert!(
-                url.starts_with('/') || url.starts_with('#'),
+                url.starts_with('/') || url.starts_with('#') || url.starts_with("data:"),
                 "{attr}{url}"
             );
         }

@@ -127,7 +127,11 @@ pub fn check_resolved(r: &ResolvedSpec) {
     assert!(!r.formats.is_empty());
     if let Some(a) = &r.animation {
         assert!((2..=spec::MAX_ANIMATION_FRAMES).contains(&a.frames));
-        assert!(a.radius.is_finite() && a.radius > 0.0, "radius {}", a.radius);
+        assert!(
+            a.radius.is_finite() && a.radius > 0.0,
+            "radius {}",
+            a.radius
+        );
     }
     assert!(r.rules.len() <= defaults().max_rules as usize);
     for rule in &r.rules {

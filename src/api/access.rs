@@ -242,7 +242,9 @@ pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: N
     let caller = match &access.keys {
         None => Caller::open(),
         // The page's files hold no data; the page asks for the key and sends it with its calls.
-        Some(_) if req.uri().path() == "/health" || super::page::PATHS.contains(&req.uri().path()) => {
+        Some(_)
+            if req.uri().path() == "/health" || super::page::PATHS.contains(&req.uri().path()) =>
+        {
             Caller::open()
         }
         Some(keys) => match key_of(req.headers()) {

@@ -1173,7 +1173,10 @@ mod tests {
         let a = run(r#"{"light": "dir", "animation": {"frames": 8, "format": "webp"}}"#)
             .unwrap()
             .unwrap();
-        assert_eq!((a.frames, a.format, a.radius), (8, AnimationFormat::Webp, 0.5));
+        assert_eq!(
+            (a.frames, a.format, a.radius),
+            (8, AnimationFormat::Webp, 0.5)
+        );
         let a = run(r#"{"light": {"position": [3, 4, 2]}, "animation": {"radius": 7}}"#)
             .unwrap()
             .unwrap();
@@ -1186,7 +1189,10 @@ mod tests {
             (r#"{"animation": {"frames": 1}}"#, "spec.animation.frames"),
             (r#"{"animation": {"frames": 361}}"#, "spec.animation.frames"),
             (r#"{"animation": {"radius": 0}}"#, "spec.animation.radius"),
-            (r#"{"animation": {"format": "gif"}}"#, "spec.animation.format"),
+            (
+                r#"{"animation": {"format": "gif"}}"#,
+                "spec.animation.format",
+            ),
             (r#"{"animation": 3}"#, "spec.animation"),
         ] {
             assert_eq!(run(json).unwrap_err().field, field, "{json}");
