@@ -86,9 +86,9 @@ fn bright_sides(w: u32, h: u32, frames: &[Vec<u8>]) -> Vec<f64> {
         .iter()
         .map(|f| {
             let (mut sx, mut sy) = (0.0, 0.0);
-            for p in 0..n {
+            for (p, m) in mean.iter().enumerate() {
                 let (x, y) = ((p % w as usize) as f64, (p / w as usize) as f64);
-                let d = lum(f, p) - mean[p];
+                let d = lum(f, p) - m;
                 sx += d * (x + 0.5 - w as f64 / 2.0);
                 sy += d * (h as f64 / 2.0 - y - 0.5);
             }
