@@ -554,7 +554,11 @@ components:
         description: {type: [string, "null"]}
         format_version: {type: [integer, "null"]}
         resolution: {type: [integer, "null"]}
-        refine_resolution: {type: [integer, "null"]}
+        refine_resolution: {type: [integer, "null"], description: "The default refinement resolution."}
+        refine_resolutions:
+          type: [array, "null"]
+          items: {type: integer}
+          description: Every resolution a spec's `refine.resolution` may name, the default first.
         graphs:
           type: array
           items:
@@ -574,6 +578,19 @@ components:
       properties:
         iterations: {type: integer, minimum: 0, maximum: 100000}
         lr: {type: number, exclusiveMinimum: 0, maximum: 1}
+
+    RefineStage:
+      type: object
+      additionalProperties: false
+      properties:
+        iterations: {type: integer, minimum: 0, maximum: 100000}
+        lr: {type: number, exclusiveMinimum: 0, maximum: 1}
+        resolution:
+          type: integer
+          description: >-
+            Side in pixels of the refined output maps: one of the bundle's `refine_resolutions`
+            (`GET /models`; the default bundle: 256, the default, or 512); another is a 400
+            `invalid_spec`.
 
     Vec3:
       type: array
@@ -600,12 +617,13 @@ components:
         transfer: {$ref: "#/components/schemas/Stage"}
         refine:
           description: >-
-            Present (even `{}`) enables per-pixel refinement at the bundle's refine resolution; null
-            disables it; absent takes the bundle's `defaults.refine_by_default` (true for the default
-            bundle, whose 64 px generator is refined to 256 px).
+            Present (even `{}`) enables per-pixel refinement at `resolution` (the bundle's default
+            refine resolution when absent); null disables it; absent takes the bundle's
+            `defaults.refine_by_default` (true for the default bundle, whose 64 px generator is
+            refined to 256 px).
           oneOf:
             - type: "null"
-            - $ref: "#/components/schemas/Stage"
+            - $ref: "#/components/schemas/RefineStage"
         loss: {type: string, enum: [wasserstein, cramer]}
         prior: {type: string, enum: [gan, pixel]}
         light:
@@ -678,7 +696,7 @@ components:
       type: object
       additionalProperties: false
       description: The complete spec the job runs with (every default filled in), stored with the job.
-      required: [projection, transfer, refine, loss, prior, light, weights, rules, num_targets, seed, normals, formats, preview_every, prepare]
+      required: [projection, transfer, refine, loss, prior, light, weights, rules, num_targets, seed, normals, formats, preview_every, prepare, output_resolution]
       properties:
         projection:
           type: object
@@ -755,6 +773,11 @@ components:
           type: array
           items: {type: string, enum: [png8, png16, exr]}
         preview_every: {type: integer}
+        output_resolution:
+          type: integer
+          description: >-
+            Side in pixels of the output maps and renderings: the refinement's resolution, or the
+            generator's when the job does not refine (0 for jobs stored by older servers).
         prepare:
           type: object
           additionalProperties: false

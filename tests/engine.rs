@@ -237,6 +237,25 @@ fn rules_with_label_maps_and_pixel_prior_with_refinement() {
 }
 
 #[test]
+fn refinement_at_a_second_resolution_writes_maps_of_that_size() {
+    let Some(bundle) = tiny() else { return };
+    assert_eq!(bundle.refine_resolutions(), vec![64, 128]);
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = r#"{"prior": "pixel", "transfer": {"iterations": 3}, "refine": {"iterations": 2, "resolution": 128},
+                   "seed": 4}"#;
+    let ctx = context(&bundle, tmp.path(), spec, false);
+    assert_eq!(ctx.spec.output_resolution, 128);
+    let RunOutcome::Completed { summary, .. } = run(&bundle, &ctx, &Recorder::default()) else {
+        panic!()
+    };
+    assert_eq!(summary["resolution"].as_u64(), Some(128));
+    for name in ["albedo.png", "normal.png", "render_output.png"] {
+        let img = image::open(ctx.output_dir.join(name)).unwrap();
+        assert_eq!((img.width(), img.height()), (128, 128), "{name}");
+    }
+}
+
+#[test]
 fn devices_parse_and_a_cpu_build_refuses_cuda_plainly() {
     use material_transfer::runtime::{Device, GraphSession};
     assert_eq!("cpu".parse::<Device>(), Ok(Device::Cpu));

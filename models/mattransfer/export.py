@@ -364,6 +364,7 @@ def manifest(config: dict, g: Generator, vgg: VGG, builder: GraphBuilder, graphs
     gcfg = g.cfg
     defaults = json.loads(json.dumps(config["defaults"]))
     defaults["refine"]["resolution"] = builder.refine_res
+    defaults["refine"]["resolutions"] = builder.refine_resolutions
     defaults["max_rules"] = max(builder.rule_variants)
     defaults["light_presets"] = {
         k: {"kind": "point" if v["kind"][0] == 0 else "dir", "position": v["position"], "camera": v["camera"],
@@ -374,6 +375,7 @@ def manifest(config: dict, g: Generator, vgg: VGG, builder: GraphBuilder, graphs
         "description": config.get("description", ""),
         "resolution": gcfg.resolution,
         "refine_resolution": builder.refine_res,
+        "refine_resolutions": builder.refine_resolutions,
         "opset": OPSET,
         "maps": {
             "shape": [1, 9, gcfg.resolution, gcfg.resolution], "dtype": "float32", "value_range": [-1.0, 1.0],
@@ -396,6 +398,9 @@ def manifest(config: dict, g: Generator, vgg: VGG, builder: GraphBuilder, graphs
                 "circular (per-pixel graphs and their content targets)"},
         "style_slots": [{**s, "default_weight": STYLE_SLOT_WEIGHTS[s["index"]]} for s in style_slot_shapes(vgg, gcfg.resolution)],
         "refine_style_slots": [{**s, "default_weight": STYLE_SLOT_WEIGHTS[s["index"]]} for s in style_slot_shapes(vgg, builder.refine_res)],
+        "refine_style_slots_by_resolution": {
+            str(r): [{**s, "default_weight": STYLE_SLOT_WEIGHTS[s["index"]]} for s in style_slot_shapes(vgg, r)]
+            for r in builder.refine_resolutions},
         "style_scales": "rendering downsampled by 2x2 average pooling; slot losses weighted and summed per scale, scales averaged",
         "content_layer": CONTENT_LAYER,
         "projection_layers": {"layers": PROJECTION_LAYERS, "scales": list(PROJECTION_SCALES)},
@@ -426,7 +431,8 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
     disjoint `only` lists share the tracing (`trace_only` stops after it, before the bundle is
     written)."""
     g, vgg, provenance = build_modules(config, generator_ckpt, vgg_ckpt)
-    builder = GraphBuilder(g, vgg, int(config["refine_resolution"]), list(config["rule_variants"]))
+    builder = GraphBuilder(g, vgg, int(config["refine_resolution"]), list(config["rule_variants"]),
+                           [int(r) for r in config.get("extra_refine_resolutions", [])])
     graphs = builder.all()
     if only:
         graphs = [s for s in graphs if s.name in only]
@@ -472,7 +478,9 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
         name = max(worst, key=worst.get)
         log(f"verified {len(graphs)} graphs against PyTorch; worst relative error {worst[name]:.2e} ({name})")
     if time_steps:
-        for name in ("transfer_wasserstein_r1", "projection", "refine_wasserstein_r1"):
+        timed = ["transfer_wasserstein_r1", "projection"] + [
+            builder.refine_graph_name("wasserstein", 1, r, builder.refine_res) for r in builder.refine_resolutions]
+        for name in timed:
             spec = next((s for s in graphs if s.name == name), None)
             if spec is not None:
                 notes[f"step_seconds_{name}"] = round(time_step(out_dir, spec, examples[name]), 3)

@@ -94,12 +94,16 @@ def style_slot_shapes(vgg: VGG, res: int) -> list[dict]:
 class GraphBuilder:
     """Builds every graph of a bundle from the generator and the VGG."""
 
-    def __init__(self, generator: Generator, vgg: VGG, refine_resolution: int, rule_variants: list[int]):
+    def __init__(self, generator: Generator, vgg: VGG, refine_resolution: int, rule_variants: list[int],
+                 extra_refine_resolutions: list[int] | None = None):
         self.G = generator
         self.vgg = vgg
         self.method = Method(generator, vgg)
         self.res = generator.cfg.resolution
         self.refine_res = refine_resolution
+        # The default refinement resolution first; a spec may ask for any of these.
+        self.refine_resolutions = [refine_resolution] + [r for r in (extra_refine_resolutions or [])
+                                                         if r != refine_resolution]
         self.rule_variants = rule_variants
 
     # -- input groups ------------------------------------------------------------------------
@@ -148,7 +152,18 @@ class GraphBuilder:
                 graphs.append(self.transfer_graph(loss, r))
                 graphs.append(self.pixel_graph(loss, r, self.res, "pixel"))
                 graphs.append(self.pixel_graph(loss, r, self.refine_res, "refine"))
+        for res in self.refine_resolutions[1:]:
+            graphs += [self.render_graph(res), self.style_features_graph(res),
+                       self.content_features_graph(res, "circular")]
+            graphs += [self.pixel_graph(loss, r, res, "refine") for loss in ("wasserstein", "cramer")
+                       for r in self.rule_variants]
         return graphs
+
+    @staticmethod
+    def refine_graph_name(loss: str, rules: int, res: int, default_res: int) -> str:
+        """`refine_<loss>_r<rules>` at the default refinement resolution, `..._<res>` otherwise."""
+        base = f"refine_{loss}_r{rules}"
+        return base if res == default_res else f"{base}_{res}"
 
     def generator_graph(self) -> GraphSpec:
         lat = self.latent_inputs()
@@ -284,7 +299,9 @@ class GraphBuilder:
             TensorSpec("loss_smoothness", [], "float32", "wrap-around total variation of the normals")]
         purpose = ("per-pixel step at the generator resolution (the per-pixel prior)" if kind == "pixel"
                    else "per-pixel refinement at the refinement resolution")
-        return self._gradient_graph(f"{kind}_{loss}_r{rules}", kind, f"{purpose}, sliced {loss}, up to {rules} rule(s)",
+        name = (self.refine_graph_name(loss, rules, res, self.refine_res) if kind == "refine"
+                else f"{kind}_{loss}_r{rules}")
+        return self._gradient_graph(name, kind, f"{purpose}, sliced {loss}, up to {rules} rule(s)",
                                     inputs, var, specs, terms, res,
                                     {"loss": loss, "max_rules": rules, "prior": "pixel"})
 

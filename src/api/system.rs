@@ -72,6 +72,7 @@ pub(super) async fn models(State(app): State<AppState>) -> Json<Value> {
         "format_version": m.get("format_version"),
         "resolution": m.get("resolution"),
         "refine_resolution": m.get("refine_resolution"),
+        "refine_resolutions": m.get("refine_resolutions"),
         "graphs": graphs,
         "weights": weights,
         "provenance": m.pointer("/weights/provenance").cloned().unwrap_or(Value::Null),

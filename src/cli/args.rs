@@ -48,12 +48,19 @@ impl EngineArgs {
     }
 
     /// `decode_limits`, with inputs kept at the largest resolution the bundle of `manifest`
-    /// works at (its generator's or its refinement's), no larger.
+    /// works at (its generator's or its largest refinement's), no larger.
     pub fn decode_limits_for(&self, manifest: &serde_json::Value) -> DecodeLimits {
         let mut limits = self.decode_limits();
+        let refine_sides = manifest
+            .get("refine_resolutions")
+            .and_then(|v| v.as_array())
+            .into_iter()
+            .flatten()
+            .filter_map(|v| v.as_u64());
         limits.working_side = ["resolution", "refine_resolution"]
             .iter()
             .filter_map(|k| manifest.get(*k).and_then(|v| v.as_u64()))
+            .chain(refine_sides)
             .max()
             .map(|r| r as u32);
         limits

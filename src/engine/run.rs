@@ -122,10 +122,11 @@ impl<'a> JobRun<'a> {
 
         // Stage 3: optional per-pixel refinement at the refinement resolution.
         let maps = if let Some(refine) = spec.refine {
-            let rres = self.graphs.bundle.info.refine_resolution;
-            if refine.resolution as usize != rres {
+            let rres = refine.resolution as usize;
+            let offered = self.graphs.bundle.refine_resolutions();
+            if !offered.contains(&rres) {
                 return Err(RunError::Input(anyhow!(
-                    "the bundle refines at {rres} px only"
+                    "the bundle refines at {offered:?} px, not {rres}"
                 )));
             }
             // Circular bilinear doubling keeps the result tileable on the way up.
@@ -259,10 +260,14 @@ impl<'a> JobRun<'a> {
                 &[("maps", view4(reference))],
             )?
             .take("content")?;
-        let slots = if res == self.res {
-            self.graphs.bundle.info.style_slots.clone()
+        let slots = if stage == Stage::Refine {
+            self.graphs
+                .bundle
+                .refine_style_slots(res)
+                .with_context(|| format!("the bundle has no style slots for {res} px"))
+                .input_fault()?
         } else {
-            self.graphs.bundle.info.refine_style_slots.clone()
+            self.graphs.bundle.info.style_slots.clone()
         };
         let style = self.prepared.style_problem(self.graphs, res, &slots)?;
         let targets = PixelTargets {

@@ -24,7 +24,7 @@ pub struct JobSpec {
     /// Present (even `{}`) = per-pixel refinement on; null = off; absent = the bundle's
     /// `refine_by_default` (on for a bundle whose generator is below its output resolution).
     #[serde(default, deserialize_with = "present_or_null")]
-    pub refine: Option<Option<StageSpec>>,
+    pub refine: Option<Option<RefineSpec>>,
     /// A preset name or an object; parsed by hand for field-precise errors.
     pub light: Option<Value>,
     pub weights: Option<WeightsSpec>,
@@ -62,6 +62,16 @@ where
 pub struct StageSpec {
     pub iterations: Option<u32>,
     pub lr: Option<f32>,
+}
+
+/// The refinement stage: a stage's iterations and learning rate, and its output resolution
+/// (one of the bundle's `refine_resolutions`).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefineSpec {
+    pub iterations: Option<u32>,
+    pub lr: Option<f32>,
+    pub resolution: Option<u32>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -214,6 +224,28 @@ pub struct RefineParams {
     pub resolution: u32,
 }
 
+/// The manifest's refinement defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RefineDefaults {
+    pub iterations: u32,
+    pub lr: f32,
+    /// The default output resolution.
+    pub resolution: u32,
+    /// Every resolution the bundle refines at (absent in bundles with one: `resolution`).
+    #[serde(default)]
+    pub resolutions: Vec<u32>,
+}
+
+impl RefineDefaults {
+    pub fn offered(&self) -> Vec<u32> {
+        if self.resolutions.is_empty() {
+            vec![self.resolution]
+        } else {
+            self.resolutions.clone()
+        }
+    }
+}
+
 /// How a job prepares its inputs. Absent (older manifests, specs stored by older servers): all
 /// off, which is how those ran.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -236,7 +268,7 @@ pub struct Defaults {
     pub projection: ProjectionParams,
     pub transfer: TransferParams,
     pub pixel: Stage,
-    pub refine: RefineParams,
+    pub refine: RefineDefaults,
     /// Refinement for specs that do not mention `refine` (missing in older manifests: off).
     #[serde(default)]
     pub refine_by_default: bool,
@@ -250,6 +282,9 @@ pub struct Defaults {
     pub light_presets: BTreeMap<String, Light>,
     #[serde(default)]
     pub prepare: Prepare,
+    /// The generator's resolution (the manifest's top-level `resolution`).
+    #[serde(skip)]
+    pub generator_resolution: u32,
 }
 
 impl Defaults {
@@ -258,8 +293,13 @@ impl Defaults {
         let v = manifest
             .get("defaults")
             .ok_or_else(|| anyhow::anyhow!("the bundle manifest has no `defaults` object"))?;
-        let d: Defaults = serde_path_to_error::deserialize(v)
+        let mut d: Defaults = serde_path_to_error::deserialize(v)
             .map_err(|e| anyhow::anyhow!("manifest `defaults.{}`: {}", e.path(), e.inner()))?;
+        d.generator_resolution = manifest
+            .get("resolution")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| anyhow::anyhow!("the bundle manifest has no `resolution`"))?
+            as u32;
         if !d.light_presets.contains_key(&d.light) {
             anyhow::bail!(
                 "manifest `defaults.light` names the preset `{}`, which `light_presets` lacks",
@@ -297,6 +337,10 @@ pub struct ResolvedSpec {
     pub preview_every: u32,
     #[serde(default)]
     pub prepare: Prepare,
+    /// Side in pixels of the output maps and renderings: the refinement's resolution, or the
+    /// generator's without refinement (0 in specs stored by older servers).
+    #[serde(default)]
+    pub output_resolution: u32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -475,7 +519,7 @@ pub fn resolve(
         betas: defaults.transfer.betas,
     };
 
-    let refine_default = StageSpec::default();
+    let refine_default = RefineSpec::default();
     let refine = match &spec.refine {
         None if defaults.refine_by_default => Some(&refine_default),
         None | Some(None) => None,
@@ -490,9 +534,11 @@ pub fn resolve(
                 defaults.refine.iterations,
             )?,
             lr: lr("spec.refine.lr", r.lr, defaults.refine.lr)?,
-            resolution: defaults.refine.resolution,
+            resolution: refine_resolution(r.resolution, &defaults.refine)?,
         }),
     };
+
+    let output_resolution = refine.map_or(defaults.generator_resolution, |r| r.resolution);
 
     let light = resolve_light(spec.light.as_ref(), defaults)?;
     let weights = resolve_weights(spec.weights.as_ref(), &defaults.weights)?;
@@ -555,7 +601,24 @@ pub fn resolve(
         formats,
         preview_every,
         prepare: resolve_prepare(spec.prepare.as_ref(), defaults.prepare),
+        output_resolution,
     })
+}
+
+/// The refinement's resolution: the user's, if the bundle refines there, else the default.
+fn refine_resolution(asked: Option<u32>, defaults: &RefineDefaults) -> Result<u32, SpecError> {
+    let offered = defaults.offered();
+    match asked {
+        None => Ok(defaults.resolution),
+        Some(r) if offered.contains(&r) => Ok(r),
+        Some(r) => {
+            let list: Vec<String> = offered.iter().map(|r| r.to_string()).collect();
+            Err(SpecError::invalid(
+                "spec.refine.resolution",
+                format!("this bundle refines at {} px, not {r}", list.join(" or ")),
+            ))
+        }
+    }
 }
 
 fn resolve_prepare(spec: Option<&PrepareSpec>, d: Prepare) -> Prepare {
@@ -881,10 +944,10 @@ mod tests {
     use super::*;
 
     pub(crate) fn defaults() -> Defaults {
-        let manifest = serde_json::json!({"defaults": {
+        let manifest = serde_json::json!({"resolution": 64, "defaults": {
             "projection": {"iterations": 1000, "lr": 0.08, "normal_weight_start": 10.0, "normal_weight_end": 1.0, "early_stop_loss": 0.02, "vgg_weight": 0.001, "render_weight": 1.0},
             "transfer": {"iterations": 500, "lr": 0.02, "betas": [0.9, 0.999]},
-            "pixel": {"iterations": 500, "lr": 0.01}, "refine": {"iterations": 100, "lr": 0.005, "resolution": 256},
+            "pixel": {"iterations": 500, "lr": 0.01}, "refine": {"iterations": 100, "lr": 0.005, "resolution": 256, "resolutions": [256, 512]},
             "weights": {"style": 1.0, "content": 1.0, "style_layers": [5,5,5,0.5,5,5,5,5], "normal_smoothness": 0.1, "reference": 0.1},
             "light": "point", "loss": "wasserstein", "prior": "gan", "preview_every": 50, "max_rules": 4,
             "light_presets": {"point": {"kind":"point","position":[0,0,25],"camera":[0,0,25],"power":[3300,3300,3300],"size":30},
@@ -944,6 +1007,17 @@ mod tests {
                 .refine,
             None
         );
+    }
+
+    #[test]
+    fn refine_resolution_is_one_the_bundle_offers() {
+        let res = |json: &str| resolve_json(json, &one_target()).map(|r| r.output_resolution);
+        assert_eq!(res(r#"{"refine": {}}"#).unwrap(), 256, "the default");
+        assert_eq!(res(r#"{"refine": {"resolution": 512}}"#).unwrap(), 512);
+        assert_eq!(res(r#"{"refine": null}"#).unwrap(), 64, "the generator's");
+        let e = res(r#"{"refine": {"resolution": 1024}}"#).unwrap_err();
+        assert_eq!(e.field, "spec.refine.resolution");
+        assert!(e.message.contains("256 or 512"), "{}", e.message);
     }
 
     #[test]

@@ -66,10 +66,17 @@ pub struct ManifestInfo {
     pub format_version: u32,
     pub name: String,
     pub resolution: usize,
+    /// The default refinement resolution.
     pub refine_resolution: usize,
+    /// Every resolution the bundle has refine graphs for, the default first (absent in bundles
+    /// that refine at one resolution only).
+    #[serde(default)]
+    pub refine_resolutions: Vec<usize>,
     pub latent: LatentInfo,
     pub style_slots: Vec<SlotInfo>,
     pub refine_style_slots: Vec<SlotInfo>,
+    #[serde(default)]
+    pub refine_style_slots_by_resolution: BTreeMap<String, Vec<SlotInfo>>,
     pub sampling: SamplingInfo,
     pub graphs: BTreeMap<String, GraphInfo>,
 }
@@ -150,20 +157,49 @@ impl Bundle {
             .collect())
     }
 
-    /// The transfer-rule variant to use for `rules` rules: the smallest graph that takes them.
-    pub fn rule_variant(&self, prefix: &str, loss: &str, rules: usize) -> anyhow::Result<String> {
+    /// The gradient graph of `kind` (transfer, pixel, refine) at `resolution` for `loss` to use
+    /// for `rules` rules: the smallest that takes them.
+    pub fn rule_variant(
+        &self,
+        kind: &str,
+        resolution: usize,
+        loss: &str,
+        rules: usize,
+    ) -> anyhow::Result<String> {
         self.info
             .graphs
             .iter()
-            .filter(|(n, g)| n.starts_with(prefix) && g.loss.as_deref() == Some(loss))
+            .filter(|(_, g)| {
+                g.kind == kind && g.resolution == resolution && g.loss.as_deref() == Some(loss)
+            })
             .filter_map(|(n, g)| g.max_rules.filter(|&m| m >= rules).map(|m| (m, n.clone())))
             .min()
             .map(|(_, n)| n)
             .with_context(|| {
                 format!(
-                    "bundle {} has no `{prefix}` graph for loss {loss} with {rules} rules",
+                    "bundle {} has no {kind} graph at {resolution} px for loss {loss} with {rules} rules",
                     self.info.name
                 )
             })
+    }
+
+    /// The resolutions the bundle refines at, the default first.
+    pub fn refine_resolutions(&self) -> Vec<usize> {
+        if self.info.refine_resolutions.is_empty() {
+            vec![self.info.refine_resolution]
+        } else {
+            self.info.refine_resolutions.clone()
+        }
+    }
+
+    /// The style slots of a refinement at `resolution`, if the bundle refines there.
+    pub fn refine_style_slots(&self, resolution: usize) -> Option<Vec<SlotInfo>> {
+        if resolution == self.info.refine_resolution {
+            return Some(self.info.refine_style_slots.clone());
+        }
+        self.info
+            .refine_style_slots_by_resolution
+            .get(&resolution.to_string())
+            .cloned()
     }
 }

@@ -47,8 +47,8 @@ pub struct PixelTargets {
 }
 
 impl PixelStep {
-    /// `stage` is `Transfer` (the `pixel_` graphs) or `Refine` (the `refine_` graphs); `start`
-    /// is where the maps start, whose specular channels stay.
+    /// `stage` is `Transfer` (the `pixel` graphs) or `Refine` (the `refine` graphs at the
+    /// resolution of `start`); `start` is where the maps start, whose specular channels stay.
     pub fn new(
         bundle: &Bundle,
         stage: Stage,
@@ -56,14 +56,19 @@ impl PixelStep {
         targets: PixelTargets,
         start: &Array4<f32>,
     ) -> Result<PixelStep, RunError> {
-        let prefix = if stage == Stage::Refine {
-            "refine_"
+        let kind = if stage == Stage::Refine {
+            "refine"
         } else {
-            "pixel_"
+            "pixel"
         };
         // A spec that asks for more rules than the bundle's graphs take, or another loss.
         let graph = bundle
-            .rule_variant(prefix, spec.loss.as_str(), targets.style.rules.len())
+            .rule_variant(
+                kind,
+                start.shape()[3],
+                spec.loss.as_str(),
+                targets.style.rules.len(),
+            )
             .input_fault()?;
         let style = targets.style.for_graph(bundle, &graph, spec.loss)?;
         // The specular map is not optimised per pixel: under one light a photo cannot tell F0

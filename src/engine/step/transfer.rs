@@ -30,7 +30,12 @@ impl TransferStep {
     ) -> Result<TransferStep, RunError> {
         // A spec that asks for more rules than the bundle's graphs take, or another loss.
         let graph = bundle
-            .rule_variant("transfer_", spec.loss.as_str(), style.rules.len())
+            .rule_variant(
+                "transfer",
+                bundle.info.resolution,
+                spec.loss.as_str(),
+                style.rules.len(),
+            )
             .input_fault()?;
         let style = style.for_graph(bundle, &graph, spec.loss)?;
         Ok(TransferStep {
