@@ -11,7 +11,7 @@ info:
     Every error answers with the same body, `Error`: clients switch on `code`, people read
     `message`; `field` names the request field at fault when there is one.
 
-    With `--api-keys`, every route but `/health` needs `Authorization: Bearer <key>` (or
+    With `--api-keys`, every route but `/health` and `/ready` needs `Authorization: Bearer <key>` (or
     `X-API-Key`), and a key sees only the jobs it submitted (others' answer 404); admin keys see
     all.
 
@@ -21,7 +21,7 @@ info:
     name: MIT OR Apache-2.0
 servers:
   - url: http://127.0.0.1:8080
-# Open unless the server runs with --api-keys; then every operation but /health needs a key.
+# Open unless the server runs with --api-keys; then every operation but /health and /ready needs a key.
 security:
   - {}
   - apiKey: []
@@ -276,6 +276,7 @@ paths:
       tags: [service]
       operationId: ready
       summary: Readiness (every worker built its ONNX Runtime sessions)
+      security: []
       responses:
         "200":
           description: Ready.

@@ -851,8 +851,9 @@ async fn api_keys_keep_each_client_to_its_own_jobs() {
         sha256_hex("ops-key")
     );
     let app = TestApp::new(keyed(&keys));
-    // No key, a wrong key: 401 everywhere but /health.
+    // No key, a wrong key: 401 everywhere but the probes /health and /ready.
     assert_eq!(app.get("/health").await.status, StatusCode::OK);
+    assert_ne!(app.get("/ready").await.status, StatusCode::UNAUTHORIZED);
     let r = app.get("/jobs").await;
     r.expect_error(401, "unauthorized", None);
     assert_eq!(r.headers["www-authenticate"], "Bearer");

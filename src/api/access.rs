@@ -177,6 +177,10 @@ fn key_of(headers: &HeaderMap) -> Option<&str> {
         .map(str::trim)
 }
 
+/// Routes that need no API key even on a server with keys: probes of load balancers and
+/// orchestrators, which carry no key and see no job.
+pub const OPEN_PATHS: &[&str] = &["/health", "/ready"];
+
 /// The middleware: `Host`, then `Origin` (and CORS preflights), then the API key.
 pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
     let access = &app.inner.access;
@@ -241,7 +245,7 @@ pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: N
     }
     let caller = match &access.keys {
         None => Caller::open(),
-        Some(_) if req.uri().path() == "/health" => Caller::open(),
+        Some(_) if OPEN_PATHS.contains(&req.uri().path()) => Caller::open(),
         Some(keys) => match key_of(req.headers()) {
             None | Some("") => {
                 return ApiError::Unauthorized(

@@ -137,7 +137,7 @@ pub struct ServeArgs {
     #[arg(long, env = "MT_STORAGE_CHECK_SECS", default_value_t = 5)]
     pub storage_check_secs: u64,
     /// API key file: one `<name> <sha256 of the key, hex> [admin]` per line. With it, every route
-    /// but /health needs `Authorization: Bearer <key>`, and a key sees only its own jobs (admin
+    /// but /health and /ready needs `Authorization: Bearer <key>`, and a key sees only its own jobs (admin
     /// keys see all).
     #[arg(long, env = "MT_API_KEYS")]
     pub api_keys: Option<PathBuf>,

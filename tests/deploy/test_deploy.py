@@ -1,0 +1,289 @@
+"""Offline checks of deploy/: the Dockerfile lints and copies files that exist and that the build
+context keeps, its ONNX Runtime library is the one the pinned wheel ships, the probe paths are
+routes the real server answers, the Kubernetes manifests build with kustomize and validate
+against the Kubernetes schemas, and the compose file wires the service to PostgreSQL.
+
+No Docker daemon and no cluster are needed (nor used): the image itself is not built here.
+"""
+from __future__ import annotations
+
+import fnmatch
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+DEPLOY = REPO / "deploy"
+DOCKERFILE = DEPLOY / "Dockerfile"
+BIN = Path(sys.executable).parent
+TINY_BUNDLE = REPO / "models" / "bundles" / "tiny"
+
+
+def tool(name: str) -> str:
+    """A tool from the venv (tests/deploy/requirements.txt), else from the PATH."""
+    p = BIN / name
+    if p.exists():
+        return str(p)
+    found = shutil.which(name)
+    assert found, f"{name} is not installed: `make test-deploy` installs tests/deploy/requirements.txt"
+    return found
+
+
+def instructions() -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) of the Dockerfile, continuation lines joined, comments dropped."""
+    out, buf = [], ""
+    for line in DOCKERFILE.read_text().splitlines():
+        if not buf and (not line.strip() or line.lstrip().startswith("#")):
+            continue
+        buf += line.rstrip()
+        if buf.endswith("\\"):
+            buf = buf[:-1] + " "
+            continue
+        word, _, rest = buf.strip().partition(" ")
+        out.append((word.upper(), rest.strip()))
+        buf = ""
+    return out
+
+
+def arg_default(name: str) -> str:
+    for ins, rest in instructions():
+        if ins == "ARG" and rest.startswith(f"{name}="):
+            return rest.split("=", 1)[1]
+    raise AssertionError(f"no ARG {name}=... in the Dockerfile")
+
+
+def final_env() -> dict[str, str]:
+    """ENV of the last stage, ${ORT_VERSION} expanded."""
+    stages = [i for i, (ins, _) in enumerate(instructions()) if ins == "FROM"]
+    env = {}
+    for ins, rest in instructions()[stages[-1]:]:
+        if ins == "ENV":
+            for k, v in re.findall(r"(\w+)=(\S+)", rest):
+                env[k] = v.replace("${ORT_VERSION}", arg_default("ORT_VERSION"))
+    return env
+
+
+def test_dockerfile_lints():
+    hadolint = tool("hadolint")
+    r = subprocess.run([hadolint, "--config", str(DEPLOY / ".hadolint.yaml"), str(DOCKERFILE)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    # The linter does look: an unpinned base image and `cd` in RUN are findings.
+    bad = subprocess.run([hadolint, "--config", str(DEPLOY / ".hadolint.yaml"), "-"],
+                         input="FROM debian\nRUN cd /tmp && ls\n", capture_output=True, text=True)
+    assert bad.returncode != 0 and "DL3006" in bad.stdout, bad.stdout
+
+
+def dockerignore_keeps(path: str) -> bool:
+    """Whether the build context keeps `path` under the root .dockerignore (last match wins)."""
+    keep = True
+    for line in (REPO / ".dockerignore").read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        negate = line.startswith("!")
+        pattern = line.lstrip("!").rstrip("/")
+        parts = path.split("/")
+        # A pattern matches the path or one of its parent folders.
+        if any(fnmatch.fnmatchcase("/".join(parts[:n]), pattern) for n in range(1, len(parts) + 1)):
+            keep = negate
+    return keep
+
+
+def test_copy_sources_exist_are_committed_and_in_the_build_context():
+    tracked = set(subprocess.run(["git", "ls-files"], cwd=REPO, capture_output=True, text=True,
+                                 check=True).stdout.splitlines())
+    copies = [rest.split() for ins, rest in instructions() if ins == "COPY"]
+    local = [args for args in copies if not any(a.startswith("--from=") for a in args)]
+    assert local, "the Dockerfile copies nothing from the context"
+    for args in local:
+        for src in [a for a in args if not a.startswith("--")][:-1]:
+            src = src.rstrip("/")
+            path = REPO / src
+            assert path.exists(), f"COPY {src}: no such file in the repository"
+            files = [str(p.relative_to(REPO)) for p in ([path] if path.is_file() else path.rglob("*"))
+                     if p.is_file()]
+            committed = [f for f in files if f in tracked]
+            assert committed, f"COPY {src}: nothing of it is committed, a clean checkout lacks it"
+            for f in committed:
+                assert dockerignore_keeps(f), f"COPY {src}: .dockerignore leaves {f} out of the context"
+    # The build context leaves out what the image must not carry.
+    for f in ("target/debug/material-transfer", ".venv/bin/python", "models/bundles/tiny/manifest.json"):
+        assert not dockerignore_keeps(f), f"{f} would be sent to the build"
+
+
+def test_onnxruntime_is_the_pinned_wheel_and_the_binary_finds_it():
+    pins = dict(line.split("==") for line in (REPO / "models" / "requirements.txt").read_text().split()
+                if "==" in line)
+    version = arg_default("ORT_VERSION")
+    assert pins["onnxruntime"] == version, "deploy/Dockerfile and models/requirements.txt pin different onnxruntime"
+    env = final_env()
+    # src/runtime/ort_env.rs reads ORT_DYLIB_PATH first; the image has no venv and no python3.
+    lib = env["ORT_DYLIB_PATH"]
+    assert lib == f"/opt/onnxruntime/libonnxruntime.so.{version}"
+    text = DOCKERFILE.read_text()
+    assert "unpacked/onnxruntime/capi/libonnxruntime.so.${ORT_VERSION}" in text
+    assert "COPY --from=ort /ort/ /opt/onnxruntime/" in text
+    # The wheel of that version ships the library under that name (the venv holds the same wheel).
+    import onnxruntime  # noqa: PLC0415 - only this test needs it
+    assert onnxruntime.__version__ == version
+    capi = Path(onnxruntime.__file__).parent / "capi"
+    assert (capi / f"libonnxruntime.so.{version}").is_file(), sorted(p.name for p in capi.iterdir())
+    # The default bundle is where MT_BUNDLE says, as the image copies it.
+    assert env["MT_BUNDLE"] == "/app/models/bundles/default"
+    assert "COPY models/bundles/default /app/models/bundles/default" in text
+    assert env["MT_DATA_DIR"] == "/data"
+    users = [rest for ins, rest in instructions() if ins == "USER"]
+    assert users and not users[-1].startswith(("0", "root")), "the image runs as root"
+
+
+def k8s_docs() -> list[dict]:
+    r = subprocess.run([tool("kubectl"), "kustomize", str(DEPLOY / "k8s")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return [d for d in yaml.safe_load_all(r.stdout) if d]
+
+
+def deployment() -> dict:
+    return next(d for d in k8s_docs() if d["kind"] == "Deployment")
+
+
+def validate(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([tool("kubernetes-validate"), "--strict", "--quiet", str(path)],
+                          capture_output=True, text=True)
+
+
+def test_kubernetes_manifests_build_and_validate(tmp_path):
+    docs = k8s_docs()
+    assert {d["kind"] for d in docs} == {"Deployment", "Service", "PodDisruptionBudget",
+                                         "HorizontalPodAutoscaler", "PersistentVolumeClaim"}
+    out = tmp_path / "built.yaml"
+    out.write_text(yaml.safe_dump_all(docs))
+    r = validate(out)
+    assert r.returncode == 0, r.stdout + r.stderr
+    # The validator refuses what the API server would: an unknown field of a container.
+    bad = [dict(d) for d in docs]
+    dep = next(d for d in bad if d["kind"] == "Deployment")
+    dep["spec"]["template"]["spec"]["containers"][0]["readinesProbe"] = {"httpGet": {"path": "/ready"}}
+    out.write_text(yaml.safe_dump_all(bad))
+    assert validate(out).returncode != 0
+
+
+def test_the_deployment_is_locked_down_and_probed():
+    pod = deployment()["spec"]["template"]["spec"]
+    (c,) = pod["containers"]
+    assert pod["securityContext"]["runAsNonRoot"] is True
+    assert c["securityContext"]["readOnlyRootFilesystem"] is True
+    assert c["securityContext"]["allowPrivilegeEscalation"] is False
+    assert c["readinessProbe"]["httpGet"]["path"] == "/ready"
+    assert c["livenessProbe"]["httpGet"]["path"] == "/health"
+    for kind in ("requests", "limits"):
+        assert {"cpu", "memory"} <= set(c["resources"][kind]), kind
+    # Every path it writes is a volume: the data folder and /tmp.
+    mounts = {m["mountPath"] for m in c["volumeMounts"]}
+    assert mounts == {final_env()["MT_DATA_DIR"], "/tmp"}
+    # The grace period covers the server's own shutdown grace (--shutdown-grace-secs, 30 s).
+    assert pod["terminationGracePeriodSeconds"] > 30
+    svc = next(d for d in k8s_docs() if d["kind"] == "Service")
+    pdb = next(d for d in k8s_docs() if d["kind"] == "PodDisruptionBudget")
+    labels = deployment()["spec"]["template"]["metadata"]["labels"]
+    for selector in (svc["spec"]["selector"], pdb["spec"]["selector"]["matchLabels"]):
+        assert selector.items() <= labels.items(), selector
+
+
+def test_the_autoscaler_scales_on_the_metric_the_adapter_serves():
+    hpa = next(d for d in k8s_docs() if d["kind"] == "HorizontalPodAutoscaler")
+    (metric,) = hpa["spec"]["metrics"]
+    name = metric["pods"]["metric"]["name"]
+    rules = yaml.safe_load((DEPLOY / "k8s" / "prometheus-adapter-rules.yaml").read_text())["rules"]
+    assert any(r["name"]["as"] == name and name in r["seriesQuery"] for r in rules)
+    assert hpa["spec"]["scaleTargetRef"]["name"] == deployment()["metadata"]["name"]
+
+
+def probe_paths() -> dict[str, str]:
+    """Every path deploy/ probes, by where it comes from."""
+    hc = next(rest for ins, rest in instructions() if ins == "HEALTHCHECK")
+    paths = {"HEALTHCHECK": re.search(r"http://127\.0\.0\.1:(\d+)(/\S*?)\"", hc).group(2)}
+    (c,) = deployment()["spec"]["template"]["spec"]["containers"]
+    for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
+        paths[probe] = c[probe]["httpGet"]["path"]
+    return paths
+
+
+def test_ports_agree():
+    hc = next(rest for ins, rest in instructions() if ins == "HEALTHCHECK")
+    port = re.search(r"http://127\.0\.0\.1:(\d+)/", hc).group(1)
+    expose = [rest for ins, rest in instructions() if ins == "EXPOSE"]
+    assert expose == [port]
+    assert final_env()["MT_BIND"] == f"0.0.0.0:{port}"
+    (c,) = deployment()["spec"]["template"]["spec"]["containers"]
+    assert [p["containerPort"] for p in c["ports"]] == [int(port)]
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    assert compose["services"]["material-transfer"]["ports"] == [f"127.0.0.1:{port}:{port}"]
+
+
+def service_binary() -> Path:
+    for profile in ("debug", "release"):
+        p = REPO / "target" / profile / "material-transfer"
+        if p.exists():
+            return p
+    raise AssertionError("the service binary is not built: `make test` runs `cargo test` first")
+
+
+def get(url: str) -> int:
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return r.status
+    except urllib.error.HTTPError as e:
+        return e.code
+
+
+def test_probe_paths_are_routes_the_server_answers(tmp_path):
+    contract = yaml.safe_load((REPO / "proto" / "openapi.yaml").read_text())
+    paths = probe_paths()
+    for where, path in paths.items():
+        assert "get" in contract["paths"].get(path, {}), f"{where} probes {path}, not a GET route of the contract"
+    if not (TINY_BUNDLE / "manifest.json").exists():
+        pytest.skip("tiny bundle not exported")
+    log = tmp_path / "server.log"
+    env = {**os.environ, "MT_INTRA_SPINNING": "false"}
+    proc = subprocess.Popen([str(service_binary()), "serve", "--bundle", str(TINY_BUNDLE), "--data-dir",
+                             str(tmp_path / "data"), "--bind", "127.0.0.1:0", "--intra-threads", "1"],
+                            stdout=subprocess.PIPE, stderr=log.open("w"), stdin=subprocess.DEVNULL, text=True,
+                            env=env)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("listening on "), f"{line!r}\n{log.read_text()}"
+        base = line.split()[-1]
+        deadline = time.monotonic() + 120
+        for where, path in paths.items():
+            # /ready answers 503 while the workers load the bundle, then 200.
+            while (status := get(base + path)) != 200:
+                assert status == 503 and time.monotonic() < deadline, f"{where}: GET {path} -> {status}"
+                time.sleep(0.2)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_compose_runs_the_service_on_postgres():
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    svc = compose["services"]["material-transfer"]
+    build = svc["build"]
+    assert (DEPLOY / build["context"] / build["dockerfile"]).resolve() == DOCKERFILE
+    cmd = svc["command"]
+    assert cmd[0] == "serve"
+    store = cmd[cmd.index("--store") + 1]
+    assert store.startswith("postgres://") and "@postgres:" in store, store
+    assert svc["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert "healthcheck" in compose["services"]["postgres"]
+    assert any(v.endswith(":" + final_env()["MT_DATA_DIR"]) for v in svc["volumes"])
+    assert svc["read_only"] is True
