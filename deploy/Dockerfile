@@ -8,9 +8,11 @@ ARG ORT_VERSION=1.32.0
 
 FROM rust:1.92-bookworm AS build
 WORKDIR /src
-COPY Cargo.toml Cargo.lock ./
-# Cargo.toml names the benchmark target, so its file must be there for cargo to read the manifest.
+COPY Cargo.toml Cargo.lock build.rs ./
+# Cargo.toml names the benchmark target, so its file must be there for cargo to read the manifest;
+# build.rs embeds proto/openapi.yaml (GET /openapi.json).
 COPY benches ./benches
+COPY proto ./proto
 COPY src ./src
 RUN cargo build --release --locked --bin material-transfer \
     && cp target/release/material-transfer /material-transfer

@@ -11,7 +11,7 @@ info:
     Every error answers with the same body, `Error`: clients switch on `code`, people read
     `message`; `field` names the request field at fault when there is one.
 
-    With `--api-keys`, every route but `/health` and `/ready` needs `Authorization: Bearer <key>` (or
+    With `--api-keys`, every route but `/health`, `/ready`, `/metrics` and `/openapi.json` needs `Authorization: Bearer <key>` (or
     `X-API-Key`), and a key sees only the jobs it submitted (others' answer 404); admin keys see
     all.
 
@@ -21,7 +21,8 @@ info:
     name: MIT OR Apache-2.0
 servers:
   - url: http://127.0.0.1:8080
-# Open unless the server runs with --api-keys; then every operation but /health and /ready needs a key.
+# Open unless the server runs with --api-keys; then every operation but /health, /ready, /metrics
+# and /openapi.json needs a key.
 security:
   - {}
   - apiKey: []
@@ -44,6 +45,17 @@ paths:
         decoded size of all images together by `--max-decoded-bytes`; parts other than the ones
         below are refused before they are read. `spec` is exactly one JSON object; a seed is at
         most 2^53 - 1. Every image is decoded and the spec resolved before the job is accepted.
+
+        With an `Idempotency-Key`, a retry is safe: the same key (per API key) with the same
+        request (spec text and every part's name and bytes) answers 200 with the job the first
+        request made, without queueing another; the same key with another request answers 409
+        `idempotency_key_reused`. The key is kept with the job until the job is deleted.
+      parameters:
+        - name: Idempotency-Key
+          in: header
+          required: false
+          description: A client-chosen key for this submission (e.g. a UUID), 1 to 255 visible ASCII characters.
+          schema: {type: string, minLength: 1, maxLength: 255, pattern: "^[!-~]+$"}
       requestBody:
         required: true
         content:
@@ -66,6 +78,18 @@ paths:
                 "^target(0|[1-9][0-9]?)$": {type: string, format: binary, description: "Target photo i (0..15, without gaps)."}
                 "^target_mask(0|[1-9][0-9]?)$": {type: string, format: binary, description: "Label map of target i."}
       responses:
+        "200":
+          description: The `Idempotency-Key` was used before with the same request; the job it made.
+          headers:
+            Location:
+              description: The job's URL.
+              schema: {type: string}
+            Idempotent-Replayed:
+              description: Always `true`.
+              schema: {type: string, enum: ["true"]}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
         "202":
           description: Accepted and queued.
           headers:
@@ -76,6 +100,7 @@ paths:
             application/json:
               schema: {$ref: "#/components/schemas/Job"}
         "400": {$ref: "#/components/responses/Error"}
+        "409": {$ref: "#/components/responses/Error"}
         "413": {$ref: "#/components/responses/Error"}
         "415": {$ref: "#/components/responses/Error"}
         "422": {$ref: "#/components/responses/Error"}
@@ -157,6 +182,26 @@ paths:
               schema: {$ref: "#/components/schemas/Job"}
         "404": {$ref: "#/components/responses/Error"}
         "409": {$ref: "#/components/responses/Error"}
+
+  /jobs/{id}/webhooks:
+    parameters:
+      - $ref: "#/components/parameters/JobId"
+    get:
+      tags: [jobs]
+      operationId: getJobWebhooks
+      summary: Every webhook delivery attempt of a job
+      description: |
+        Each attempt at each event, oldest first. The body of a delivery is `{"type":
+        "job.<kind>", "timestamp", "data": <the event as GET /jobs/{id}/events shows it>}`;
+        `webhook_id` is the same for every attempt at one event. Redirects are not followed
+        (a 3xx is a failed attempt).
+      responses:
+        "200":
+          description: The job's webhook and its deliveries.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/WebhookDeliveries"}
+        "404": {$ref: "#/components/responses/Error"}
 
   /jobs/{id}/events:
     parameters:
@@ -289,6 +334,39 @@ paths:
             application/json:
               schema: {$ref: "#/components/schemas/Ready"}
 
+  /metrics:
+    get:
+      tags: [service]
+      operationId: metrics
+      summary: Prometheus metrics
+      description: |
+        The Prometheus text format (0.0.4): `material_transfer_queue_depth`,
+        `material_transfer_jobs_running`, `material_transfer_workers` (gauges),
+        `material_transfer_jobs_finished_total{state}` (counter since the start),
+        `material_transfer_job_duration_seconds{state}`, `material_transfer_step_duration_seconds{phase}`
+        and `material_transfer_upload_bytes` (histograms). Needs no API key.
+      security: []
+      responses:
+        "200":
+          description: The metrics.
+          content:
+            text/plain:
+              schema: {type: string}
+
+  /openapi.json:
+    get:
+      tags: [service]
+      operationId: openapi
+      summary: This document, as JSON
+      description: The contract the server was built with. Needs no API key.
+      security: []
+      responses:
+        "200":
+          description: The OpenAPI document.
+          content:
+            application/json:
+              schema: {type: object}
+
   /models:
     get:
       tags: [service]
@@ -354,6 +432,7 @@ components:
         unknown_format (415): an upload is not a PNG, JPEG, BMP or OpenEXR image.
         invalid_image (422): a corrupt or truncated image.
         unsupported_image (422): a readable image that cannot be used (e.g. a grayscale normal map).
+        webhook_not_allowed (422): the spec's webhook may not be called: no --webhook-secret, or a host that is not public and not in --webhook-allowed-hosts.
         image_too_large (413): declared dimensions over the limit (decompression bombs).
         payload_too_large (413): the body is over --max-upload-bytes.
         invalid_query (400): a bad query parameter or Last-Event-ID.
@@ -364,6 +443,7 @@ components:
         method_not_allowed (405): the route does not take this method.
         job_not_finished (409): the job is still queued or running.
         conflict (409): the request does not fit the job's state (e.g. cancel a succeeded job).
+        idempotency_key_reused (409): the Idempotency-Key was sent before with a different request (send a new key for a new job).
         shutting_down (503): the server is stopping; retry after Retry-After seconds.
         storage_unavailable (503): the data folder or database was replaced or cannot be written (see /ready).
         invalid_request (400): a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors).
@@ -384,6 +464,7 @@ components:
         - unknown_format
         - invalid_image
         - unsupported_image
+        - webhook_not_allowed
         - image_too_large
         - payload_too_large
         - invalid_query
@@ -394,6 +475,7 @@ components:
         - method_not_allowed
         - job_not_finished
         - conflict
+        - idempotency_key_reused
         - shutting_down
         - storage_unavailable
         - invalid_request
@@ -674,6 +756,57 @@ components:
             tileable: {type: boolean, description: "Input maps replaced by their periodic component (Moisan's periodic plus smooth decomposition), so the result tiles even when the input does not."}
             even_lighting: {type: boolean, description: "Each photo's own large-scale lighting (a quadratic fitted to its log luminance, e.g. a flash's bright centre) replaced by the falloff the renderer gives a uniform material, so it is not painted into the maps."}
             match_colour: {type: boolean, description: "Per-pixel stages start from, and are held to, the input with its albedo moved to the photo's CIELab mean and spread (per rule region)."}
+        webhook:
+          type: string
+          maxLength: 2048
+          description: |
+            http(s) URL that gets the job's events as signed POSTs (Standard Webhooks:
+            `webhook-id`, `webhook-timestamp`, `webhook-signature: v1,<base64 HMAC-SHA256 of
+            "{id}.{timestamp}.{body}">` with the server's `--webhook-secret`), retried with
+            exponential backoff. Refused (422 `webhook_not_allowed`) when the server has no
+            secret, or the host resolves to a loopback, private, link-local or unspecified address
+            and is not in the server's `--webhook-allowed-hosts`.
+        webhook_events:
+          type: array
+          minItems: 1
+          description: The event kinds delivered (default `[end]`); needs `webhook`.
+          items: {type: string, enum: [state, progress, preview, end]}
+
+    WebhookDeliveries:
+      type: object
+      additionalProperties: false
+      required: [webhook, deliveries]
+      properties:
+        webhook:
+          description: The job's webhook; null without one.
+          oneOf:
+            - type: "null"
+            - type: object
+              additionalProperties: false
+              required: [url, events]
+              properties:
+                url: {type: string}
+                events:
+                  type: array
+                  items: {type: string, enum: [state, progress, preview, end]}
+        deliveries:
+          type: array
+          items: {$ref: "#/components/schemas/WebhookDelivery"}
+
+    WebhookDelivery:
+      type: object
+      additionalProperties: false
+      required: [webhook_id, event_id, type, attempt, status, error, delivered, retry_in_seconds, at]
+      properties:
+        webhook_id: {type: string, description: "The `webhook-id` header: the same for every attempt at one event."}
+        event_id: {type: integer, description: The id of the job event delivered.}
+        type: {type: string, description: "`job.<kind>`, as in the body."}
+        attempt: {type: integer, minimum: 1}
+        status: {type: ["integer", "null"], description: The receiver's HTTP status; null when none came (refused, timed out).}
+        error: {type: ["string", "null"], description: Why the attempt failed; null when delivered.}
+        delivered: {type: boolean, description: The receiver answered 2xx.}
+        retry_in_seconds: {type: ["number", "null"], description: When the next attempt follows; null after the last one.}
+        at: {type: string, format: date-time}
 
     ResolvedSpec:
       type: object
@@ -764,3 +897,13 @@ components:
             tileable: {type: boolean}
             even_lighting: {type: boolean}
             match_colour: {type: boolean}
+        webhook:
+          type: object
+          additionalProperties: false
+          description: Present when the job has a webhook.
+          required: [url, events]
+          properties:
+            url: {type: string}
+            events:
+              type: array
+              items: {type: string, enum: [state, progress, preview, end]}

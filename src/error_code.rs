@@ -57,6 +57,7 @@ table! {
     UnknownFormat "unknown_format" 415 false "an upload is not a PNG, JPEG, BMP or OpenEXR image";
     InvalidImage "invalid_image" 422 false "a corrupt or truncated image";
     UnsupportedImage "unsupported_image" 422 false "a readable image that cannot be used (e.g. a grayscale normal map)";
+    WebhookNotAllowed "webhook_not_allowed" 422 false "the spec's webhook may not be called: no --webhook-secret, or a host that is not public and not in --webhook-allowed-hosts";
     ImageTooLarge "image_too_large" 413 false "declared dimensions over the limit (decompression bombs)";
     PayloadTooLarge "payload_too_large" 413 false "the body is over --max-upload-bytes";
     InvalidQuery "invalid_query" 400 false "a bad query parameter or Last-Event-ID";
@@ -67,6 +68,7 @@ table! {
     MethodNotAllowed "method_not_allowed" 405 false "the route does not take this method";
     JobNotFinished "job_not_finished" 409 false "the job is still queued or running";
     Conflict "conflict" 409 false "the request does not fit the job's state (e.g. cancel a succeeded job)";
+    IdempotencyKeyReused "idempotency_key_reused" 409 false "the Idempotency-Key was sent before with a different request (send a new key for a new job)";
     ShuttingDown "shutting_down" 503 false "the server is stopping; retry after Retry-After seconds";
     StorageUnavailable "storage_unavailable" 503 false "the data folder or database was replaced or cannot be written (see /ready)";
     InvalidRequest "invalid_request" 400 false "a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors)";

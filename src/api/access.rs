@@ -178,8 +178,8 @@ fn key_of(headers: &HeaderMap) -> Option<&str> {
 }
 
 /// Routes that need no API key even on a server with keys: probes of load balancers and
-/// orchestrators, which carry no key and see no job.
-pub const OPEN_PATHS: &[&str] = &["/health", "/ready"];
+/// orchestrators, the Prometheus scrape and the contract, none of which shows a job.
+pub const OPEN_PATHS: &[&str] = &["/health", "/ready", "/metrics", "/openapi.json"];
 
 /// The middleware: `Host`, then `Origin` (and CORS preflights), then the API key.
 pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: Next) -> Response {

@@ -32,6 +32,8 @@ pub enum ApiError {
     UnsupportedImage { field: String, message: String },
     #[error("{message}")]
     ImageTooLarge { field: String, message: String },
+    #[error("`spec.webhook`: {0}")]
+    WebhookNotAllowed(String),
     #[error("the request body is larger than the limit of {limit} bytes (server flag --max-upload-bytes)")]
     PayloadTooLarge { limit: u64 },
     #[error("`{field}`: {message}")]
@@ -53,6 +55,8 @@ pub enum ApiError {
     JobNotFinished(JobState),
     #[error("{0}")]
     Conflict(String),
+    #[error("{0}")]
+    IdempotencyKeyReused(String),
     #[error("the server is shutting down; retry later")]
     ShuttingDown,
     #[error("storage cannot keep jobs right now: {0}")]
@@ -85,6 +89,14 @@ pub fn echo(s: &str) -> String {
     }
 }
 
+/// `s` cut to four times `MAX_ECHO_CHARS`: a message that quotes a client's host name.
+fn echo_long(s: &str) -> String {
+    match s.char_indices().nth(4 * MAX_ECHO_CHARS) {
+        Some((i, _)) => format!("{}...", &s[..i]),
+        None => s.to_string(),
+    }
+}
+
 /// The body of every error response.
 #[derive(Debug, Clone, Serialize)]
 pub struct ErrorBody {
@@ -109,6 +121,7 @@ impl ApiError {
             ApiError::InvalidImage { .. } => ErrorCode::InvalidImage,
             ApiError::UnsupportedImage { .. } => ErrorCode::UnsupportedImage,
             ApiError::ImageTooLarge { .. } => ErrorCode::ImageTooLarge,
+            ApiError::WebhookNotAllowed(_) => ErrorCode::WebhookNotAllowed,
             ApiError::PayloadTooLarge { .. } => ErrorCode::PayloadTooLarge,
             ApiError::InvalidQuery { .. } => ErrorCode::InvalidQuery,
             ApiError::QueueFull { .. } => ErrorCode::QueueFull,
@@ -118,6 +131,7 @@ impl ApiError {
             ApiError::MethodNotAllowed { .. } => ErrorCode::MethodNotAllowed,
             ApiError::JobNotFinished(_) => ErrorCode::JobNotFinished,
             ApiError::Conflict(_) => ErrorCode::Conflict,
+            ApiError::IdempotencyKeyReused(_) => ErrorCode::IdempotencyKeyReused,
             ApiError::ShuttingDown => ErrorCode::ShuttingDown,
             ApiError::StorageUnavailable(_) => ErrorCode::StorageUnavailable,
             ApiError::InvalidRequest(_) => ErrorCode::InvalidRequest,
@@ -153,6 +167,7 @@ impl ApiError {
             | ApiError::UnsupportedImage { field, .. }
             | ApiError::ImageTooLarge { field, .. }
             | ApiError::InvalidQuery { field, .. } => Some(field),
+            ApiError::WebhookNotAllowed(_) => Some("spec.webhook"),
             _ => None,
         }
     }
@@ -195,6 +210,7 @@ impl ApiError {
             HostNotAllowed(h) => HostNotAllowed(echo(&h)),
             Internal(m) => Internal(crate::jobs::store::without_paths(&m)),
             StorageUnavailable(m) => StorageUnavailable(crate::jobs::store::without_paths(&m)),
+            WebhookNotAllowed(m) => WebhookNotAllowed(echo_long(&m)),
             other => other,
         }
     }
@@ -253,6 +269,7 @@ impl ApiError {
                 field: f("target0"),
                 message: f("`target0`: the image is 100000x100000 pixels"),
             },
+            ApiError::WebhookNotAllowed(f("the host `localhost` resolves to 127.0.0.1, a loopback, private, link-local or otherwise non-public address; webhooks go to public hosts only (a server may allow a host with --webhook-allowed-hosts)")),
             ApiError::PayloadTooLarge { limit: 1024 },
             ApiError::InvalidQuery {
                 field: f("state"),
@@ -274,6 +291,7 @@ impl ApiError {
             },
             ApiError::JobNotFinished(JobState::Running),
             ApiError::Conflict(f("the job is already succeeded")),
+            ApiError::IdempotencyKeyReused(f("the Idempotency-Key `order-17` was used for another request (job 4b0c1f4e-0000-4000-8000-000000000000); send a new key for a new job")),
             ApiError::ShuttingDown,
             ApiError::StorageUnavailable(f("the data folder's `jobs.sqlite3` was deleted since the server started; jobs would not survive a restart, so new ones are refused; restart the server")),
             ApiError::InvalidRequest(f("a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them")),
@@ -372,6 +390,12 @@ impl From<ServiceError> for ApiError {
                 ApiError::Conflict(format!("the job is already {s}"))
             }
             ServiceError::Stopping => ApiError::Conflict(e.to_string()),
+            ServiceError::IdempotencyKeyReused { key, job_id } => {
+                ApiError::IdempotencyKeyReused(format!(
+                    "the Idempotency-Key `{}` was used for another request (job {job_id}); send a new key for a new job",
+                    echo(&key)
+                ))
+            }
             ServiceError::ShuttingDown => ApiError::ShuttingDown,
             ServiceError::StorageUnavailable(why) => ApiError::StorageUnavailable(why),
             // The database refused a write or read: a storage condition, retried by the client.

@@ -82,6 +82,10 @@ impl Cursor {
         loop {
             if let Some(rec) = self.pending.pop_front() {
                 self.after = rec.id;
+                // Delivery records are served by GET /jobs/{id}/webhooks.
+                if rec.kind == EventKind::Webhook {
+                    continue;
+                }
                 if rec.kind == EventKind::End {
                     self.done = true;
                 }

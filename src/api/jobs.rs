@@ -13,7 +13,7 @@ use super::access::Caller;
 use super::resource::{JobList, JobResource};
 use super::{ApiError, ApiPath, AppState};
 use crate::jobs::intake::{self, Upload};
-use crate::jobs::{JobRecord, JobState, ServiceError};
+use crate::jobs::{Idempotency, JobRecord, JobState, ServiceError, Submitted};
 
 /// The job, if `caller` may see it: another key's job is "not found", like a job that does
 /// not exist, so ids of others' jobs cannot even be confirmed.
@@ -61,7 +61,21 @@ pub(super) async fn submit(
             "POST /jobs takes multipart/form-data with a `spec` part and image parts (curl -F spec=@spec.json -F target=@photo.jpg ...); got `{got}`"
         ))
     })?;
+    let key = idempotency_key(&headers)?;
     let (spec, uploads) = collect(multipart, limit).await?;
+    let bytes =
+        spec.as_ref().map_or(0, |s| s.len()) + uploads.iter().map(|u| u.bytes.len()).sum::<usize>();
+    app.service().metrics().upload(bytes as u64);
+    let idem = key.map(|key| Idempotency {
+        request_sha256: request_digest(spec.as_deref(), &uploads),
+        key,
+    });
+    // A retry is answered before its images are decoded again.
+    if let Some(idem) = &idem {
+        if let Some(done) = app.service().find_submitted(caller.name.as_deref(), idem)? {
+            return Ok(submitted(&app, &done));
+        }
+    }
     let _permit = app
         .inner
         .decoding
@@ -69,24 +83,91 @@ pub(super) async fn submit(
         .await
         .map_err(|_| ApiError::ShuttingDown)?;
     let worker_app = app.clone();
-    let rec = blocking(move || {
+    let job = blocking(move || {
         let inner = &worker_app.inner;
-        let job = intake::validate_within(
+        Ok(intake::validate_within(
             spec.as_deref(),
             uploads,
             &inner.defaults,
             &inner.limits.decode,
             inner.limits.max_decoded_bytes,
-        )?;
-        Ok(inner.service.submit_as(job, caller.name.as_deref())?)
+        )?)
     })
     .await?;
-    let res = resource(&app, &rec);
-    Ok((
-        StatusCode::ACCEPTED,
-        [(header::LOCATION, res.links.self_.clone())],
-        Json(res),
-    ))
+    // Resolving the host is network I/O: done here, before the job exists.
+    if let Some(target) = &job.spec.webhook {
+        app.service()
+            .webhooks()
+            .check(&target.url)
+            .await
+            .map_err(|e| ApiError::WebhookNotAllowed(e.to_string()))?;
+    }
+    let svc = app.service().clone();
+    let rec =
+        blocking(move || Ok(svc.submit_with(job, caller.name.as_deref(), idem.as_ref())?)).await?;
+    Ok(submitted(&app, &rec))
+}
+
+/// 202 for a new job; 200 with `Idempotent-Replayed: true` for the job an earlier request with
+/// the same Idempotency-Key made.
+fn submitted(app: &AppState, s: &Submitted) -> axum::response::Response {
+    let res = resource(app, &s.job);
+    let location = [(header::LOCATION, res.links.self_.clone())];
+    if s.replayed {
+        (
+            StatusCode::OK,
+            location,
+            [("idempotent-replayed", "true")],
+            Json(res),
+        )
+            .into_response()
+    } else {
+        (StatusCode::ACCEPTED, location, Json(res)).into_response()
+    }
+}
+
+/// Longest accepted Idempotency-Key.
+pub const MAX_IDEMPOTENCY_KEY: usize = 255;
+
+/// The `Idempotency-Key` header: 1 to 255 visible ASCII characters.
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(v) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let bad = |message: String| ApiError::InvalidQuery {
+        field: "Idempotency-Key".into(),
+        message,
+    };
+    let v = v
+        .to_str()
+        .map_err(|_| bad("the key must be visible ASCII characters".into()))?;
+    if v.is_empty() || v.len() > MAX_IDEMPOTENCY_KEY || !v.bytes().all(|b| b.is_ascii_graphic()) {
+        return Err(bad(format!(
+            "the key must be 1 to {MAX_IDEMPOTENCY_KEY} visible ASCII characters without spaces (e.g. a UUID)"
+        )));
+    }
+    Ok(Some(v.to_string()))
+}
+
+/// sha256 of what a submission says: the spec text and every upload's field name and bytes, in
+/// order, each length-prefixed. Multipart boundaries and part headers do not count, so the same
+/// files sent again by another client library are the same request.
+fn request_digest(spec: Option<&[u8]>, uploads: &[Upload]) -> String {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    let mut part = |name: &[u8], bytes: &[u8]| {
+        h.update((name.len() as u64).to_le_bytes());
+        h.update(name);
+        h.update((bytes.len() as u64).to_le_bytes());
+        h.update(bytes);
+    };
+    if let Some(spec) = spec {
+        part(b"spec", spec);
+    }
+    for u in uploads {
+        part(u.field.as_bytes(), &u.bytes);
+    }
+    hex::encode(h.finalize())
 }
 
 fn multipart_error(e: MultipartError, limit: u64) -> ApiError {
@@ -214,6 +295,30 @@ pub(super) async fn get_job(
 ) -> Result<Json<JobResource>, ApiError> {
     let rec = load(&app, &caller, &id)?;
     Ok(Json(resource(&app, &rec)))
+}
+
+/// `GET /jobs/{id}/webhooks`: the job's webhook and every delivery attempt, oldest first.
+pub(super) async fn webhooks(
+    State(app): State<AppState>,
+    caller: Caller,
+    ApiPath(id): ApiPath<String>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let rec = load(&app, &caller, &id)?;
+    let store = app.service().store();
+    let mut events = Vec::new();
+    let mut after = 0;
+    loop {
+        let batch = store
+            .events_after(&id, after, 500)
+            .map_err(|e| ApiError::Internal(e.to_string()))?;
+        let Some(last) = batch.last() else { break };
+        after = last.id;
+        events.extend(batch);
+    }
+    Ok(Json(serde_json::json!({
+        "webhook": rec.spec.webhook,
+        "deliveries": crate::jobs::webhook::deliveries(&events),
+    })))
 }
 
 pub(super) async fn cancel(

@@ -20,9 +20,10 @@ use axum::routing::{get, post};
 
 use axum::Router;
 
-pub use access::{Access, ApiKeys, Caller};
+pub use access::{Access, ApiKeys, Caller, OPEN_PATHS};
 pub use conn::ConnLimits;
 pub use error::{ApiError, ErrorBody};
+pub use system::OPENAPI_JSON;
 
 use crate::job::Defaults;
 use crate::jobs::JobService;
@@ -115,12 +116,15 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("DELETE", "/jobs/{id}"),
     ("POST", "/jobs/{id}/cancel"),
     ("GET", "/jobs/{id}/events"),
+    ("GET", "/jobs/{id}/webhooks"),
     ("GET", "/jobs/{id}/result"),
     ("GET", "/jobs/{id}/result.zip"),
     ("GET", "/jobs/{id}/files/{name}"),
     ("GET", "/health"),
     ("GET", "/ready"),
     ("GET", "/models"),
+    ("GET", "/metrics"),
+    ("GET", "/openapi.json"),
 ];
 
 pub fn router(state: AppState) -> Router {
@@ -136,12 +140,15 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}", get(jobs::get_job).delete(jobs::delete_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel))
         .route("/jobs/{id}/events", get(events::stream))
+        .route("/jobs/{id}/webhooks", get(jobs::webhooks))
         .route("/jobs/{id}/result", get(files::result))
         .route("/jobs/{id}/result.zip", get(files::result_zip))
         .route("/jobs/{id}/files/{*name}", get(files::file))
         .route("/health", get(system::health))
         .route("/ready", get(system::ready))
         .route("/models", get(system::models))
+        .route("/metrics", get(system::metrics))
+        .route("/openapi.json", get(system::openapi))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(

@@ -1,12 +1,34 @@
-//! Service routes: liveness, readiness (every worker's runner built), and the model bundle.
+//! Service routes: liveness, readiness (every worker's runner built), the model bundle, metrics and the contract.
 
 use axum::extract::State;
-use axum::http::StatusCode;
+use axum::http::{header, StatusCode};
+use axum::response::IntoResponse;
 use axum::Json;
 use serde_json::{json, Value};
 
 use super::AppState;
 use crate::jobs::WorkerStatus;
+
+/// `proto/openapi.yaml` as JSON, converted when the binary was built (build.rs).
+pub const OPENAPI_JSON: &str = include_str!(concat!(env!("OUT_DIR"), "/openapi.json"));
+
+pub(super) async fn openapi() -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "application/json")], OPENAPI_JSON)
+}
+
+/// Prometheus text format: queue depth, running jobs, finished jobs by state, job and step
+/// durations, upload sizes.
+pub(super) async fn metrics(State(app): State<AppState>) -> impl IntoResponse {
+    let svc = app.service();
+    let text = svc.metrics().render(svc.gauges());
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        text,
+    )
+}
 
 pub(super) async fn health() -> Json<Value> {
     Json(json!({"status": "ok"}))

@@ -36,6 +36,16 @@ pub struct EngineArgs {
     /// Let idle ONNX Runtime threads spin (faster on a dedicated host, slower on a shared one).
     #[arg(long, env = "MT_INTRA_SPINNING", default_value_t = true, action = clap::ArgAction::Set)]
     pub intra_spinning: bool,
+    /// Log lines on stderr: `text` for people, `json` (one object a line, with the job's span)
+    /// for log collectors. RUST_LOG sets the levels.
+    #[arg(long, env = "MT_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
 }
 
 impl EngineArgs {
@@ -137,7 +147,7 @@ pub struct ServeArgs {
     #[arg(long, env = "MT_STORAGE_CHECK_SECS", default_value_t = 5)]
     pub storage_check_secs: u64,
     /// API key file: one `<name> <sha256 of the key, hex> [admin]` per line. With it, every route
-    /// but /health and /ready needs `Authorization: Bearer <key>`, and a key sees only its own jobs (admin
+    /// but /health, /ready, /metrics and /openapi.json needs `Authorization: Bearer <key>`, and a key sees only its own jobs (admin
     /// keys see all).
     #[arg(long, env = "MT_API_KEYS")]
     pub api_keys: Option<PathBuf>,
@@ -149,9 +159,47 @@ pub struct ServeArgs {
     /// [::1] when bound to loopback (against DNS rebinding), any otherwise.
     #[arg(long, env = "MT_ALLOWED_HOSTS", value_delimiter = ',')]
     pub allowed_hosts: Vec<String>,
+    /// Secret that signs webhook deliveries (`whsec_<base64 of 24 or more random bytes>`, the
+    /// Standard Webhooks form). Without it, jobs with a `webhook` are refused.
+    #[arg(long, env = "MT_WEBHOOK_SECRET", hide_env_values = true)]
+    pub webhook_secret: Option<String>,
+    /// Host names or IP literals webhooks may target (comma-separated), whatever their
+    /// addresses. Default: any host whose every address is public (loopback, private,
+    /// link-local and unspecified addresses refused).
+    #[arg(long, env = "MT_WEBHOOK_ALLOWED_HOSTS", value_delimiter = ',')]
+    pub webhook_allowed_hosts: Vec<String>,
+    /// Attempts per webhook event, the first included.
+    #[arg(long, env = "MT_WEBHOOK_ATTEMPTS", default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=20))]
+    pub webhook_attempts: u32,
+    /// Milliseconds before the second attempt; doubled before each further one.
+    #[arg(long, env = "MT_WEBHOOK_BACKOFF_MS", default_value_t = 2000)]
+    pub webhook_backoff_ms: u64,
+    /// Seconds one webhook attempt may take (connect and answer).
+    #[arg(long, env = "MT_WEBHOOK_TIMEOUT_SECS", default_value_t = 10)]
+    pub webhook_timeout_secs: u64,
 }
 
 impl ServeArgs {
+    pub fn webhooks(&self) -> anyhow::Result<crate::jobs::webhook::WebhookConfig> {
+        use anyhow::Context;
+        let secret = match &self.webhook_secret {
+            Some(s) => Some(crate::jobs::webhook::Secret::parse(s).context("--webhook-secret")?),
+            None => None,
+        };
+        Ok(crate::jobs::webhook::WebhookConfig {
+            secret,
+            allowed_hosts: self
+                .webhook_allowed_hosts
+                .iter()
+                .map(|h| h.trim().to_string())
+                .filter(|h| !h.is_empty())
+                .collect(),
+            max_attempts: self.webhook_attempts,
+            backoff: Duration::from_millis(self.webhook_backoff_ms),
+            timeout: Duration::from_secs(self.webhook_timeout_secs.max(1)),
+        })
+    }
+
     pub fn job_ttl(&self) -> Option<Duration> {
         (self.job_ttl_secs > 0).then(|| Duration::from_secs(self.job_ttl_secs))
     }

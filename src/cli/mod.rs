@@ -28,6 +28,8 @@ pub struct Cli {
     pub command: Command,
 }
 
+// Parsed once per process: the size of the serve variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the HTTP service.
@@ -41,7 +43,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(args) => {
-            init_tracing("info,tower_http=warn");
+            init_tracing("info,tower_http=warn", args.engine.log_format);
             let rt = match tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
                 .build()
@@ -61,22 +63,31 @@ pub fn main() -> ExitCode {
             }
         }
         Command::Run(args) => {
-            init_tracing("warn");
+            init_tracing("warn", args.engine.log_format);
             run::run(args)
         }
     }
 }
 
-fn init_tracing(default_filter: &str) {
+fn init_tracing(default_filter: &str, format: args::LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter));
     // Logs go to stderr: stdout carries only the `listening on` line (serve) or the results (run).
     use std::io::IsTerminal;
-    let _ = tracing_subscriber::fmt()
+    let fmt = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::stderr().is_terminal())
-        .try_init();
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        args::LogFormat::Text => fmt.with_ansi(std::io::stderr().is_terminal()).try_init(),
+        // `span` is the innermost span (`job` with its `id` on every line of a job), `spans`
+        // all of them; the thread name tells workers apart.
+        args::LogFormat::Json => fmt
+            .json()
+            .with_current_span(true)
+            .with_span_list(true)
+            .with_thread_names(true)
+            .try_init(),
+    };
 }
 
 /// What `serve` and `run` both start from: the bundle, the spec defaults it gives (with the

@@ -57,6 +57,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             job_ttl: args.job_ttl(),
             retry_after_secs: args.retry_after_secs,
             stop_wait: Duration::from_secs(10),
+            webhooks: args.webhooks()?,
         },
         factory,
     )?;

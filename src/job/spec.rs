@@ -37,6 +37,9 @@ pub struct JobSpec {
     pub outputs: Option<OutputsSpec>,
     pub preview_every: Option<u32>,
     pub prepare: Option<PrepareSpec>,
+    /// URL that gets the job's events (`webhook_events`, default `end`) as signed POSTs.
+    pub webhook: Option<String>,
+    pub webhook_events: Option<Vec<String>>,
 }
 
 /// How the inputs are prepared before optimising (each defaults to the bundle's choice).
@@ -252,6 +255,75 @@ pub struct Defaults {
     pub prepare: Prepare,
 }
 
+/// A job's webhook: the URL and the event kinds it gets.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WebhookTarget {
+    pub url: String,
+    pub events: Vec<String>,
+}
+
+/// The job event kinds a webhook can ask for (the kinds of `GET /jobs/{id}/events`).
+pub const WEBHOOK_EVENTS: &[&str] = &["state", "progress", "preview", "end"];
+
+/// Longest webhook URL accepted.
+pub const MAX_WEBHOOK_URL: usize = 2048;
+
+/// The spec's webhook, checked for form only: whether the server may call the host is the job
+/// service's decision (it resolves the name).
+fn resolve_webhook(spec: &JobSpec) -> Result<Option<WebhookTarget>, SpecError> {
+    let Some(url) = &spec.webhook else {
+        if spec.webhook_events.is_some() {
+            return Err(SpecError::invalid(
+                "spec.webhook_events",
+                "needs `webhook`, the URL to deliver the events to",
+            ));
+        }
+        return Ok(None);
+    };
+    let bad = |m: &str| SpecError::invalid("spec.webhook", m);
+    if url.len() > MAX_WEBHOOK_URL {
+        return Err(bad(&format!("is longer than {MAX_WEBHOOK_URL} characters")));
+    }
+    let parsed = url::Url::parse(url).map_err(|e| bad(&format!("is not a URL ({e})")))?;
+    if !matches!(parsed.scheme(), "http" | "https") {
+        return Err(bad("must be an http:// or https:// URL"));
+    }
+    if parsed.host_str().is_none_or(str::is_empty) {
+        return Err(bad("has no host"));
+    }
+    if !parsed.username().is_empty() || parsed.password().is_some() {
+        return Err(bad("must not carry a user name or password"));
+    }
+    let events = match &spec.webhook_events {
+        None => vec!["end".to_string()],
+        Some(list) if list.is_empty() => {
+            return Err(SpecError::invalid(
+                "spec.webhook_events",
+                "must name at least one of `state`, `progress`, `preview`, `end`",
+            ))
+        }
+        Some(list) => {
+            let mut seen: Vec<String> = Vec::new();
+            for (i, e) in list.iter().enumerate() {
+                if !WEBHOOK_EVENTS.contains(&e.as_str()) {
+                    return Err(SpecError::invalid(
+                        format!("spec.webhook_events[{i}]"),
+                        "unknown event kind; use `state`, `progress`, `preview` or `end`",
+                    ));
+                }
+                if !seen.contains(e) {
+                    seen.push(e.clone());
+                }
+            }
+            seen
+        }
+    };
+    Ok(Some(WebhookTarget {
+        url: parsed.to_string(),
+        events,
+    }))
+}
+
 impl Defaults {
     /// Read `defaults` from a bundle manifest and check it is usable.
     pub fn from_manifest(manifest: &Value) -> anyhow::Result<Defaults> {
@@ -297,6 +369,9 @@ pub struct ResolvedSpec {
     pub preview_every: u32,
     #[serde(default)]
     pub prepare: Prepare,
+    /// Where the job's events are delivered; absent without a webhook.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub webhook: Option<WebhookTarget>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -555,6 +630,7 @@ pub fn resolve(
         formats,
         preview_every,
         prepare: resolve_prepare(spec.prepare.as_ref(), defaults.prepare),
+        webhook: resolve_webhook(spec)?,
     })
 }
 

@@ -12,10 +12,12 @@ use tokio_util::sync::CancellationToken;
 
 use super::intake::ValidatedJob;
 use super::layout::DataLayout;
+use super::metrics::{Gauges, Metrics};
 use super::queue::JobQueue;
 use super::state::JobState;
 use super::storage::StorageHealth;
-use super::store::{now_ms, JobRecord, Store, StoreError, TransitionUpdate};
+use super::store::{now_ms, Idempotency, Inserted, JobRecord, Store, StoreError, TransitionUpdate};
+use super::webhook::{self, WebhookConfig, Webhooks};
 use super::worker::{self, WorkerStatus};
 use crate::job::RunnerFactory;
 
@@ -31,6 +33,7 @@ pub struct ServiceConfig {
     /// How long deleting a just-canceled job waits for its runner to stop (it checks every
     /// iteration) before answering "still stopping".
     pub stop_wait: Duration,
+    pub webhooks: WebhookConfig,
 }
 
 /// Everything the service shares with its worker threads.
@@ -44,6 +47,8 @@ pub(crate) struct Shared {
     pub shutdown: CancellationToken,
     pub health: watch::Sender<Vec<WorkerStatus>>,
     pub storage: StorageHealth,
+    pub metrics: Metrics,
+    pub webhooks: Webhooks,
 }
 
 impl Shared {
@@ -93,6 +98,41 @@ pub enum ServiceError {
     Storage(anyhow::Error),
     #[error("{0}")]
     StorageUnavailable(String),
+    #[error("the Idempotency-Key `{key}` was used for another request (job {job_id}); send a new key for a new job")]
+    IdempotencyKeyReused { key: String, job_id: String },
+}
+
+/// The span of every log line about one job: its id is on each of them (`job{id=...}` in text
+/// logs, `span.id` in JSON logs).
+pub fn job_span(id: &str) -> tracing::Span {
+    tracing::info_span!("job", id = %id)
+}
+
+/// What a submission under an idempotency key gave.
+#[derive(Debug, Clone)]
+pub struct Submitted {
+    pub job: JobRecord,
+    /// The key had been used before with the same request: `job` is that earlier job.
+    pub replayed: bool,
+}
+
+/// `existing`, if it was stored with the request digest `idem` carries; the 409 otherwise.
+fn replay(
+    existing: JobRecord,
+    digest: &str,
+    idem: &Idempotency,
+) -> Result<Submitted, ServiceError> {
+    if digest == idem.request_sha256 {
+        Ok(Submitted {
+            job: existing,
+            replayed: true,
+        })
+    } else {
+        Err(ServiceError::IdempotencyKeyReused {
+            key: idem.key.clone(),
+            job_id: existing.id,
+        })
+    }
 }
 
 impl From<StoreError> for ServiceError {
@@ -129,6 +169,8 @@ impl JobService {
             shutdown: CancellationToken::new(),
             health: watch::channel(vec![WorkerStatus::Starting; workers]).0,
             storage,
+            metrics: Metrics::default(),
+            webhooks: Webhooks::new(cfg.webhooks.clone())?,
         });
         let recovered = shared
             .store
@@ -141,6 +183,8 @@ impl JobService {
             );
         }
         for id in recovered {
+            // Deliveries resume after the last event whose delivery was recorded as done.
+            webhook::follow(&shared, &id);
             shared.queue.push_unbounded(id);
         }
         let mut handles = Vec::new();
@@ -172,6 +216,29 @@ impl JobService {
     /// Worker statuses, updated as they change.
     pub fn health(&self) -> watch::Receiver<Vec<WorkerStatus>> {
         self.shared.health.subscribe()
+    }
+
+    /// The webhook settings (the API checks a job's target with them before it is queued).
+    pub fn webhooks(&self) -> &WebhookConfig {
+        &self.shared.webhooks.config
+    }
+
+    /// Counters and histograms since the start.
+    pub fn metrics(&self) -> &Metrics {
+        &self.shared.metrics
+    }
+
+    /// The live values of `/metrics`: jobs waiting, jobs running, workers.
+    pub fn gauges(&self) -> Gauges {
+        let health = self.shared.health.borrow();
+        Gauges {
+            queue_depth: self.shared.queue.len(),
+            running: health
+                .iter()
+                .filter(|w| matches!(w, WorkerStatus::Busy { .. }))
+                .count(),
+            workers: health.len(),
+        }
     }
 
     /// Place (0 = next) of a queued job.
@@ -218,6 +285,35 @@ impl JobService {
         job: ValidatedJob,
         owner: Option<&str>,
     ) -> Result<JobRecord, ServiceError> {
+        self.submit_with(job, owner, None).map(|s| s.job)
+    }
+
+    /// The job `owner` already submitted under `idem`'s key: `Ok(Some)` when the request was the
+    /// same, the 409 error when it was not, `Ok(None)` when the key is new (or its job deleted).
+    pub fn find_submitted(
+        &self,
+        owner: Option<&str>,
+        idem: &Idempotency,
+    ) -> Result<Option<Submitted>, ServiceError> {
+        match self.shared.store.find_idempotent(owner, &idem.key)? {
+            Some((job, digest)) => replay(job, &digest, idem).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    /// `submit_as`, optionally under an idempotency key: a key `owner` used before gives its
+    /// job back (same request) or `IdempotencyKeyReused` (another request), and queues nothing.
+    pub fn submit_with(
+        &self,
+        job: ValidatedJob,
+        owner: Option<&str>,
+        idem: Option<&Idempotency>,
+    ) -> Result<Submitted, ServiceError> {
+        if let Some(idem) = idem {
+            if let Some(done) = self.find_submitted(owner, idem)? {
+                return Ok(done);
+            }
+        }
         if self.is_shutting_down() {
             return Err(ServiceError::ShuttingDown);
         }
@@ -252,8 +348,31 @@ impl JobService {
                 e.kind()
             )));
         }
-        let rec = match self.shared.store.insert(&id, &job.spec, owner) {
-            Ok(r) => r,
+        let inserted = match idem {
+            Some(idem) => self
+                .shared
+                .store
+                .insert_idempotent(&id, &job.spec, owner, idem),
+            None => self
+                .shared
+                .store
+                .insert(&id, &job.spec, owner)
+                .map(Inserted::New),
+        };
+        let rec = match inserted {
+            Ok(Inserted::New(r)) => r,
+            // A racing submission with the same key stored its job first.
+            Ok(Inserted::Existing {
+                job: existing,
+                request_sha256,
+            }) => {
+                let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
+                return replay(
+                    existing,
+                    &request_sha256,
+                    idem.expect("only keyed inserts find one"),
+                );
+            }
             Err(e) => {
                 let _ = std::fs::remove_dir_all(self.shared.layout.job_dir(&id));
                 if let StoreError::Db(e) = &e {
@@ -268,9 +387,15 @@ impl JobService {
             }
         };
         self.shared.storage.write_worked();
+        if rec.spec.webhook.is_some() {
+            webhook::follow(&self.shared, &id);
+        }
         slot.push(id.clone());
-        tracing::info!(job = %id, "job queued");
-        Ok(rec)
+        job_span(&id).in_scope(|| tracing::info!("job queued"));
+        Ok(Submitted {
+            job: rec,
+            replayed: false,
+        })
     }
 
     /// Cancel a queued or running job: recorded as canceled first, then the work is stopped (a
@@ -284,11 +409,12 @@ impl JobService {
                 ..Default::default()
             },
         )?;
+        self.shared.metrics.job_finished(JobState::Canceled);
         self.shared.token(id).cancel();
         if self.shared.queue.remove(id) {
             self.shared.forget_token(id);
         }
-        tracing::info!(job = %id, "job canceled");
+        job_span(id).in_scope(|| tracing::info!("job canceled"));
         Ok(rec)
     }
 
@@ -322,7 +448,7 @@ impl JobService {
         let dir = self.shared.layout.job_dir(id);
         if let Err(e) = std::fs::remove_dir_all(&dir) {
             if e.kind() != std::io::ErrorKind::NotFound {
-                tracing::warn!(job = %id, "could not remove {}: {e}", dir.display());
+                job_span(id).in_scope(|| tracing::warn!("could not remove {}: {e}", dir.display()));
             }
         }
     }

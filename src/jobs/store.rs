@@ -127,16 +127,19 @@ pub enum EventKind {
     Progress,
     /// A preview image was written.
     Preview,
-    /// The job reached a terminal state; the last event of a job.
+    /// The job reached a terminal state; the last event a job's stream shows.
     End,
+    /// One webhook delivery attempt (kept with the job's events, not streamed).
+    Webhook,
 }
 
 impl EventKind {
-    pub const ALL: [EventKind; 4] = [
+    pub const ALL: [EventKind; 5] = [
         EventKind::State,
         EventKind::Progress,
         EventKind::Preview,
         EventKind::End,
+        EventKind::Webhook,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -145,6 +148,7 @@ impl EventKind {
             EventKind::Progress => "progress",
             EventKind::Preview => "preview",
             EventKind::End => "end",
+            EventKind::Webhook => "webhook",
         }
     }
 
@@ -232,6 +236,7 @@ impl Store {
             conn.execute_batch("ALTER TABLE jobs ADD COLUMN owner TEXT")
                 .context("adding the owner column")?;
         }
+        add_idempotency_columns(&conn)?;
         let last: i64 =
             conn.query_row("SELECT COALESCE(MAX(id), 0) FROM events", [], |r| r.get(0))?;
         Ok(Store {
@@ -279,13 +284,87 @@ impl Store {
         spec: &ResolvedSpec,
         owner: Option<&str>,
     ) -> Result<JobRecord, StoreError> {
+        match self.insert_with(id, spec, owner, None)? {
+            Inserted::New(rec) => Ok(rec),
+            Inserted::Existing { job, .. } => Ok(job),
+        }
+    }
+
+    /// `insert` under an idempotency key: when `owner` already has a job with `idem.key`, that
+    /// job is returned (with the request digest it was stored with) and nothing is inserted. The
+    /// check and the insert are one transaction, so two racing submissions get one job.
+    pub fn insert_idempotent(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+        idem: &Idempotency,
+    ) -> Result<Inserted, StoreError> {
+        self.insert_with(id, spec, owner, Some(idem))
+    }
+
+    /// The job `owner` submitted with the idempotency key `key`, and the request digest it was
+    /// stored with.
+    pub fn find_idempotent(
+        &self,
+        owner: Option<&str>,
+        key: &str,
+    ) -> Result<Option<(JobRecord, String)>, StoreError> {
+        let conn = self.conn();
+        let found: Option<(String, String)> = conn
+            .query_row(IDEMPOTENT_LOOKUP, params![owner, key], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })
+            .optional()?;
+        drop(conn);
+        let Some((id, digest)) = found else {
+            return Ok(None);
+        };
+        Ok(self.get(&id)?.map(|rec| (rec, digest)))
+    }
+
+    fn insert_with(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+        idem: Option<&Idempotency>,
+    ) -> Result<Inserted, StoreError> {
         let now = now_ms();
         let spec_json = serde_json::to_string(spec).map_err(anyhow::Error::from)?;
         let mut conn = self.conn();
         let tx = conn.transaction()?;
+        if let Some(idem) = idem {
+            let found: Option<(String, String)> = tx
+                .query_row(IDEMPOTENT_LOOKUP, params![owner, idem.key], |r| {
+                    Ok((r.get(0)?, r.get(1)?))
+                })
+                .optional()?;
+            if let Some((existing, digest)) = found {
+                drop(tx);
+                drop(conn);
+                let job = self
+                    .get(&existing)?
+                    .ok_or_else(|| StoreError::NotFound(existing.clone()))?;
+                return Ok(Inserted::Existing {
+                    job,
+                    request_sha256: digest,
+                });
+            }
+        }
         tx.execute(
-            "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms, owner) VALUES (?1, ?2, ?3, ?4, ?5, ?5, ?6)",
-            params![id, JobState::Queued.as_str(), Phase::Queued.as_str(), spec_json, now, owner],
+            "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms, owner, idempotency_key, request_sha256) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?5, ?6, ?7, ?8)",
+            params![
+                id,
+                JobState::Queued.as_str(),
+                Phase::Queued.as_str(),
+                spec_json,
+                now,
+                owner,
+                idem.map(|i| &i.key),
+                idem.map(|i| &i.request_sha256)
+            ],
         )?;
         let ev = append(
             &tx,
@@ -297,7 +376,10 @@ impl Store {
         tx.commit()?;
         drop(conn);
         self.notify(Some(ev));
-        self.get(id)?.ok_or_else(|| StoreError::NotFound(id.into()))
+        let rec = self
+            .get(id)?
+            .ok_or_else(|| StoreError::NotFound(id.into()))?;
+        Ok(Inserted::New(rec))
     }
 
     pub fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
@@ -477,6 +559,27 @@ impl Store {
         Ok(ev.is_some())
     }
 
+    /// Append an event to a job in any state (records about the job, such as webhook
+    /// deliveries); false when the job does not exist.
+    pub fn event(&self, id: &str, kind: EventKind, data: Value) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let mut conn = self.conn();
+        let tx = conn.transaction()?;
+        let exists = tx
+            .query_row("SELECT 1 FROM jobs WHERE id = ?1", [id], |_| Ok(()))
+            .optional()?
+            .is_some();
+        let ev = if exists {
+            Some(append(&tx, id, kind, data, now)?)
+        } else {
+            None
+        };
+        tx.commit()?;
+        drop(conn);
+        self.notify(ev);
+        Ok(ev.is_some())
+    }
+
     /// Events of a job with id greater than `after`, oldest first.
     pub fn events_after(
         &self,
@@ -570,6 +673,49 @@ impl Store {
         tx.commit()?;
         Ok(n == 1)
     }
+}
+
+/// A client's key for retrying a submission safely (`Idempotency-Key`), and the digest of the
+/// request it came with; kept with the job, unique per owner.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Idempotency {
+    pub key: String,
+    pub request_sha256: String,
+}
+
+/// What `insert_idempotent` did.
+#[derive(Debug, Clone)]
+pub enum Inserted {
+    New(JobRecord),
+    /// The owner's job that already has the key, and the request digest stored with it.
+    Existing {
+        job: JobRecord,
+        request_sha256: String,
+    },
+}
+
+/// Owner and key select at most one job (the unique index `jobs_by_idempotency`).
+const IDEMPOTENT_LOOKUP: &str = "SELECT id, request_sha256 FROM jobs \
+     WHERE COALESCE(owner, '') = COALESCE(?1, '') AND idempotency_key = ?2";
+
+/// Databases from before idempotency keys get the two columns (NULL: submitted without a key).
+fn add_idempotency_columns(conn: &Connection) -> anyhow::Result<()> {
+    let has: bool = conn
+        .prepare("SELECT 1 FROM pragma_table_info('jobs') WHERE name = 'idempotency_key'")?
+        .exists([])?;
+    if !has {
+        conn.execute_batch(
+            "ALTER TABLE jobs ADD COLUMN idempotency_key TEXT;
+             ALTER TABLE jobs ADD COLUMN request_sha256 TEXT;",
+        )
+        .context("adding the idempotency columns")?;
+    }
+    conn.execute_batch(
+        "CREATE UNIQUE INDEX IF NOT EXISTS jobs_by_idempotency
+             ON jobs(COALESCE(owner, ''), idempotency_key) WHERE idempotency_key IS NOT NULL",
+    )
+    .context("creating the idempotency index")?;
+    Ok(())
 }
 
 /// JSON has no NaN or infinity: such loss values are dropped rather than breaking the body.

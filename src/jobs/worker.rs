@@ -134,7 +134,7 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
     let token = shared.token(id);
     if let Some(why) = shared.storage.replaced() {
         // Its results could not be found after a restart: end it rather than run it.
-        fail(shared, id, ErrorCode::StorageError, why);
+        fail(shared, id, ErrorCode::StorageError, why, None);
         return true;
     }
     if let Err(e) = record(shared, id, JobState::Running, |_| {
@@ -157,6 +157,7 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
             id,
             ErrorCode::StorageError,
             format!("cannot create the output directory: {e}"),
+            None,
         );
         return true;
     }
@@ -173,19 +174,23 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
                 ..Default::default()
             };
             match record(shared, id, JobState::Succeeded, update) {
-                Ok(_) => tracing::info!(seconds = elapsed, "job succeeded"),
+                Ok(_) => {
+                    shared.metrics.job_finished(JobState::Succeeded);
+                    shared.metrics.job_ran(JobState::Succeeded, elapsed);
+                    tracing::info!(seconds = elapsed, "job succeeded");
+                }
                 // Canceled at the last moment: the cancel won, the outputs stay unlisted.
                 Err(e) => tracing::info!("finished but not recorded as succeeded: {e}"),
             }
         }
-        Ok(Ok(RunOutcome::Canceled)) => stopped(shared, id, &token),
+        Ok(Ok(RunOutcome::Canceled)) => stopped(shared, id, &token, elapsed),
         Ok(Err(e)) => {
             if token.is_cancelled() || shared.shutdown.is_cancelled() {
                 // The error is most likely the interruption itself.
-                stopped(shared, id, &token);
+                stopped(shared, id, &token, elapsed);
             } else {
                 tracing::warn!(fault = e.kind(), "job failed: {e}");
-                fail(shared, id, e.code(), e.to_string());
+                fail(shared, id, e.code(), e.to_string(), Some(elapsed));
             }
         }
         Err(panic) => {
@@ -200,6 +205,7 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
                 id,
                 ErrorCode::InternalError,
                 format!("the engine crashed on this job ({what})"),
+                Some(elapsed),
             );
             healthy = false;
         }
@@ -209,8 +215,10 @@ fn run_job(shared: &Shared, runner: &mut dyn JobRunner, id: &str) -> bool {
 
 /// The runner stopped early: a user cancel (already recorded), or a shutdown (back to queued,
 /// to resume from the checkpoint at the next start).
-fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
+fn stopped(shared: &Shared, id: &str, token: &CancellationToken, seconds: f64) {
     if token.is_cancelled() {
+        // Counted as canceled by the cancel itself.
+        shared.metrics.job_ran(JobState::Canceled, seconds);
         tracing::info!("job canceled");
         return;
     }
@@ -236,7 +244,7 @@ fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
     }
     // The runner gave up by itself without being asked: record that as a cancel.
     let reason = Some("the engine stopped the job".into());
-    let _ = shared.store.transition(
+    let ended = shared.store.transition(
         id,
         JobState::Canceled,
         TransitionUpdate {
@@ -244,11 +252,16 @@ fn stopped(shared: &Shared, id: &str, token: &CancellationToken) {
             ..Default::default()
         },
     );
+    if ended.is_ok() {
+        shared.metrics.job_finished(JobState::Canceled);
+        shared.metrics.job_ran(JobState::Canceled, seconds);
+    }
 }
 
 /// Record the job as failed. When storage refuses the first attempt, the failure is recorded
 /// as `storage_error` once storage works again (the original message kept).
-fn fail(shared: &Shared, id: &str, code: ErrorCode, message: String) {
+/// `seconds`: how long the runner ran, when it did.
+fn fail(shared: &Shared, id: &str, code: ErrorCode, message: String, seconds: Option<f64>) {
     let update = |retried: bool| {
         let error = if retried && code != ErrorCode::StorageError {
             JobError::new(
@@ -263,9 +276,15 @@ fn fail(shared: &Shared, id: &str, code: ErrorCode, message: String) {
             ..Default::default()
         }
     };
-    if let Err(e) = record(shared, id, JobState::Failed, update) {
+    match record(shared, id, JobState::Failed, update) {
+        Ok(()) => {
+            shared.metrics.job_finished(JobState::Failed);
+            if let Some(s) = seconds {
+                shared.metrics.job_ran(JobState::Failed, s);
+            }
+        }
         // Canceled or deleted meanwhile: their own outcome stands.
-        tracing::info!("failure not recorded: {e}");
+        Err(e) => tracing::info!("failure not recorded: {e}"),
     }
 }
 
@@ -331,6 +350,8 @@ struct Clock {
     /// mid-phase), for the iteration rate.
     phase_start: (Instant, u32),
     seconds_per_iteration: Option<f64>,
+    /// The last report's phase, iteration and time, for the step-duration histogram.
+    last_step: Option<(Phase, u32, Instant)>,
 }
 
 impl<'a> Control<'a> {
@@ -348,6 +369,7 @@ impl<'a> Control<'a> {
             phase: None,
             phase_start: (Instant::now(), 0),
             seconds_per_iteration: None,
+            last_step: None,
         };
         Control {
             shared,
@@ -377,6 +399,16 @@ impl JobControl for Control<'_> {
     fn progress(&self, p: &Progress) {
         let now = Instant::now();
         let mut c = self.clock.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((phase, iteration, at)) = c.last_step {
+            if phase == p.phase && p.iteration > iteration {
+                let steps = p.iteration - iteration;
+                let each = now.duration_since(at).as_secs_f64() / steps as f64;
+                for _ in 0..steps.min(16) {
+                    self.shared.metrics.step(p.phase.as_str(), each);
+                }
+            }
+        }
+        c.last_step = Some((p.phase, p.iteration, now));
         let phase_changed = c.phase != Some(p.phase);
         if phase_changed {
             c.phase = Some(p.phase);

@@ -238,6 +238,7 @@ pub struct Options {
     pub max_decoded_bytes: u64,
     pub job_ttl: Option<Duration>,
     pub access: Access,
+    pub webhooks: material_transfer::jobs::webhook::WebhookConfig,
 }
 
 impl Default for Options {
@@ -254,6 +255,7 @@ impl Default for Options {
             max_decoded_bytes: 1 << 30,
             job_ttl: None,
             access: Access::default(),
+            webhooks: Default::default(),
         }
     }
 }
@@ -376,6 +378,7 @@ pub fn config(dir: &Path, opts: &Options) -> ServiceConfig {
         job_ttl: opts.job_ttl,
         retry_after_secs: 7,
         stop_wait: Duration::from_millis(200),
+        webhooks: opts.webhooks.clone(),
     }
 }
 

@@ -5,6 +5,7 @@
 
 pub mod fixtures;
 pub mod inproc;
+pub mod receiver;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};

@@ -116,6 +116,17 @@ def test_copy_sources_exist_are_committed_and_in_the_build_context():
             assert committed, f"COPY {src}: nothing of it is committed, a clean checkout lacks it"
             for f in committed:
                 assert dockerignore_keeps(f), f"COPY {src}: .dockerignore leaves {f} out of the context"
+    # What the build reads besides src/: the build script and what it and the code embed.
+    copied = {s.rstrip("/").lstrip("./") for args in local for s in [a for a in args if not a.startswith("--")][:-1]}
+    needed = {"Cargo.toml", "Cargo.lock", "src", "benches"}
+    if (REPO / "build.rs").exists():
+        needed.add("build.rs")
+        needed |= {m.split("/")[0] for m in re.findall(r'"((?:proto|models|examples)/[^"]+)"',
+                                                        (REPO / "build.rs").read_text())}
+    for f in (REPO / "src").rglob("*.rs"):
+        for m in re.findall(r'include_(?:str|bytes)!\("([^"]+)"\)', f.read_text()):
+            needed.add(str((f.parent / m).resolve().relative_to(REPO)).split("/")[0])
+    assert needed <= copied, f"the build stage lacks {needed - copied}"
     # The build context leaves out what the image must not carry.
     for f in ("target/debug/material-transfer", ".venv/bin/python", "models/bundles/tiny/manifest.json"):
         assert not dockerignore_keeps(f), f"{f} would be sent to the build"
@@ -212,9 +223,11 @@ def probe_paths() -> dict[str, str]:
     """Every path deploy/ probes, by where it comes from."""
     hc = next(rest for ins, rest in instructions() if ins == "HEALTHCHECK")
     paths = {"HEALTHCHECK": re.search(r"http://127\.0\.0\.1:(\d+)(/\S*?)\"", hc).group(2)}
-    (c,) = deployment()["spec"]["template"]["spec"]["containers"]
+    pod = deployment()["spec"]["template"]
+    (c,) = pod["spec"]["containers"]
     for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
         paths[probe] = c[probe]["httpGet"]["path"]
+    paths["prometheus.io/path"] = pod["metadata"]["annotations"]["prometheus.io/path"]
     return paths
 
 
