@@ -495,3 +495,49 @@ fn the_validator_catches_drift() {
     errors(&doc, &json!({"message": "m"}), &error, "e", &mut out);
     assert_eq!(out.len(), 1, "{out:?}");
 }
+
+#[tokio::test]
+async fn webhook_jobs_and_their_deliveries_match_the_document() {
+    use material_transfer::jobs::webhook::{Secret, WebhookConfig};
+    let doc = openapi();
+    let schema = |name: &str| json!({"$ref": format!("#/components/schemas/{name}")});
+    let receiver = common::receiver::Receiver::start(1);
+    let app = TestApp::new(Options {
+        webhooks: WebhookConfig {
+            secret: Some(Secret::parse(common::receiver::SECRET).unwrap()),
+            allowed_hosts: vec!["127.0.0.1".into()],
+            backoff: std::time::Duration::from_millis(10),
+            ..WebhookConfig::default()
+        },
+        ..Options::default()
+    });
+    let spec = json!({"transfer": {"iterations": 2}, "webhook": receiver.url("/h"),
+                      "webhook_events": ["end"]});
+    validate(&doc, &spec, &schema("JobSpec"), "JobSpec with a webhook");
+    let id = app.submit_ok(&spec.to_string()).await;
+    let done = app.wait_state(&id, "succeeded").await;
+    validate(&doc, &done, &schema("Job"), "Job with a webhook");
+    let path = format!("/jobs/{id}/webhooks");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    let record = loop {
+        let v = app.get(&path).await.json();
+        if v["deliveries"].as_array().is_some_and(|d| d.len() == 2) {
+            break v;
+        }
+        assert!(std::time::Instant::now() < deadline, "{v}");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    };
+    validate(
+        &doc,
+        &record,
+        &schema("WebhookDeliveries"),
+        "WebhookDeliveries",
+    );
+    let plain = app.submit_ok("{}").await;
+    validate(
+        &doc,
+        &app.get(&format!("/jobs/{plain}/webhooks")).await.json(),
+        &schema("WebhookDeliveries"),
+        "WebhookDeliveries without a webhook",
+    );
+}

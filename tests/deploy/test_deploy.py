@@ -124,7 +124,9 @@ def test_copy_sources_exist_are_committed_and_in_the_build_context():
         needed |= {m.split("/")[0] for m in re.findall(r'"((?:proto|models|examples)/[^"]+)"',
                                                         (REPO / "build.rs").read_text())}
     for f in (REPO / "src").rglob("*.rs"):
-        for m in re.findall(r'include_(?:str|bytes)!\("([^"]+)"\)', f.read_text()):
+        # Unit tests (the `#[cfg(test)]` module at the end of a file) are not built in the image.
+        code = f.read_text().split("#[cfg(test)]")[0]
+        for m in re.findall(r'include_(?:str|bytes)!\("([^"]+)"\)', code):
             needed.add(str((f.parent / m).resolve().relative_to(REPO)).split("/")[0])
     assert needed <= copied, f"the build stage lacks {needed - copied}"
     # The build context leaves out what the image must not carry.
