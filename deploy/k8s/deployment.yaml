@@ -44,6 +44,11 @@ spec:
                   name: material-transfer-store
                   key: url
                   optional: true
+            # The PostgreSQL store's replica name: a restarted pod takes its own jobs back.
+            - name: MT_REPLICA_ID
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.name
           ports:
             - name: http
               containerPort: 8080
