@@ -11,7 +11,8 @@ use std::time::Duration;
 use material_transfer::job::{Phase, Progress, ResolvedSpec};
 use material_transfer::jobs::bridge::Bridge;
 use material_transfer::jobs::pg::PgStore;
-use material_transfer::jobs::store::{StoreError, TransitionUpdate};
+use material_transfer::jobs::store::{Inserted, StoreError, TransitionUpdate};
+use material_transfer::jobs::{EventKind, Idempotency};
 use material_transfer::jobs::{JobState, JobStore};
 
 fn spec() -> ResolvedSpec {
@@ -158,4 +159,39 @@ fn claims_leases_fencing_takeover_and_notifications() {
     assert_eq!(failed.error.unwrap().code, "internal_error");
     let last = a.events_after("j3", 0, 100).unwrap();
     assert_eq!(last.last().unwrap().kind.as_str(), "end");
+
+    // An idempotency key gives one job per owner, whichever replica sees the retry; records
+    // about a finished job (webhook attempts) still append.
+    let idem = Idempotency {
+        key: "k1".into(),
+        request_sha256: "abc".into(),
+    };
+    assert!(matches!(
+        a.insert_idempotent("j4", &spec, Some("key"), &idem)
+            .unwrap(),
+        Inserted::New(_)
+    ));
+    match b
+        .insert_idempotent("j5", &spec, Some("key"), &idem)
+        .unwrap()
+    {
+        Inserted::Existing {
+            job,
+            request_sha256,
+        } => assert_eq!((job.id.as_str(), request_sha256.as_str()), ("j4", "abc")),
+        Inserted::New(job) => panic!("a second job {} for one key", job.id),
+    }
+    assert!(b.get("j5").unwrap().is_none());
+    assert!(matches!(
+        b.insert_idempotent("j6", &spec, None, &idem).unwrap(),
+        Inserted::New(_)
+    ));
+    let (found, digest) = b.find_idempotent(Some("key"), "k1").unwrap().unwrap();
+    assert_eq!((found.id.as_str(), digest.as_str()), ("j4", "abc"));
+    assert!(a
+        .event("j3", EventKind::Webhook, serde_json::json!({"attempt": 1}))
+        .unwrap());
+    assert!(!a
+        .event("nope", EventKind::Webhook, serde_json::json!({}))
+        .unwrap());
 }

@@ -177,6 +177,10 @@ fn key_of(headers: &HeaderMap) -> Option<&str> {
         .map(str::trim)
 }
 
+/// Routes that need no API key even on a server with keys: probes of load balancers and
+/// orchestrators, the Prometheus scrape and the contract, none of which shows a job.
+pub const OPEN_PATHS: &[&str] = &["/health", "/ready", "/metrics", "/openapi.json"];
+
 /// The middleware: `Host`, then `Origin` (and CORS preflights), then the API key.
 pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
     let access = &app.inner.access;
@@ -241,7 +245,13 @@ pub(super) async fn check(State(app): State<AppState>, mut req: Request, next: N
     }
     let caller = match &access.keys {
         None => Caller::open(),
-        Some(_) if req.uri().path() == "/health" => Caller::open(),
+        // The page's files hold no data; the page asks for the key and sends it with its calls.
+        Some(_)
+            if OPEN_PATHS.contains(&req.uri().path())
+                || super::page::PATHS.contains(&req.uri().path()) =>
+        {
+            Caller::open()
+        }
         Some(keys) => match key_of(req.headers()) {
             None | Some("") => {
                 return ApiError::Unauthorized(

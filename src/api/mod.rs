@@ -6,6 +6,7 @@ pub mod error;
 mod events;
 mod files;
 mod jobs;
+pub mod page;
 pub mod resource;
 mod system;
 
@@ -20,9 +21,10 @@ use axum::routing::{get, post};
 
 use axum::Router;
 
-pub use access::{Access, ApiKeys, Caller};
+pub use access::{Access, ApiKeys, Caller, OPEN_PATHS};
 pub use conn::ConnLimits;
 pub use error::{ApiError, ErrorBody};
+pub use system::OPENAPI_JSON;
 
 use crate::job::Defaults;
 use crate::jobs::JobService;
@@ -115,12 +117,20 @@ pub const ROUTES: &[(&str, &str)] = &[
     ("DELETE", "/jobs/{id}"),
     ("POST", "/jobs/{id}/cancel"),
     ("GET", "/jobs/{id}/events"),
+    ("GET", "/jobs/{id}/webhooks"),
     ("GET", "/jobs/{id}/result"),
     ("GET", "/jobs/{id}/result.zip"),
     ("GET", "/jobs/{id}/files/{name}"),
     ("GET", "/health"),
     ("GET", "/ready"),
     ("GET", "/models"),
+    ("GET", "/metrics"),
+    ("GET", "/openapi.json"),
+    // The web page (`page.rs`).
+    ("GET", "/"),
+    ("GET", "/ui/app.js"),
+    ("GET", "/ui/render.js"),
+    ("GET", "/ui/app.css"),
 ];
 
 pub fn router(state: AppState) -> Router {
@@ -136,12 +146,16 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{id}", get(jobs::get_job).delete(jobs::delete_job))
         .route("/jobs/{id}/cancel", post(jobs::cancel))
         .route("/jobs/{id}/events", get(events::stream))
+        .route("/jobs/{id}/webhooks", get(jobs::webhooks))
         .route("/jobs/{id}/result", get(files::result))
         .route("/jobs/{id}/result.zip", get(files::result_zip))
         .route("/jobs/{id}/files/{*name}", get(files::file))
         .route("/health", get(system::health))
         .route("/ready", get(system::ready))
         .route("/models", get(system::models))
+        .route("/metrics", get(system::metrics))
+        .route("/openapi.json", get(system::openapi))
+        .merge(page_routes())
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(
@@ -151,6 +165,14 @@ pub fn router(state: AppState) -> Router {
         .layer(axum::middleware::map_response(json_errors))
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
+}
+
+fn page_routes() -> Router<AppState> {
+    Router::new()
+        .route("/", get(page::index))
+        .route("/ui/app.js", get(page::app_js))
+        .route("/ui/render.js", get(page::render_js))
+        .route("/ui/app.css", get(page::app_css))
 }
 
 /// Errors made below the handlers (extractor rejections, body limits) come as plain text or

@@ -59,6 +59,7 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             retry_after_secs: args.retry_after_secs,
             stop_wait: Duration::from_secs(10),
             cluster: cluster.clone(),
+            webhooks: args.webhooks()?,
         },
         factory,
     )?;

@@ -24,7 +24,7 @@ pub struct JobSpec {
     /// Present (even `{}`) = per-pixel refinement on; null = off; absent = the bundle's
     /// `refine_by_default` (on for a bundle whose generator is below its output resolution).
     #[serde(default, deserialize_with = "present_or_null")]
-    pub refine: Option<Option<StageSpec>>,
+    pub refine: Option<Option<RefineSpec>>,
     /// A preset name or an object; parsed by hand for field-precise errors.
     pub light: Option<Value>,
     pub weights: Option<WeightsSpec>,
@@ -37,6 +37,20 @@ pub struct JobSpec {
     pub outputs: Option<OutputsSpec>,
     pub preview_every: Option<u32>,
     pub prepare: Option<PrepareSpec>,
+    /// URL that gets the job's events (`webhook_events`, default `end`) as signed POSTs.
+    pub webhook: Option<String>,
+    pub webhook_events: Option<Vec<String>>,
+    /// A relit animation of the result (the light orbiting the material); absent or null = none.
+    pub animation: Option<AnimationSpec>,
+}
+
+/// The user's `animation` object; present (even `{}`) asks for the animation.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnimationSpec {
+    pub frames: Option<u32>,
+    pub format: Option<AnimationFormat>,
+    pub radius: Option<f32>,
 }
 
 /// How the inputs are prepared before optimising (each defaults to the bundle's choice).
@@ -62,6 +76,16 @@ where
 pub struct StageSpec {
     pub iterations: Option<u32>,
     pub lr: Option<f32>,
+}
+
+/// The refinement stage: a stage's iterations and learning rate, and its output resolution
+/// (one of the bundle's `refine_resolutions`).
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefineSpec {
+    pub iterations: Option<u32>,
+    pub lr: Option<f32>,
+    pub resolution: Option<u32>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -106,6 +130,40 @@ enum Power {
 
 // ---------------------------------------------------------------------------------------------
 // Shared value types (user spec, defaults and resolved spec).
+
+/// Container of the relit animation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum AnimationFormat {
+    /// Animated PNG: lossless, shown by every browser, read by the `png` crate.
+    Apng,
+    /// Animated WebP (lossless frames).
+    Webp,
+}
+
+impl AnimationFormat {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            AnimationFormat::Apng => "apng",
+            AnimationFormat::Webp => "webp",
+        }
+    }
+}
+
+/// The relit animation a job writes: `frames` renderings of the output under a light orbiting
+/// the material's centre at the job light's height, `radius` from the centre's vertical axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Animation {
+    pub frames: u32,
+    pub format: AnimationFormat,
+    pub radius: f32,
+}
+
+/// Frames of an animation when the spec does not say.
+pub const DEFAULT_ANIMATION_FRAMES: u32 = 24;
+/// Most frames: enough for a smooth orbit, few enough that the renderings stay a small part of
+/// a job.
+pub const MAX_ANIMATION_FRAMES: u32 = 360;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -214,6 +272,28 @@ pub struct RefineParams {
     pub resolution: u32,
 }
 
+/// The manifest's refinement defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RefineDefaults {
+    pub iterations: u32,
+    pub lr: f32,
+    /// The default output resolution.
+    pub resolution: u32,
+    /// Every resolution the bundle refines at (absent in bundles with one: `resolution`).
+    #[serde(default)]
+    pub resolutions: Vec<u32>,
+}
+
+impl RefineDefaults {
+    pub fn offered(&self) -> Vec<u32> {
+        if self.resolutions.is_empty() {
+            vec![self.resolution]
+        } else {
+            self.resolutions.clone()
+        }
+    }
+}
+
 /// How a job prepares its inputs. Absent (older manifests, specs stored by older servers): all
 /// off, which is how those ran.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -236,7 +316,7 @@ pub struct Defaults {
     pub projection: ProjectionParams,
     pub transfer: TransferParams,
     pub pixel: Stage,
-    pub refine: RefineParams,
+    pub refine: RefineDefaults,
     /// Refinement for specs that do not mention `refine` (missing in older manifests: off).
     #[serde(default)]
     pub refine_by_default: bool,
@@ -250,6 +330,78 @@ pub struct Defaults {
     pub light_presets: BTreeMap<String, Light>,
     #[serde(default)]
     pub prepare: Prepare,
+    /// The generator's resolution (the manifest's top-level `resolution`).
+    #[serde(skip)]
+    pub generator_resolution: u32,
+}
+
+/// A job's webhook: the URL and the event kinds it gets.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct WebhookTarget {
+    pub url: String,
+    pub events: Vec<String>,
+}
+
+/// The job event kinds a webhook can ask for (the kinds of `GET /jobs/{id}/events`).
+pub const WEBHOOK_EVENTS: &[&str] = &["state", "progress", "preview", "end"];
+
+/// Longest webhook URL accepted.
+pub const MAX_WEBHOOK_URL: usize = 2048;
+
+/// The spec's webhook, checked for form only: whether the server may call the host is the job
+/// service's decision (it resolves the name).
+fn resolve_webhook(spec: &JobSpec) -> Result<Option<WebhookTarget>, SpecError> {
+    let Some(url) = &spec.webhook else {
+        if spec.webhook_events.is_some() {
+            return Err(SpecError::invalid(
+                "spec.webhook_events",
+                "needs `webhook`, the URL to deliver the events to",
+            ));
+        }
+        return Ok(None);
+    };
+    let bad = |m: &str| SpecError::invalid("spec.webhook", m);
+    if url.len() > MAX_WEBHOOK_URL {
+        return Err(bad(&format!("is longer than {MAX_WEBHOOK_URL} characters")));
+    }
+    let parsed = url::Url::parse(url).map_err(|e| bad(&format!("is not a URL ({e})")))?;
+    if !matches!(parsed.scheme(), "http" | "https") {
+        return Err(bad("must be an http:// or https:// URL"));
+    }
+    if parsed.host_str().is_none_or(str::is_empty) {
+        return Err(bad("has no host"));
+    }
+    if !parsed.username().is_empty() || parsed.password().is_some() {
+        return Err(bad("must not carry a user name or password"));
+    }
+    let events = match &spec.webhook_events {
+        None => vec!["end".to_string()],
+        Some(list) if list.is_empty() => {
+            return Err(SpecError::invalid(
+                "spec.webhook_events",
+                "must name at least one of `state`, `progress`, `preview`, `end`",
+            ))
+        }
+        Some(list) => {
+            let mut seen: Vec<String> = Vec::new();
+            for (i, e) in list.iter().enumerate() {
+                if !WEBHOOK_EVENTS.contains(&e.as_str()) {
+                    return Err(SpecError::invalid(
+                        format!("spec.webhook_events[{i}]"),
+                        "unknown event kind; use `state`, `progress`, `preview` or `end`",
+                    ));
+                }
+                if !seen.contains(e) {
+                    seen.push(e.clone());
+                }
+            }
+            seen
+        }
+    };
+    Ok(Some(WebhookTarget {
+        url: parsed.to_string(),
+        events,
+    }))
 }
 
 impl Defaults {
@@ -258,8 +410,13 @@ impl Defaults {
         let v = manifest
             .get("defaults")
             .ok_or_else(|| anyhow::anyhow!("the bundle manifest has no `defaults` object"))?;
-        let d: Defaults = serde_path_to_error::deserialize(v)
+        let mut d: Defaults = serde_path_to_error::deserialize(v)
             .map_err(|e| anyhow::anyhow!("manifest `defaults.{}`: {}", e.path(), e.inner()))?;
+        d.generator_resolution = manifest
+            .get("resolution")
+            .and_then(Value::as_u64)
+            .ok_or_else(|| anyhow::anyhow!("the bundle manifest has no `resolution`"))?
+            as u32;
         if !d.light_presets.contains_key(&d.light) {
             anyhow::bail!(
                 "manifest `defaults.light` names the preset `{}`, which `light_presets` lacks",
@@ -297,6 +454,16 @@ pub struct ResolvedSpec {
     pub preview_every: u32,
     #[serde(default)]
     pub prepare: Prepare,
+    /// Side in pixels of the output maps and renderings: the refinement's resolution, or the
+    /// generator's without refinement (0 in specs stored by older servers).
+    #[serde(default)]
+    pub output_resolution: u32,
+    /// Where the job's events are delivered; absent without a webhook.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub webhook: Option<WebhookTarget>,
+    /// The relit animation, when asked for (absent in specs stored by older servers: none).
+    #[serde(default)]
+    pub animation: Option<Animation>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -475,7 +642,7 @@ pub fn resolve(
         betas: defaults.transfer.betas,
     };
 
-    let refine_default = StageSpec::default();
+    let refine_default = RefineSpec::default();
     let refine = match &spec.refine {
         None if defaults.refine_by_default => Some(&refine_default),
         None | Some(None) => None,
@@ -490,9 +657,11 @@ pub fn resolve(
                 defaults.refine.iterations,
             )?,
             lr: lr("spec.refine.lr", r.lr, defaults.refine.lr)?,
-            resolution: defaults.refine.resolution,
+            resolution: refine_resolution(r.resolution, &defaults.refine)?,
         }),
     };
+
+    let output_resolution = refine.map_or(defaults.generator_resolution, |r| r.resolution);
 
     let light = resolve_light(spec.light.as_ref(), defaults)?;
     let weights = resolve_weights(spec.weights.as_ref(), &defaults.weights)?;
@@ -539,6 +708,10 @@ pub fn resolve(
     };
 
     let (rules, num_targets) = resolve_rules(spec, defaults, inputs)?;
+    let animation = match &spec.animation {
+        None => None,
+        Some(a) => Some(resolve_animation(a, &light)?),
+    };
 
     Ok(ResolvedSpec {
         projection,
@@ -555,7 +728,61 @@ pub fn resolve(
         formats,
         preview_every,
         prepare: resolve_prepare(spec.prepare.as_ref(), defaults.prepare),
+        output_resolution,
+        webhook: resolve_webhook(spec)?,
+        animation,
     })
+}
+
+/// The orbit's radius defaults to the light's own distance from the vertical axis through the
+/// material's centre, and to at least half its height, so a light straight above still moves
+/// enough for the highlights to travel.
+fn resolve_animation(a: &AnimationSpec, light: &Light) -> Result<Animation, SpecError> {
+    let frames = a.frames.unwrap_or(DEFAULT_ANIMATION_FRAMES);
+    if !(2..=MAX_ANIMATION_FRAMES).contains(&frames) {
+        return Err(SpecError::invalid(
+            "spec.animation.frames",
+            format!("{frames} is out of range; use 2 to {MAX_ANIMATION_FRAMES}"),
+        ));
+    }
+    let [x, y, z] = light.position;
+    let radius = match a.radius {
+        Some(r) if !(r.is_finite() && r > 0.0) => {
+            return Err(SpecError::invalid(
+                "spec.animation.radius",
+                format!("{r} is out of range; the orbit's radius must be > 0"),
+            ))
+        }
+        Some(r) => r,
+        None => x.hypot(y).max(0.5 * z.abs()).max(f32::EPSILON),
+    };
+    if !radius.is_finite() {
+        return Err(SpecError::invalid(
+            "spec.animation.radius",
+            "the light is too far out for a default orbit; give the radius",
+        ));
+    }
+    Ok(Animation {
+        frames,
+        format: a.format.unwrap_or(AnimationFormat::Apng),
+        radius,
+    })
+}
+
+/// The refinement's resolution: the user's, if the bundle refines there, else the default.
+fn refine_resolution(asked: Option<u32>, defaults: &RefineDefaults) -> Result<u32, SpecError> {
+    let offered = defaults.offered();
+    match asked {
+        None => Ok(defaults.resolution),
+        Some(r) if offered.contains(&r) => Ok(r),
+        Some(r) => {
+            let list: Vec<String> = offered.iter().map(|r| r.to_string()).collect();
+            Err(SpecError::invalid(
+                "spec.refine.resolution",
+                format!("this bundle refines at {} px, not {r}", list.join(" or ")),
+            ))
+        }
+    }
 }
 
 fn resolve_prepare(spec: Option<&PrepareSpec>, d: Prepare) -> Prepare {
@@ -881,10 +1108,10 @@ mod tests {
     use super::*;
 
     pub(crate) fn defaults() -> Defaults {
-        let manifest = serde_json::json!({"defaults": {
+        let manifest = serde_json::json!({"resolution": 64, "defaults": {
             "projection": {"iterations": 1000, "lr": 0.08, "normal_weight_start": 10.0, "normal_weight_end": 1.0, "early_stop_loss": 0.02, "vgg_weight": 0.001, "render_weight": 1.0},
             "transfer": {"iterations": 500, "lr": 0.02, "betas": [0.9, 0.999]},
-            "pixel": {"iterations": 500, "lr": 0.01}, "refine": {"iterations": 100, "lr": 0.005, "resolution": 256},
+            "pixel": {"iterations": 500, "lr": 0.01}, "refine": {"iterations": 100, "lr": 0.005, "resolution": 256, "resolutions": [256, 512]},
             "weights": {"style": 1.0, "content": 1.0, "style_layers": [5,5,5,0.5,5,5,5,5], "normal_smoothness": 0.1, "reference": 0.1},
             "light": "point", "loss": "wasserstein", "prior": "gan", "preview_every": 50, "max_rules": 4,
             "light_presets": {"point": {"kind":"point","position":[0,0,25],"camera":[0,0,25],"power":[3300,3300,3300],"size":30},
@@ -944,6 +1171,17 @@ mod tests {
                 .refine,
             None
         );
+    }
+
+    #[test]
+    fn refine_resolution_is_one_the_bundle_offers() {
+        let res = |json: &str| resolve_json(json, &one_target()).map(|r| r.output_resolution);
+        assert_eq!(res(r#"{"refine": {}}"#).unwrap(), 256, "the default");
+        assert_eq!(res(r#"{"refine": {"resolution": 512}}"#).unwrap(), 512);
+        assert_eq!(res(r#"{"refine": null}"#).unwrap(), 64, "the generator's");
+        let e = res(r#"{"refine": {"resolution": 1024}}"#).unwrap_err();
+        assert_eq!(e.field, "spec.refine.resolution");
+        assert!(e.message.contains("256 or 512"), "{}", e.message);
     }
 
     #[test]
@@ -1069,8 +1307,60 @@ mod tests {
     }
 
     #[test]
+    fn animation_is_asked_for_by_presence() {
+        let run = |json: &str| resolve_json(json, &one_target()).map(|r| r.animation);
+        assert_eq!(run("{}").unwrap(), None);
+        assert_eq!(run(r#"{"animation": null}"#).unwrap(), None);
+        assert_eq!(
+            run(r#"{"animation": {}}"#).unwrap(),
+            Some(Animation {
+                frames: DEFAULT_ANIMATION_FRAMES,
+                format: AnimationFormat::Apng,
+                radius: 12.5
+            }),
+            "a point light straight above orbits at half its height"
+        );
+        let a = run(r#"{"light": "dir", "animation": {"frames": 8, "format": "webp"}}"#)
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            (a.frames, a.format, a.radius),
+            (8, AnimationFormat::Webp, 0.5)
+        );
+        let a = run(r#"{"light": {"position": [3, 4, 2]}, "animation": {"radius": 7}}"#)
+            .unwrap()
+            .unwrap();
+        assert_eq!(a.radius, 7.0);
+        let a = run(r#"{"light": {"position": [3, 4, 2]}, "animation": {}}"#)
+            .unwrap()
+            .unwrap();
+        assert_eq!(a.radius, 5.0, "the light's own distance from the axis");
+        for (json, field) in [
+            (r#"{"animation": {"frames": 1}}"#, "spec.animation.frames"),
+            (r#"{"animation": {"frames": 361}}"#, "spec.animation.frames"),
+            (r#"{"animation": {"radius": 0}}"#, "spec.animation.radius"),
+            (
+                r#"{"animation": {"format": "gif"}}"#,
+                "spec.animation.format",
+            ),
+            (r#"{"animation": 3}"#, "spec.animation"),
+        ] {
+            assert_eq!(run(json).unwrap_err().field, field, "{json}");
+        }
+        let e = run(r#"{"animation": {"fps": 3}}"#).unwrap_err();
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            (SpecErrorKind::UnknownField, "spec.animation.fps")
+        );
+    }
+
+    #[test]
     fn resolved_spec_round_trips() {
-        let r = resolve_json(r#"{"refine": {"iterations": 5}}"#, &one_target()).unwrap();
+        let r = resolve_json(
+            r#"{"refine": {"iterations": 5}, "animation": {"frames": 3}}"#,
+            &one_target(),
+        )
+        .unwrap();
         let back: ResolvedSpec = serde_json::from_value(serde_json::to_value(&r).unwrap()).unwrap();
         assert_eq!(back, r);
     }

@@ -23,7 +23,8 @@ use super::bridge::Bridge;
 use super::state::JobState;
 use super::store::{
     end_event, event_record, finite_losses, now_ms, progress_event, state_event, EventKind,
-    EventRecord, JobError, JobRecord, JobStore, RawJob, StoreError, TransitionUpdate,
+    EventRecord, Idempotency, Inserted, JobError, JobRecord, JobStore, RawJob, StoreError,
+    TransitionUpdate,
 };
 use crate::error_code::ErrorCode;
 use crate::job::{Phase, Progress, ResolvedSpec};
@@ -54,9 +55,14 @@ CREATE TABLE IF NOT EXISTS jobs (
     lease_owner   TEXT,
     lease_until   TIMESTAMPTZ,
     -- Times the job was taken over from a replica that stopped while running it.
-    takeovers     INTEGER NOT NULL DEFAULT 0
+    takeovers     INTEGER NOT NULL DEFAULT 0,
+    -- The client's Idempotency-Key and the digest of the request it came with.
+    idempotency_key TEXT,
+    request_sha256  TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs(state, seq);
+CREATE UNIQUE INDEX IF NOT EXISTS jobs_by_idempotency
+    ON jobs(COALESCE(owner, ''), idempotency_key) WHERE idempotency_key IS NOT NULL;
 CREATE TABLE IF NOT EXISTS events (
     id         BIGSERIAL PRIMARY KEY,
     job_id     TEXT NOT NULL,
@@ -489,23 +495,58 @@ async fn get_job(c: &Client, id: &str) -> Result<Option<JobRecord>, StoreError> 
         .transpose()
 }
 
-impl JobStore for PgStore {
-    fn insert(
+/// Owner and key select at most one job (the unique index `jobs_by_idempotency`).
+const IDEMPOTENT_LOOKUP: &str = "SELECT id, request_sha256 FROM jobs \
+     WHERE COALESCE(owner, '') = COALESCE($1::text, '') AND idempotency_key = $2::text";
+
+impl PgStore {
+    fn insert_with(
         &self,
         id: &str,
         spec: &ResolvedSpec,
         owner: Option<&str>,
-    ) -> Result<JobRecord, StoreError> {
+        idem: Option<&Idempotency>,
+    ) -> Result<Inserted, StoreError> {
         let spec_json = serde_json::to_string(spec).map_err(anyhow::Error::from)?;
         let (id, owner) = (id.to_string(), owner.map(str::to_string));
-        let rec = self.call(move |c| {
+        let (key, digest) = (
+            idem.map(|i| i.key.clone()),
+            idem.map(|i| i.request_sha256.clone()),
+        );
+        self.call(move |c| {
             Box::pin(async move {
                 let now = now_ms();
                 let tx = c.transaction().await.map_err(db)?;
+                if key.is_some() {
+                    // Submissions with one key on several replicas: one at a time.
+                    tx.execute(
+                        "SELECT pg_advisory_xact_lock(hashtext(COALESCE($1::text, '') || '/' || $2::text))",
+                        &[&owner, &key],
+                    )
+                    .await
+                    .map_err(db)?;
+                    let found = tx
+                        .query_opt(IDEMPOTENT_LOOKUP, &[&owner, &key])
+                        .await
+                        .map_err(db)?;
+                    if let Some(row) = found {
+                        let existing: String = row.get(0);
+                        let request_sha256: Option<String> = row.get(1);
+                        drop(tx);
+                        let job = get_job(c, &existing)
+                            .await?
+                            .ok_or_else(|| StoreError::NotFound(existing.clone()))?;
+                        return Ok(Inserted::Existing {
+                            job,
+                            request_sha256: request_sha256.unwrap_or_default(),
+                        });
+                    }
+                }
                 tx.execute(
-                    "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms, owner)
-                     VALUES ($1, 'queued', 'queued', $2, $3, $3, $4)",
-                    &[&id, &spec_json, &now, &owner],
+                    "INSERT INTO jobs (id, state, phase, spec, created_ms, updated_ms, owner,
+                                       idempotency_key, request_sha256)
+                     VALUES ($1, 'queued', 'queued', $2, $3, $3, $4, $5, $6)",
+                    &[&id, &spec_json, &now, &owner, &key, &digest],
                 )
                 .await
                 .map_err(db)?;
@@ -513,12 +554,80 @@ impl JobStore for PgStore {
                 append(&tx, &id, EventKind::State, data, now).await?;
                 tx.batch_execute("NOTIFY mt_jobs").await.map_err(db)?;
                 tx.commit().await.map_err(db)?;
-                get_job(c, &id)
+                let rec = get_job(c, &id)
                     .await?
-                    .ok_or_else(|| StoreError::NotFound(id.clone()))
+                    .ok_or_else(|| StoreError::NotFound(id.clone()))?;
+                Ok(Inserted::New(rec))
             })
-        })?;
-        Ok(rec)
+        })
+    }
+}
+
+impl JobStore for PgStore {
+    fn insert(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+    ) -> Result<JobRecord, StoreError> {
+        match self.insert_with(id, spec, owner, None)? {
+            Inserted::New(rec) => Ok(rec),
+            Inserted::Existing { job, .. } => Ok(job),
+        }
+    }
+
+    fn insert_idempotent(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+        idem: &Idempotency,
+    ) -> Result<Inserted, StoreError> {
+        self.insert_with(id, spec, owner, Some(idem))
+    }
+
+    fn find_idempotent(
+        &self,
+        owner: Option<&str>,
+        key: &str,
+    ) -> Result<Option<(JobRecord, String)>, StoreError> {
+        let (owner, key) = (owner.map(str::to_string), key.to_string());
+        self.call(move |c| {
+            Box::pin(async move {
+                let Some(row) = c
+                    .query_opt(IDEMPOTENT_LOOKUP, &[&owner, &key])
+                    .await
+                    .map_err(db)?
+                else {
+                    return Ok(None);
+                };
+                let id: String = row.get(0);
+                let digest: Option<String> = row.get(1);
+                Ok(get_job(c, &id)
+                    .await?
+                    .map(|rec| (rec, digest.unwrap_or_default())))
+            })
+        })
+    }
+
+    fn event(&self, id: &str, kind: EventKind, data: Value) -> Result<bool, StoreError> {
+        let id = id.to_string();
+        self.call(move |c| {
+            Box::pin(async move {
+                let now = now_ms();
+                let tx = c.transaction().await.map_err(db)?;
+                let exists = tx
+                    .query_opt("SELECT 1 FROM jobs WHERE id = $1 FOR UPDATE", &[&id])
+                    .await
+                    .map_err(db)?
+                    .is_some();
+                if exists {
+                    append(&tx, &id, kind, data, now).await?;
+                }
+                tx.commit().await.map_err(db)?;
+                Ok(exists)
+            })
+        })
     }
 
     fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
