@@ -194,13 +194,19 @@ impl Server {
         let deadline = Instant::now() + timeout;
         loop {
             let r = self.curl(&[], path);
-            let v = r.json();
-            if done(&v) {
-                return v;
+            // A poll on a loaded machine can time out (no body); only the deadline decides.
+            let parsed = serde_json::from_slice::<serde_json::Value>(&r.body);
+            if let Ok(v) = &parsed {
+                if done(v) {
+                    return v.clone();
+                }
             }
             if Instant::now() > deadline {
                 panic!(
-                    "timed out polling {path}; last answer {v}\nserver log:\n{}",
+                    "timed out polling {path}; last answer: status {}, {}\n{}\nserver log:\n{}",
+                    r.status,
+                    String::from_utf8_lossy(&r.body),
+                    r.stderr,
                     self.log()
                 );
             }
