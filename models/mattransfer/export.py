@@ -364,7 +364,6 @@ def manifest(config: dict, g: Generator, vgg: VGG, builder: GraphBuilder, graphs
     gcfg = g.cfg
     defaults = json.loads(json.dumps(config["defaults"]))
     defaults["refine"]["resolution"] = builder.refine_res
-    defaults["refine"]["resolutions"] = builder.refine_resolutions
     defaults["max_rules"] = max(builder.rule_variants)
     defaults["light_presets"] = {
         k: {"kind": "point" if v["kind"][0] == 0 else "dir", "position": v["position"], "camera": v["camera"],

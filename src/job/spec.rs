@@ -279,8 +279,9 @@ pub struct RefineDefaults {
     pub lr: f32,
     /// The default output resolution.
     pub resolution: u32,
-    /// Every resolution the bundle refines at (absent in bundles with one: `resolution`).
-    #[serde(default)]
+    /// Every resolution the bundle refines at: the manifest's top-level `refine_resolutions`
+    /// (absent in bundles with one: `resolution`).
+    #[serde(default, skip_deserializing)]
     pub resolutions: Vec<u32>,
 }
 
@@ -417,6 +418,15 @@ impl Defaults {
             .and_then(Value::as_u64)
             .ok_or_else(|| anyhow::anyhow!("the bundle manifest has no `resolution`"))?
             as u32;
+        d.refine.resolutions = manifest
+            .get("refine_resolutions")
+            .and_then(Value::as_array)
+            .map(|a| {
+                a.iter()
+                    .filter_map(|v| v.as_u64().map(|r| r as u32))
+                    .collect()
+            })
+            .unwrap_or_default();
         if !d.light_presets.contains_key(&d.light) {
             anyhow::bail!(
                 "manifest `defaults.light` names the preset `{}`, which `light_presets` lacks",
@@ -1108,10 +1118,10 @@ mod tests {
     use super::*;
 
     pub(crate) fn defaults() -> Defaults {
-        let manifest = serde_json::json!({"resolution": 64, "defaults": {
+        let manifest = serde_json::json!({"resolution": 64, "refine_resolutions": [256, 512], "defaults": {
             "projection": {"iterations": 1000, "lr": 0.08, "normal_weight_start": 10.0, "normal_weight_end": 1.0, "early_stop_loss": 0.02, "vgg_weight": 0.001, "render_weight": 1.0},
             "transfer": {"iterations": 500, "lr": 0.02, "betas": [0.9, 0.999]},
-            "pixel": {"iterations": 500, "lr": 0.01}, "refine": {"iterations": 100, "lr": 0.005, "resolution": 256, "resolutions": [256, 512]},
+            "pixel": {"iterations": 500, "lr": 0.01}, "refine": {"iterations": 100, "lr": 0.005, "resolution": 256},
             "weights": {"style": 1.0, "content": 1.0, "style_layers": [5,5,5,0.5,5,5,5,5], "normal_smoothness": 0.1, "reference": 0.1},
             "light": "point", "loss": "wasserstein", "prior": "gan", "preview_every": 50, "max_rules": 4,
             "light_presets": {"point": {"kind":"point","position":[0,0,25],"camera":[0,0,25],"power":[3300,3300,3300],"size":30},
