@@ -12,7 +12,8 @@ run through the product itself, `material-transfer run`, and scored against the 
     x100, lower is closer. The same for the input maps and for the colour-match baseline (the
     input with its albedo's CIELab mean and spread moved to the photo's, an artist's "match colour");
   * structure: correlation between input and output of the low-passed albedo luminance and normal
-    x and y (Gaussian, sigma = resolution / 32), their mean; 1 = the layout is kept;
+    x and y (Gaussian, sigma = resolution / 64), their mean over the channels that have a layout
+    at that scale (not only grain); 1 = the layout is kept;
   * seam_z: how unusual the wrap-around boundary of the output maps is among all their pixel
     boundaries (|z| < 3 is an ordinary boundary: the maps tile);
   * falloff: centre-to-corner brightness ratio of the photo and of the input and output albedo
@@ -190,19 +191,31 @@ def luminance(albedo: np.ndarray) -> np.ndarray:
     return np.tensordot([0.2126, 0.7152, 0.0722], (albedo + 1) / 2, axes=1)
 
 
-def structure(inp: np.ndarray, out: np.ndarray) -> dict[str, float]:
-    """Correlation of the low-passed albedo luminance and normal x, y; `mean` over those the input
-    has (a flat input normal has no layout to keep)."""
+def structure(inp: np.ndarray, out: np.ndarray) -> dict[str, Any]:
+    """Correlation of the low-passed albedo luminance and normal x, y, input vs output; `mean` over
+    the channels in which the input has a layout at this scale. A channel has none when its
+    low-passed spread is no larger than what white noise of the same spread leaves after the low
+    pass (about spread / (2 sqrt(pi) sigma)): the low pass then holds only the residue of the grain (the
+    random blades of a grass normal map), which the transfer is meant to redraw. Such channels are
+    reported, and listed under `no_layout`, but not averaged."""
     sigma = inp.shape[-1] / 64  # the layout (a brick and its joints), not the grain inside
     low = lambda a: filters.gaussian(a, sigma=sigma, mode="wrap")  # noqa: E731
-    r: dict[str, float] = {}
+    delta = np.zeros(inp.shape[-2:])
+    delta[0, 0] = 1.0
+    noise_gain = float(np.sqrt((low(delta) ** 2).sum()))  # the low pass's gain on white noise
+    r: dict[str, Any] = {}
+    no_layout: list[str] = []
     for name, a, b in (("albedo", luminance(inp[0:3]), luminance(out[0:3])), ("normal_x", inp[3], out[3]),
                        ("normal_y", inp[4], out[4])):
         la, lb = low(a), low(b)
         if la.std() < 1e-3:
             continue
         r[name] = float(np.corrcoef(la.ravel(), lb.ravel())[0, 1]) if lb.std() > 1e-6 else 0.0
-    r["mean"] = float(np.mean(list(r.values()))) if r else float("nan")
+        if la.std() <= a.std() * noise_gain:
+            no_layout.append(name)
+    kept = [v for k, v in r.items() if k not in no_layout]
+    r["mean"] = float(np.mean(kept)) if kept else float("nan")
+    r["no_layout"] = no_layout
     return r
 
 

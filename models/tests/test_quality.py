@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from skimage import color
+from skimage import color, filters
 
 from mattransfer import quality
 from mattransfer.procedural import sample
@@ -44,9 +44,24 @@ def test_texture_distance_is_zero_for_the_photo_and_grows_with_difference():
 def test_structure_and_seam_measures():
     rng = np.random.default_rng(1)
     maps = np.tanh(rng.standard_normal((9, 64, 64))).astype(np.float32) * 0.5
-    assert quality.structure(maps, maps)["mean"] == pytest.approx(1.0)
-    shuffled = maps[:, rng.permutation(64)][:, :, rng.permutation(64)]
-    assert quality.structure(maps, shuffled)["mean"] < 0.5
+    # A layout: smooth random fields; their low pass is far above the residue of a grain.
+    layout = np.stack([filters.gaussian(m, sigma=3, mode="wrap") for m in maps]).astype(np.float32) * 4
+    assert quality.structure(layout, layout)["mean"] == pytest.approx(1.0)
+    shuffled = layout[:, rng.permutation(64)][:, :, rng.permutation(64)]
+    assert quality.structure(layout, shuffled)["mean"] < 0.5
+    # Grain-only normals have no layout: their correlation is reported but not averaged, and
+    # redrawn grain does not count against the result.
+    def blades() -> np.ndarray:  # fine grain with less low-frequency energy than white noise
+        noise = rng.standard_normal((2, 64, 64))
+        return (noise - np.stack([filters.gaussian(n, sigma=2, mode="wrap") for n in noise])) * 0.5
+
+    grain = layout.copy()
+    grain[3:5] = blades()
+    regrained = grain.copy()
+    regrained[3:5] = blades()
+    s = quality.structure(grain, regrained)
+    assert s["no_layout"] == ["normal_x", "normal_y"] and abs(s["normal_x"]) < 0.5
+    assert s["mean"] == pytest.approx(1.0)
     ramp = np.broadcast_to(np.linspace(-1, 1, 64, dtype=np.float32), (9, 64, 64)).copy()
     assert quality.maps_seam_z(ramp) > 3  # the ramp jumps from 1 back to -1 at the wrap
     assert abs(quality.maps_seam_z(maps)) < 3  # noise tiles

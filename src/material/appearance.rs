@@ -253,9 +253,16 @@ pub fn lab_stats(pixels: impl Iterator<Item = [f32; 3]>) -> ([f32; 3], [f32; 3])
     (mean.map(|m| m as f32), std)
 }
 
+/// Largest factor by which `match_albedo` stretches the albedo's a* and b* spread. An input's
+/// faint chroma variations (JPEG noise, a tinted brick here and there) stretched to a colourful
+/// photo's spread become purple and green blotches; the style loss adds the photo's colour
+/// variety where the photo has it, so the start only takes its mean hue.
+pub const MAX_CHROMA_GAIN: f32 = 1.0;
+
 /// The albedo (channels 0..3 of a maps tensor in [-1, 1]) at the pixels where `region` is true
-/// moved to the Lab mean and standard deviation `to` (what an artist's "match colour" does).
-/// A flat channel (std ~ 0) keeps its spread and only moves its mean.
+/// moved to the Lab mean and standard deviation `to` (what an artist's "match colour" does),
+/// the chroma spread stretched by at most `MAX_CHROMA_GAIN`. A flat channel (std ~ 0) keeps its
+/// spread and only moves its mean.
 pub fn match_albedo(maps: &mut Array4<f32>, region: &[bool], to: ([f32; 3], [f32; 3])) {
     let (h, w) = (maps.dim().2, maps.dim().3);
     assert_eq!(region.len(), h * w, "region must cover the maps");
@@ -269,6 +276,11 @@ pub fn match_albedo(maps: &mut Array4<f32>, region: &[bool], to: ([f32; 3], [f32
                 to.1[c] / from.1[c]
             } else {
                 1.0
+            };
+            let gain = if c == 0 {
+                gain
+            } else {
+                gain.min(MAX_CHROMA_GAIN)
             };
             (lab[c] - from.0[c]) * gain + to.0[c]
         });
@@ -400,6 +412,33 @@ mod tests {
             maps.iter().skip(3 * 64).all(|&v| v == 0.0),
             "only the albedo changes"
         );
+    }
+
+    #[test]
+    fn match_albedo_does_not_stretch_faint_chroma() {
+        // A grey albedo with faint tints, matched to a photo with a wide chroma spread: the
+        // lightness spread follows the photo, the a*/b* spread stays the input's.
+        let mut maps = Array4::from_shape_fn((1, 9, 8, 8), |(_, c, y, x)| match c {
+            0 => -0.2 + 0.05 * x as f32,
+            1 => -0.2 + 0.05 * x as f32 + 0.01 * ((x + y) % 2) as f32,
+            2 => -0.2 + 0.05 * x as f32 - 0.01 * (y % 2) as f32,
+            _ => 0.0,
+        });
+        let albedo = |m: &Array4<f32>| {
+            lab_stats((0..64).map(|i| [0, 1, 2].map(|c| (m[[0, c, i / 8, i % 8]] + 1.0) * 0.5)))
+        };
+        let before = albedo(&maps);
+        let to = ([55.0, 20.0, 10.0], [2.0 * before.1[0], 30.0, 30.0]);
+        match_albedo(&mut maps, &[true; 64], to);
+        let after = albedo(&maps);
+        assert!((after.1[0] / before.1[0] - 2.0).abs() < 0.2, "{after:?}");
+        for c in 1..3 {
+            assert!(
+                after.1[c] <= before.1[c] * 1.2 + 0.5,
+                "{before:?} -> {after:?}"
+            );
+            assert!((after.0[c] - to.0[c]).abs() < 2.0, "{after:?}");
+        }
     }
 
     #[test]
