@@ -432,7 +432,7 @@ mod tests {
         match_albedo(&mut maps, &[true; 64], to);
         let after = albedo(&maps);
         assert!((after.1[0] / before.1[0] - 2.0).abs() < 0.2, "{after:?}");
-        for c in 1..3 {
+        for c in [1usize, 2] {
             assert!(
                 after.1[c] <= before.1[c] * 1.2 + 0.5,
                 "{before:?} -> {after:?}"
