@@ -14,8 +14,9 @@ run through the product itself, `material-transfer run`, and scored against the 
   * structure: correlation between input and output of the low-passed albedo luminance and normal
     x and y (Gaussian, sigma = resolution / 64), their mean over the channels that have a layout
     at that scale (not only grain); 1 = the layout is kept;
-  * seam_z: how unusual the wrap-around boundary of the output maps is among all their pixel
-    boundaries (|z| < 3 is an ordinary boundary: the maps tile);
+  * seam_z: how unusual the wrap-around boundary of the output maps is among their pixel
+    boundaries, or, in a map that repeats (tiles, courses), among the boundaries at the same place
+    in each repeat (|z| < 3 is an ordinary boundary: the maps tile);
   * falloff: centre-to-corner brightness ratio of the photo and of the input and output albedo
     (a flash's lighting painted into the albedo shows as an output ratio above the input's).
 Writes quality.json, quality.md and a sheet per case and variant: photo | input | colour match |
@@ -219,26 +220,75 @@ def structure(inp: np.ndarray, out: np.ndarray) -> dict[str, Any]:
     return r
 
 
-def seam_z(plane_stack: np.ndarray) -> float:
-    """z-score of the wrap-around boundary's mean absolute difference among the interior
-    boundaries, per axis, the larger (the service's `seam_z`)."""
+# A step profile repeats m times across the map when its autocorrelation at the lag n / m is at
+# least this (a grid of tiles, courses of bricks); a map that tiles repeats a whole number of times.
+PERIODIC_AUTOCORRELATION = 0.7
+MIN_PERIOD_PX = 8
+MIN_REPEATS = 5  # four peers at least, for a spread worth dividing by
+
+
+def boundary_steps(plane_stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean absolute difference across each column boundary x | x+1 and each row boundary; the
+    last of each is the wrap-around one."""
     cols = np.abs(np.roll(plane_stack, -1, axis=-1) - plane_stack).mean(axis=(0, 1))
     rows = np.abs(np.roll(plane_stack, -1, axis=-2) - plane_stack).mean(axis=(0, 2))
+    return cols, rows
 
-    def z(d: np.ndarray) -> float:
-        inner, seam = d[:-1], d[-1]
-        return float((seam - inner.mean()) / (inner.std(ddof=1) + 1e-9 * (1 + inner.mean())))
 
-    return max(z(cols), z(rows))
+def local_max(steps: np.ndarray) -> np.ndarray:
+    """Each step the largest of itself and its two neighbours (circularly): a line that falls
+    between pixels in one repeat and on a pixel in the next counts alike."""
+    return np.maximum.reduce([np.roll(steps, 1), steps, np.roll(steps, -1)])
+
+
+def repeats(steps: np.ndarray) -> int | None:
+    """How many times the step profile repeats across the map: the m whose lag n / m has the
+    highest autocorrelation of the `local_max` profile (computed from its power spectrum, so the lag
+    may be fractional), then the largest multiple of it that scores nearly as high (a period's
+    multiples score alike); None when no lag reaches `PERIODIC_AUTOCORRELATION`."""
+    n = len(steps)
+    candidates = range(MIN_REPEATS, n // MIN_PERIOD_PX + 1)
+    local = local_max(steps)
+    power = np.abs(np.fft.rfft(local - local.mean())) ** 2
+    k = np.arange(len(power))
+    power[1:(n + 1) // 2] *= 2  # one-sided spectrum: every bin but DC and Nyquist stands for two
+    power[0] = 0
+    if not candidates or power.sum() <= 0:
+        return None
+    ac = {m: float((power * np.cos(2 * np.pi * k / m)).sum() / power.sum()) for m in candidates}
+    best = max(ac, key=ac.get)
+    if ac[best] < PERIODIC_AUTOCORRELATION:
+        return None
+    return max(m for m in ac if m % best == 0 and ac[m] >= 0.9 * ac[best])
+
+
+def axis_seam_z(steps: np.ndarray) -> float:
+    """z-score of the wrap-around step (the last) among the interior steps. Where the profile
+    repeats m times (`repeats`), of the wrap's `local_max` among those at the wrap's place in each
+    repeat instead: in a grid the wrap is then judged against the grid's other lines or the tiles'
+    insides, whichever it falls on."""
+    n = len(steps)
+    m = repeats(steps)
+    if m is None:
+        inner, seam = steps[:-1], steps[-1]
+    else:
+        local = local_max(steps)
+        inner = local[[int(np.floor(n - 0.5 - j * n / m)) % n for j in range(1, m)]]
+        seam = local[-1]
+    return float((seam - inner.mean()) / (inner.std(ddof=1) + 1e-9 * (1 + inner.mean())))
+
+
+def seam_z(plane_stack: np.ndarray) -> float:
+    """How unusual the wrap-around boundary is (`axis_seam_z`), per axis, the larger (the service's
+    `seam_z`): |z| < 3 is an ordinary boundary."""
+    return max(axis_seam_z(d) for d in boundary_steps(plane_stack))
 
 
 def seam_excess(plane_stack: np.ndarray) -> float:
     """The wrap-around step over the largest interior step, per axis, the larger (the service's
     `seam_excess`): above 1 the seam is a jump like none inside the map; at most 1 it is no stronger
-    than the map's own lines, such as a grout line on the border, which seam z counts as a seam."""
-    cols = np.abs(np.roll(plane_stack, -1, axis=-1) - plane_stack).mean(axis=(0, 1))
-    rows = np.abs(np.roll(plane_stack, -1, axis=-2) - plane_stack).mean(axis=(0, 2))
-    return float(max((d[-1] + 1e-9) / (d[:-1].max() + 1e-9) for d in (cols, rows)))
+    than the map's own lines."""
+    return float(max((d[-1] + 1e-9) / (d[:-1].max() + 1e-9) for d in boundary_steps(plane_stack)))
 
 
 MAP_SLICES = (slice(0, 3), slice(3, 5), slice(5, 6))  # albedo, normal, roughness
@@ -409,7 +459,10 @@ def main(argv: list[str] | None = None) -> int:
         for v in variants:
             vout = out / case.name / v.name
             spec = {"seed": a.seed, **v.spec}
-            report = None if a.no_run else run_case(Path(a.binary), case, Variant(v.name, spec, v.bundle), vout)
+            if a.no_run:  # the report the run left, for its timings and losses
+                report = json.loads((vout / "report.json").read_text()) if (vout / "report.json").exists() else None
+            else:
+                report = run_case(Path(a.binary), case, Variant(v.name, spec, v.bundle), vout)
             scores, images = score_case(case, vout)
             if report is not None:
                 scores["wall_seconds"] = report.get("wall_seconds")

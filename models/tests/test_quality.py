@@ -66,10 +66,34 @@ def test_structure_and_seam_measures():
     assert quality.maps_seam_z(ramp) > 3  # the ramp jumps from 1 back to -1 at the wrap
     assert abs(quality.maps_seam_z(maps)) < 3  # noise tiles
     assert quality.maps_seam_excess(ramp) > 10
-    # Lines every 32 px, one on the border: seam z flags the wrap, the excess does not.
+    # Lines every 32 px, one on the border, too few repeats to judge by: seam z flags the wrap, the
+    # excess does not.
     line = np.arange(64) % 32 == 0
     grid = np.broadcast_to(np.where(line[None, :] | line[:, None], 1.0, 0.2), (9, 64, 64)).astype(np.float32)
     assert quality.maps_seam_z(grid) > 3 and quality.maps_seam_excess(grid) <= 1.0
+
+
+def test_seam_z_judges_a_grid_against_its_own_lines():
+    rng = np.random.default_rng(4)
+    n, period = 256, 25.6  # ten tiles across, a grout line on the border as in the tile sample
+
+    def tiles(size: int) -> np.ndarray:
+        y, x = np.mgrid[0:size, 0:size]
+        grout = (y % period < 3) | (x % period < 3)  # a grout edge on the wrap
+        return np.where(grout, 0.2, 0.8) + 0.05 * rng.standard_normal((size, size))
+
+    grid = np.broadcast_to(tiles(n), (9, n, n)).copy()
+    cols, rows = quality.boundary_steps(grid)
+    assert quality.repeats(cols) == 10 and quality.repeats(rows) == 10
+    plain = (cols[-1] - cols[:-1].mean()) / cols[:-1].std(ddof=1)
+    assert plain > 3, plain  # among all boundaries a grout edge is an outlier, also on the border
+    assert abs(quality.maps_seam_z(grid)) < 3, quality.maps_seam_z(grid)
+    # Cut through the middle of a tile (8.5 tiles across): the wrap meets tile with grout.
+    cut = grid[:, :218, :218]
+    assert quality.maps_seam_z(cut) > 3, quality.maps_seam_z(cut)
+    # The same grid under a brightness ramp: the wrap's grout edge jumps by the ramp's height too.
+    ramped = grid + np.linspace(0, 0.3, n)[None, None, :]
+    assert quality.maps_seam_z(ramped) > 3, quality.maps_seam_z(ramped)
 
 
 def test_colour_match_moves_the_albedo_to_the_photos_lab_statistics():

@@ -605,7 +605,7 @@ pub(crate) mod tests {
         maps[[0, 4, 1, 0]] = -0.8;
         assert!((steepest_tilt(&maps) - 1.0).abs() < 1e-6);
     }
-    use crate::material::encode::seam_ratio;
+    use crate::material::seam::seam_ratio;
 
     fn raw(w: u32, h: u32, channels: u8, data: Vec<f32>) -> RawImage {
         assert_eq!(data.len(), (w * h) as usize * channels as usize);

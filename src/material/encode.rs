@@ -1,4 +1,4 @@
-//! Encoding of maps tensors and images to PNG (8/16-bit) and OpenEXR files, plus 2x2 tiling and the seam metric.
+//! Encoding of maps tensors and images to PNG (8/16-bit) and OpenEXR files, and their 2x2 tiling.
 
 use std::io::Cursor;
 use std::str::FromStr;
@@ -314,124 +314,10 @@ pub fn tile2x2(img: &Array4<f32>) -> Array4<f32> {
     })
 }
 
-/// How visible the wrap-around seam of an image is: the mean absolute difference across the seam
-/// (last column vs first column, last row vs first row) divided by the mean absolute difference
-/// between neighbouring interior columns and rows, over all channels.
-///
-/// About 1 for a tileable image (crossing the seam is like crossing any other pixel boundary),
-/// clearly above 1 when there is a seam. Images smaller than 2x2 give 1.
-pub fn seam_ratio(img: &Array4<f32>) -> f32 {
-    let (n, c, h, w) = img.dim();
-    if h < 2 || w < 2 {
-        return 1.0;
-    }
-    let (mut seam, mut seam_n, mut inner, mut inner_n) = (0.0f64, 0u64, 0.0f64, 0u64);
-    for b in 0..n {
-        for ch in 0..c {
-            let p = img.slice(ndarray::s![b, ch, .., ..]);
-            for y in 0..h {
-                for x in 0..w - 1 {
-                    inner += (p[[y, x + 1]] - p[[y, x]]).abs() as f64;
-                }
-                seam += (p[[y, 0]] - p[[y, w - 1]]).abs() as f64;
-                inner_n += (w - 1) as u64;
-                seam_n += 1;
-            }
-            for x in 0..w {
-                for y in 0..h - 1 {
-                    inner += (p[[y + 1, x]] - p[[y, x]]).abs() as f64;
-                }
-                seam += (p[[0, x]] - p[[h - 1, x]]).abs() as f64;
-                inner_n += (h - 1) as u64;
-                seam_n += 1;
-            }
-        }
-    }
-    // The epsilon makes a constant image (no differences anywhere) count as seamless.
-    const EPS: f64 = 1e-6;
-    ((seam / seam_n.max(1) as f64 + EPS) / (inner / inner_n.max(1) as f64 + EPS)) as f32
-}
-
-/// How unusual the wrap-around seam is among the image's pixel boundaries: for each axis, the
-/// mean absolute difference across every boundary between neighbouring columns (rows), and the
-/// z-score of the wrap-around one among the interior ones; the larger of the two.
-///
-/// Unlike [`seam_ratio`], structure that happens to lie on the border (a mortar line) does not
-/// count as a seam: a tileable image gives |z| below about 3, a seam gives much more.
-pub fn seam_z(img: &Array4<f32>) -> f32 {
-    let Some((cols, rows)) = boundary_steps(img) else {
-        return 0.0;
-    };
-    let z = |d: &[f64]| {
-        let (inner, seam) = d.split_at(d.len() - 1);
-        let mean = inner.iter().sum::<f64>() / inner.len() as f64;
-        let var = inner.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (inner.len() - 1) as f64;
-        // The epsilon makes a constant image count as seamless.
-        (seam[0] - mean) / (var.sqrt() + 1e-9 * (1.0 + mean))
-    };
-    z(&cols).max(z(&rows)) as f32
-}
-
-/// The wrap-around step over the largest step between neighbouring interior columns (rows), the
-/// larger of the two axes. Above 1 the seam is a jump like none inside the map; at most 1 it is no
-/// stronger than the map's own lines (a grout line that happens to lie on the border), which a
-/// high seam z alone cannot tell apart.
-pub fn seam_excess(img: &Array4<f32>) -> f32 {
-    let Some((cols, rows)) = boundary_steps(img) else {
-        return 0.0;
-    };
-    let excess = |d: &[f64]| {
-        let (inner, seam) = d.split_at(d.len() - 1);
-        let largest = inner.iter().copied().fold(0.0, f64::max);
-        (seam[0] + 1e-9) / (largest + 1e-9)
-    };
-    excess(&cols).max(excess(&rows)) as f32
-}
-
-/// Summed absolute steps across each column boundary x | x+1 and row boundary, the last of each
-/// the wrap-around one; `None` below 3x3.
-fn boundary_steps(img: &Array4<f32>) -> Option<(Vec<f64>, Vec<f64>)> {
-    let (n, c, h, w) = img.dim();
-    if h < 3 || w < 3 {
-        return None;
-    }
-    let mut cols = vec![0f64; w];
-    let mut rows = vec![0f64; h];
-    for b in 0..n {
-        for ch in 0..c {
-            let p = img.slice(ndarray::s![b, ch, .., ..]);
-            for y in 0..h {
-                for x in 0..w {
-                    cols[x] += (p[[y, (x + 1) % w]] - p[[y, x]]).abs() as f64;
-                    rows[y] += (p[[(y + 1) % h, x]] - p[[y, x]]).abs() as f64;
-                }
-            }
-        }
-    }
-    Some((cols, rows))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn seam_excess_tells_a_jump_from_a_line_on_the_border() {
-        let n = 64;
-        // A ramp jumps back at the wrap: a step like none inside.
-        let ramp = Array4::from_shape_fn((1, 1, n, n), |(_, _, _, x)| x as f32 / n as f32);
-        assert!(seam_excess(&ramp) > 10.0, "{}", seam_excess(&ramp));
-        // Lines every 32 px, one of them on the border: the wrap is one line among others.
-        let grid = Array4::from_shape_fn((1, 1, n, n), |(_, _, y, x)| {
-            if x % 32 == 0 || y % 32 == 0 {
-                1.0
-            } else {
-                0.2
-            }
-        });
-        assert!(seam_z(&grid) >= 3.0, "z flags it: {}", seam_z(&grid));
-        assert!(seam_excess(&grid) <= 1.0, "{}", seam_excess(&grid));
-    }
     use crate::material::convert::{maps_tensor, MapInputs};
     use crate::material::decode::{decode, DecodeLimits, RawImage};
 
@@ -624,78 +510,6 @@ mod tests {
         assert_eq!(t.dim(), (1, 2, 6, 8));
         assert_eq!(t[[0, 1, 4, 6]], img[[0, 1, 1, 2]]);
         assert_eq!(t[[0, 0, 2, 7]], img[[0, 0, 2, 3]]);
-    }
-
-    #[test]
-    fn seam_ratio_tells_tileable_from_not() {
-        let n = 64;
-        let tex = crate::material::convert::tests::tileable_texture(n, n);
-        let tileable = Array4::from_shape_vec((1, 1, n, n), tex).unwrap();
-        let r = seam_ratio(&tileable);
-        assert!((0.8..1.25).contains(&r), "tileable: {r}");
-        // The 2x2 tiling of a tileable image is as seamless, and its inner seams are invisible.
-        let rt = seam_ratio(&tile2x2(&tileable));
-        assert!((0.8..1.25).contains(&rt), "tiled: {rt}");
-        // A ramp jumps at the seam.
-        let ramp =
-            Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
-        assert!(seam_ratio(&ramp) > 10.0);
-        // A constant image has no seam.
-        assert!((seam_ratio(&Array4::from_elem((1, 3, 8, 8), 0.4)) - 1.0).abs() < 1e-6);
-        assert_eq!(seam_ratio(&Array4::from_elem((1, 1, 1, 8), 0.4)), 1.0);
-    }
-
-    #[test]
-    fn seam_z_ignores_structure_on_the_border_but_sees_a_seam() {
-        let n = 64;
-        let tex = crate::material::convert::tests::tileable_texture(n, n);
-        let tileable = Array4::from_shape_vec((1, 1, n, n), tex).unwrap();
-        assert!(
-            seam_z(&tileable).abs() < 3.0,
-            "tileable: {}",
-            seam_z(&tileable)
-        );
-        // Periodic stripes with an edge exactly on the border: a high ratio, an ordinary z.
-        let stripes = Array4::from_shape_fn((1, 1, n, n), |(_, _, y, x)| {
-            ((x / 4) % 2) as f32 + 0.01 * ((y * 7 + x * 3) % 5) as f32
-        });
-        assert!(seam_ratio(&stripes) > 3.0);
-        assert!(seam_z(&stripes) < 3.0, "stripes: {}", seam_z(&stripes));
-        // A ramp jumps at the seam.
-        let ramp =
-            Array4::from_shape_fn((1, 3, n, n), |(_, _, y, x)| (x + y) as f32 / (2 * n) as f32);
-        assert!(seam_z(&ramp) > 10.0);
-        assert_eq!(seam_z(&Array4::from_elem((1, 3, 8, 8), 0.4)), 0.0);
-    }
-
-    #[test]
-    fn seam_ratio_of_real_photos() {
-        // Crops of real photos (CC0, scikit-image) are not tileable.
-        for (name, bytes) in [
-            (
-                "gravel",
-                &include_bytes!("../../tests/fixtures/material/gravel_128.png")[..],
-            ),
-            (
-                "brick",
-                &include_bytes!("../../tests/fixtures/material/brick_128.png")[..],
-            ),
-        ] {
-            let img = decode(bytes, name, &DecodeLimits::default()).unwrap();
-            let t = crate::material::convert::image_tensor(&img, 128);
-            let r = seam_ratio(&t);
-            assert!(r > 1.3, "{name}: {r}");
-            assert!(seam_z(&t) > 3.0, "{name}: z {}", seam_z(&t));
-            // Mirrored 2x2, the image becomes tileable: the seam joins identical pixels.
-            let m = Array4::from_shape_fn((1, 3, 256, 256), |(_, c, y, x)| {
-                let (yy, xx) = (
-                    if y < 128 { y } else { 255 - y },
-                    if x < 128 { x } else { 255 - x },
-                );
-                t[[0, c, yy, xx]]
-            });
-            assert!(seam_ratio(&m) < 1.0, "{name} mirrored: {}", seam_ratio(&m));
-        }
     }
 
     #[test]

@@ -7,6 +7,7 @@ pub mod decode;
 pub mod encode;
 pub mod error;
 pub mod labels;
+pub mod seam;
 
 #[cfg(test)]
 mod tests;
@@ -20,9 +21,7 @@ pub use convert::{
     upsample2x_circular, validate_inputs, Edge, MapInputs, NormalConvention,
 };
 pub use decode::{declared_bytes, decode, decode_as, DecodeLimits, RawImage, Sampling};
-pub use encode::{
-    encode_maps, encode_rgb_png8, seam_excess, seam_ratio, seam_z, tile2x2, try_encode_rgb_png8,
-    MapFormat,
-};
+pub use encode::{encode_maps, encode_rgb_png8, tile2x2, try_encode_rgb_png8, MapFormat};
 pub use error::MaterialError;
 pub use labels::{erosion_kernel, LabelMap};
+pub use seam::{seam_excess, seam_ratio, seam_z};
