@@ -124,11 +124,12 @@ def initializers(path: Path) -> list[tuple[str, bytes]]:
     return [(t.name, numpy_helper.to_array(t).tobytes()) for t in model.graph.initializer]
 
 
-# The loss-and-gradient graphs take ~100 s each to export here (the onnxscript optimiser), the whole
-# tiny bundle ~25 min, most of the suite. The re-export takes every light graph and one of each
-# heavy kind, chosen so that with test_onnx_matches_pytorch's graphs every kind is checked with
-# both losses and both rule variants; MT_FULL_REEXPORT=1 re-exports all of them.
-REEXPORT_HEAVY = ["projection", "transfer_cramer_r4", "pixel_cramer_r1", "refine_wasserstein_r1"]
+# The loss-and-gradient graphs take minutes each to export here (the onnxscript optimiser), the
+# whole tiny bundle ~25 min. The re-export takes every light graph, one transfer graph and one
+# per-pixel graph (pixel_* and refine_* are one function at two resolutions): together both
+# losses and both rule variants. test_onnx_matches_pytorch checks the committed projection and the
+# other variants against PyTorch. MT_FULL_REEXPORT=1 re-exports every graph.
+REEXPORT_HEAVY = ["transfer_cramer_r4", "refine_wasserstein_r1"]
 
 
 @needs_tiny
