@@ -241,14 +241,13 @@ def local_max(steps: np.ndarray) -> np.ndarray:
     return np.maximum.reduce([np.roll(steps, 1), steps, np.roll(steps, -1)])
 
 
-def repeats(steps: np.ndarray) -> int | None:
-    """How many times the step profile repeats across the map: the m whose lag n / m has the
-    highest autocorrelation of the `local_max` profile (computed from its power spectrum, so the lag
+def repeats(local: np.ndarray) -> int | None:
+    """How many times a step profile repeats across the map, from its `local_max` profile: the m
+    whose lag n / m has the highest autocorrelation (computed from the power spectrum, so the lag
     may be fractional), then the largest multiple of it that scores nearly as high (a period's
     multiples score alike); None when no lag reaches `PERIODIC_AUTOCORRELATION`."""
-    n = len(steps)
+    n = len(local)
     candidates = range(MIN_REPEATS, n // MIN_PERIOD_PX + 1)
-    local = local_max(steps)
     power = np.abs(np.fft.rfft(local - local.mean())) ** 2
     k = np.arange(len(power))
     power[1:(n + 1) // 2] *= 2  # one-sided spectrum: every bin but DC and Nyquist stands for two
@@ -268,11 +267,11 @@ def axis_seam_z(steps: np.ndarray) -> float:
     repeat instead: in a grid the wrap is then judged against the grid's other lines or the tiles'
     insides, whichever it falls on."""
     n = len(steps)
-    m = repeats(steps)
+    local = local_max(steps)
+    m = repeats(local)
     if m is None:
         inner, seam = steps[:-1], steps[-1]
     else:
-        local = local_max(steps)
         inner = local[[int(np.floor(n - 0.5 - j * n / m)) % n for j in range(1, m)]]
         seam = local[-1]
     return float((seam - inner.mean()) / (inner.std(ddof=1) + 1e-9 * (1 + inner.mean())))

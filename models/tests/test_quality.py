@@ -84,7 +84,7 @@ def test_seam_z_judges_a_grid_against_its_own_lines():
 
     grid = np.broadcast_to(tiles(n), (9, n, n)).copy()
     cols, rows = quality.boundary_steps(grid)
-    assert quality.repeats(cols) == 10 and quality.repeats(rows) == 10
+    assert quality.repeats(quality.local_max(cols)) == 10 and quality.repeats(quality.local_max(rows)) == 10
     plain = (cols[-1] - cols[:-1].mean()) / cols[:-1].std(ddof=1)
     assert plain > 3, plain  # among all boundaries a grout edge is an outlier, also on the border
     assert abs(quality.maps_seam_z(grid)) < 3, quality.maps_seam_z(grid)

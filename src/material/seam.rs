@@ -72,10 +72,10 @@ pub fn seam_z(img: &Array4<f32>) -> f32 {
 /// `seam_z` along one axis; `steps[n - 1]` is the wrap.
 fn axis_seam_z(steps: &[f64]) -> f64 {
     let n = steps.len();
-    let (peers, seam): (Vec<f64>, f64) = match repeats(steps) {
+    let local = local_max(steps);
+    let (peers, seam): (Vec<f64>, f64) = match repeats(&local) {
         None => (steps[..n - 1].to_vec(), steps[n - 1]),
         Some(m) => {
-            let local = local_max(steps);
             let at = |j: usize| {
                 let p = n as f64 - 0.5 - j as f64 * n as f64 / m as f64;
                 local[(p.floor() as i64).rem_euclid(n as i64) as usize]
@@ -97,17 +97,16 @@ fn local_max(steps: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// How many times a step profile repeats across the image: the m whose lag n / m has the highest
-/// autocorrelation of the profile's local maxima, then the largest multiple of it that scores
+/// How many times a step profile repeats across the image, from its `local_max` profile: the m
+/// whose lag n / m has the highest autocorrelation, then the largest multiple of it that scores
 /// nearly as high (a period's multiples score alike). The autocorrelation comes from the power
 /// spectrum, so the lag may fall between pixels (ten tiles across 256 px are 25.6 px apart).
 /// `None` when no lag reaches `PERIODIC_AUTOCORRELATION`.
-fn repeats(steps: &[f64]) -> Option<usize> {
-    let n = steps.len();
+fn repeats(local: &[f64]) -> Option<usize> {
+    let n = local.len();
     if n / MIN_PERIOD_PX < MIN_REPEATS {
         return None;
     }
-    let local = local_max(steps);
     let mean = local.iter().sum::<f64>() / n as f64;
     let mut spectrum: Vec<Complex64> = local
         .iter()
@@ -300,7 +299,7 @@ mod tests {
             (if grout(y) || grout(x) { 0.2 } else { 0.8 }) + 0.1 * next()
         });
         let (cols, _) = boundary_steps(&grid).unwrap();
-        assert_eq!(repeats(&cols), Some(10));
+        assert_eq!(repeats(&local_max(&cols)), Some(10));
         // Among all boundaries a grout edge is an outlier, also on the border ...
         let all = {
             let inner = &cols[..n - 1];
