@@ -65,13 +65,21 @@ test-browser:
 test-python: $(PY)
 	cd models && ../$(PY) -m pytest
 
+# clippy-driver compiles this package's own crates (cargo's RUSTC_WORKSPACE_WRAPPER, as `cargo
+# clippy` itself does, with its lints denied by CLIPPY_ARGS in cargo-clippy's encoding), so `make
+# lint` builds every target once with clippy's lints and `make test-rust` runs that build: one
+# compile of the crate instead of a clippy pass and a test build. Dependencies are shared with
+# plain `cargo` builds.
+CLIPPY_BUILD = RUSTC_WORKSPACE_WRAPPER="$$(command -v clippy-driver || echo clippy-driver-missing)" \
+	CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+
 lint: $(PY)
 	cd models && ../$(VENV)/bin/ruff check .
 	$(CARGO) fmt --check
-	$(CARGO) clippy --all-targets -- -D warnings
+	$(CLIPPY_BUILD) $(CARGO) test --no-run --all-targets
 
 test-rust: $(PY)
-	$(CARGO) test
+	$(CLIPPY_BUILD) $(CARGO) test
 
 bundles: $(PY)
 	cd models && ../$(PY) -m mattransfer.export --config configs/tiny.json --out bundles/tiny --time-steps

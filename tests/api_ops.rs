@@ -1,7 +1,7 @@
 //! Routes in-process for what an asset backend needs around the job life cycle: idempotent
 //! submission, metrics, the served contract, webhooks.
 
-mod common;
+use crate::common;
 
 use std::sync::Arc;
 use std::time::Duration;

@@ -1,6 +1,6 @@
 //! Routes in-process (tower `oneshot`) over a real job service with a fake runner: the job life cycle, events, results, limits and recovery.
 
-mod common;
+use crate::common;
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;

@@ -1,6 +1,6 @@
 //! Every kind of bad submission gets a 4xx `{code, message, field}` naming the field, in-process; the service keeps working afterwards.
 
-mod common;
+use crate::common;
 
 use axum::http::StatusCode;
 use common::fixtures::{

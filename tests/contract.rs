@@ -1,6 +1,6 @@
 //! `proto/openapi.yaml` against the code: routes both ways, error codes, the JSON the server sends validated against the schemas, and insta snapshots of every shape.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeSet;
 

@@ -3,7 +3,7 @@
 //! them, frames that differ, and a light that goes round (the bright side of each frame turns by
 //! one step of the orbit), all in the result ZIP.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

@@ -1,6 +1,6 @@
 //! The real binary on a free port with the tiny bundle, driven by curl: every bad input gets a 4xx `{code, message}` naming the field, and the server stays up.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,6 @@
 //! The real binary under a hostile but realistic client: slow and idle connections, a flood over the connection limit, ambiguous framing, header bombs, a deleted data folder and API keys.
 
-mod common;
+use crate::common;
 
 use std::io::{Read, Write};
 use std::net::TcpStream;

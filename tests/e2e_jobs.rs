@@ -2,7 +2,7 @@
 //! curl. A single-target job and a two-target job with label maps, streamed and polled to the
 //! end, results downloaded and checked; a cancel. kill -9 and resume: `e2e_kill9.rs`.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

@@ -2,7 +2,7 @@
 //! must give byte for byte the outputs of the same job run without interruption. The kill points
 //! come from a seed printed in the output; `MT_KILL_SEED=<n>` repeats them.
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

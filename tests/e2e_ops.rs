@@ -2,7 +2,7 @@
 //! logs with the job id on every line of a job, Prometheus metrics of a finished job, webhooks
 //! to a receiver on loopback.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

@@ -4,7 +4,7 @@
 //! with kill -9 mid-job has its job taken over by another one once its lease expires, and the
 //! result is byte for byte the uninterrupted one. PostgreSQL comes from `common::pg`.
 
-mod common;
+use crate::common;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};

@@ -1,6 +1,6 @@
 //! `material-transfer run` on a folder in the research layout (maps, target, masks, config.json) with the tiny bundle.
 
-mod common;
+use crate::common;
 
 use std::process::Command;
 

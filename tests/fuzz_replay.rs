@@ -6,7 +6,7 @@
 #[path = "../fuzz/src/lib.rs"]
 #[allow(dead_code)]
 mod checks;
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::sync::Once;

@@ -3,7 +3,7 @@
 //! lease, an expired lease is taken over, a cancel from any replica reaches the job, and
 //! events appended by one replica wake another's subscribers.
 
-mod common;
+use crate::common;
 
 use std::sync::Arc;
 use std::time::Duration;

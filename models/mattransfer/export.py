@@ -202,10 +202,39 @@ def example_inputs(spec: GraphSpec, g: Generator, defaults: dict, seed: int = 0)
 
 
 # -- tracing and export ---------------------------------------------------------------------
-def export_graph(spec: GraphSpec, examples: list[torch.Tensor], path: Path) -> None:
+def trace(spec: GraphSpec, examples: list[torch.Tensor]) -> torch.fx.GraphModule:
+    """The graph's function traced into core ATen ops: what `export_graph` converts to ONNX."""
     from torch._decomp import core_aten_decompositions
 
-    traced = make_fx(spec.fn, decomposition_table=core_aten_decompositions())(*examples)
+    return make_fx(spec.fn, decomposition_table=core_aten_decompositions())(*examples)
+
+
+def traced_sha256(traced: torch.fx.GraphModule, examples: list[torch.Tensor]) -> str:
+    """Hash of a trace: its code, every tensor it holds (weights and constants) and the example
+    inputs' shapes and dtypes. Its ONNX conversion is a function of the trace under the pinned torch
+    and onnxscript, so a committed graph whose recorded hash equals the current code's trace was
+    exported from that code; the re-export test pins the slow loss-and-gradient graphs this way."""
+    h = hashlib.sha256(traced.code.encode())
+    for x in examples:
+        h.update(f"{x.dtype}{list(x.shape)};".encode())
+    for node in traced.graph.nodes:
+        if node.op != "get_attr":
+            continue
+        value = traced
+        for part in str(node.target).split("."):
+            value = getattr(value, part)
+        if isinstance(value, torch.Tensor):
+            t = value.detach().contiguous()
+            h.update(f"{node.target}:{t.dtype}{list(t.shape)};".encode())
+            h.update(t.numpy().tobytes())
+        else:
+            h.update(f"{node.target}:{value!r};".encode())
+    return h.hexdigest()
+
+
+def export_graph(spec: GraphSpec, examples: list[torch.Tensor], path: Path,
+                 traced: torch.fx.GraphModule | None = None) -> None:
+    traced = traced if traced is not None else trace(spec, examples)
     torch.onnx.export(traced, tuple(examples), str(path), dynamo=True, opset_version=OPSET,
                       input_names=[t.name for t in spec.inputs], output_names=[t.name for t in spec.outputs],
                       external_data=False, verbose=False, optimize=True)
@@ -444,18 +473,24 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
         if missing or not (out_dir / WEIGHTS_FILE).exists():
             raise FileNotFoundError(f"--reuse-graphs: {out_dir} lacks {missing or WEIGHTS_FILE}")
         stats = stored_weight_stats(out_dir, [s.name for s in graphs])
+        old = out_dir / "manifest.json"  # the hashes of the graphs kept, from their own export
+        if old.exists():
+            notes["traced_sha256"] = json.loads(old.read_text())["notes"].get("traced_sha256", {})
     else:
+        notes["traced_sha256"] = {}
         with tempfile.TemporaryDirectory() as tmp:
             tmpd = Path(graphs_dir or tmp)
             tmpd.mkdir(parents=True, exist_ok=True)
             for spec in graphs:
                 path = tmpd / f"{spec.name}.onnx"
+                traced = trace(spec, examples[spec.name])
+                notes["traced_sha256"][spec.name] = traced_sha256(traced, examples[spec.name])
                 if graphs_dir and path.exists():
                     log(f"kept {spec.name} from {tmpd}")
                     continue
                 t0 = time.perf_counter()
                 partial = path.with_name(f"{spec.name}.partial.onnx")
-                export_graph(spec, examples[spec.name], partial)
+                export_graph(spec, examples[spec.name], partial, traced)
                 partial.rename(path)  # a graph file is complete or absent
                 log(f"exported {spec.name} in {time.perf_counter() - t0:.1f}s")
             if trace_only:

@@ -2,6 +2,7 @@
 reference, and re-export reproducing the committed files."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -13,7 +14,15 @@ import pytest
 import torch
 from onnx import numpy_helper
 
-from mattransfer.export import FORMAT_VERSION, build_modules, check_ops, example_inputs, export_bundle
+from mattransfer.export import (
+    FORMAT_VERSION,
+    build_modules,
+    check_ops,
+    example_inputs,
+    export_bundle,
+    trace,
+    traced_sha256,
+)
 from mattransfer.graphs import GraphBuilder
 
 from conftest import MODELS, TINY_BUNDLE
@@ -124,23 +133,28 @@ def initializers(path: Path) -> list[tuple[str, bytes]]:
     return [(t.name, numpy_helper.to_array(t).tobytes()) for t in model.graph.initializer]
 
 
-# The loss-and-gradient graphs take minutes each to export here (the onnxscript optimiser), the
-# whole tiny bundle ~25 min. The re-export takes every light graph, one transfer graph and one
-# per-pixel graph (pixel_* and refine_* are one function at two resolutions): together both
-# losses and both rule variants. test_onnx_matches_pytorch checks the committed projection and the
-# other variants against PyTorch. MT_FULL_REEXPORT=1 re-exports every graph.
-REEXPORT_HEAVY = ["transfer_cramer_r4", "refine_wasserstein_r1"]
+# The loss-and-gradient graphs (projection, transfer_*, pixel_*, refine_*) take 1-3 minutes each
+# to export here (the onnxscript optimiser), the whole tiny bundle ~25 min. The re-export converts
+# every light graph to ONNX and compares it with the committed file; the heavy ones are traced
+# from the current code and their trace hashes compared with those their committed files were
+# exported with (manifest notes.traced_sha256). test_onnx_matches_pytorch checks the committed heavy
+# graphs against PyTorch. MT_FULL_REEXPORT=1 converts every graph.
+HEAVY_PREFIXES = ("projection", "transfer_", "pixel_", "refine_")
+
+
+def is_heavy(name: str) -> bool:
+    return name != "projection_features" and name.startswith(HEAVY_PREFIXES)
 
 
 @needs_tiny
 def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
-    """Re-export the tiny bundle (see REEXPORT_HEAVY) and compare graphs, weights, latent and
-    the manifest with the committed files."""
+    """Re-export the tiny bundle and compare graphs, weights, latent, the manifest and every
+    graph's trace hash with the committed files."""
     committed = json.loads((TINY_BUNDLE / "manifest.json").read_text())
     full = os.environ.get("MT_FULL_REEXPORT") == "1"
-    heavy = {"projection"} | {n for n in committed["graphs"] if n.startswith(("transfer_", "pixel_", "refine_"))}
-    only = None if full else [n for n in committed["graphs"] if n not in heavy or n in REEXPORT_HEAVY]
-    assert full or set(REEXPORT_HEAVY) <= set(only)
+    heavy = [n for n in committed["graphs"] if is_heavy(n)]
+    only = None if full else [n for n in committed["graphs"] if not is_heavy(n)]
+    assert full or {"generator", "render_64", "style_features_64", "content_features_circular_64"} <= set(only)
     export_bundle(tiny_config, tmp_path, verify_graphs=False, only=only, log=lambda *_: None)
     m = json.loads((tmp_path / "manifest.json").read_text())
     assert (tmp_path / "latent_init.bin").read_bytes() == (TINY_BUNDLE / "latent_init.bin").read_bytes()
@@ -153,10 +167,45 @@ def test_reexport_reproduces_committed_bundle(tmp_path, tiny_config):
     assert sorted(m["graphs"]) == sorted(only or committed["graphs"])
     for name in m["graphs"]:
         assert m["graphs"][name] == committed["graphs"][name], name
+        assert m["notes"]["traced_sha256"][name] == committed["notes"]["traced_sha256"][name], name
         a = onnx.load(str(tmp_path / f"{name}.onnx"), load_external_data=False)
         b = onnx.load(str(TINY_BUNDLE / f"{name}.onnx"), load_external_data=False)
         assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node], name
         assert initializers(tmp_path / f"{name}.onnx") == initializers(TINY_BUNDLE / f"{name}.onnx"), name
+    if full:
+        return
+    g, vgg, _ = build_modules(tiny_config, None, None)
+    builder = GraphBuilder(g, vgg, tiny_config["refine_resolution"], tiny_config["rule_variants"],
+                           tiny_config["extra_refine_resolutions"])
+    specs = {s.name: s for s in builder.all()}
+    for name in heavy:
+        xs = example_inputs(specs[name], g, tiny_config["defaults"])
+        assert traced_sha256(trace(specs[name], xs), xs) == committed["notes"]["traced_sha256"][name], (
+            f"{name}: the current code traces to another graph than the committed one was exported from "
+            "(re-export the tiny bundle: make bundles)")
+
+
+def test_trace_hash_sees_code_weights_and_shapes(tiny_builder, tiny_config):
+    """The hash that pins the heavy graphs changes with the traced code, with any weight and with
+    the input shapes, and not from one trace to the next."""
+    spec = next(s for s in tiny_builder.all() if s.name == "style_features_32")
+    xs = example_inputs(spec, tiny_builder.G, tiny_config["defaults"])
+    base = traced_sha256(trace(spec, xs), xs)
+    assert traced_sha256(trace(spec, xs), xs) == base
+    one_more_op = dataclasses.replace(spec, fn=lambda *a: tuple(y * 2 for y in spec.fn(*a)))
+    assert traced_sha256(trace(one_more_op, xs), xs) != base
+    conv = next(p for p in tiny_builder.vgg.parameters() if p.dim() == 4)
+    kept = conv.detach().clone()
+    with torch.no_grad():
+        conv[0, 0, 0, 0] += 1e-3
+    try:
+        assert traced_sha256(trace(spec, xs), xs) != base
+    finally:
+        with torch.no_grad():
+            conv.copy_(kept)
+    assert traced_sha256(trace(spec, xs), xs) == base
+    small = [x[..., :16, :16] if x.dim() == 4 else x for x in xs]
+    assert traced_sha256(trace(spec, small), small) != base
 
 
 def test_generator_with_periodic_features_exports(tmp_path, tiny_modules, tiny_config):
