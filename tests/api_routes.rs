@@ -90,6 +90,23 @@ async fn submit_poll_succeed_and_fetch_results() {
     );
 }
 
+/// Concurrent first downloads of a finished job's ZIP each get the whole archive (they once shared
+/// one temporary file: some got 500, some a ZIP that did not open).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_first_downloads_of_the_zip_are_whole_archives() {
+    let app = TestApp::new(Options::default());
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "succeeded").await;
+    let path = format!("/jobs/{id}/result.zip");
+    let replies = futures::future::join_all((0..20).map(|_| app.get(&path))).await;
+    for r in replies {
+        assert_eq!(r.status, StatusCode::OK, "{}", r.text());
+        let archive = zip::ZipArchive::new(std::io::Cursor::new(r.body.to_vec()))
+            .expect("every download is a whole ZIP");
+        assert_eq!(archive.len(), 4);
+    }
+}
+
 #[tokio::test]
 async fn results_of_unfinished_or_failed_jobs_are_refused() {
     let app = TestApp::new(Options::default());

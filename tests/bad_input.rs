@@ -463,6 +463,21 @@ async fn truncated_jpegs_and_header_bombs_are_refused() {
         .await
         .expect_error(413, "image_too_large", Some("albedo"));
     assert!(v["message"].as_str().unwrap().contains("8000x8000"), "{v}");
+    // 4096x4096 declared, 16x16 of data: within the limits, but decoding it would fill ~100 MiB
+    // with grey.
+    let short = fixtures::jpeg_declaring(4096, 4096);
+    assert!(short.len() < 2000, "{}", short.len());
+    let v = app
+        .submit(target_form("{}").file("albedo", "short.jpg", &short))
+        .await
+        .expect_error(422, "invalid_image", Some("albedo"));
+    assert!(
+        v["message"]
+            .as_str()
+            .unwrap()
+            .contains("too little image data"),
+        "{v}"
+    );
 }
 
 #[tokio::test]

@@ -231,3 +231,49 @@ fn cancel_stops_a_running_job() {
     );
     assert_eq!(server.curl(&[], &format!("/jobs/{id}")).status, 404);
 }
+
+/// A second server on a data folder in use exits at once and names the first; it once started,
+/// took the running job for interrupted and ran it alongside (the job then failed).
+#[test]
+fn a_second_server_on_a_data_folder_in_use_exits_naming_the_first() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let first = Server::start(&bundle, &[]);
+    let log = first.scratch().join("second.log");
+    let mut second = std::process::Command::new(env!("CARGO_BIN_EXE_material-transfer"))
+        .args(["serve", "--bind", "127.0.0.1:0", "--bundle"])
+        .arg(&bundle)
+        .arg("--data-dir")
+        .arg(&first.data_dir)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .expect("starting the second server");
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(status) = second.try_wait().unwrap() {
+            break Some(status);
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = second.kill();
+            let _ = second.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(
+        status.is_some_and(|s| !s.success()),
+        "the second server kept running on the folder in use: {stderr}"
+    );
+    assert!(stderr.contains("in use by another server"), "{stderr}");
+    assert!(
+        stderr.contains(&format!("pid {}", first.pid().unwrap())),
+        "{stderr}"
+    );
+    assert_eq!(
+        first.curl(&[], "/health").status,
+        200,
+        "the first one still serves"
+    );
+}

@@ -1,6 +1,5 @@
 //! Results as resources: the result links, single output files with their content type, and a ZIP of everything.
 
-use std::io::Write;
 use std::path::{Component, Path as FsPath, PathBuf};
 
 use axum::body::Body;
@@ -166,105 +165,20 @@ pub(super) async fn result_zip(
 ) -> Result<Response, ApiError> {
     let job = load(&app, &caller, &id)?;
     require_succeeded(&job)?;
-    let files = app.service().files();
-    let zip_path = files.result_zip(&id);
-    if !zip_path.is_file() {
-        let outputs = files
-            .outputs_folder(&id)
-            .await
-            .map_err(|e| ApiError::Internal(format!("reading the outputs: {e:#}")))?;
-        let target = zip_path.clone();
-        tokio::task::spawn_blocking(move || write_zip(&outputs, &target))
-            .await
-            .map_err(|e| ApiError::Internal(format!("zip task: {e}")))?
-            .map_err(|e| ApiError::Internal(format!("writing the zip: {e:#}")))?;
-    }
+    let zip_path = app
+        .service()
+        .files()
+        .result_zip(&id)
+        .await
+        .map_err(|e| ApiError::Internal(format!("writing the zip: {e:#}")))?;
     send_file(&zip_path, "application/zip", Some(&format!("{id}.zip")))
         .await
         .map_err(|e| ApiError::Internal(format!("reading the zip: {e}")))
 }
 
-/// Zip every file under `dir` (relative names, sorted) into `target`, via a temporary file and a
-/// rename so a concurrent request never serves half an archive.
-fn write_zip(dir: &FsPath, target: &FsPath) -> anyhow::Result<()> {
-    let mut files = Vec::new();
-    collect_files(dir, dir, &mut files)?;
-    files.sort();
-    let tmp = target.with_extension(format!("zip.tmp{}", std::process::id()));
-    let mut zip = zip::ZipWriter::new(std::fs::File::create(&tmp)?);
-    for rel in &files {
-        // PNG and EXR are compressed already; deflating them again only costs time.
-        let stored = matches!(
-            media_type_for(rel),
-            "image/png" | "image/jpeg" | "image/x-exr" | "image/webp"
-        );
-        let method = if stored {
-            zip::CompressionMethod::Stored
-        } else {
-            zip::CompressionMethod::Deflated
-        };
-        let opts = zip::write::SimpleFileOptions::default()
-            .compression_method(method)
-            .last_modified_time(zip_time(&dir.join(rel)))
-            .large_file(true);
-        zip.start_file(rel.as_str(), opts)?;
-        let mut f = std::fs::File::open(dir.join(rel))?;
-        std::io::copy(&mut f, &mut zip)?;
-    }
-    zip.finish()?.flush()?;
-    std::fs::rename(&tmp, target)?;
-    Ok(())
-}
-
-/// A file's modification time (UTC) as a ZIP timestamp; the ZIP default would be 1980-01-01.
-fn zip_time(path: &FsPath) -> zip::DateTime {
-    let t = std::fs::metadata(path)
-        .and_then(|m| m.modified())
-        .map(time::OffsetDateTime::from)
-        .unwrap_or_else(|_| time::OffsetDateTime::now_utc());
-    zip::DateTime::from_date_and_time(
-        t.year() as u16,
-        t.month() as u8,
-        t.day(),
-        t.hour(),
-        t.minute(),
-        t.second(),
-    )
-    .unwrap_or_default()
-}
-
-fn collect_files(root: &FsPath, dir: &FsPath, out: &mut Vec<String>) -> std::io::Result<()> {
-    for entry in std::fs::read_dir(dir)? {
-        let entry = entry?;
-        let path = entry.path();
-        if entry.file_type()?.is_dir() {
-            collect_files(root, &path, out)?;
-        } else if let Ok(rel) = path.strip_prefix(root) {
-            out.push(rel.to_string_lossy().replace('\\', "/"));
-        }
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn zip_entries_carry_the_files_dates() {
-        let dir = tempfile::tempdir().unwrap();
-        std::fs::write(dir.path().join("report.json"), b"{}").unwrap();
-        let target = dir.path().join("out.zip");
-        write_zip(dir.path(), &target).unwrap();
-        let mut z = zip::ZipArchive::new(std::fs::File::open(&target).unwrap()).unwrap();
-        let entry = z.by_name("report.json").unwrap();
-        let year = time::OffsetDateTime::now_utc().year() as u16;
-        assert!(
-            entry.last_modified().unwrap().year() + 1 >= year,
-            "{:?}",
-            entry.last_modified()
-        );
-    }
 
     #[test]
     fn only_plain_relative_names_are_served() {

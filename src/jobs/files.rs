@@ -3,8 +3,10 @@
 //! or Azure by URL), staged through a local cache folder because the engine reads and writes
 //! plain files.
 
+use std::collections::HashMap;
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, LazyLock, Mutex};
 use std::time::SystemTime;
 
 use anyhow::Context;
@@ -352,7 +354,8 @@ impl JobFiles {
                 o.bridge
                     .run(async move {
                         let metas: Vec<_> = store.list(Some(&prefix)).try_collect().await?;
-                        let tmp = target.with_extension(format!("tmp{}", std::process::id()));
+                        let tmp =
+                            target.with_extension(format!("{}.tmp", uuid::Uuid::new_v4().simple()));
                         let _ = tokio::fs::remove_dir_all(&tmp).await;
                         for m in metas {
                             let Some(rel) = m.location.prefix_match(&prefix) else {
@@ -380,11 +383,90 @@ impl JobFiles {
         }
     }
 
-    /// Where the job's result ZIP is kept once built (locally: in the data folder, or in this
-    /// replica's cache).
-    pub fn result_zip(&self, id: &str) -> PathBuf {
-        self.layout().result_zip(id)
+    /// The job's result ZIP (kept in the data folder, or in this replica's cache), built on its
+    /// first request. Concurrent first requests wait for one build, and the archive is written
+    /// under a name of its own and renamed into place, so every reader gets a whole archive.
+    pub async fn result_zip(&self, id: &str) -> anyhow::Result<PathBuf> {
+        let target = self.layout().result_zip(id);
+        if target.is_file() {
+            return Ok(target);
+        }
+        let lock = ZIP_BUILDS
+            .lock()
+            .unwrap()
+            .entry(id.to_string())
+            .or_default()
+            .clone();
+        let built = async {
+            let _one_build = lock.lock().await;
+            if target.is_file() {
+                return Ok(());
+            }
+            let outputs = self.outputs_folder(id).await?;
+            let t = target.clone();
+            tokio::task::spawn_blocking(move || write_zip(&outputs, &t))
+                .await
+                .context("the zip task")?
+        }
+        .await;
+        ZIP_BUILDS.lock().unwrap().remove(id);
+        built.map(|()| target)
     }
+}
+
+/// Jobs whose result ZIP this process is building, each with the lock its first downloads share.
+static ZIP_BUILDS: LazyLock<Mutex<HashMap<String, Arc<tokio::sync::Mutex<()>>>>> =
+    LazyLock::new(Default::default);
+
+/// Zip every file under `dir` (relative names, sorted) into `target`, via a temporary file of its
+/// own and a rename.
+fn write_zip(dir: &Path, target: &Path) -> anyhow::Result<()> {
+    let mut files = Vec::new();
+    collect_files(dir, dir, &mut files)?;
+    files.sort();
+    let tmp = target.with_extension(format!("zip.{}.tmp", uuid::Uuid::new_v4().simple()));
+    let written = (|| {
+        let mut zip = zip::ZipWriter::new(std::fs::File::create(&tmp)?);
+        for rel in &files {
+            // PNG, JPEG, EXR and WebP are compressed already; deflating them again only costs time.
+            let ext = rel.rsplit('.').next().unwrap_or("").to_ascii_lowercase();
+            let method = match ext.as_str() {
+                "png" | "jpg" | "jpeg" | "exr" | "webp" => zip::CompressionMethod::Stored,
+                _ => zip::CompressionMethod::Deflated,
+            };
+            let opts = zip::write::SimpleFileOptions::default()
+                .compression_method(method)
+                .last_modified_time(zip_time(&dir.join(rel)))
+                .large_file(true);
+            zip.start_file(rel.as_str(), opts)?;
+            let mut f = std::fs::File::open(dir.join(rel))?;
+            std::io::copy(&mut f, &mut zip)?;
+        }
+        zip.finish()?.flush()?;
+        std::fs::rename(&tmp, target)?;
+        anyhow::Ok(())
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
+}
+
+/// A file's modification time (UTC) as a ZIP timestamp; the ZIP default would be 1980-01-01.
+fn zip_time(path: &Path) -> zip::DateTime {
+    let t = std::fs::metadata(path)
+        .and_then(|m| m.modified())
+        .map(time::OffsetDateTime::from)
+        .unwrap_or_else(|_| time::OffsetDateTime::now_utc());
+    zip::DateTime::from_date_and_time(
+        t.year() as u16,
+        t.month() as u8,
+        t.day(),
+        t.hour(),
+        t.minute(),
+        t.second(),
+    )
+    .unwrap_or_default()
 }
 
 impl ObjectFiles {
@@ -422,4 +504,25 @@ pub fn collect_files(root: &Path, dir: &Path, out: &mut Vec<String>) -> std::io:
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zip_entries_carry_the_files_dates() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("report.json"), b"{}").unwrap();
+        let target = dir.path().join("out.zip");
+        write_zip(dir.path(), &target).unwrap();
+        let mut z = zip::ZipArchive::new(std::fs::File::open(&target).unwrap()).unwrap();
+        let entry = z.by_name("report.json").unwrap();
+        let year = time::OffsetDateTime::now_utc().year() as u16;
+        assert!(
+            entry.last_modified().unwrap().year() + 1 >= year,
+            "{:?}",
+            entry.last_modified()
+        );
+    }
 }

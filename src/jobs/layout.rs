@@ -51,4 +51,103 @@ impl DataLayout {
     pub fn result_zip(&self, id: &str) -> PathBuf {
         self.job_dir(id).join("result.zip")
     }
+
+    /// Takes the folder for this process: an error naming the holder if another server has it.
+    pub fn lock(&self) -> anyhow::Result<DataLock> {
+        DataLock::take(&self.root.join("server.lock"))
+    }
+}
+
+/// An exclusive lock on a data folder: one server per folder, since two would run the same jobs
+/// at once. `flock` on `server.lock`, held while the value lives and released by the kernel when
+/// the process ends (kill -9 included); the file names its holder for the next server's message.
+#[derive(Debug)]
+pub struct DataLock {
+    _file: std::fs::File,
+}
+
+impl DataLock {
+    fn take(path: &Path) -> anyhow::Result<DataLock> {
+        use anyhow::Context;
+        use std::io::{Read, Seek, Write};
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        if !try_lock_exclusive(&file)? {
+            let mut holder = String::new();
+            let _ = file.read_to_string(&mut holder);
+            anyhow::bail!(
+                "the data folder {} is in use by another server ({}); a data folder takes one \
+                 server at a time: stop that one first, give this one another --data-dir, or share \
+                 jobs between replicas with --store postgres://...",
+                path.parent().unwrap_or(path).display(),
+                holder.trim()
+            );
+        }
+        let started = time::OffsetDateTime::now_utc()
+            .format(&time::format_description::well_known::Rfc3339)
+            .unwrap_or_default();
+        file.set_len(0)?;
+        file.rewind()?;
+        write!(
+            file,
+            "pid {} on {} since {started}",
+            std::process::id(),
+            hostname()
+        )?;
+        file.flush()?;
+        Ok(DataLock { _file: file })
+    }
+}
+
+#[cfg(unix)]
+fn try_lock_exclusive(file: &std::fs::File) -> std::io::Result<bool> {
+    use std::os::fd::AsRawFd;
+    // SAFETY: flock on a file descriptor this function borrows; no memory is shared.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0 {
+        return Ok(true);
+    }
+    let e = std::io::Error::last_os_error();
+    match e.raw_os_error() {
+        Some(libc::EWOULDBLOCK) => Ok(false),
+        _ => Err(e),
+    }
+}
+
+#[cfg(not(unix))]
+fn try_lock_exclusive(_file: &std::fs::File) -> std::io::Result<bool> {
+    Ok(true)
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .ok()
+        .filter(|h| !h.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "an unknown host".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_data_folder_takes_one_server_at_a_time() {
+        let dir = tempfile::tempdir().unwrap();
+        let layout = DataLayout::create(dir.path()).unwrap();
+        let first = layout.lock().unwrap();
+        let err = layout.lock().unwrap_err().to_string();
+        assert!(err.contains("in use by another server"), "{err}");
+        assert!(
+            err.contains(&format!("pid {}", std::process::id())),
+            "{err}"
+        );
+        drop(first);
+        layout.lock().expect("free again once the holder lets go");
+    }
 }

@@ -13,7 +13,7 @@ use tokio_util::sync::CancellationToken;
 use super::bridge::Bridge;
 use super::files::JobFiles;
 use super::intake::ValidatedJob;
-use super::layout::DataLayout;
+use super::layout::{DataLayout, DataLock};
 use super::metrics::{Gauges, Metrics};
 use super::pg::PgStore;
 use super::queue::{JobQueue, Queue, SharedQueue};
@@ -204,10 +204,13 @@ pub struct JobService {
     shared: Arc<Shared>,
     cfg: ServiceConfig,
     workers: Mutex<Vec<JoinHandle<()>>>,
+    /// The embedded store's hold on its data folder, let go once the workers have stopped.
+    data_lock: Mutex<Option<DataLock>>,
 }
 
 /// What differs between the embedded store and the shared one.
 struct Parts {
+    data_lock: Option<DataLock>,
     store: Arc<dyn JobStore>,
     queue: Queue,
     files: JobFiles,
@@ -220,10 +223,12 @@ impl Parts {
     fn embedded(data_dir: &Path, capacity: usize) -> anyhow::Result<Parts> {
         let layout = DataLayout::create(data_dir)
             .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
+        let data_lock = layout.lock()?;
         let store = Store::open(&layout.database())?;
         let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
             .context("reading the identity of the data directory")?;
         Ok(Parts {
+            data_lock: Some(data_lock),
             store: Arc::new(store),
             queue: Queue::Local(JobQueue::new(capacity)),
             files: JobFiles::Folder(layout),
@@ -245,6 +250,7 @@ impl Parts {
         let storage = StorageHealth::new(&[cache.root().to_path_buf()])
             .context("reading the identity of the cache directory")?;
         Ok(Parts {
+            data_lock: None,
             store: pg.clone(),
             queue: Queue::Shared(SharedQueue::new(pg, capacity)),
             files: JobFiles::objects(objects, cache, bridge),
@@ -265,6 +271,7 @@ impl JobService {
             Some(c) => Parts::shared(&cfg.data_dir, c, capacity)?,
         };
         let Parts {
+            data_lock,
             store,
             queue,
             files,
@@ -312,6 +319,7 @@ impl JobService {
             shared,
             cfg,
             workers: Mutex::new(handles),
+            data_lock: Mutex::new(data_lock),
         }))
     }
 
@@ -638,6 +646,13 @@ impl JobService {
         let all = handles.iter().all(|h| h.is_finished());
         for h in handles.drain(..).filter(|h| h.is_finished()) {
             let _ = h.join();
+        }
+        if all {
+            // Nothing of this process writes the folder any more: another server may take it.
+            self.data_lock
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .take();
         }
         all
     }

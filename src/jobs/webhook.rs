@@ -5,7 +5,7 @@
 //! every address checked, at submission and at each connection) unless the server allows the
 //! host by name; redirects are not followed.
 
-use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -165,43 +165,59 @@ fn public_only(host: &str, addrs: &[SocketAddr]) -> Result<(), TargetError> {
     }
 }
 
-/// Whether `ip` is a public unicast address: not unspecified, loopback, private, shared (CGNAT),
-/// link-local, multicast, broadcast, documentation, benchmarking or reserved.
+/// Whether `ip` is globally reachable unicast, per the IANA IPv4 and IPv6 special-purpose
+/// address registries. IPv6 forms that carry an IPv4 address (mapped, translated, NAT64, 6to4)
+/// are judged by that address, since a connection to them reaches it. IPv6 outside 2000::/3
+/// (IPv4-compatible ::/96, discard 100::/64, local NAT64 64:ff9b:1::/48, SRv6 5f00::/16, ULA,
+/// link-local, multicast) is not global unicast at all.
 pub fn is_public(ip: IpAddr) -> bool {
     match ip {
         IpAddr::V4(v4) => is_public_v4(v4),
-        IpAddr::V6(v6) => {
-            if let Some(v4) = v6.to_ipv4_mapped() {
-                return is_public_v4(v4);
-            }
-            let s = v6.segments();
-            !(v6.is_unspecified()
-                || v6.is_loopback()
-                || v6.is_multicast()
-                || (s[0] & 0xfe00) == 0xfc00 // unique local fc00::/7
-                || (s[0] & 0xffc0) == 0xfe80 // link-local fe80::/10
-                || (s[0] & 0xffc0) == 0xfec0 // site-local fec0::/10
-                || (s[0] == 0x2001 && s[1] == 0x0db8) // documentation
-                || (s[0] == 0x0064 && s[1] == 0xff9b) // NAT64: may reach private IPv4
-                || (s[0] == 0x2002)) // 6to4: may embed any IPv4
-        }
+        IpAddr::V6(v6) => is_public_v6(v6),
+    }
+}
+
+fn is_public_v6(ip: Ipv6Addr) -> bool {
+    if let Some(v4) = embedded_v4(ip) {
+        return is_public_v4(v4);
+    }
+    let s = ip.segments();
+    let global_unicast = (s[0] & 0xe000) == 0x2000;
+    // 2001::/23: IETF protocol assignments (Teredo, benchmarking, ORCHID); 2001:db8::/32 and
+    // 3fff::/20: documentation.
+    let special = match s[0] {
+        0x2001 => s[1] < 0x0200 || s[1] == 0x0db8,
+        _ => (s[0] & 0xfff0) == 0x3ff0,
+    };
+    global_unicast && !special
+}
+
+/// The IPv4 address inside an IPv6 form that a connection would reach: IPv4-mapped
+/// (::ffff:0:0/96), IPv4-translated (::ffff:0:0:0/96), NAT64 (64:ff9b::/96) and 6to4 (2002::/16).
+fn embedded_v4(ip: Ipv6Addr) -> Option<Ipv4Addr> {
+    let s = ip.segments();
+    let v4 = |hi: u16, lo: u16| Some(Ipv4Addr::from(((hi as u32) << 16) | lo as u32));
+    match s {
+        [0, 0, 0, 0, 0, 0xffff, hi, lo] | [0, 0, 0, 0, 0xffff, 0, hi, lo] => v4(hi, lo),
+        [0x64, 0xff9b, 0, 0, 0, 0, hi, lo] => v4(hi, lo),
+        [0x2002, hi, lo, ..] => v4(hi, lo),
+        _ => None,
     }
 }
 
 fn is_public_v4(ip: Ipv4Addr) -> bool {
     let o = ip.octets();
-    !(ip.is_unspecified()
-        || o[0] == 0 // "this network"
+    !(o[0] == 0 // "this network" 0.0.0.0/8
         || ip.is_loopback()
         || ip.is_private()
         || ip.is_link_local()
         || ip.is_multicast()
-        || ip.is_broadcast()
         || ip.is_documentation()
         || (o[0] == 100 && (o[1] & 0xc0) == 64) // shared 100.64.0.0/10
-        || (o[0] == 192 && o[1] == 0 && o[2] == 0) // IETF 192.0.0.0/24
+        || (o[0] == 192 && o[1] == 0 && o[2] == 0) // IETF protocol assignments 192.0.0.0/24
+        || (o[0] == 192 && o[1] == 88 && o[2] == 99) // former 6to4 relay anycast 192.88.99.0/24
         || (o[0] == 198 && (o[1] & 0xfe) == 18) // benchmarking 198.18.0.0/15
-        || o[0] >= 240) // reserved
+        || o[0] >= 240) // reserved 240.0.0.0/4 and broadcast
 }
 
 /// Resolves names for the HTTP client and refuses any with a non-public address (unless the
@@ -458,6 +474,32 @@ mod tests {
             "::ffff:127.0.0.1",
             "::ffff:10.0.0.1",
             "64:ff9b::a00:1",
+            // IPv4-compatible, IPv4-translated and other embedded or non-global IPv6 forms.
+            "::127.0.0.1",
+            "::a9fe:a9fe",
+            "::10.0.0.1",
+            "::8.8.8.8",
+            "::ffff:0:7f00:1",
+            "::ffff:0:a00:1",
+            "100::1",
+            "64:ff9b:1::a00:1",
+            "2002:7f00:1::1",
+            "2002:c0a8:101::1",
+            "2001::1",
+            "2001:2::1",
+            "2001:db8::1",
+            "3fff::1",
+            "5f00::1",
+            "fec0::1",
+            "ff02::1",
+            // IPv4 blocks of the special-purpose registry.
+            "192.0.0.8",
+            "192.0.2.1",
+            "192.88.99.1",
+            "198.18.0.1",
+            "198.51.100.1",
+            "203.0.113.1",
+            "240.0.0.1",
         ] {
             assert!(!is_public(ip.parse().unwrap()), "{ip}");
         }
@@ -466,6 +508,10 @@ mod tests {
             "1.1.1.1",
             "2606:4700:4700::1111",
             "::ffff:8.8.8.8",
+            "::ffff:0:808:808",
+            "64:ff9b::808:808",
+            "2002:808:808::1",
+            "2001:4860:4860::8888",
         ] {
             assert!(is_public(ip.parse().unwrap()), "{ip}");
         }
@@ -497,6 +543,10 @@ mod tests {
             "http://10.0.0.8/h",
             "http://[::1]:8080/h",
             "http://169.254.169.254/latest/meta-data",
+            "http://[::127.0.0.1]/h",
+            "http://[::a9fe:a9fe]/latest/meta-data",
+            "http://[::ffff:0:7f00:1]/h",
+            "http://[100::1]/h",
         ] {
             assert!(
                 matches!(cfg.check(url).await, Err(TargetError::NotPublic { .. })),

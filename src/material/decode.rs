@@ -216,6 +216,13 @@ pub fn decode_as(
             "the JPEG file is truncated (it does not end with the end-of-image marker)",
         ));
     }
+    if format == SniffedFormat::Jpeg && !jpeg_data_covers_frame(bytes) {
+        // The decoder fills the missing blocks with grey too, at the cost of the declared size.
+        return Err(MaterialError::corrupt(
+            field,
+            "the JPEG file holds too little image data for the size its header declares",
+        ));
+    }
     match catch_unwind(AssertUnwindSafe(|| match format {
         SniffedFormat::Exr => decode_exr(bytes, field, limits)
             .map(|img| reduce_f32(img, limits.working_side, sampling)),
@@ -235,6 +242,67 @@ pub fn decode_as(
 fn jpeg_is_complete(bytes: &[u8]) -> bool {
     let end = bytes.iter().rposition(|b| *b != 0).map_or(0, |i| i + 1);
     end >= 4 && bytes[..end].ends_with(&[0xFF, 0xD9])
+}
+
+/// Whether a JPEG's entropy-coded data can hold the frame its header declares. Every 8x8 block of
+/// every component needs at least one bit in some scan (its DC code; baseline and progressive
+/// alike), so the scans' bytes are at least the first component's block count / 8. A file below
+/// that was cut or forged and would decode to grey at its declared size. A file whose markers do
+/// not parse is left to the decoder.
+fn jpeg_data_covers_frame(bytes: &[u8]) -> bool {
+    let (mut blocks, mut scan_bytes, mut i) = (None::<u64>, 0u64, 2usize);
+    while i + 4 <= bytes.len() {
+        if bytes[i] != 0xFF {
+            return true;
+        }
+        let marker = bytes[i + 1];
+        if marker == 0xFF {
+            i += 1; // fill byte
+            continue;
+        }
+        if marker == 0xD9 {
+            break;
+        }
+        if matches!(marker, 0x01 | 0xD0..=0xD7) {
+            i += 2; // markers without a length
+            continue;
+        }
+        let len = u16::from_be_bytes([bytes[i + 2], bytes[i + 3]]) as usize;
+        if len < 2 {
+            return true; // a length that does not count itself: for the decoder to refuse
+        }
+        let segment = bytes.get(i + 4..i + 2 + len).unwrap_or(&bytes[i + 4..]);
+        let is_frame = matches!(marker, 0xC0..=0xCF) && !matches!(marker, 0xC4 | 0xC8 | 0xCC);
+        if is_frame && segment.len() >= 9 {
+            let h = u16::from_be_bytes([segment[1], segment[2]]) as u64;
+            let w = u16::from_be_bytes([segment[3], segment[4]]) as u64;
+            let (hmax, vmax) = segment[6..].chunks(3).take(segment[5] as usize).fold(
+                (1u64, 1u64),
+                |(hm, vm), c| {
+                    let f = c.get(1).copied().unwrap_or(0x11);
+                    (hm.max((f >> 4) as u64), vm.max((f & 15) as u64))
+                },
+            );
+            let f = segment[7];
+            let (h1, v1) = (((f >> 4) as u64).max(1), ((f & 15) as u64).max(1));
+            // The first component's blocks: its share of the frame, in 8x8 blocks.
+            blocks = Some((w * h1).div_ceil(8 * hmax) * (h * v1).div_ceil(8 * vmax));
+        }
+        i += 2 + len;
+        if marker == 0xDA {
+            // Entropy-coded data runs to the next marker other than a stuffed 0xFF00 or a restart.
+            let start = i;
+            while i + 1 < bytes.len()
+                && !(bytes[i] == 0xFF
+                    && bytes[i + 1] != 0
+                    && !(0xD0..=0xD7).contains(&bytes[i + 1]))
+            {
+                i += 1;
+            }
+            scan_bytes += (i - start) as u64;
+        }
+    }
+    blocks.is_none_or(|b| scan_bytes * 8 >= b)
 }
 
 /// Bytes the file's samples take once decoded at full size (as 8/16-bit integers or 16/32-bit
@@ -1169,6 +1237,36 @@ pub(crate) mod tests {
         let mut padded = jpg.clone();
         padded.extend_from_slice(&[0, 0, 0]);
         assert!(decode(&padded, "target0", &lim()).is_ok());
+    }
+
+    #[test]
+    fn jpegs_with_too_little_data_for_their_declared_size_are_refused() {
+        let mut jpg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new(&mut jpg)
+            .write_image(&gradient8(8, 8, 3), 8, 8, ExtendedColorType::Rgb8)
+            .unwrap();
+        assert!(jpeg_data_covers_frame(&jpg));
+        let sof = jpg
+            .windows(2)
+            .position(|m| m == [0xFF, 0xC0])
+            .expect("a frame header");
+        jpg[sof + 5..sof + 9].copy_from_slice(&[0x10, 0x00, 0x10, 0x00]); // 4096x4096
+        assert!(jpg.len() < 1000 && jpeg_is_complete(&jpg));
+        let err = decode(&jpg, "target0", &lim()).unwrap_err();
+        assert_eq!(err.code(), "invalid_image", "{err}");
+        assert!(err.to_string().contains("too little image data"), "{err}");
+        // A real JPEG of a flat colour, the least data per block an encoder writes, passes.
+        let mut flat = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut flat, 10)
+            .write_image(
+                &vec![128u8; 512 * 512 * 3],
+                512,
+                512,
+                ExtendedColorType::Rgb8,
+            )
+            .unwrap();
+        assert!(jpeg_data_covers_frame(&flat), "{} bytes", flat.len());
+        assert!(decode(&flat, "target0", &lim()).is_ok());
     }
 
     #[test]
