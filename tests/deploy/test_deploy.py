@@ -159,14 +159,16 @@ def test_onnxruntime_is_the_pinned_wheel_and_the_binary_finds_it():
     assert users and not users[-1].startswith(("0", "root")), "the image runs as root"
 
 
-def k8s_docs() -> list[dict]:
-    r = subprocess.run([tool("kubectl"), "kustomize", str(DEPLOY / "k8s")], capture_output=True, text=True)
+def k8s_docs(overlay: str = "embedded") -> list[dict]:
+    """`kubectl kustomize` of deploy/k8s/embedded (one pod, the embedded store) or of
+    deploy/k8s/postgres (replicas on PostgreSQL)."""
+    r = subprocess.run([tool("kubectl"), "kustomize", str(DEPLOY / "k8s" / overlay)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     return [d for d in yaml.safe_load_all(r.stdout) if d]
 
 
-def deployment() -> dict:
-    return next(d for d in k8s_docs() if d["kind"] == "Deployment")
+def deployment(overlay: str = "embedded") -> dict:
+    return next(d for d in k8s_docs(overlay) if d["kind"] == "Deployment")
 
 
 def validate(path: Path) -> subprocess.CompletedProcess:
@@ -174,10 +176,11 @@ def validate(path: Path) -> subprocess.CompletedProcess:
                           capture_output=True, text=True)
 
 
-def test_kubernetes_manifests_build_and_validate(tmp_path):
-    docs = k8s_docs()
-    assert {d["kind"] for d in docs} == {"Deployment", "Service", "PodDisruptionBudget",
-                                         "HorizontalPodAutoscaler", "PersistentVolumeClaim"}
+@pytest.mark.parametrize("overlay", ["embedded", "postgres"])
+def test_kubernetes_manifests_build_and_validate(tmp_path, overlay):
+    docs = k8s_docs(overlay)
+    kinds = {"Deployment", "Service", "PodDisruptionBudget", "PersistentVolumeClaim"}
+    assert {d["kind"] for d in docs} == kinds | ({"HorizontalPodAutoscaler"} if overlay == "postgres" else set())
     out = tmp_path / "built.yaml"
     out.write_text(yaml.safe_dump_all(docs))
     r = validate(out)
@@ -188,6 +191,36 @@ def test_kubernetes_manifests_build_and_validate(tmp_path):
     dep["spec"]["template"]["spec"]["containers"][0]["readinesProbe"] = {"httpGet": {"path": "/ready"}}
     out.write_text(yaml.safe_dump_all(bad))
     assert validate(out).returncode != 0
+
+
+def test_the_embedded_store_runs_one_pod_at_a_time():
+    """The server locks its data folder: a rolling update (new pod before the old one stops) or a
+    second replica on the volume would find it taken. One pod, Recreate, no autoscaler."""
+    docs = k8s_docs()
+    dep = deployment()
+    assert dep["spec"]["replicas"] == 1
+    assert dep["spec"]["strategy"] == {"type": "Recreate"}
+    assert not any(d["kind"] == "HorizontalPodAutoscaler" for d in docs)
+    env = {e["name"] for e in dep["spec"]["template"]["spec"]["containers"][0].get("env", [])}
+    assert "MT_STORE" not in env
+    (pvc,) = [d for d in docs if d["kind"] == "PersistentVolumeClaim"]
+    assert pvc["spec"]["accessModes"] == ["ReadWriteOnce"]
+
+
+def test_replicas_run_on_postgres_with_a_shared_volume():
+    docs = k8s_docs("postgres")
+    dep = deployment("postgres")
+    assert dep["spec"]["strategy"]["type"] == "RollingUpdate"
+    (c,) = dep["spec"]["template"]["spec"]["containers"]
+    env = {e["name"]: e for e in c["env"]}
+    store = env["MT_STORE"]["valueFrom"]["secretKeyRef"]
+    assert store["name"] == "material-transfer-store" and not store.get("optional", False)
+    assert env["MT_REPLICA_ID"]["valueFrom"]["fieldRef"]["fieldPath"] == "metadata.name"
+    (pvc,) = [d for d in docs if d["kind"] == "PersistentVolumeClaim"]
+    assert pvc["spec"]["accessModes"] == ["ReadWriteMany"]
+    # The base's probes and lock-down are kept.
+    assert c["readinessProbe"]["httpGet"]["path"] == "/ready"
+    assert c["securityContext"]["readOnlyRootFilesystem"] is True
 
 
 def test_the_deployment_is_locked_down_and_probed():
@@ -212,13 +245,19 @@ def test_the_deployment_is_locked_down_and_probed():
         assert selector.items() <= labels.items(), selector
 
 
-def test_the_autoscaler_scales_on_the_metric_the_adapter_serves():
-    hpa = next(d for d in k8s_docs() if d["kind"] == "HorizontalPodAutoscaler")
+def test_the_autoscaler_scales_on_the_shared_queue_as_one_external_figure():
+    """Every replica reports the depth of the whole shared queue. As a Pods metric the HPA would
+    average N copies of it and grow to maxReplicas; as an External metric with a per-pod target it
+    asks for ceil(depth / target) replicas. The adapter serves it, as the max over replicas."""
+    hpa = next(d for d in k8s_docs("postgres") if d["kind"] == "HorizontalPodAutoscaler")
     (metric,) = hpa["spec"]["metrics"]
-    name = metric["pods"]["metric"]["name"]
-    rules = yaml.safe_load((DEPLOY / "k8s" / "prometheus-adapter-rules.yaml").read_text())["rules"]
-    assert any(r["name"]["as"] == name and name in r["seriesQuery"] for r in rules)
-    assert hpa["spec"]["scaleTargetRef"]["name"] == deployment()["metadata"]["name"]
+    assert metric["type"] == "External"
+    assert metric["external"]["target"]["type"] == "AverageValue"
+    name = metric["external"]["metric"]["name"]
+    rules = yaml.safe_load((DEPLOY / "k8s" / "postgres" / "prometheus-adapter-rules.yaml").read_text())
+    (rule,) = [r for r in rules["externalRules"] if r["name"]["as"] == name]
+    assert name in rule["seriesQuery"] and rule["metricsQuery"].startswith("max(")
+    assert hpa["spec"]["scaleTargetRef"]["name"] == deployment("postgres")["metadata"]["name"]
 
 
 def probe_paths() -> dict[str, str]:

@@ -1,4 +1,5 @@
-# kubectl apply -k deploy/k8s  (deploy/README.md: what to set first)
+# kubectl apply -k deploy/k8s/embedded  (one pod, the embedded store; deploy/k8s/postgres: replicas on
+# PostgreSQL with an autoscaler; deploy/README.md: what to set first)
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:
@@ -10,7 +11,6 @@ resources:
   - service.yaml
   - pdb.yaml
   - pvc.yaml
-  - hpa.yaml
 images:
   - name: material-transfer
     newName: material-transfer

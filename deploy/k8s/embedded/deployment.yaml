@@ -3,7 +3,12 @@ kind: Deployment
 metadata:
   name: material-transfer
 spec:
+  # The embedded store (SQLite and the job files in /data) takes one server per data folder: the
+  # server locks it, and a second pod on the same volume would exit. So one pod, and a rollout
+  # stops the old pod before it starts the new one. The postgres/ overlay runs replicas.
   replicas: 1
+  strategy:
+    type: Recreate
   selector:
     matchLabels:
       app.kubernetes.io/component: server
@@ -35,20 +40,6 @@ spec:
               value: "1"
             - name: MT_LOG_FORMAT
               value: json
-            # The job database: PostgreSQL when several replicas share the jobs (the secret
-            # `material-transfer-store` with key `url`, postgres://...); without it each pod keeps
-            # its own SQLite database in /data.
-            - name: MT_STORE
-              valueFrom:
-                secretKeyRef:
-                  name: material-transfer-store
-                  key: url
-                  optional: true
-            # The PostgreSQL store's replica name: a restarted pod takes its own jobs back.
-            - name: MT_REPLICA_ID
-              valueFrom:
-                fieldRef:
-                  fieldPath: metadata.name
           ports:
             - name: http
               containerPort: 8080

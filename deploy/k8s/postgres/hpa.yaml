@@ -1,6 +1,8 @@
-# Scales on the jobs waiting per pod: `material_transfer_queue_depth` from GET /metrics, served
-# to the custom metrics API by prometheus-adapter (prometheus-adapter-rules.yaml). More than one
-# replica needs the PostgreSQL store and a shared data volume (deploy/README.md).
+# Scales on the jobs waiting in the shared queue. Every replica reports that same figure
+# (`material_transfer_queue_depth` from GET /metrics counts the queue of all replicas), so it is
+# an External metric, one value for the Deployment, with a target per pod: the HPA asks for
+# ceil(depth / 2) replicas. (A Pods metric would average N copies of the whole queue and grow to
+# maxReplicas.) prometheus-adapter serves it from the scrape (prometheus-adapter-rules.yaml).
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
@@ -13,8 +15,8 @@ spec:
   minReplicas: 1
   maxReplicas: 4
   metrics:
-    - type: Pods
-      pods:
+    - type: External
+      external:
         metric:
           name: material_transfer_queue_depth
         target:
