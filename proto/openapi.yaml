@@ -696,7 +696,6 @@ components:
             required: [status]
             properties:
               status: {type: string, enum: [starting, idle, busy, failed, stopped]}
-              job_id: {type: string}
               error: {type: string}
 
     Model:

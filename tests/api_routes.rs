@@ -107,6 +107,24 @@ async fn concurrent_first_downloads_of_the_zip_are_whole_archives() {
     }
 }
 
+/// `/ready` needs no key, so it says that a worker is busy but not with which job.
+#[tokio::test]
+async fn ready_shows_no_job_ids() {
+    let app = TestApp::new(Options::default());
+    app.script.gate.close();
+    let id = app.submit_ok(FAST).await;
+    app.wait_state(&id, "running").await;
+    let ready = app.get("/ready").await;
+    assert_eq!(
+        ready.json()["workers"][0]["status"],
+        "busy",
+        "{}",
+        ready.text()
+    );
+    assert!(!ready.text().contains(&id), "{}", ready.text());
+    app.script.gate.open();
+}
+
 #[tokio::test]
 async fn results_of_unfinished_or_failed_jobs_are_refused() {
     let app = TestApp::new(Options::default());

@@ -184,6 +184,32 @@ fn backticked_codes(text: &str) -> Vec<String> {
         .collect()
 }
 
+/// docs/api.md states the image limits the server has, in each place it gives them (it once gave
+/// 64 Mi pixels and 16384 per side in one place, 16 Mi and 8192 in another).
+#[test]
+fn the_api_reference_states_the_default_image_limits() {
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/docs/api.md")).unwrap();
+    let limits = material_transfer::material::DecodeLimits::default();
+    let (pixels, side) = (limits.max_pixels >> 20, limits.max_dimension);
+    assert!(
+        text.contains(&format!("`MT_MAX_IMAGE_PIXELS` ({pixels} Mi)"))
+            && text.contains(&format!("`MT_MAX_IMAGE_DIMENSION` ({side})")),
+        "the flag list gives other defaults than {pixels} Mi pixels and {side} per side"
+    );
+    for (i, _) in text.match_indices(" Mi pixels") {
+        let figure = text[..i]
+            .rsplit(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap();
+        assert_eq!(
+            figure,
+            pixels.to_string(),
+            "docs/api.md: `{figure} Mi pixels`"
+        );
+    }
+}
+
 #[test]
 fn the_api_reference_lists_every_code_under_its_status() {
     let text =

@@ -253,6 +253,34 @@ fn ambiguous_framing_is_refused_and_header_bombs_stay_cheap() {
         assert!(text.contains(r#""code":"invalid_request""#), "{text}");
     }
 
+    // The same request pipelined behind an ordinary one on the connection: refused too (it
+    // once reached the router).
+    let mut s = TcpStream::connect(&addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    s.write_all(
+        b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n\
+          POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n",
+    )
+    .unwrap();
+    let mut buf = Vec::new();
+    let _ = s.read_to_end(&mut buf);
+    let text = String::from_utf8_lossy(&buf);
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+    let second = &text[text[1..].find("HTTP/1.1 ").map_or(0, |i| i + 1)..];
+    assert!(second.starts_with("HTTP/1.1 400"), "{text}");
+    assert!(second.contains("ambiguous"), "{text}");
+
+    // Two Host headers: which one a proxy routed by is in doubt (hyper kept the first).
+    let mut s = TcpStream::connect(&addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    s.write_all(b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nHost: example.com\r\n\r\n")
+        .unwrap();
+    let mut buf = Vec::new();
+    let _ = s.read_to_end(&mut buf);
+    let text = String::from_utf8_lossy(&buf);
+    assert!(text.starts_with("HTTP/1.1 400"), "{text}");
+    assert!(text.contains("more than one Host header"), "{text}");
+
     // Requests hyper cannot parse get its status with the usual JSON body too.
     let huge = format!(
         "GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Big: {}\r\n\r\n",
@@ -526,4 +554,47 @@ fn connections_over_the_limit_get_a_json_503() {
     // Places free up as connections close.
     drop(held);
     server.poll_json("/health", Duration::from_secs(30), |v| v["status"] == "ok");
+}
+
+/// SIGHUP reads the key file again (it once ended the server without a log line): a new key works,
+/// a removed one stops, and the server goes on.
+#[test]
+fn sighup_reloads_the_api_keys() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let keys_dir = tempfile::tempdir().unwrap();
+    let hash = |key: &str| {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(key.as_bytes()))
+    };
+    let key_file = keys_dir.path().join("keys");
+    std::fs::write(&key_file, format!("alice {}\n", hash("key-of-alice"))).unwrap();
+    let server = Server::start(&bundle, &["--api-keys", key_file.to_str().unwrap()]);
+    let status = |key: &str| {
+        server
+            .curl(&["-H", &format!("Authorization: Bearer {key}")], "/jobs")
+            .status
+    };
+    assert_eq!((status("key-of-alice"), status("key-of-bob")), (200, 401));
+    std::fs::write(&key_file, format!("bob {}\n", hash("key-of-bob"))).unwrap();
+    let hup = std::process::Command::new("kill")
+        .args(["-HUP", &server.pid().unwrap().to_string()])
+        .status()
+        .unwrap();
+    assert!(hup.success());
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while status("key-of-bob") != 200 {
+        assert!(
+            Instant::now() < deadline,
+            "bob's key never worked: {}",
+            server.log()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(status("key-of-alice"), 401, "a removed key stops");
+    assert_eq!(server.curl(&[], "/health").status, 200);
+    assert!(
+        server.log().contains("API keys reloaded"),
+        "{}",
+        server.log()
+    );
 }

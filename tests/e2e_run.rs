@@ -72,4 +72,37 @@ fn run_a_research_layout_folder() {
     assert!(!bad.status.success());
     let stderr = String::from_utf8_lossy(&bad.stderr);
     assert!(stderr.contains("no target photo"), "{stderr}");
+
+    // --spec takes the JSON itself as well as a file's path.
+    let inline = Command::new(env!("CARGO_BIN_EXE_material-transfer"))
+        .args(["run", "--intra-threads", "1", "--bundle"])
+        .arg(&bundle)
+        .arg("--material")
+        .arg(&folder)
+        .args(["--spec", r#"{"projection": {"iterations": 2}, "transfer": {"iterations": 2}, "refine": null, "preview_every": 0}"#])
+        .arg("--out")
+        .arg(dir.path().join("out3"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&inline.stderr);
+    assert!(
+        inline.status.success(),
+        "run with an inline spec failed: {stderr}"
+    );
+    assert!(dir.path().join("out3/albedo.png").is_file());
+    let broken = Command::new(env!("CARGO_BIN_EXE_material-transfer"))
+        .args(["run", "--bundle"])
+        .arg(&bundle)
+        .arg("--material")
+        .arg(&folder)
+        .args(["--spec", "{oops"])
+        .arg("--out")
+        .arg(dir.path().join("out4"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&broken.stderr);
+    assert!(
+        !broken.status.success() && stderr.contains("--spec is not JSON"),
+        "{stderr}"
+    );
 }

@@ -269,7 +269,7 @@ fn the_checks_fail_on_what_a_broken_service_would_do() {
 }
 
 /// Writes the image seeds from the fixture generators and the service's own encoders:
-/// `cargo test --test fuzz_replay -- --ignored write_image_seeds`.
+/// `cargo test --test integration -- --ignored write_image_seeds`.
 #[test]
 #[ignore]
 fn write_image_seeds() {

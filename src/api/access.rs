@@ -2,6 +2,7 @@
 
 use std::collections::HashMap;
 use std::path::Path;
+use std::sync::{Arc, RwLock};
 
 use anyhow::Context;
 use axum::extract::{FromRequestParts, Request, State};
@@ -59,10 +60,11 @@ impl<S: Send + Sync> FromRequestParts<S> for Caller {
     }
 }
 
-/// The configured keys, by the sha256 of the key.
+/// The configured keys, by the sha256 of the key. Clones share one set, so `replace` (the key
+/// file read again on SIGHUP) reaches every router that holds them.
 #[derive(Debug, Clone, Default)]
 pub struct ApiKeys {
-    by_hash: HashMap<[u8; 32], Caller>,
+    by_hash: Arc<RwLock<HashMap<[u8; 32], Caller>>>,
 }
 
 impl ApiKeys {
@@ -114,20 +116,32 @@ impl ApiKeys {
             !by_hash.is_empty(),
             "no keys (a server with keys needs at least one)"
         );
-        Ok(ApiKeys { by_hash })
+        Ok(ApiKeys {
+            by_hash: Arc::new(RwLock::new(by_hash)),
+        })
+    }
+
+    /// Take `other`'s keys in place of these, for every holder of a clone.
+    pub fn replace(&self, other: ApiKeys) {
+        let keys = other.map().clone();
+        *self.by_hash.write().unwrap_or_else(|p| p.into_inner()) = keys;
+    }
+
+    fn map(&self) -> std::sync::RwLockReadGuard<'_, HashMap<[u8; 32], Caller>> {
+        self.by_hash.read().unwrap_or_else(|p| p.into_inner())
     }
 
     pub fn len(&self) -> usize {
-        self.by_hash.len()
+        self.map().len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.by_hash.is_empty()
+        self.map().is_empty()
     }
 
     fn lookup(&self, key: &str) -> Option<Caller> {
         let digest: [u8; 32] = Sha256::digest(key.as_bytes()).into();
-        self.by_hash.get(&digest).cloned()
+        self.map().get(&digest).cloned()
     }
 }
 

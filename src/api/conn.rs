@@ -4,7 +4,7 @@ use std::convert::Infallible;
 use std::future::Future;
 use std::io;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
@@ -21,6 +21,7 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio_util::sync::CancellationToken;
 use tower::ServiceExt;
 
+use super::framing::{Framer, Verdict, MAX_HEAD};
 use super::ApiError;
 
 /// What one connection may cost. Zero durations or rates switch a limit off.
@@ -50,10 +51,6 @@ impl Default for ConnLimits {
     }
 }
 
-/// Largest request head: hyper answers 431 to longer ones (its read buffer is this size), so
-/// the framing check always sees a whole head.
-const MAX_HEAD: usize = 64 * 1024;
-
 /// Shared between a connection's socket wrapper, its request service and its watchdog.
 struct ConnState {
     born: Instant,
@@ -63,10 +60,8 @@ struct ConnState {
     head_since_ms: AtomicU64,
     /// Requests whose response head is not ready yet.
     in_flight: AtomicUsize,
-    /// The head being read, for the framing check.
-    head: Mutex<Head>,
-    /// The last complete head had both Transfer-Encoding and Content-Length.
-    ambiguous: AtomicBool,
+    /// The requests in the byte stream, for the framing check of every head.
+    framer: Mutex<Framer>,
     /// Final response heads the router owes (requests handed to it, heads not yet written). A
     /// head written while none is owed is hyper's own answer to a request it could not parse.
     owed: AtomicUsize,
@@ -81,8 +76,7 @@ impl ConnState {
             // half-sent header too.
             head_since_ms: AtomicU64::new(1),
             in_flight: AtomicUsize::new(0),
-            head: Mutex::new(Head::default()),
-            ambiguous: AtomicBool::new(false),
+            framer: Mutex::new(Framer::default()),
             owed: AtomicUsize::new(0),
         }
     }
@@ -95,41 +89,36 @@ impl ConnState {
         self.last_io_ms.store(self.now_ms(), Ordering::Relaxed);
     }
 
-    /// Bytes read from the client: between requests they begin (or continue) a head.
+    /// Bytes read from the client: between requests they begin (or continue) a head, and every
+    /// byte goes to the framer (a pipelined head arrives while a request is in flight).
     fn read(&self, data: &[u8]) {
         self.saw_io();
-        if self.in_flight.load(Ordering::Acquire) > 0 || data.is_empty() {
+        if data.is_empty() {
             return;
         }
-        let _ = self.head_since_ms.compare_exchange(
-            0,
-            self.now_ms() + 1,
-            Ordering::AcqRel,
-            Ordering::Relaxed,
-        );
-        let mut head = self.head.lock().unwrap_or_else(|p| p.into_inner());
-        if head.complete || head.bytes.len() >= MAX_HEAD {
-            return;
+        if self.in_flight.load(Ordering::Acquire) == 0 {
+            let _ = self.head_since_ms.compare_exchange(
+                0,
+                self.now_ms() + 1,
+                Ordering::AcqRel,
+                Ordering::Relaxed,
+            );
         }
-        // Only the new bytes (and the 3 before them) can complete the end-of-head mark.
-        let from = head.bytes.len().saturating_sub(3);
-        let room = MAX_HEAD - head.bytes.len();
-        head.bytes.extend_from_slice(&data[..data.len().min(room)]);
-        if let Some(end) = find(&head.bytes[from..], b"\r\n\r\n") {
-            head.complete = true;
-            if has_te_and_cl(&head.bytes[..from + end]) {
-                self.ambiguous.store(true, Ordering::Release);
-            }
-        }
+        self.framer
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .feed(data);
     }
 
-    /// hyper parsed a head and calls the service.
-    fn request_started(&self) -> bool {
+    /// hyper parsed a head and calls the service: that head's verdict.
+    fn request_started(&self) -> Verdict {
         self.in_flight.fetch_add(1, Ordering::AcqRel);
         self.owed.fetch_add(1, Ordering::AcqRel);
         self.head_since_ms.store(0, Ordering::Release);
-        *self.head.lock().unwrap_or_else(|p| p.into_inner()) = Head::default();
-        self.ambiguous.swap(false, Ordering::AcqRel)
+        self.framer
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .next_verdict()
     }
 
     fn request_done(&self) {
@@ -153,30 +142,6 @@ impl ConnState {
         let last = self.last_io_ms.load(Ordering::Relaxed);
         (t > 0 && now >= last + t).then_some("idle keep-alive connection")
     }
-}
-
-/// The bytes of a request head until its end (`\r\n\r\n`) was seen.
-#[derive(Default)]
-struct Head {
-    bytes: Vec<u8>,
-    complete: bool,
-}
-
-fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
-    hay.windows(needle.len()).position(|w| w == needle)
-}
-
-/// Whether a request head names both framings. hyper would silently prefer chunked; a proxy in
-/// front may have preferred the length (request smuggling), so the request is refused.
-fn has_te_and_cl(head: &[u8]) -> bool {
-    let (mut te, mut cl) = (false, false);
-    for line in head.split(|b| *b == b'\n').skip(1) {
-        let name = line.split(|b| *b == b':').next().unwrap_or(b"");
-        let name = name.trim_ascii();
-        te |= name.eq_ignore_ascii_case(b"transfer-encoding");
-        cl |= name.eq_ignore_ascii_case(b"content-length");
-    }
-    te && cl
 }
 
 /// The socket, reporting what passes through it to the connection's state. It also gives
@@ -454,7 +419,7 @@ async fn connection(
         let state = svc_state.clone();
         let router = router.clone();
         async move {
-            let ambiguous = state.request_started();
+            let verdict = state.request_started();
             struct Done(Arc<ConnState>);
             impl Drop for Done {
                 fn drop(&mut self) {
@@ -462,13 +427,20 @@ async fn connection(
                 }
             }
             let _done = Done(state);
-            if ambiguous {
-                return Ok::<_, Infallible>(
-                    ApiError::InvalidRequest(
-                        "a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them".into(),
-                    )
-                    .into_response(),
+            let refusal = match verdict {
+                Verdict::Fine => None,
+                Verdict::BothFramings => Some("a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them"),
+                Verdict::TwoHosts => Some("a request with more than one Host header is ambiguous; send one"),
+            };
+            if let Some(why) = refusal {
+                // What such a request means is in doubt, and where it ends too: nothing after it
+                // on the connection is trusted either, so it is closed.
+                let mut resp = ApiError::InvalidRequest(why.into()).into_response();
+                resp.headers_mut().insert(
+                    axum::http::header::CONNECTION,
+                    axum::http::HeaderValue::from_static("close"),
                 );
+                return Ok::<_, Infallible>(resp);
             }
             let req = if limits.min_body_rate > 0 {
                 req.map(|b| Body::new(MinRate::new(b, limits.min_body_rate, limits.body_grace)))
@@ -516,29 +488,28 @@ mod tests {
     use super::*;
 
     #[test]
-    fn both_framings_are_seen_in_either_order_and_any_case() {
-        assert!(has_te_and_cl(
-            b"POST /jobs HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\ncontent-length: 5"
-        ));
-        assert!(has_te_and_cl(
-            b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\ntransfer-encoding : chunked"
-        ));
-        assert!(!has_te_and_cl(
-            b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nX-Transfer-Encoding: chunked"
-        ));
-    }
-
-    #[test]
-    fn heads_fed_a_byte_at_a_time_are_checked_once() {
+    fn heads_are_judged_in_the_order_hyper_hands_them_out() {
         let s = ConnState::new();
         let head = b"POST /jobs HTTP/1.1\r\nContent-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n";
         for b in head.iter() {
             s.read(std::slice::from_ref(b));
         }
-        assert!(s.request_started(), "both framings seen");
+        assert_eq!(s.request_started(), Verdict::BothFramings);
         s.request_done();
         s.read(b"GET /health HTTP/1.1\r\nHost: x\r\n\r\n");
-        assert!(!s.request_started(), "the next head is judged on its own");
+        assert_eq!(
+            s.request_started(),
+            Verdict::Fine,
+            "the next head is judged on its own"
+        );
+        // Pipelined behind a request in flight: read before hyper hands it out.
+        s.read(head);
+        s.request_done();
+        assert_eq!(
+            s.request_started(),
+            Verdict::BothFramings,
+            "a pipelined head is judged too"
+        );
     }
 
     #[test]
@@ -570,7 +541,7 @@ mod tests {
         assert_eq!(s.expired(&limits), None);
         std::thread::sleep(Duration::from_millis(40));
         assert!(s.expired(&limits).unwrap().contains("headers"));
-        assert!(!s.request_started());
+        s.request_started();
         assert_eq!(s.expired(&limits), None, "a request in flight is never cut");
         s.request_done();
         std::thread::sleep(Duration::from_millis(40));

@@ -5,6 +5,7 @@ pub mod conn;
 pub mod error;
 mod events;
 mod files;
+mod framing;
 mod jobs;
 pub mod page;
 pub mod resource;

@@ -68,6 +68,14 @@ pub(super) async fn ready(State(app): State<AppState>) -> (StatusCode, Json<Valu
     } else {
         StatusCode::SERVICE_UNAVAILABLE
     };
+    // An open route: what each worker does, not which job (job ids are for their submitters).
+    let workers: Vec<Value> = workers
+        .iter()
+        .map(|w| match w {
+            WorkerStatus::Busy { .. } => json!({"status": "busy"}),
+            other => json!(other),
+        })
+        .collect();
     (
         status,
         Json(json!({"ready": ready, "reason": reason, "workers": workers})),

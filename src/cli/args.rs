@@ -21,10 +21,10 @@ pub struct EngineArgs {
     pub intra_threads: usize,
     /// Largest width x height accepted for any uploaded image (decompression-bomb guard; the
     /// engine works at a few hundred pixels, so 16 Mi pixels leaves room for 12 MP photos).
-    #[arg(long, env = "MT_MAX_IMAGE_PIXELS", default_value_t = 16 * 1024 * 1024)]
+    #[arg(long, env = "MT_MAX_IMAGE_PIXELS", default_value_t = DecodeLimits::default().max_pixels)]
     pub max_image_pixels: u64,
     /// Largest width or height accepted for any uploaded image.
-    #[arg(long, env = "MT_MAX_IMAGE_DIMENSION", default_value_t = 8192)]
+    #[arg(long, env = "MT_MAX_IMAGE_DIMENSION", default_value_t = DecodeLimits::default().max_dimension)]
     pub max_image_dimension: u32,
     /// Write a preview every N iterations unless a job's spec says otherwise (default: the bundle's).
     #[arg(long, env = "MT_PREVIEW_EVERY")]
@@ -306,9 +306,9 @@ pub struct RunArgs {
     /// Target photo(s), in order (target0, target1, ...). Default: the folder's target* files.
     #[arg(long, num_args = 1..)]
     pub target: Vec<PathBuf>,
-    /// Job spec JSON (the same as the `spec` part of POST /jobs).
+    /// Job spec: a JSON object (the `spec` part of POST /jobs), or the path of a file holding one.
     #[arg(long)]
-    pub spec: Option<PathBuf>,
+    pub spec: Option<String>,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,

@@ -69,6 +69,8 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         max_decoded_bytes: args.max_decoded_bytes,
     };
     let keys = access.keys.as_ref().map_or(0, |k| k.len());
+    #[cfg(unix)]
+    reload_keys_on_sighup(args.api_keys.clone(), access.keys.clone());
     let app = AppState::new(service.clone(), manifest, defaults, limits)
         .with_keep_alive(sse_keep_alive(&args))
         .with_access(access);
@@ -186,6 +188,34 @@ fn ensure_file_handles(max_connections: usize) {
 
 #[cfg(not(unix))]
 fn ensure_file_handles(_max_connections: usize) {}
+
+/// SIGHUP reads the key file again: added keys work and removed ones stop at once, without a
+/// restart. A file that does not parse leaves the keys as they were. Without `--api-keys` the
+/// signal is logged and ignored (it would otherwise end the process).
+#[cfg(unix)]
+fn reload_keys_on_sighup(path: Option<std::path::PathBuf>, keys: Option<ApiKeys>) {
+    use tokio::signal::unix::{signal, SignalKind};
+    let Ok(mut hup) = signal(SignalKind::hangup()) else {
+        tracing::warn!("SIGHUP cannot be handled here; the API keys reload only at a restart");
+        return;
+    };
+    tokio::spawn(async move {
+        while hup.recv().await.is_some() {
+            let (Some(path), Some(keys)) = (&path, &keys) else {
+                tracing::info!("SIGHUP: no --api-keys file to reload; ignored");
+                continue;
+            };
+            match ApiKeys::load(path) {
+                Ok(new) => {
+                    let n = new.len();
+                    keys.replace(new);
+                    tracing::info!(keys = n, file = %path.display(), "SIGHUP: API keys reloaded");
+                }
+                Err(e) => tracing::error!("SIGHUP: the API keys stay as they were: {e:#}"),
+            }
+        }
+    });
+}
 
 async fn shutdown_signal() {
     let ctrl_c = async {

@@ -19,8 +19,9 @@ pub struct Folder<'a> {
     pub material: &'a Path,
     /// Target photos in order; empty: the folder's own target* files.
     pub targets: &'a [PathBuf],
-    /// A job spec JSON file (the `spec` part of `POST /jobs`).
-    pub spec: Option<&'a Path>,
+    /// The job spec (the `spec` part of `POST /jobs`): a JSON object, or the path of a file
+    /// holding one.
+    pub spec: Option<&'a str>,
 }
 
 /// Files in `dir` whose stem (lower-cased) satisfies `want`, with an image extension, sorted.
@@ -101,13 +102,16 @@ pub fn collect_folder(folder: &Folder) -> anyhow::Result<(Vec<Upload>, Vec<u8>)>
     }
 
     let mut spec: Map<String, Value> = match folder.spec {
-        Some(p) => {
-            let text = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
-            match serde_json::from_slice(&text)
-                .with_context(|| format!("{} is not JSON", p.display()))?
-            {
+        Some(arg) => {
+            let (text, what) = if arg.trim_start().starts_with('{') {
+                (arg.as_bytes().to_vec(), "--spec".to_string())
+            } else {
+                let text = std::fs::read(arg).with_context(|| format!("reading {arg}"))?;
+                (text, arg.to_string())
+            };
+            match serde_json::from_slice(&text).with_context(|| format!("{what} is not JSON"))? {
                 Value::Object(m) => m,
-                _ => anyhow::bail!("{} must hold a JSON object", p.display()),
+                _ => anyhow::bail!("{what} must hold a JSON object"),
             }
         }
         None => Map::new(),
