@@ -72,14 +72,17 @@ test-python: $(PY)
 # plain `cargo` builds.
 CLIPPY_BUILD = RUSTC_WORKSPACE_WRAPPER="$$(command -v clippy-driver || echo clippy-driver-missing)" \
 	CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+# The tests build with the CUDA execution provider's code too (it needs no CUDA to compile or to
+# run on the CPU), so CI keeps `--features cuda` compiling at no extra build.
+TEST_FEATURES = --features cuda
 
 lint: $(PY)
 	cd models && ../$(VENV)/bin/ruff check .
 	$(CARGO) fmt --check
-	$(CLIPPY_BUILD) $(CARGO) test --no-run --all-targets
+	$(CLIPPY_BUILD) $(CARGO) test --no-run --all-targets $(TEST_FEATURES)
 
 test-rust: $(PY)
-	$(CLIPPY_BUILD) $(CARGO) test
+	$(CLIPPY_BUILD) $(CARGO) test $(TEST_FEATURES)
 
 bundles: $(PY)
 	cd models && ../$(PY) -m mattransfer.export --config configs/tiny.json --out bundles/tiny --time-steps

@@ -232,36 +232,50 @@ fn cancel_stops_a_running_job() {
     assert_eq!(server.curl(&[], &format!("/jobs/{id}")).status, 404);
 }
 
+/// Runs `material-transfer serve` with `args` on a free port and waits up to 30 s for it to
+/// exit: its exit status (`None`: still running, then killed) and what it wrote to stderr.
+fn serve_expecting_exit(
+    args: &[&std::ffi::OsStr],
+    log: &Path,
+) -> (Option<std::process::ExitStatus>, String) {
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_material-transfer"))
+        .args(["serve", "--bind", "127.0.0.1:0"])
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .expect("starting the server");
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break Some(status);
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    (status, std::fs::read_to_string(log).unwrap_or_default())
+}
+
 /// A second server on a data folder in use exits at once and names the first; it once started,
 /// took the running job for interrupted and ran it alongside (the job then failed).
 #[test]
 fn a_second_server_on_a_data_folder_in_use_exits_naming_the_first() {
     let Some(bundle) = tiny_bundle() else { return };
     let first = Server::start(&bundle, &[]);
-    let log = first.scratch().join("second.log");
-    let mut second = std::process::Command::new(env!("CARGO_BIN_EXE_material-transfer"))
-        .args(["serve", "--bind", "127.0.0.1:0", "--bundle"])
-        .arg(&bundle)
-        .arg("--data-dir")
-        .arg(&first.data_dir)
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .expect("starting the second server");
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    let status = loop {
-        if let Some(status) = second.try_wait().unwrap() {
-            break Some(status);
-        }
-        if std::time::Instant::now() > deadline {
-            let _ = second.kill();
-            let _ = second.wait();
-            break None;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    let (status, stderr) = serve_expecting_exit(
+        &[
+            "--bundle".as_ref(),
+            bundle.as_os_str(),
+            "--data-dir".as_ref(),
+            first.data_dir.as_os_str(),
+        ],
+        &first.scratch().join("second.log"),
+    );
     assert!(
         status.is_some_and(|s| !s.success()),
         "the second server kept running on the folder in use: {stderr}"
@@ -275,5 +289,29 @@ fn a_second_server_on_a_data_folder_in_use_exits_naming_the_first() {
         first.curl(&[], "/health").status,
         200,
         "the first one still serves"
+    );
+}
+
+/// `--device cuda` where CUDA cannot run (a build without the feature, or the CPU-only ONNX
+/// Runtime wheel the tests load) stops the server at start and says what is missing.
+#[test]
+fn a_server_asked_for_cuda_without_it_exits_saying_what_is_missing() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (status, stderr) = serve_expecting_exit(
+        &[
+            "--bundle".as_ref(),
+            bundle.as_os_str(),
+            "--data-dir".as_ref(),
+            dir.path().join("data").as_os_str(),
+            "--device".as_ref(),
+            "cuda".as_ref(),
+        ],
+        &dir.path().join("server.log"),
+    );
+    assert!(status.is_some_and(|s| !s.success()), "{stderr}");
+    assert!(
+        stderr.contains("no CUDA execution provider") || stderr.contains("no CUDA support"),
+        "{stderr}"
     );
 }

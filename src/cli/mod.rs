@@ -99,6 +99,7 @@ struct Loaded {
 }
 
 fn load(args: &EngineArgs) -> anyhow::Result<Loaded> {
+    crate::runtime::check_device(args.device)?;
     let bundle = Bundle::load(&args.bundle)
         .with_context(|| format!("loading the bundle {}", args.bundle.display()))?;
     let mut defaults = Defaults::from_manifest(&bundle.manifest)

@@ -4,4 +4,4 @@ pub mod ort_env;
 pub mod session;
 
 pub use bundle::{Bundle, GraphInfo, SlotInfo};
-pub use session::{Device, GraphSession, Input, Outputs, SessionTuning};
+pub use session::{check_device, Device, GraphSession, Input, Outputs, SessionTuning};

@@ -124,6 +124,37 @@ impl SessionTuning {
     }
 }
 
+/// Whether `device` can run here, checked once at start: a server or run that asks for CUDA on
+/// a build or an ONNX Runtime library without it stops with the reason instead of failing every
+/// job. (A library with the provider can still fail to open the GPU; sessions report that.)
+#[cfg(feature = "cuda")]
+pub fn check_device(device: Device) -> anyhow::Result<()> {
+    use ort::ep::ExecutionProvider;
+    if device == Device::Cpu {
+        return Ok(());
+    }
+    super::ort_env::init()?;
+    let library =
+        super::ort_env::loaded_library().map_or_else(String::new, |p| p.display().to_string());
+    match ort::ep::CUDA::is_available() {
+        Ok(true) => Ok(()),
+        Ok(false) => anyhow::bail!(
+            "device {device}: the ONNX Runtime library {library} has no CUDA execution provider (the PyPI `onnxruntime` wheel is CPU-only; set ORT_DYLIB_PATH to the library of an `onnxruntime-gpu` install)"
+        ),
+        Err(e) => anyhow::bail!("device {device}: asking ONNX Runtime ({library}) for CUDA failed: {e}"),
+    }
+}
+
+#[cfg(not(feature = "cuda"))]
+pub fn check_device(device: Device) -> anyhow::Result<()> {
+    match device {
+        Device::Cpu => Ok(()),
+        Device::Cuda { .. } => anyhow::bail!(
+            "device {device}: this build has no CUDA support (build it with `cargo build --release --features cuda`)"
+        ),
+    }
+}
+
 #[cfg(feature = "cuda")]
 fn with_device(
     builder: ort::session::builder::SessionBuilder,
