@@ -68,16 +68,16 @@ paths:
                 spec:
                   description: JSON text of a `JobSpec` (a file part is fine too).
                   type: string
-                albedo: {type: string, format: binary}
-                normal: {type: string, format: binary, description: "Tangent-space normal map; convention per `spec.normals.input`."}
-                roughness: {type: string, format: binary}
-                specular: {type: string, format: binary}
-                target: {type: string, format: binary, description: "The target photo (same as `target0`)."}
-                material_mask: {type: string, format: binary, description: "Label map of the material (gray values are labels); alias `mat_mask`."}
-                target_mask: {type: string, format: binary, description: "Label map of target 0 (same as `target_mask0`)."}
+                albedo: {type: string, contentMediaType: application/octet-stream}
+                normal: {type: string, contentMediaType: application/octet-stream, description: "Tangent-space normal map; convention per `spec.normals.input`."}
+                roughness: {type: string, contentMediaType: application/octet-stream}
+                specular: {type: string, contentMediaType: application/octet-stream}
+                target: {type: string, contentMediaType: application/octet-stream, description: "The target photo (same as `target0`)."}
+                material_mask: {type: string, contentMediaType: application/octet-stream, description: "Label map of the material (gray values are labels); alias `mat_mask`."}
+                target_mask: {type: string, contentMediaType: application/octet-stream, description: "Label map of target 0 (same as `target_mask0`)."}
               patternProperties:
-                "^target(0|[1-9][0-9]?)$": {type: string, format: binary, description: "Target photo i (0..15, without gaps)."}
-                "^target_mask(0|[1-9][0-9]?)$": {type: string, format: binary, description: "Label map of target i."}
+                "^target(0|[1-9][0-9]?)$": {type: string, contentMediaType: application/octet-stream, description: "Target photo i (0..15, without gaps)."}
+                "^target_mask(0|[1-9][0-9]?)$": {type: string, contentMediaType: application/octet-stream, description: "Label map of target i."}
       responses:
         "200":
           description: The `Idempotency-Key` was used before with the same request; the job it made.
@@ -270,8 +270,7 @@ paths:
         "200":
           description: The archive.
           content:
-            application/zip:
-              schema: {type: string, format: binary}
+            application/zip: {}
         "404": {$ref: "#/components/responses/Error"}
         "409": {$ref: "#/components/responses/Error"}
 
@@ -292,12 +291,9 @@ paths:
         "200":
           description: The file.
           content:
-            image/png:
-              schema: {type: string, format: binary}
-            image/webp:
-              schema: {type: string, format: binary}
-            image/x-exr:
-              schema: {type: string, format: binary}
+            image/png: {}
+            image/webp: {}
+            image/x-exr: {}
             application/json:
               schema: {type: object}
         "404": {$ref: "#/components/responses/Error"}

@@ -184,6 +184,41 @@ fn backticked_codes(text: &str) -> Vec<String> {
         .collect()
 }
 
+/// Binary bodies in OpenAPI 3.1's idiom: binary media types of responses without a schema, and
+/// multipart file parts as strings with `contentMediaType`. (3.0's `format: binary` made 3.1
+/// validators such as openapi-core refuse a real PNG.)
+#[test]
+fn binary_bodies_use_the_openapi_3_1_idiom() {
+    let doc = openapi();
+    assert!(doc["openapi"].as_str().unwrap().starts_with("3.1"));
+    let mut binary_responses = 0;
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            let Some(responses) = op.get("responses").and_then(Value::as_object) else {
+                continue;
+            };
+            for (status, r) in responses {
+                for (media, body) in r["content"].as_object().into_iter().flatten() {
+                    if media.starts_with("image/") || media == "application/zip" {
+                        binary_responses += 1;
+                        assert!(
+                            body.get("schema").is_none(),
+                            "{method} {path} {status} {media}: a binary body has no schema in 3.1"
+                        );
+                    }
+                }
+            }
+        }
+    }
+    assert!(binary_responses >= 4, "{binary_responses}");
+    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/openapi.yaml"))
+        .unwrap();
+    assert!(
+        !text.contains("format: binary"),
+        "3.0's binary idiom is left"
+    );
+}
+
 /// docs/api.md states the image limits the server has, in each place it gives them (it once gave
 /// 64 Mi pixels and 16384 per side in one place, 16 Mi and 8192 in another).
 #[test]
