@@ -5,6 +5,7 @@ name: material-transfer
 services:
   postgres:
     image: postgres:16-bookworm
+    restart: unless-stopped
     environment:
       POSTGRES_USER: mt
       POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-mt}
@@ -20,7 +21,8 @@ services:
     build:
       context: ..
       dockerfile: deploy/Dockerfile
-    image: material-transfer:latest
+    image: material-transfer:0.1.0
+    restart: unless-stopped
     command: ["serve", "--store", "postgres://mt:${POSTGRES_PASSWORD:-mt}@postgres:5432/mt"]
     environment:
       MT_LOG_FORMAT: json

@@ -8,6 +8,7 @@ No Docker daemon and no cluster are needed (nor used): the image itself is not b
 from __future__ import annotations
 
 import fnmatch
+import json
 import os
 import re
 import shutil
@@ -262,8 +263,8 @@ def test_the_autoscaler_scales_on_the_shared_queue_as_one_external_figure():
 
 def probe_paths() -> dict[str, str]:
     """Every path deploy/ probes, by where it comes from."""
-    hc = next(rest for ins, rest in instructions() if ins == "HEALTHCHECK")
-    paths = {"HEALTHCHECK": re.search(r"http://127\.0\.0\.1:(\d+)(/\S*?)\"", hc).group(2)}
+    health = re.search(r"http://127\.0\.0\.1:\$\{MT_BIND##\*:\}(/[^\"\s]*)", healthcheck_command())
+    paths = {"HEALTHCHECK": health.group(1)}
     pod = deployment()["spec"]["template"]
     (c,) = pod["spec"]["containers"]
     for probe in ("readinessProbe", "livenessProbe", "startupProbe"):
@@ -272,9 +273,16 @@ def probe_paths() -> dict[str, str]:
     return paths
 
 
-def test_ports_agree():
+def healthcheck_command() -> str:
+    """The HEALTHCHECK's shell command (`CMD ["sh", "-c", "..."]`)."""
     hc = next(rest for ins, rest in instructions() if ins == "HEALTHCHECK")
-    port = re.search(r"http://127\.0\.0\.1:(\d+)/", hc).group(1)
+    argv = json.loads(hc.split(" CMD ", 1)[1])
+    assert argv[:2] == ["sh", "-c"], argv
+    return argv[2]
+
+
+def test_ports_agree():
+    port = final_env()["MT_BIND"].rsplit(":", 1)[1]
     expose = [rest for ins, rest in instructions() if ins == "EXPOSE"]
     assert expose == [port]
     assert final_env()["MT_BIND"] == f"0.0.0.0:{port}"
@@ -282,6 +290,26 @@ def test_ports_agree():
     assert [p["containerPort"] for p in c["ports"]] == [int(port)]
     compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
     assert compose["services"]["material-transfer"]["ports"] == [f"127.0.0.1:{port}:{port}"]
+
+
+def test_the_onnxruntime_wheel_is_checked_against_its_hash():
+    """The image takes its ONNX Runtime from a downloaded wheel: its sha256 must match the pinned
+    one before anything of it is used."""
+    assert re.fullmatch(r"[0-9a-f]{64}", arg_default("ORT_WHEEL_SHA256"))
+    (download,) = [rest for ins, rest in instructions() if ins == "RUN" and "pip download" in rest]
+    check = download.index("sha256sum -c")
+    assert "${ORT_WHEEL_SHA256}" in download[:check] and check < download.index("zipfile -e")
+
+
+def test_images_are_tagged_with_the_version_and_restart():
+    """Not `:latest` (a rollout would not know what changed); compose restarts what dies."""
+    version = re.search(r'^version = "([^"]+)"', (REPO / "Cargo.toml").read_text(), re.M).group(1)
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    assert compose["services"]["material-transfer"]["image"] == f"material-transfer:{version}"
+    kust = yaml.safe_load((DEPLOY / "k8s" / "embedded" / "kustomization.yaml").read_text())
+    assert [i["newTag"] for i in kust["images"]] == [version]
+    for name, svc in compose["services"].items():
+        assert svc.get("restart") == "unless-stopped", name
 
 
 def service_binary() -> Path:
@@ -323,6 +351,13 @@ def test_probe_paths_are_routes_the_server_answers(tmp_path):
             while (status := get(base + path)) != 200:
                 assert status == 503 and time.monotonic() < deadline, f"{where}: GET {path} -> {status}"
                 time.sleep(0.2)
+        # The HEALTHCHECK itself, as the container's shell runs it, finds the port in MT_BIND.
+        bind = base.removeprefix("http://")
+        ok = subprocess.run(["sh", "-c", healthcheck_command()], env={**os.environ, "MT_BIND": bind})
+        assert ok.returncode == 0, healthcheck_command()
+        elsewhere = subprocess.run(["sh", "-c", healthcheck_command()], env={**os.environ, "MT_BIND": "0.0.0.0:9"},
+                                   capture_output=True)
+        assert elsewhere.returncode != 0
     finally:
         proc.terminate()
         proc.wait(timeout=30)

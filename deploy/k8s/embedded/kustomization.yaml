@@ -14,4 +14,4 @@ resources:
 images:
   - name: material-transfer
     newName: material-transfer
-    newTag: latest
+    newTag: 0.1.0
