@@ -507,6 +507,7 @@ components:
         invalid_request (400): a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors).
         request_timeout (408): the body arrived slower than --min-body-rate.
         too_many_connections (503): the server holds --max-connections connections.
+        uploads_busy (503): the server holds --max-buffered-upload-bytes of uploads; retry after Retry-After seconds.
         unauthorized (401): no API key or an unknown one (servers started with --api-keys).
         origin_not_allowed (403): a browser request from an origin not in --allowed-origins.
         host_not_allowed (421): a Host not in --allowed-hosts (loopback servers accept only loopback names).
@@ -539,6 +540,7 @@ components:
         - invalid_request
         - request_timeout
         - too_many_connections
+        - uploads_busy
         - unauthorized
         - origin_not_allowed
         - host_not_allowed

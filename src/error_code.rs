@@ -74,6 +74,7 @@ table! {
     InvalidRequest "invalid_request" 400 false "a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors)";
     RequestTimeout "request_timeout" 408 false "the body arrived slower than --min-body-rate";
     TooManyConnections "too_many_connections" 503 false "the server holds --max-connections connections";
+    UploadsBusy "uploads_busy" 503 false "the server holds --max-buffered-upload-bytes of uploads; retry after Retry-After seconds";
     Unauthorized "unauthorized" 401 false "no API key or an unknown one (servers started with --api-keys)";
     OriginNotAllowed "origin_not_allowed" 403 false "a browser request from an origin not in --allowed-origins";
     HostNotAllowed "host_not_allowed" 421 false "a Host not in --allowed-hosts (loopback servers accept only loopback names)";

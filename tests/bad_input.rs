@@ -533,3 +533,41 @@ async fn unknown_parts_are_refused_before_their_bytes_are_read() {
         "{v}"
     );
 }
+
+/// Uploads held in memory are bounded across submissions: while one body holds the whole budget
+/// (`--max-buffered-upload-bytes`), the next waits, then gets 503 `uploads_busy` with Retry-After,
+/// and gets through once the first lets go. (Every body was once buffered whole: ten 224 MiB
+/// uploads took the server to 2.4 GiB.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn uploads_share_a_memory_budget() {
+    use axum::body::Body;
+    use axum::http::Request;
+    use futures::StreamExt;
+    use tower::ServiceExt;
+
+    let app = TestApp::new(Options {
+        max_upload_bytes: 1 << 20,
+        max_buffered_upload_bytes: 1 << 20,
+        upload_wait: std::time::Duration::from_millis(300),
+        ..Options::default()
+    });
+    let (ct, body) = target_form("{}").finish();
+    // A body that declares the whole budget and stalls after its first bytes.
+    let first = body[..body.len() / 2].to_vec();
+    let stalled = futures::stream::iter([Ok::<_, std::io::Error>(bytes::Bytes::from(first))])
+        .chain(futures::stream::pending());
+    let req = Request::post("/jobs")
+        .header("content-type", &ct)
+        .header("content-length", 1 << 20)
+        .body(Body::from_stream(stalled))
+        .unwrap();
+    let holder = tokio::spawn(app.router.clone().oneshot(req));
+    tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    let busy = app.post_body(&ct, body.clone(), true).await;
+    busy.expect_error(503, "uploads_busy", None);
+    assert_eq!(busy.headers["retry-after"], "5");
+    holder.abort();
+    let _ = holder.await;
+    let r = app.post_body(&ct, body, true).await;
+    assert_eq!(r.status, StatusCode::ACCEPTED, "{}", r.text());
+}

@@ -67,6 +67,8 @@ pub enum ApiError {
     RequestTimeout(String),
     #[error("the server holds its limit of {limit} connections; retry in a moment")]
     TooManyConnections { limit: usize },
+    #[error("the server holds its limit of {budget} bytes of uploads in memory (server flag --max-buffered-upload-bytes); retry in a moment")]
+    UploadsBusy { budget: u64 },
     #[error("{0}")]
     Unauthorized(String),
     #[error("requests from the origin `{0}` are not allowed (server flag --allowed-origins)")]
@@ -137,6 +139,7 @@ impl ApiError {
             ApiError::InvalidRequest(_) => ErrorCode::InvalidRequest,
             ApiError::RequestTimeout(_) => ErrorCode::RequestTimeout,
             ApiError::TooManyConnections { .. } => ErrorCode::TooManyConnections,
+            ApiError::UploadsBusy { .. } => ErrorCode::UploadsBusy,
             ApiError::Unauthorized(_) => ErrorCode::Unauthorized,
             ApiError::OriginNotAllowed(_) => ErrorCode::OriginNotAllowed,
             ApiError::HostNotAllowed(_) => ErrorCode::HostNotAllowed,
@@ -297,6 +300,7 @@ impl ApiError {
             ApiError::InvalidRequest(f("a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them")),
             ApiError::RequestTimeout(f("the request body arrived slower than 1024 bytes/s (server flag --min-body-rate)")),
             ApiError::TooManyConnections { limit: 512 },
+            ApiError::UploadsBusy { budget: 536870912 },
             ApiError::Unauthorized(f("this server needs an API key: send `Authorization: Bearer <key>`")),
             ApiError::OriginNotAllowed(f("https://evil.example")),
             ApiError::HostNotAllowed(f("rebind.example:8080")),
@@ -315,7 +319,9 @@ impl IntoResponse for ApiError {
             ApiError::QueueFull {
                 retry_after_secs, ..
             } => Some(*retry_after_secs),
-            ApiError::ShuttingDown | ApiError::TooManyConnections { .. } => Some(5),
+            ApiError::ShuttingDown
+            | ApiError::TooManyConnections { .. }
+            | ApiError::UploadsBusy { .. } => Some(5),
             ApiError::StorageUnavailable(_) => Some(30),
             _ => None,
         };

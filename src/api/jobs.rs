@@ -61,6 +61,9 @@ pub(super) async fn submit(
     if declared.is_some_and(|n| n > limit) {
         return Err(ApiError::PayloadTooLarge { limit });
     }
+    // Held until the submission is answered: the uploads are in memory until then.
+    let mut share = UploadShare::new(&app);
+    share.grow_to(declared.unwrap_or(0)).await?;
     let multipart = multipart.map_err(|_| {
         let got = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("no content type");
         ApiError::UnsupportedMediaType(format!(
@@ -68,7 +71,7 @@ pub(super) async fn submit(
         ))
     })?;
     let key = idempotency_key(&headers)?;
-    let (spec, uploads) = collect(multipart, limit).await?;
+    let (spec, uploads) = collect(multipart, limit, &mut share).await?;
     let bytes =
         spec.as_ref().map_or(0, |s| s.len()) + uploads.iter().map(|u| u.bytes.len()).sum::<usize>();
     app.service().metrics().upload(bytes as u64);
@@ -193,10 +196,57 @@ fn multipart_error(e: MultipartError, limit: u64) -> ApiError {
 }
 
 /// All parts of the body: the `spec` text and the uploads, in order.
-async fn collect(mut mp: Multipart, limit: u64) -> Result<(Option<Bytes>, Vec<Upload>), ApiError> {
+/// A submission's share of the server's upload budget (`Limits::max_buffered_upload_bytes`):
+/// reserved from the declared Content-Length before any byte is read, so concurrent submissions
+/// never hold parts of the budget while each waits for the rest, and grown as a body without a
+/// length arrives.
+struct UploadShare {
+    budget: std::sync::Arc<tokio::sync::Semaphore>,
+    held: Option<tokio::sync::OwnedSemaphorePermit>,
+    bytes: u64,
+    total: u64,
+    wait: std::time::Duration,
+}
+
+impl UploadShare {
+    fn new(app: &AppState) -> UploadShare {
+        UploadShare {
+            budget: app.inner.uploads.clone(),
+            held: None,
+            bytes: 0,
+            total: app.inner.limits.max_buffered_upload_bytes,
+            wait: app.inner.limits.upload_wait,
+        }
+    }
+
+    /// Hold at least `bytes` of the budget, waiting up to the limit's time for it.
+    async fn grow_to(&mut self, bytes: u64) -> Result<(), ApiError> {
+        if bytes <= self.bytes {
+            return Ok(());
+        }
+        let more = u32::try_from(bytes - self.bytes).unwrap_or(u32::MAX);
+        let permit = tokio::time::timeout(self.wait, self.budget.clone().acquire_many_owned(more))
+            .await
+            .map_err(|_| ApiError::UploadsBusy { budget: self.total })?
+            .map_err(|_| ApiError::ShuttingDown)?;
+        match &mut self.held {
+            Some(held) => held.merge(permit),
+            None => self.held = Some(permit),
+        }
+        self.bytes += u64::from(more);
+        Ok(())
+    }
+}
+
+async fn collect(
+    mut mp: Multipart,
+    limit: u64,
+    share: &mut UploadShare,
+) -> Result<(Option<Bytes>, Vec<Upload>), ApiError> {
     let mut spec = None;
     let mut uploads = Vec::new();
-    while let Some(field) = mp
+    let mut read = 0u64;
+    while let Some(mut field) = mp
         .next_field()
         .await
         .map_err(|e| multipart_error(e, limit))?
@@ -210,7 +260,13 @@ async fn collect(mut mp: Multipart, limit: u64) -> Result<(Option<Bytes>, Vec<Up
         if name != "spec" && intake::InputKind::from_field(&name).is_none() {
             return Err(intake::unknown_field(&name).into());
         }
-        let bytes = field.bytes().await.map_err(|e| multipart_error(e, limit))?;
+        let mut buf = bytes::BytesMut::new();
+        while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, limit))? {
+            read += chunk.len() as u64;
+            share.grow_to(read).await?;
+            buf.extend_from_slice(&chunk);
+        }
+        let bytes = buf.freeze();
         if name == "spec" {
             if spec.replace(bytes).is_some() {
                 return Err(ApiError::DuplicateField { field: name });

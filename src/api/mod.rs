@@ -40,10 +40,25 @@ pub struct Limits {
     pub decode: DecodeLimits,
     /// Decoded pixel bytes (as the files store them) of all uploads of one submission together.
     pub max_decoded_bytes: u64,
+    /// Upload bytes all submissions together may hold in memory at once (at least
+    /// `max_upload_bytes`); a submission waits up to `upload_wait` for its share, then gets 503
+    /// `uploads_busy` with Retry-After.
+    pub max_buffered_upload_bytes: u64,
+    pub upload_wait: Duration,
 }
 
 /// Submissions validated concurrently (see `Inner::decoding`).
 const DECODE_CONCURRENCY: usize = 2;
+
+/// Permits of the upload budget: at least one whole upload, at most what a semaphore holds.
+fn upload_budget(limits: &Limits) -> usize {
+    let bytes = limits
+        .max_buffered_upload_bytes
+        .max(limits.max_upload_bytes);
+    usize::try_from(bytes)
+        .unwrap_or(usize::MAX)
+        .min(tokio::sync::Semaphore::MAX_PERMITS)
+}
 
 /// What the handlers share.
 #[derive(Clone)]
@@ -62,6 +77,8 @@ struct Inner {
     /// Submissions decoded at the same time: each decode holds a whole image's samples, so a
     /// burst of large uploads must not multiply that.
     decoding: Arc<tokio::sync::Semaphore>,
+    /// Bytes of uploads held in memory, one permit a byte (`Limits::max_buffered_upload_bytes`).
+    uploads: Arc<tokio::sync::Semaphore>,
 }
 
 impl AppState {
@@ -78,10 +95,11 @@ impl AppState {
                 service,
                 defaults,
                 manifest,
-                limits,
                 keep_alive: Duration::from_secs(15),
                 access: Access::default(),
                 decoding: Arc::new(tokio::sync::Semaphore::new(DECODE_CONCURRENCY)),
+                uploads: Arc::new(tokio::sync::Semaphore::new(upload_budget(&limits))),
+                limits,
             }),
         }
     }

@@ -158,6 +158,14 @@ pub struct ServeArgs {
     /// request may cause; each image alone is bounded by --max-image-pixels).
     #[arg(long, env = "MT_MAX_DECODED_BYTES", default_value_t = 512 * 1024 * 1024)]
     pub max_decoded_bytes: u64,
+    /// Upload bytes all submissions together hold in memory at once (raised to
+    /// --max-upload-bytes if lower). A submission waits up to --upload-wait-secs for its share
+    /// (its Content-Length), then gets 503 `uploads_busy` with Retry-After.
+    #[arg(long, env = "MT_MAX_BUFFERED_UPLOAD_BYTES", default_value_t = 512 * 1024 * 1024)]
+    pub max_buffered_upload_bytes: u64,
+    /// How long a submission waits for its share of --max-buffered-upload-bytes.
+    #[arg(long, env = "MT_UPLOAD_WAIT_SECS", default_value_t = 30)]
+    pub upload_wait_secs: u64,
     /// Seconds a client has to send a request's headers (0 = no limit).
     #[arg(long, env = "MT_HEADER_READ_TIMEOUT_SECS", default_value_t = 10)]
     pub header_read_timeout_secs: u64,

@@ -67,6 +67,8 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         max_upload_bytes: args.max_upload_bytes,
         decode,
         max_decoded_bytes: args.max_decoded_bytes,
+        max_buffered_upload_bytes: args.max_buffered_upload_bytes,
+        upload_wait: Duration::from_secs(args.upload_wait_secs),
     };
     let keys = access.keys.as_ref().map_or(0, |k| k.len());
     #[cfg(unix)]

@@ -236,6 +236,8 @@ pub struct Options {
     pub max_upload_bytes: u64,
     pub decode: DecodeLimits,
     pub max_decoded_bytes: u64,
+    pub max_buffered_upload_bytes: u64,
+    pub upload_wait: Duration,
     pub job_ttl: Option<Duration>,
     pub access: Access,
     pub webhooks: material_transfer::jobs::webhook::WebhookConfig,
@@ -253,6 +255,8 @@ impl Default for Options {
                 working_side: None,
             },
             max_decoded_bytes: 1 << 30,
+            max_buffered_upload_bytes: 64 * 1024 * 1024,
+            upload_wait: Duration::from_secs(30),
             job_ttl: None,
             access: Access::default(),
             webhooks: Default::default(),
@@ -283,6 +287,8 @@ impl TestApp {
             max_upload_bytes: opts.max_upload_bytes,
             decode: opts.decode,
             max_decoded_bytes: opts.max_decoded_bytes,
+            max_buffered_upload_bytes: opts.max_buffered_upload_bytes,
+            upload_wait: opts.upload_wait,
         };
         let state = AppState::new(service.clone(), manifest(), defaults, limits)
             .with_keep_alive(Duration::from_secs(1))
