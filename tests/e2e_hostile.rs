@@ -598,3 +598,67 @@ fn sighup_reloads_the_api_keys() {
         server.log()
     );
 }
+
+/// With every connection slot held by uploads trickling in (above --min-body-rate, so none times
+/// out), a new connection takes the slot of the slowest: that upload is answered 408 and `/health`
+/// is answered. It once got 503 `too_many_connections`, so a liveness probe restarted the pod.
+#[test]
+fn the_slowest_upload_gives_way_when_every_slot_is_taken() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+
+    let Some(bundle) = tiny_bundle() else { return };
+    let server = Server::start(
+        &bundle,
+        &["--max-connections", "4", "--body-grace-secs", "1"],
+    );
+    let addr = server.addr();
+    let stop = Arc::new(AtomicBool::new(false));
+    let uploads: Vec<_> = (0..4)
+        .map(|i| {
+            let (addr, stop) = (addr.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let mut s = TcpStream::connect(&addr).unwrap();
+                s.write_all(b"POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=x\r\nContent-Length: 1000000\r\n\r\n--x\r\nContent-Disposition: form-data; name=\"target\"; filename=\"t.jpg\"\r\n\r\n")
+                    .unwrap();
+                s.set_read_timeout(Some(Duration::from_millis(1))).unwrap();
+                let mut answer = Vec::new();
+                // 1.5 to 3 KB/s, the first the slowest.
+                let chunk = vec![b'a'; 150 + 50 * i];
+                while !stop.load(Ordering::Relaxed) && answer.is_empty() {
+                    if s.write_all(&chunk).is_err() {
+                        break;
+                    }
+                    let mut buf = [0u8; 4096];
+                    if let Ok(n) = s.read(&mut buf) {
+                        answer.extend_from_slice(&buf[..n]);
+                    }
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+                let _ = s.read_to_end(&mut answer);
+                String::from_utf8_lossy(&answer).to_string()
+            })
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(2500));
+    let health = server.curl(&[], "/health");
+    stop.store(true, Ordering::Relaxed);
+    let answers: Vec<String> = uploads.into_iter().map(|t| t.join().unwrap()).collect();
+    assert_eq!(
+        health.status,
+        200,
+        "{}",
+        String::from_utf8_lossy(&health.body)
+    );
+    let shed: Vec<&String> = answers
+        .iter()
+        .filter(|a| a.starts_with("HTTP/1.1 408") && a.contains("was the slowest"))
+        .collect();
+    assert_eq!(shed.len(), 1, "{answers:#?}");
+    assert!(
+        server.log().contains("shed the slowest upload"),
+        "{}",
+        server.log()
+    );
+}

@@ -1,5 +1,6 @@
 //! Connections: the accept loop with a connection limit, header-read and idle keep-alive timeouts, a minimum body rate, and refusal of ambiguous framing.
 
+use std::collections::HashMap;
 use std::convert::Infallible;
 use std::future::Future;
 use std::io;
@@ -62,6 +63,12 @@ struct ConnState {
     in_flight: AtomicUsize,
     /// The requests in the byte stream, for the framing check of every head.
     framer: Mutex<Framer>,
+    /// A request body being read: milliseconds since `born` + 1 at which it began (0 = none),
+    /// and its bytes so far. The slowest such upload gives way when every slot is taken.
+    body_since_ms: AtomicU64,
+    body_bytes: AtomicU64,
+    /// Cancelled to shed this connection's upload (it then answers 408).
+    shed: CancellationToken,
     /// Final response heads the router owes (requests handed to it, heads not yet written). A
     /// head written while none is owed is hyper's own answer to a request it could not parse.
     owed: AtomicUsize,
@@ -77,6 +84,9 @@ impl ConnState {
             head_since_ms: AtomicU64::new(1),
             in_flight: AtomicUsize::new(0),
             framer: Mutex::new(Framer::default()),
+            body_since_ms: AtomicU64::new(0),
+            body_bytes: AtomicU64::new(0),
+            shed: CancellationToken::new(),
             owed: AtomicUsize::new(0),
         }
     }
@@ -119,6 +129,28 @@ impl ConnState {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .next_verdict()
+    }
+
+    fn body_progress(&self, bytes: u64) {
+        let _ = self.body_since_ms.compare_exchange(
+            0,
+            self.now_ms() + 1,
+            Ordering::AcqRel,
+            Ordering::Relaxed,
+        );
+        self.body_bytes.store(bytes, Ordering::Release);
+    }
+
+    fn body_done(&self) {
+        self.body_since_ms.store(0, Ordering::Release);
+    }
+
+    /// Bytes/s of the upload being read, if one has been for at least `settle`.
+    fn upload_rate(&self, settle: Duration) -> Option<u64> {
+        let since = self.body_since_ms.load(Ordering::Acquire);
+        let elapsed = self.now_ms().checked_sub(since.checked_sub(1)?)?;
+        (since > 0 && elapsed >= settle.as_millis() as u64)
+            .then(|| self.body_bytes.load(Ordering::Acquire) * 1000 / elapsed.max(1))
     }
 
     fn request_done(&self) {
@@ -240,19 +272,27 @@ impl AsyncWrite for Watched {
     }
 }
 
-/// The request body arrived slower than `--min-body-rate`.
+/// The request body arrived slower than `--min-body-rate`, or was the slowest upload when every
+/// connection slot was taken and a new connection needed one (`shed_at`: its rate then).
 #[derive(Debug)]
 pub struct BodyTooSlow {
     pub min_rate: u64,
+    pub shed_at: Option<u64>,
 }
 
 impl std::fmt::Display for BodyTooSlow {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "the request body arrived slower than {} bytes/s (server flag --min-body-rate)",
-            self.min_rate
-        )
+        match self.shed_at {
+            Some(rate) => write!(
+                f,
+                "every connection slot was taken and this upload, at {rate} bytes/s, was the slowest: it gave its slot to a new connection; send it again"
+            ),
+            None => write!(
+                f,
+                "the request body arrived slower than {} bytes/s (server flag --min-body-rate)",
+                self.min_rate
+            ),
+        }
     }
 }
 
@@ -267,11 +307,17 @@ struct MinRate {
     grace: Duration,
     received: u64,
     timer: Pin<Box<tokio::time::Sleep>>,
+    /// The connection's state: the body's progress goes there, for the choice of what to shed.
+    state: Arc<ConnState>,
+    shed: Pin<Box<tokio_util::sync::WaitForCancellationFutureOwned>>,
 }
 
 impl MinRate {
-    fn new(inner: Incoming, min_rate: u64, grace: Duration) -> MinRate {
+    fn new(inner: Incoming, min_rate: u64, grace: Duration, state: Arc<ConnState>) -> MinRate {
         let started = Instant::now();
+        if !hyper::body::Body::is_end_stream(&inner) {
+            state.body_progress(0);
+        }
         MinRate {
             inner,
             min_rate,
@@ -279,6 +325,8 @@ impl MinRate {
             grace,
             received: 0,
             timer: Box::pin(tokio::time::sleep_until((started + grace).into())),
+            shed: Box::pin(state.shed.clone().cancelled_owned()),
+            state,
         }
     }
 
@@ -286,6 +334,12 @@ impl MinRate {
     fn deadline(&self) -> Instant {
         let earned = Duration::from_secs_f64(self.received as f64 / self.min_rate as f64);
         self.started + self.grace + earned
+    }
+}
+
+impl Drop for MinRate {
+    fn drop(&mut self) {
+        self.state.body_done();
     }
 }
 
@@ -303,17 +357,36 @@ impl hyper::body::Body for MinRate {
                     self.received += d.len() as u64;
                     let next = self.deadline();
                     self.timer.as_mut().reset(next.into());
+                    self.state.body_progress(self.received);
                 }
                 Poll::Ready(Some(Ok(frame)))
             }
             Poll::Ready(Some(Err(e))) => Poll::Ready(Some(Err(e.into()))),
-            Poll::Ready(None) => Poll::Ready(None),
-            Poll::Pending => match self.timer.as_mut().poll(cx) {
-                Poll::Ready(()) => Poll::Ready(Some(Err(Box::new(BodyTooSlow {
-                    min_rate: self.min_rate,
-                })))),
-                Poll::Pending => Poll::Pending,
-            },
+            Poll::Ready(None) => {
+                self.state.body_done();
+                Poll::Ready(None)
+            }
+            Poll::Pending => {
+                if self.shed.as_mut().poll(cx).is_ready() {
+                    self.state.body_done();
+                    let rate =
+                        self.received * 1000 / (self.started.elapsed().as_millis() as u64).max(1);
+                    return Poll::Ready(Some(Err(Box::new(BodyTooSlow {
+                        min_rate: self.min_rate,
+                        shed_at: Some(rate),
+                    }))));
+                }
+                match self.timer.as_mut().poll(cx) {
+                    Poll::Ready(()) => {
+                        self.state.body_done();
+                        Poll::Ready(Some(Err(Box::new(BodyTooSlow {
+                            min_rate: self.min_rate,
+                            shed_at: None,
+                        }))))
+                    }
+                    Poll::Pending => Poll::Pending,
+                }
+            }
         }
     }
 
@@ -349,6 +422,8 @@ pub async fn serve(
         limits.max_connections
     };
     let slots = Arc::new(tokio::sync::Semaphore::new(max));
+    let open: Arc<Mutex<HashMap<u64, Arc<ConnState>>>> = Arc::default();
+    let mut next_id = 0u64;
     let tracker = tokio_util::task::TaskTracker::new();
     loop {
         let (stream, peer) = tokio::select! {
@@ -363,15 +438,43 @@ pub async fn serve(
                 }
             },
         };
-        let Ok(permit) = slots.clone().try_acquire_owned() else {
-            tracker.spawn(refuse(stream, limits.max_connections));
-            continue;
+        let slot = match slots.clone().try_acquire_owned() {
+            Ok(permit) => Slot::Now(permit),
+            // Every slot is taken: the slowest upload (one that has run for a second) gives way,
+            // so probes and ordinary clients are not locked out by bodies that trickle in.
+            Err(_) => match shed_slowest(&open) {
+                Some(rate) => {
+                    tracing::warn!(%peer, upload_bytes_per_s = rate, "every connection slot is taken: shed the slowest upload (answered 408) for a new connection");
+                    Slot::Freed(slots.clone())
+                }
+                None => {
+                    tracker.spawn(refuse(stream, limits.max_connections));
+                    continue;
+                }
+            },
         };
         let _ = stream.set_nodelay(true);
         let router = router.clone();
         let stop = stop.clone();
+        let open = open.clone();
+        next_id += 1;
+        let id = next_id;
         tracker.spawn(async move {
-            connection(stream, router, limits, stop).await;
+            let permit = match slot {
+                Slot::Now(permit) => permit,
+                Slot::Freed(slots) => {
+                    match tokio::time::timeout(SHED_WAIT, slots.acquire_owned()).await {
+                        Ok(Ok(permit)) => permit,
+                        _ => return refuse(stream, limits.max_connections).await,
+                    }
+                }
+            };
+            let state = Arc::new(ConnState::new());
+            open.lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .insert(id, state.clone());
+            connection(stream, router, limits, stop, state).await;
+            open.lock().unwrap_or_else(|p| p.into_inner()).remove(&id);
             drop(permit);
             tracing::trace!(%peer, "connection closed");
         });
@@ -384,6 +487,27 @@ pub async fn serve(
         );
     }
     Ok(())
+}
+
+/// How long a new connection waits for the slot of the upload shed for it.
+const SHED_WAIT: Duration = Duration::from_secs(5);
+
+/// A new connection's slot: free now, or freed by shedding an upload.
+enum Slot {
+    Now(tokio::sync::OwnedSemaphorePermit),
+    Freed(Arc<tokio::sync::Semaphore>),
+}
+
+/// Shed the slowest upload that has run for a second and is not being shed already; its rate.
+fn shed_slowest(open: &Mutex<HashMap<u64, Arc<ConnState>>>) -> Option<u64> {
+    let open = open.lock().unwrap_or_else(|p| p.into_inner());
+    let (rate, state) = open
+        .values()
+        .filter(|s| !s.shed.is_cancelled())
+        .filter_map(|s| Some((s.upload_rate(Duration::from_secs(1))?, s)))
+        .min_by_key(|(rate, _)| *rate)?;
+    state.shed.cancel();
+    Some(rate)
 }
 
 /// Over the connection limit: answer 503 in JSON and close, without reading the request.
@@ -407,8 +531,8 @@ async fn connection(
     router: Router,
     limits: ConnLimits,
     stop: CancellationToken,
+    state: Arc<ConnState>,
 ) {
-    let state = Arc::new(ConnState::new());
     let io = TokioIo::new(Watched {
         io: stream,
         state: state.clone(),
@@ -426,7 +550,7 @@ async fn connection(
                     self.0.request_done();
                 }
             }
-            let _done = Done(state);
+            let _done = Done(state.clone());
             let refusal = match verdict {
                 Verdict::Fine => None,
                 Verdict::BothFramings => Some("a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them"),
@@ -443,7 +567,14 @@ async fn connection(
                 return Ok::<_, Infallible>(resp);
             }
             let req = if limits.min_body_rate > 0 {
-                req.map(|b| Body::new(MinRate::new(b, limits.min_body_rate, limits.body_grace)))
+                req.map(|b| {
+                    Body::new(MinRate::new(
+                        b,
+                        limits.min_body_rate,
+                        limits.body_grace,
+                        state.clone(),
+                    ))
+                })
             } else {
                 req.map(Body::new)
             };
