@@ -315,9 +315,6 @@ struct MinRate {
 impl MinRate {
     fn new(inner: Incoming, min_rate: u64, grace: Duration, state: Arc<ConnState>) -> MinRate {
         let started = Instant::now();
-        if !hyper::body::Body::is_end_stream(&inner) {
-            state.body_progress(0);
-        }
         MinRate {
             inner,
             min_rate,
@@ -328,6 +325,16 @@ impl MinRate {
             shed: Box::pin(state.shed.clone().cancelled_owned()),
             state,
         }
+    }
+
+    /// The error of an upload shed for a new connection.
+    fn shed_error(&self) -> Box<dyn std::error::Error + Send + Sync> {
+        self.state.body_done();
+        let rate = self.received * 1000 / (self.started.elapsed().as_millis() as u64).max(1);
+        Box::new(BodyTooSlow {
+            min_rate: self.min_rate,
+            shed_at: Some(rate),
+        })
     }
 
     /// When the bytes received so far stop being enough.
@@ -351,6 +358,12 @@ impl hyper::body::Body for MinRate {
         mut self: Pin<&mut Self>,
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<Frame<Bytes>, Self::Error>>> {
+        // An upload counts (for shedding) from the first read of its body: one still waiting
+        // for its share of the upload budget holds no bytes and is not read.
+        self.state.body_progress(self.received);
+        if self.state.shed.is_cancelled() {
+            return Poll::Ready(Some(Err(self.shed_error())));
+        }
         match Pin::new(&mut self.inner).poll_frame(cx) {
             Poll::Ready(Some(Ok(frame))) => {
                 if let Some(d) = frame.data_ref() {
