@@ -201,6 +201,14 @@ pub struct ServeArgs {
     /// Standard Webhooks form). Without it, jobs with a `webhook` are refused.
     #[arg(long, env = "MT_WEBHOOK_SECRET", hide_env_values = true)]
     pub webhook_secret: Option<String>,
+    /// A file holding the webhook secret (a Docker or Kubernetes secret), so that it is on no
+    /// command line and in no environment.
+    #[arg(
+        long,
+        env = "MT_WEBHOOK_SECRET_FILE",
+        conflicts_with = "webhook_secret"
+    )]
+    pub webhook_secret_file: Option<PathBuf>,
     /// Host names or IP literals webhooks may target (comma-separated), whatever their
     /// addresses. Default: any host whose every address is public (loopback, private,
     /// link-local and unspecified addresses refused).
@@ -253,9 +261,19 @@ impl ServeArgs {
 
     pub fn webhooks(&self) -> anyhow::Result<crate::jobs::webhook::WebhookConfig> {
         use anyhow::Context;
-        let secret = match &self.webhook_secret {
-            Some(s) => Some(crate::jobs::webhook::Secret::parse(s).context("--webhook-secret")?),
-            None => None,
+        let secret = match (&self.webhook_secret, &self.webhook_secret_file) {
+            (Some(s), _) => {
+                Some(crate::jobs::webhook::Secret::parse(s).context("--webhook-secret")?)
+            }
+            (None, Some(path)) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading --webhook-secret-file {}", path.display()))?;
+                Some(
+                    crate::jobs::webhook::Secret::parse(&text)
+                        .with_context(|| format!("in --webhook-secret-file {}", path.display()))?,
+                )
+            }
+            (None, None) => None,
         };
         Ok(crate::jobs::webhook::WebhookConfig {
             secret,
@@ -332,4 +350,43 @@ fn default_replica_id() -> String {
         .unwrap_or_else(|| "replica".into());
     let suffix = uuid::Uuid::new_v4().simple().to_string();
     format!("{host}-{}", &suffix[..6])
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use crate::cli::{Cli, Command};
+
+    fn serve(args: &[&str]) -> super::ServeArgs {
+        let argv = ["material-transfer", "serve"].iter().chain(args);
+        match Cli::try_parse_from(argv).unwrap().command {
+            Command::Serve(a) => a,
+            Command::Run(_) => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn the_webhook_secret_can_come_from_a_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("secret");
+        std::fs::write(&path, "whsec_MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw\n").unwrap();
+        let file = serve(&["--webhook-secret-file", path.to_str().unwrap()]);
+        let inline = serve(&["--webhook-secret", "whsec_MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"]);
+        let sign =
+            |a: &super::ServeArgs| a.webhooks().unwrap().secret.unwrap().sign("id", 1, b"{}");
+        assert_eq!(sign(&file), sign(&inline));
+        std::fs::write(&path, "not a secret").unwrap();
+        let err = format!("{:#}", file.webhooks().unwrap_err());
+        assert!(err.contains("--webhook-secret-file"), "{err}");
+        let both = [
+            "material-transfer",
+            "serve",
+            "--webhook-secret",
+            "whsec_x",
+            "--webhook-secret-file",
+            "f",
+        ];
+        assert!(Cli::try_parse_from(both).is_err(), "one or the other");
+    }
 }
