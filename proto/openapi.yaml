@@ -493,7 +493,8 @@ components:
         webhook_not_allowed (422): the spec's webhook may not be called: no --webhook-secret, or a host that is not public and not in --webhook-allowed-hosts.
         image_too_large (413): declared dimensions over the limit (decompression bombs).
         payload_too_large (413): the body is over --max-upload-bytes.
-        invalid_query (400): a bad query parameter or Last-Event-ID.
+        invalid_query (400): a bad query parameter.
+        invalid_header (400): a request header the API reads has a value it does not take (Idempotency-Key, Last-Event-ID).
         queue_full (429): retry after Retry-After seconds.
         job_not_found (404): no such job (or not this API key's).
         file_not_found (404): the job has no such file.
@@ -527,6 +528,7 @@ components:
         - image_too_large
         - payload_too_large
         - invalid_query
+        - invalid_header
         - queue_full
         - job_not_found
         - file_not_found

@@ -60,7 +60,8 @@ table! {
     WebhookNotAllowed "webhook_not_allowed" 422 false "the spec's webhook may not be called: no --webhook-secret, or a host that is not public and not in --webhook-allowed-hosts";
     ImageTooLarge "image_too_large" 413 false "declared dimensions over the limit (decompression bombs)";
     PayloadTooLarge "payload_too_large" 413 false "the body is over --max-upload-bytes";
-    InvalidQuery "invalid_query" 400 false "a bad query parameter or Last-Event-ID";
+    InvalidQuery "invalid_query" 400 false "a bad query parameter";
+    InvalidHeader "invalid_header" 400 false "a request header the API reads has a value it does not take (Idempotency-Key, Last-Event-ID)";
     QueueFull "queue_full" 429 false "retry after Retry-After seconds";
     JobNotFound "job_not_found" 404 false "no such job (or not this API key's)";
     FileNotFound "file_not_found" 404 false "the job has no such file";

@@ -115,14 +115,15 @@ async fn the_same_key_and_request_give_the_first_job_back() {
 async fn malformed_keys_are_refused_before_the_body_counts() {
     let app = TestApp::new(Options::default());
     let long = "k".repeat(256);
-    for bad in ["a b", long.as_str(), "tab\tkey"] {
+    for bad in ["", "a b", long.as_str(), "tab\tkey"] {
         let r = submit_with(
             &app,
             fixtures::simple_form(FAST),
             &[("idempotency-key", bad)],
         )
         .await;
-        r.expect_error(400, "invalid_query", Some("Idempotency-Key"));
+        // A header's fault, named as one (it was `invalid_query`).
+        r.expect_error(400, "invalid_header", Some("Idempotency-Key"));
     }
     let max = "k".repeat(255);
     let r = submit_with(

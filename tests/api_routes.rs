@@ -460,7 +460,7 @@ async fn events_replay_after_last_event_id_and_end() {
         .unwrap();
     app.send(req)
         .await
-        .expect_error(400, "invalid_query", Some("Last-Event-ID"));
+        .expect_error(400, "invalid_header", Some("Last-Event-ID"));
 }
 
 #[tokio::test]

@@ -38,6 +38,8 @@ pub enum ApiError {
     PayloadTooLarge { limit: u64 },
     #[error("`{field}`: {message}")]
     InvalidQuery { field: String, message: String },
+    #[error("the `{field}` header: {message}")]
+    InvalidHeader { field: String, message: String },
     #[error("the job queue is full ({capacity} jobs waiting); retry after {retry_after_secs} s")]
     QueueFull {
         capacity: usize,
@@ -126,6 +128,7 @@ impl ApiError {
             ApiError::WebhookNotAllowed(_) => ErrorCode::WebhookNotAllowed,
             ApiError::PayloadTooLarge { .. } => ErrorCode::PayloadTooLarge,
             ApiError::InvalidQuery { .. } => ErrorCode::InvalidQuery,
+            ApiError::InvalidHeader { .. } => ErrorCode::InvalidHeader,
             ApiError::QueueFull { .. } => ErrorCode::QueueFull,
             ApiError::JobNotFound(_) => ErrorCode::JobNotFound,
             ApiError::FileNotFound { .. } => ErrorCode::FileNotFound,
@@ -169,7 +172,8 @@ impl ApiError {
             | ApiError::InvalidImage { field, .. }
             | ApiError::UnsupportedImage { field, .. }
             | ApiError::ImageTooLarge { field, .. }
-            | ApiError::InvalidQuery { field, .. } => Some(field),
+            | ApiError::InvalidQuery { field, .. }
+            | ApiError::InvalidHeader { field, .. } => Some(field),
             ApiError::WebhookNotAllowed(_) => Some("spec.webhook"),
             _ => None,
         }
@@ -196,6 +200,10 @@ impl ApiError {
                 field: echo(&field),
             },
             InvalidQuery { field, message } => InvalidQuery {
+                field: echo(&field),
+                message,
+            },
+            InvalidHeader { field, message } => InvalidHeader {
                 field: echo(&field),
                 message,
             },
@@ -277,6 +285,10 @@ impl ApiError {
             ApiError::InvalidQuery {
                 field: f("state"),
                 message: f("unknown state `done`"),
+            },
+            ApiError::InvalidHeader {
+                field: f("Idempotency-Key"),
+                message: f("the key must be 1 to 255 visible ASCII characters without spaces (e.g. a UUID)"),
             },
             ApiError::QueueFull {
                 capacity: 8,

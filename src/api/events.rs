@@ -40,7 +40,7 @@ pub(super) async fn stream(
         .and_then(|v| v.to_str().ok())
         .map(str::trim);
     let after = match header_id {
-        Some(s) if !s.is_empty() => s.parse::<i64>().map_err(|_| ApiError::InvalidQuery {
+        Some(s) if !s.is_empty() => s.parse::<i64>().map_err(|_| ApiError::InvalidHeader {
             field: "Last-Event-ID".into(),
             message: format!("`{s}` is not an event id of this API"),
         })?,

@@ -143,7 +143,7 @@ fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
     let Some(v) = headers.get("idempotency-key") else {
         return Ok(None);
     };
-    let bad = |message: String| ApiError::InvalidQuery {
+    let bad = |message: String| ApiError::InvalidHeader {
         field: "Idempotency-Key".into(),
         message,
     };
