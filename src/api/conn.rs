@@ -381,13 +381,7 @@ impl hyper::body::Body for MinRate {
             }
             Poll::Pending => {
                 if self.shed.as_mut().poll(cx).is_ready() {
-                    self.state.body_done();
-                    let rate =
-                        self.received * 1000 / (self.started.elapsed().as_millis() as u64).max(1);
-                    return Poll::Ready(Some(Err(Box::new(BodyTooSlow {
-                        min_rate: self.min_rate,
-                        shed_at: Some(rate),
-                    }))));
+                    return Poll::Ready(Some(Err(self.shed_error())));
                 }
                 match self.timer.as_mut().poll(cx) {
                     Poll::Ready(()) => {
