@@ -834,6 +834,14 @@ components:
               type: array
               minItems: 1
               items: {type: string, enum: [png8, png16, exr]}
+            resolution:
+              type: integer
+              minimum: 16
+              description: >-
+                Side in pixels of the returned maps. Default: the uploaded maps' own (the largest
+                of them), at most the server's `--max-output-resolution` (2048 unless set, up to
+                4096); without uploaded maps, the working resolution. Larger than that default is
+                a 422 `invalid_spec`.
         preview_every: {type: integer, minimum: 0, maximum: 100000, description: 0 = no previews.}
         prepare:
           type: object
@@ -996,8 +1004,20 @@ components:
         output_resolution:
           type: integer
           description: >-
-            Side in pixels of the output maps and renderings: the refinement's resolution, or the
-            generator's when the job does not refine (0 for jobs stored by older servers).
+            Side in pixels of the returned maps: the uploaded maps' (the largest of them, at most
+            the server's limit) or `outputs.resolution`; the working resolution without maps (0
+            for jobs stored by older servers, whose maps came back at the working resolution).
+        working_resolution:
+          type: integer
+          description: >-
+            Side in pixels the optimisation works at, and of the renderings and previews: the
+            refinement's resolution, or the generator's when the job does not refine. The result
+            is carried from it to `output_resolution` with the input's own detail above it (absent
+            for jobs stored by older servers: `output_resolution`).
+        resampled_maps:
+          type: array
+          items: {type: string, enum: [albedo, normal, roughness, specular]}
+          description: The uploaded maps whose size differs from `output_resolution`, resampled to it (absent when none).
         prepare:
           type: object
           additionalProperties: false

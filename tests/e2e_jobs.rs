@@ -108,9 +108,12 @@ fn single_target_job_streams_and_delivers_tileable_maps() {
     ] {
         assert!(listed.contains(f), "{f} not listed in {listed}");
     }
+    // The 128 px albedo comes back at its size; the job works at the generator's 32 px.
+    assert_eq!(job["spec"]["output_resolution"], 128, "{job}");
+    assert_eq!(job["spec"]["working_resolution"], 32, "{job}");
     let albedo = server.curl(&[], &format!("/jobs/{id}/files/albedo.png"));
     assert_eq!(albedo.header("content-type"), Some("image/png"));
-    assert_eq!(png_size(&albedo.body), (32, 32, image::ColorType::Rgb8));
+    assert_eq!(png_size(&albedo.body), (128, 128, image::ColorType::Rgb8));
     let normal16 = server.curl(&[], &format!("/jobs/{id}/files/normal_16.png"));
     assert_eq!(png_size(&normal16.body).2, image::ColorType::Rgb16);
     let exr = server.curl(&[], &format!("/jobs/{id}/files/roughness.exr"));

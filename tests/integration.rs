@@ -13,6 +13,7 @@ mod api_routes;
 mod bad_input;
 mod contract;
 mod engine;
+mod full_resolution;
 mod fuzz_replay;
 mod layering;
 mod pg_store;

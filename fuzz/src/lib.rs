@@ -96,6 +96,11 @@ fn summaries() -> [InputSummary; 2] {
             num_targets: 2,
             material_labels: Some(labels(&[0, 128, 255])),
             target_labels: BTreeMap::from([(0, labels(&[0, 255])), (1, labels(&[7]))]),
+            // Maps of two sizes, so `outputs.resolution` and the resampled list are reached.
+            map_sizes: BTreeMap::from([
+                ("albedo".to_string(), (1024, 1024)),
+                ("normal".to_string(), (512, 512)),
+            ]),
         },
     ]
 }

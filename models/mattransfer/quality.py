@@ -18,7 +18,12 @@ run through the product itself, `material-transfer run`, and scored against the 
     boundaries, or, in a map that repeats (tiles, courses), among the boundaries at the same place
     in each repeat (|z| < 3 is an ordinary boundary: the maps tile);
   * falloff: centre-to-corner brightness ratio of the photo and of the input and output albedo
-    (a flash's lighting painted into the albedo shows as an output ratio above the input's).
+    (a flash's lighting painted into the albedo shows as an output ratio above the input's);
+  * with maps larger than the working resolution (the job's `working_resolution`): detail, the
+    correlation between input and output of the band above the working resolution (albedo
+    luminance, normal x and y, roughness), and the same measures for the bicubic baseline: the
+    output reduced to the working resolution and enlarged again by cubic splines on the torus,
+    which is what a result made at the working resolution and enlarged would look like.
 Writes quality.json, quality.md and a sheet per case and variant: photo | input | colour match |
 output | output tiled 2x2, then the output maps.
 """
@@ -57,9 +62,10 @@ def read_image(path: Path) -> np.ndarray:
 
 
 def find(folder: Path, stem: str) -> Path | None:
-    for ext in (".png", ".jpg", ".jpeg", ".bmp", ".tga"):
-        if (folder / f"{stem}{ext}").exists():
-            return folder / f"{stem}{ext}"
+    """`stem` with any image extension; in a job's outputs also its 16-bit PNG (`stem_16.png`)."""
+    for name in (f"{stem}{ext}" for ext in (".png", ".jpg", ".jpeg", ".bmp", ".tga", "_16.png")):
+        if (folder / name).exists():
+            return folder / name
     return None
 
 
@@ -186,6 +192,47 @@ def texture_distance(img: np.ndarray, photo: np.ndarray, img_mask: np.ndarray, p
         total += sliced_wasserstein(pa, pb, np.random.default_rng(seed + 100 + i))
         levels += 1
     return 100.0 * total / max(levels, 1)
+
+
+def detail_band(plane: np.ndarray, working: int) -> np.ndarray:
+    """The band of a [H, W] plane above a working resolution: the frequencies a working x working
+    grid cannot hold (more than working / 2 cycles across along either axis), by FFT (the service's
+    `material::upscale` measures the same band)."""
+    n = plane.shape[-1]
+    k = np.abs(np.fft.fftfreq(n, 1.0 / n))
+    low = (k[:, None] <= working // 2) & (k[None, :] <= working // 2)
+    spec = np.fft.fft2(plane)
+    spec[low] = 0
+    return np.fft.ifft2(spec).real
+
+
+def detail(inp: np.ndarray, out: np.ndarray, working: int) -> float:
+    """Mean correlation of the bands above `working` of input and output: albedo luminance, normal
+    x and y, roughness (channels whose band has no spread in the input are left out). 1 = the
+    input's detail is all there, in place; 0 = none of it."""
+    r = []
+    for a, b in ((luminance(inp[0:3]), luminance(out[0:3])), (inp[3], out[3]), (inp[4], out[4]), (inp[5], out[5])):
+        ba, bb = detail_band(a, working), detail_band(b, working)
+        if ba.std() < 1e-4:
+            continue
+        r.append(float((ba * bb).sum() / np.sqrt((ba * ba).sum() * (bb * bb).sum())) if bb.std() > 0 else 0.0)
+    return float(np.mean(r)) if r else float("nan")
+
+
+def bicubic_from_working(maps: np.ndarray, working: int) -> np.ndarray:
+    """`maps` reduced to `working` (block means) and enlarged again by cubic splines around the
+    torus: a working-resolution result enlarged, the baseline the full-resolution step is measured
+    against."""
+    from scipy import ndimage
+
+    n = maps.shape[-1]
+    k = n // working
+    small = maps[:, :working * k, :working * k].reshape(maps.shape[0], working, k, working, k).mean(axis=(2, 4))
+    up = np.stack([ndimage.zoom(c, n / working, order=3, mode="grid-wrap", grid_mode=True) for c in small])
+    out = np.clip(up, -1, 1).astype(np.float32)
+    norm = np.maximum(1.0, np.sqrt(out[3] ** 2 + out[4] ** 2))
+    out[3:5] /= norm
+    return out
 
 
 def luminance(albedo: np.ndarray) -> np.ndarray:
@@ -356,9 +403,12 @@ def run_case(binary: Path, case: Path, variant: Variant, out: Path, log=print) -
     return json.loads((out / "report.json").read_text())
 
 
-def score_case(case: Path, out: Path, light: str = "point") -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+def score_case(case: Path, out: Path, light: str = "point",
+               working: int | None = None) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Scores of the output in `out` (and of the input and the colour-match baseline) against the
-    case's photos, at the output's resolution; and the images the sheet shows."""
+    case's photos, at the output's resolution; and the images the sheet shows. With a `working`
+    resolution below the output's, also the full-resolution measures (`detail` and the bicubic
+    baseline)."""
     res = Image.open(find(out, "albedo")).size[0]
     output = load_maps(out, res)
     inp = load_maps(case, res)
@@ -379,6 +429,17 @@ def score_case(case: Path, out: Path, light: str = "point") -> tuple[dict[str, A
               "seam_excess": {"output": maps_seam_excess(output), "input": maps_seam_excess(inp)},
               "falloff": {"photo": falloff(photos[0]), "input_albedo": falloff((inp[0:3] + 1) / 2),
                           "output_albedo": falloff((output[0:3] + 1) / 2)}}
+    if working is not None and working < res:
+        plain = bicubic_from_working(output, working)
+        scores["full_resolution"] = {
+            "working_resolution": working,
+            "detail": detail(inp, output, working), "detail_bicubic": detail(inp, plain, working),
+            "texture_bicubic": texture(render_maps(plain, light)),
+            "seam_z_bicubic": maps_seam_z(plain)}
+        crop = lambda a: a[:, :CROP, :CROP]  # noqa: E731
+        images["crops"] = [("input 1:1", crop(images["input"])), ("bicubic 1:1", crop(render_maps(plain, light))),
+                           ("output 1:1", crop(images["output"])), ("input albedo 1:1", crop((inp[0:3] + 1) / 2)),
+                           ("output albedo 1:1", crop((output[0:3] + 1) / 2))]
     images["photo"] = photos[0]
     images["maps"] = output
     return scores, images
@@ -388,8 +449,14 @@ def to_pil(img: np.ndarray) -> Image.Image:
     return Image.fromarray((np.clip(np.moveaxis(img, 0, -1), 0, 1) * 255).round().astype(np.uint8))
 
 
-def sheet(images: dict[str, np.ndarray], path: Path, title: str) -> None:
-    """Row 1: photo | input | colour match | output | output tiled 2x2. Row 2: the output maps."""
+CROP = 256  # side of the 1:1 crops of a full-resolution sheet
+MAX_CELL = 512
+
+
+def sheet(images: dict[str, Any], path: Path, title: str) -> None:
+    """Row 1: photo | input | colour match | output | output tiled 2x2. Row 2: the output maps.
+    With full-resolution measures, row 3: 1:1 crops of the input, the bicubic baseline and the
+    output renderings and of the input and output albedo. Cells are at most 512 px."""
     maps = images["maps"]
     res = maps.shape[-1]
     tiled = np.tile(images["output"], (1, 2, 2))[:, ::2, ::2] if res >= 128 else np.tile(images["output"], (1, 2, 2))
@@ -398,28 +465,36 @@ def sheet(images: dict[str, np.ndarray], path: Path, title: str) -> None:
     normal = np.concatenate([(maps[3:5] + 1) / 2, np.ones_like(maps[:1])], 0)
     row2 = [("albedo", (maps[0:3] + 1) / 2), ("normal", normal), ("roughness", np.repeat((maps[5:6] + 1) / 2, 3, 0)),
             ("specular", (maps[6:9] + 1) / 2)]
-    cell, pad = max(res, 192), 16
-    out = Image.new("RGB", (cell * 5, 2 * (cell + pad) + pad), "white")
+    rows = [row1, row2] + ([images["crops"]] if "crops" in images else [])
+    cell, pad = min(max(res, 192), MAX_CELL), 16
+    out = Image.new("RGB", (cell * 5, len(rows) * (cell + pad) + pad), "white")
     draw = ImageDraw.Draw(out)
     draw.text((2, 2), title, fill="black")
-    for row, items in enumerate((row1, row2)):
+    for row, items in enumerate(rows):
         y = pad + row * (cell + pad)
         for i, (label, img) in enumerate(items):
             draw.text((i * cell + 2, y), label, fill="black")
-            out.paste(to_pil(img).resize((cell, cell), Image.LANCZOS), (i * cell, y + pad - 2))
+            pil = to_pil(img)
+            # 1:1 crops keep their pixels: no resampling, padded to the cell.
+            out.paste(pil if row == 2 else pil.resize((cell, cell), Image.LANCZOS), (i * cell, y + pad - 2))
     out.save(path)
 
 
 # -- report ---------------------------------------------------------------------------------
 def markdown(results: dict[str, Any]) -> str:
-    lines = ["| case | variant | texture: input | colour match | output | structure | seam z (input -> output) "
-             "| seam excess (input -> output) | s |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | variant | px (working) | texture: input | colour match | output | bicubic | structure "
+             "| detail: output / bicubic | seam z (input -> output) | seam excess (input -> output) | s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for case, variants in results["cases"].items():
         for name, r in variants.items():
             t, excess, nan = r["texture"], r.get("seam_excess", {}), float("nan")
-            lines.append(f"| {case} | {name} | {t['input']:.2f} | {t['colour match']:.2f} | **{t['output']:.2f}** | "
-                         f"{r['structure']['mean']:.2f} | {r['seam_z']['input']:.1f} -> {r['seam_z']['output']:.1f} | "
+            full = r.get("full_resolution", {})
+            res = f"{r['resolution']} ({full['working_resolution']})" if full else f"{r['resolution']}"
+            bicubic = f"{full['texture_bicubic']:.2f}" if full else "-"
+            kept = f"{full['detail']:.2f} / {full['detail_bicubic']:.2f}" if full else "-"
+            lines.append(f"| {case} | {name} | {res} | {t['input']:.2f} | {t['colour match']:.2f} | "
+                         f"**{t['output']:.2f}** | {bicubic} | {r['structure']['mean']:.2f} | {kept} | "
+                         f"{r['seam_z']['input']:.1f} -> {r['seam_z']['output']:.1f} | "
                          f"{excess.get('input', nan):.2f} -> {excess.get('output', nan):.2f} | "
                          f"{r.get('wall_seconds', nan):.0f} |")
     return "\n".join(lines) + "\n"
@@ -462,7 +537,8 @@ def main(argv: list[str] | None = None) -> int:
                 report = json.loads((vout / "report.json").read_text()) if (vout / "report.json").exists() else None
             else:
                 report = run_case(Path(a.binary), case, Variant(v.name, spec, v.bundle), vout)
-            scores, images = score_case(case, vout)
+            working = report.get("working_resolution") if report else None
+            scores, images = score_case(case, vout, working=working)
             if report is not None:
                 scores["wall_seconds"] = report.get("wall_seconds")
                 scores["stages"] = {k: s.get("last_losses") for k, s in report.get("stages", {}).items()}

@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use clap::Args;
 
+use crate::job::resolution;
 use crate::material::DecodeLimits;
 use crate::runtime::{Device, SessionTuning};
 
@@ -19,13 +20,18 @@ pub struct EngineArgs {
     /// ONNX Runtime intra-op threads per worker (0 = the CPU cores shared among workers).
     #[arg(long, env = "MT_INTRA_THREADS", default_value_t = 0)]
     pub intra_threads: usize,
-    /// Largest width x height accepted for any uploaded image (decompression-bomb guard; the
-    /// engine works at a few hundred pixels, so 16 Mi pixels leaves room for 12 MP photos).
+    /// Largest width x height accepted for any uploaded image (decompression-bomb guard; 16 Mi
+    /// pixels is a 4096 px map or a 12 MP photo).
     #[arg(long, env = "MT_MAX_IMAGE_PIXELS", default_value_t = DecodeLimits::default().max_pixels)]
     pub max_image_pixels: u64,
     /// Largest width or height accepted for any uploaded image.
     #[arg(long, env = "MT_MAX_IMAGE_DIMENSION", default_value_t = DecodeLimits::default().max_dimension)]
     pub max_image_dimension: u32,
+    /// Largest side a job returns its maps at: maps are returned at their own size up to this,
+    /// larger ones at this size (at most 4096).
+    #[arg(long, env = "MT_MAX_OUTPUT_RESOLUTION", default_value_t = resolution::DEFAULT_MAX_OUTPUT,
+          value_parser = clap::value_parser!(u32).range(resolution::MIN_OUTPUT as i64..=resolution::MAX_OUTPUT_LIMIT as i64))]
+    pub max_output_resolution: u32,
     /// Write a preview every N iterations unless a job's spec says otherwise (default: the bundle's).
     #[arg(long, env = "MT_PREVIEW_EVERY")]
     pub preview_every: Option<u32>,

@@ -107,6 +107,7 @@ fn load(args: &EngineArgs) -> anyhow::Result<Loaded> {
     if let Some(every) = args.preview_every {
         defaults.preview_every = every;
     }
+    defaults.max_output_resolution = args.max_output_resolution;
     let decode = args.decode_limits_for(&bundle.manifest);
     Ok(Loaded {
         bundle,

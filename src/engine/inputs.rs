@@ -1,4 +1,5 @@
-//! A job's uploaded inputs, decoded from the job's input folder at the size the engine uses them (`DecodeLimits::working_side`).
+//! A job's uploaded inputs, decoded from the job's input folder at the size the engine works at
+//! (`DecodeLimits::working_side`); the maps also at the output's size, for the last step.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -11,11 +12,41 @@ use crate::material::{
     self, DecodeLimits, LabelMap, MapInputs, NormalConvention, RawImage, Sampling,
 };
 
-pub struct JobInputs {
+/// The uploaded material maps, each optional.
+pub struct MapImages {
     pub albedo: Option<RawImage>,
     pub normal: Option<RawImage>,
     pub roughness: Option<RawImage>,
     pub specular: Option<RawImage>,
+}
+
+impl MapImages {
+    /// The maps in `dir`, each reduced while decoding for `limits.working_side`.
+    pub fn load(dir: &Path, limits: &DecodeLimits) -> Result<MapImages, RunError> {
+        Ok(MapImages {
+            albedo: read(dir, "albedo", limits)?,
+            normal: read(dir, "normal", limits)?,
+            roughness: read(dir, "roughness", limits)?,
+            specular: read(dir, "specular", limits)?,
+        })
+    }
+
+    /// The maps tensor at `res` x `res`.
+    pub fn tensor(&self, res: usize, convention: NormalConvention) -> Array4<f32> {
+        let inputs = MapInputs {
+            albedo: self.albedo.as_ref(),
+            normal: self.normal.as_ref(),
+            roughness: self.roughness.as_ref(),
+            specular: self.specular.as_ref(),
+        };
+        material::maps_tensor(&inputs, res, convention)
+    }
+}
+
+pub struct JobInputs {
+    /// The maps at the working side: a full-size map is read again for the output
+    /// (`MapImages::load` with the output's side) only when the result is carried to it.
+    pub maps: MapImages,
     pub targets: Vec<RawImage>,
     pub material_mask: Option<LabelMap>,
     pub target_masks: BTreeMap<usize, LabelMap>,
@@ -70,10 +101,7 @@ impl JobInputs {
             }
         }
         Ok(JobInputs {
-            albedo: read(dir, "albedo", limits)?,
-            normal: read(dir, "normal", limits)?,
-            roughness: read(dir, "roughness", limits)?,
-            specular: read(dir, "specular", limits)?,
+            maps: MapImages::load(dir, limits)?,
             targets,
             material_mask: read_mask(dir, "material_mask", limits)?,
             target_masks,
@@ -82,12 +110,6 @@ impl JobInputs {
 
     /// The input maps at `res` x `res`.
     pub fn maps(&self, res: usize, convention: NormalConvention) -> Array4<f32> {
-        let inputs = MapInputs {
-            albedo: self.albedo.as_ref(),
-            normal: self.normal.as_ref(),
-            roughness: self.roughness.as_ref(),
-            specular: self.specular.as_ref(),
-        };
-        material::maps_tensor(&inputs, res, convention)
+        self.maps.tensor(res, convention)
     }
 }

@@ -1,6 +1,7 @@
 //! The light a job renders with, as the five inputs every render and loss graph takes.
 
 use crate::job::spec::{Light, LightKind};
+use crate::material;
 use crate::runtime::Input;
 
 #[derive(Clone)]
@@ -20,6 +21,17 @@ impl LightInputs {
             power: l.power,
             size: [l.size],
             kind: [if l.kind == LightKind::Dir { 1.0 } else { 0.0 }],
+        }
+    }
+
+    /// The same light for the CPU renderer (`material::render`).
+    pub fn cpu(&self) -> material::render::Light {
+        material::render::Light {
+            position: self.pos,
+            camera: self.cam,
+            power: self.power,
+            size: self.size[0],
+            directional: self.kind[0] > 0.5,
         }
     }
 

@@ -13,8 +13,14 @@ use crate::material::{self, MapFormat};
 
 pub struct Outputs<'a> {
     pub dir: &'a Path,
+    /// The maps returned, at the output resolution.
     pub maps: &'a Array4<f32>,
+    /// The input maps as uploaded, at the output resolution.
     pub input_maps: &'a Array4<f32>,
+    /// The result and the input at the working resolution, which the renderings show (the
+    /// render graphs are built for it).
+    pub working_maps: &'a Array4<f32>,
+    pub working_input: &'a Array4<f32>,
     pub spec: &'a ResolvedSpec,
     pub light: &'a LightInputs,
 }
@@ -56,9 +62,9 @@ pub fn write_all(
             });
         }
     }
-    let render_out = eng.render(o.maps, o.light)?;
-    let render_in = eng.render(o.input_maps, o.light)?;
-    let flat = eng.render(o.maps, &seam_light())?;
+    let render_out = eng.render(o.working_maps, o.light)?;
+    let render_in = eng.render(o.working_input, o.light)?;
+    let flat = eng.render(o.working_maps, &seam_light())?;
     let tiled = material::tile2x2(&flat);
     for (name, img) in [
         ("render_output.png", &render_out),
@@ -91,6 +97,7 @@ pub fn write_all(
     }
     let report = serde_json::json!({
         "resolution": o.maps.shape()[3],
+        "working_resolution": o.working_maps.shape()[3],
         "formats": o.spec.formats.iter().map(|f: &MapFormat| f.as_str()).collect::<Vec<_>>(),
         "seam_ratio": {
             "maps": material::seam_ratio(o.maps),
@@ -143,7 +150,10 @@ fn write_animation(
     let mut files = Vec::new();
     let mut frames = Vec::with_capacity(anim.frames as usize);
     for i in 0..anim.frames {
-        let frame = eng.render(o.maps, &orbit_light(o.light, anim.radius, i, anim.frames))?;
+        let frame = eng.render(
+            o.working_maps,
+            &orbit_light(o.light, anim.radius, i, anim.frames),
+        )?;
         let name = format!("orbit/frame_{i:03}.png");
         let png = material::try_encode_rgb_png8(&frame).map_err(anyhow::Error::from)?;
         write(o.dir, &name, &png)?;

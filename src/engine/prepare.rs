@@ -6,7 +6,7 @@ use anyhow::Context;
 use ndarray::Array4;
 
 use super::graphs::{view4, Graphs};
-use super::inputs::JobInputs;
+use super::inputs::{JobInputs, MapImages};
 use super::light::LightInputs;
 use super::style::{RuleRegions, SlotFeatures, StyleProblem};
 use crate::job::{Fault, ResolvedSpec, RunError};
@@ -31,18 +31,36 @@ pub struct Prepared<'a> {
 /// larger than every step inside the map (`seam_excess` above 1). A map that tiles is left as it
 /// is: its periodic component turns the wrap's mean jump into a ramp across the whole map, for a
 /// normal map a tilt of the whole surface (a grout line cut in half along the border tilted the
-/// edges of a tile sample by 0.38 in n_x). Judged once, at the job's output resolution, so the
+/// edges of a tile sample by 0.38 in n_x). Judged once, at the job's working resolution, so the
 /// 64 px stage and the refinement treat the same maps the same way.
 fn non_tiling_maps(inputs: &JobInputs, spec: &ResolvedSpec, res: usize) -> [bool; 4] {
     if !spec.prepare.tileable {
         return [false; 4];
     }
     let judge_res = spec.refine.map_or(res, |r| r.resolution as usize);
-    let maps = inputs.maps(judge_res, spec.normals.input);
+    non_tiling(&inputs.maps(judge_res, spec.normals.input))
+}
+
+/// Which of the four maps in `maps` do not tile (see `non_tiling_maps`).
+fn non_tiling(maps: &Array4<f32>) -> [bool; 4] {
     MAP_CHANNELS.map(|(lo, hi)| {
         let map = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
         material::seam_z(&map) >= SEAM_Z_TILES && material::seam_excess(&map) > 1.0
     })
+}
+
+/// `maps` with each map flagged in `periodic` replaced by its periodic component.
+fn periodic_where(mut maps: Array4<f32>, periodic: [bool; 4]) -> Array4<f32> {
+    if periodic.iter().any(|&p| p) {
+        for (&(lo, hi), _) in MAP_CHANNELS.iter().zip(periodic).filter(|(_, p)| *p) {
+            let part = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
+            let periodic = material::periodic_component(&part).mapv(|v| v.clamp(-1.0, 1.0));
+            maps.slice_mut(ndarray::s![.., lo..hi, .., ..])
+                .assign(&periodic);
+        }
+        material::renormalize_normals(&mut maps);
+    }
+    maps
 }
 
 impl<'a> Prepared<'a> {
@@ -64,17 +82,30 @@ impl<'a> Prepared<'a> {
     /// The input maps at `res`, each map in `self.periodic` replaced by its periodic component
     /// (see `non_tiling_maps`), so the result tiles even when the input does not.
     pub fn maps(&self, res: usize) -> Array4<f32> {
-        let mut maps = self.input_maps(res);
-        if self.periodic.iter().any(|&p| p) {
-            for (&(lo, hi), _) in MAP_CHANNELS.iter().zip(self.periodic).filter(|(_, p)| *p) {
-                let part = maps.slice(ndarray::s![.., lo..hi, .., ..]).to_owned();
-                let periodic = material::periodic_component(&part).mapv(|v| v.clamp(-1.0, 1.0));
-                maps.slice_mut(ndarray::s![.., lo..hi, .., ..])
-                    .assign(&periodic);
+        self.prepare_maps(self.input_maps(res))
+    }
+
+    /// `input_maps` of other images of the same maps (the full-size ones).
+    pub fn input_maps_of(&self, images: &MapImages, res: usize) -> Array4<f32> {
+        images.tensor(res, self.spec.normals.input)
+    }
+
+    /// `maps` of other images of the same maps (the full-size ones, for the output), judged again
+    /// at `res`: a seam too fine for the working resolution to see would come back with the
+    /// input's detail.
+    pub fn maps_of(&self, images: &MapImages, res: usize) -> Array4<f32> {
+        let maps = self.input_maps_of(images, res);
+        let mut periodic = self.periodic;
+        if self.spec.prepare.tileable {
+            for (p, fine) in periodic.iter_mut().zip(non_tiling(&maps)) {
+                *p |= fine;
             }
-            material::renormalize_normals(&mut maps);
         }
-        maps
+        periodic_where(maps, periodic)
+    }
+
+    fn prepare_maps(&self, maps: Array4<f32>) -> Array4<f32> {
+        periodic_where(maps, self.periodic)
     }
 
     /// Target photo `t` at `res` as the style loss sees it: with `even_lighting`, its own

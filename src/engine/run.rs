@@ -9,7 +9,7 @@ use ndarray::Array4;
 
 use super::checkpoint::Resume;
 use super::graphs::{view4, Graphs};
-use super::inputs::JobInputs;
+use super::inputs::{JobInputs, MapImages};
 use super::latent;
 use super::optimise::{StagePlan, StageResult};
 use super::outputs::{self, Outputs as JobOutputs};
@@ -29,6 +29,8 @@ pub(super) struct JobRun<'a> {
     pub(super) prepared: Prepared<'a>,
     /// The generator resolution.
     res: usize,
+    /// What the inputs were decoded with; the full-size maps are read with the output's side.
+    limits: DecodeLimits,
     pub(super) resume: Option<Resume>,
     /// Summaries of the stages done so far, by stage name.
     pub(super) summaries: serde_json::Map<String, serde_json::Value>,
@@ -63,6 +65,7 @@ impl<'a> JobRun<'a> {
         Ok(JobRun {
             prepared: Prepared::new(inputs, spec, res),
             res,
+            limits: *limits,
             graphs,
             ctx,
             ctl,
@@ -158,14 +161,22 @@ impl<'a> JobRun<'a> {
             total: 0,
             losses: BTreeMap::new(),
         });
+        let working = maps.shape()[3];
+        let full = self.full_resolution(&maps)?;
+        let working_input = self.prepared.input_maps(working);
         let out = JobOutputs {
             dir: &self.ctx.output_dir,
-            maps: &maps,
-            input_maps: &self.prepared.input_maps(maps.shape()[3]),
+            maps: full.as_ref().map_or(&maps, |f| &f.maps),
+            input_maps: full.as_ref().map_or(&working_input, |f| &f.input),
+            working_maps: &maps,
+            working_input: &working_input,
             spec,
             light: &self.prepared.light,
         };
         let (mut files, mut report) = outputs::write_all(self.graphs, &out)?;
+        if let Some(f) = &full {
+            report["full_resolution"] = f.report(working);
+        }
         report["stages"] = serde_json::Value::Object(self.summaries.clone());
         report["wall_seconds"] = serde_json::json!(self.started.elapsed().as_secs_f64());
         report["bundle"] = serde_json::json!(self.graphs.bundle.info.name);
@@ -181,6 +192,57 @@ impl<'a> JobRun<'a> {
             files,
             summary: report,
         })
+    }
+
+    /// The maps at the output resolution when it is not the working one: the result carried to
+    /// the input's full-size maps (`material::upscale`).
+    fn full_resolution(&self, working: &Array4<f32>) -> Result<Option<FullResolution>, RunError> {
+        let side = self.ctx.spec.output() as usize;
+        if side == working.shape()[3] {
+            return Ok(None);
+        }
+        let t0 = Instant::now();
+        let limits = DecodeLimits {
+            working_side: Some(side as u32),
+            ..self.limits
+        };
+        let images = MapImages::load(&self.ctx.input_dir, &limits)?;
+        let strength = self.detail_strength(&images, working.shape()[3], side);
+        let maps =
+            material::carry_to_input(working, &self.prepared.maps_of(&images, side), strength);
+        let seconds = t0.elapsed().as_secs_f64();
+        Ok(Some(FullResolution {
+            maps,
+            input: self.prepared.input_maps_of(&images, side),
+            strength,
+            seconds,
+        }))
+    }
+
+    /// `material::detail_strength` at the largest side the photos and the output share, the
+    /// mean over the photos.
+    fn detail_strength(&self, images: &MapImages, working: usize, side: usize) -> f32 {
+        let targets = &self.prepared.inputs.targets;
+        let shared = targets
+            .iter()
+            .map(|t| t.width.min(t.height) as usize)
+            .min()
+            .unwrap_or(0)
+            .min(side);
+        if shared <= working || targets.is_empty() {
+            return 1.0;
+        }
+        let rendering = material::render::render(
+            &self.prepared.maps_of(images, shared),
+            &self.prepared.light.cpu(),
+        );
+        let sum: f32 = targets
+            .iter()
+            .map(|t| {
+                material::detail_strength(&material::image_tensor(t, shared), &rendering, working)
+            })
+            .sum();
+        sum / targets.len() as f32
     }
 
     /// The latent fitted to the input maps, from the bundle's mean W+ and noise from the seed.
@@ -293,5 +355,26 @@ impl<'a> JobRun<'a> {
             early_stop: None,
         };
         self.optimise(&plan, &step, Variables::maps(start))
+    }
+}
+
+/// The result at the output resolution, and what the report says of it.
+struct FullResolution {
+    maps: Array4<f32>,
+    /// The input maps at the output resolution, as uploaded.
+    input: Array4<f32>,
+    /// How strongly the input's detail was put back (`material::detail_strength`).
+    strength: f32,
+    /// How long carrying the result to the output resolution took.
+    seconds: f64,
+}
+
+impl FullResolution {
+    fn report(&self, working: usize) -> serde_json::Value {
+        serde_json::json!({
+            "seconds": self.seconds,
+            "detail_strength": self.strength,
+            "detail_kept": material::detail_kept(&self.input, &self.maps, working),
+        })
     }
 }

@@ -2,6 +2,7 @@
 //! and the runner interface between the job system and the engine.
 
 pub mod progress;
+pub mod resolution;
 pub mod runner;
 pub mod spec;
 

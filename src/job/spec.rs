@@ -5,6 +5,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use super::resolution;
 use crate::material::{MapFormat, NormalConvention};
 
 /// Largest iteration count accepted for any stage: far beyond any useful run, small enough that a
@@ -109,6 +110,8 @@ pub struct NormalsSpec {
 #[serde(deny_unknown_fields)]
 pub struct OutputsSpec {
     pub formats: Option<Vec<MapFormat>>,
+    /// Side of the returned maps, at most the uploaded maps' own (`job::resolution`).
+    pub resolution: Option<u32>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -334,6 +337,9 @@ pub struct Defaults {
     /// The generator's resolution (the manifest's top-level `resolution`).
     #[serde(skip)]
     pub generator_resolution: u32,
+    /// The largest side a job returns its maps at: the server's `--max-output-resolution`.
+    #[serde(skip)]
+    pub max_output_resolution: u32,
 }
 
 /// A job's webhook: the URL and the event kinds it gets.
@@ -418,6 +424,7 @@ impl Defaults {
             .and_then(Value::as_u64)
             .ok_or_else(|| anyhow::anyhow!("the bundle manifest has no `resolution`"))?
             as u32;
+        d.max_output_resolution = resolution::DEFAULT_MAX_OUTPUT;
         d.refine.resolutions = manifest
             .get("refine_resolutions")
             .and_then(Value::as_array)
@@ -464,10 +471,18 @@ pub struct ResolvedSpec {
     pub preview_every: u32,
     #[serde(default)]
     pub prepare: Prepare,
-    /// Side in pixels of the output maps and renderings: the refinement's resolution, or the
-    /// generator's without refinement (0 in specs stored by older servers).
+    /// Side in pixels of the output maps: the uploaded maps' (`job::resolution`), 0 in specs
+    /// stored by older servers, whose outputs were at the working resolution.
     #[serde(default)]
     pub output_resolution: u32,
+    /// Side in pixels the optimisation works at, and of the renderings: the refinement's
+    /// resolution, or the generator's without refinement (absent in specs stored by older
+    /// servers: `output_resolution`).
+    #[serde(default)]
+    pub working_resolution: u32,
+    /// The uploaded maps whose size differs from the output's, resampled to it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub resampled_maps: Vec<String>,
     /// Where the job's events are delivered; absent without a webhook.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub webhook: Option<WebhookTarget>,
@@ -483,6 +498,24 @@ pub struct Normals {
 }
 
 impl ResolvedSpec {
+    /// The working resolution, also for specs stored before it was a field of its own.
+    pub fn working(&self) -> u32 {
+        if self.working_resolution > 0 {
+            self.working_resolution
+        } else {
+            self.output_resolution
+        }
+    }
+
+    /// The output resolution, also for specs stored before outputs came back at the maps' size.
+    pub fn output(&self) -> u32 {
+        if self.output_resolution > 0 {
+            self.output_resolution
+        } else {
+            self.working()
+        }
+    }
+
     /// Iterations of every stage that will run, for progress totals and ETAs.
     pub fn total_iterations(&self) -> u64 {
         let projection = if self.prior == PriorKind::Gan {
@@ -507,6 +540,8 @@ pub struct InputSummary {
     pub material_labels: Option<BTreeSet<u8>>,
     /// Labels present in `target_mask<i>`, by target index, for the masks uploaded.
     pub target_labels: BTreeMap<u32, BTreeSet<u8>>,
+    /// Width and height of each uploaded map, by name (`albedo`, `normal`, ...).
+    pub map_sizes: BTreeMap<String, (u32, u32)>,
 }
 
 /// What kind of problem a spec has; decides the API error code.
@@ -530,7 +565,7 @@ pub struct SpecError {
 }
 
 impl SpecError {
-    fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
+    pub(super) fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
         SpecError {
             kind: SpecErrorKind::Invalid,
             field: field.into(),
@@ -671,7 +706,13 @@ pub fn resolve(
         }),
     };
 
-    let output_resolution = refine.map_or(defaults.generator_resolution, |r| r.resolution);
+    let working_resolution = refine.map_or(defaults.generator_resolution, |r| r.resolution);
+    let sizes = resolution::output_sizes(
+        &inputs.map_sizes,
+        spec.outputs.as_ref().and_then(|o| o.resolution),
+        working_resolution,
+        defaults.max_output_resolution,
+    )?;
 
     let light = resolve_light(spec.light.as_ref(), defaults)?;
     let weights = resolve_weights(spec.weights.as_ref(), &defaults.weights)?;
@@ -738,7 +779,9 @@ pub fn resolve(
         formats,
         preview_every,
         prepare: resolve_prepare(spec.prepare.as_ref(), defaults.prepare),
-        output_resolution,
+        output_resolution: sizes.output,
+        working_resolution,
+        resampled_maps: sizes.resampled,
         webhook: resolve_webhook(spec)?,
         animation,
     })
@@ -1266,6 +1309,7 @@ mod tests {
             num_targets: 2,
             material_labels: Some([0, 255].into()),
             target_labels: [(0, [0].into()), (1, [0, 128].into())].into(),
+            ..Default::default()
         };
         let ok = resolve_json(
             r#"{"labels": {"0": [0, 0], "255": [1, 128]}, "num_targets": 2}"#,

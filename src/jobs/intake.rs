@@ -135,6 +135,7 @@ pub fn validate_within(
     max_decoded_bytes: u64,
 ) -> Result<ValidatedJob, IntakeError> {
     let mut by_kind: BTreeMap<InputKind, Upload> = BTreeMap::new();
+    let mut map_sizes = BTreeMap::new();
     let mut decoded: u64 = 0;
     for up in uploads {
         let kind = InputKind::from_field(&up.field).ok_or_else(|| unknown_field(&up.field))?;
@@ -154,6 +155,9 @@ pub fn validate_within(
                     "the images of one job may decode to {max_decoded_bytes} bytes together (server flag --max-decoded-bytes); this one brings them to {decoded}"
                 ),
             }));
+        }
+        if let InputKind::Map(name) = kind {
+            map_sizes.insert(name.to_string(), (width as u32, height as u32));
         }
         by_kind.insert(kind, up);
     }
@@ -189,6 +193,7 @@ pub fn validate_within(
 
     let mut summary = InputSummary {
         num_targets,
+        map_sizes,
         ..Default::default()
     };
     for (kind, up) in &by_kind {

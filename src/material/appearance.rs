@@ -58,7 +58,7 @@ pub fn periodic_component(t: &Array4<f32>) -> Array4<f32> {
     out
 }
 
-fn fft2(
+pub(super) fn fft2(
     v: &mut [Complex32],
     w: usize,
     h: usize,

@@ -7,7 +7,9 @@ pub mod decode;
 pub mod encode;
 pub mod error;
 pub mod labels;
+pub mod render;
 pub mod seam;
+pub mod upscale;
 
 #[cfg(test)]
 mod tests;
@@ -25,3 +27,4 @@ pub use encode::{encode_maps, encode_rgb_png8, tile2x2, try_encode_rgb_png8, Map
 pub use error::MaterialError;
 pub use labels::{erosion_kernel, LabelMap};
 pub use seam::{seam_excess, seam_ratio, seam_z};
+pub use upscale::{carry_to_input, detail_kept, detail_strength};
