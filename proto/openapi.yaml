@@ -806,6 +806,14 @@ components:
               items: {type: number, minimum: 0}
             normal_smoothness: {type: number, minimum: 0}
             reference: {type: number, minimum: 0}
+            chroma_scale:
+              type: number
+              minimum: 0
+              maximum: 0.5
+              description: >-
+                Per-pixel stages change the albedo's colour (its chroma) only as averages over
+                boxes of this fraction of the map's side; its luminance at every pixel. 0 = per
+                pixel.
         rules:
           type: array
           items: {$ref: "#/components/schemas/Rule"}
@@ -975,7 +983,7 @@ components:
         weights:
           type: object
           additionalProperties: false
-          required: [style, content, style_layers, normal_smoothness, reference]
+          required: [style, content, style_layers, normal_smoothness, reference, chroma_scale]
           properties:
             style: {type: number}
             content: {type: number}
@@ -984,6 +992,7 @@ components:
               items: {type: number}
             normal_smoothness: {type: number}
             reference: {type: number}
+            chroma_scale: {type: number}
         rules:
           type: array
           description: Empty = one rule covering the whole material with all of target 0.

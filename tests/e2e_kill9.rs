@@ -70,12 +70,14 @@ fn outputs(server: &Server, id: &str) -> BTreeMap<String, Vec<u8>> {
     files
 }
 
-/// Wall-clock measures and the iterations each process ran differ between an interrupted run
+/// Wall-clock and memory measures and the iterations each process ran differ between an interrupted run
 /// and an uninterrupted one; everything else in the report must not.
 fn strip_timings(v: &mut serde_json::Value) {
     match v {
         serde_json::Value::Object(map) => {
-            map.retain(|k, _| !(k.contains("seconds") || k == "iterations_this_run"));
+            map.retain(|k, _| {
+                !(k.contains("seconds") || k.starts_with("rss_") || k == "iterations_this_run")
+            });
             map.values_mut().for_each(strip_timings);
         }
         serde_json::Value::Array(items) => items.iter_mut().for_each(strip_timings),

@@ -78,7 +78,9 @@ fn outputs(server: &Server, id: &str) -> BTreeMap<String, Vec<u8>> {
 fn strip_timings(v: &mut serde_json::Value) {
     match v {
         serde_json::Value::Object(map) => {
-            map.retain(|k, _| !(k.contains("seconds") || k == "iterations_this_run"));
+            map.retain(|k, _| {
+                !(k.contains("seconds") || k.starts_with("rss_") || k == "iterations_this_run")
+            });
             map.values_mut().for_each(strip_timings);
         }
         serde_json::Value::Array(items) => items.iter_mut().for_each(strip_timings),

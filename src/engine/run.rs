@@ -14,6 +14,7 @@ use super::latent;
 use super::optimise::{StagePlan, StageResult};
 use super::outputs::{self, Outputs as JobOutputs};
 use super::prepare::Prepared;
+use super::rss;
 use super::step::{PixelStep, PixelTargets, ProjectionStep, Stage, TransferStep};
 use super::variables::Variables;
 use crate::job::spec::PriorKind;
@@ -202,6 +203,7 @@ impl<'a> JobRun<'a> {
             return Ok(None);
         }
         let t0 = Instant::now();
+        let (rss_before, peak_known) = (rss::current(), rss::reset_peak());
         let limits = DecodeLimits {
             working_side: Some(side as u32),
             ..self.limits
@@ -211,11 +213,13 @@ impl<'a> JobRun<'a> {
         let maps =
             material::carry_to_input(working, &self.prepared.maps_of(&images, side), strength);
         let seconds = t0.elapsed().as_secs_f64();
+        let peak = rss::peak().filter(|_| peak_known);
         Ok(Some(FullResolution {
             maps,
             input: self.prepared.input_maps_of(&images, side),
             strength,
             seconds,
+            rss_mib: [rss_before, peak].map(|b| b.map(|b| b as f64 / (1024.0 * 1024.0))),
         }))
     }
 
@@ -367,6 +371,8 @@ struct FullResolution {
     strength: f32,
     /// How long carrying the result to the output resolution took.
     seconds: f64,
+    /// The process's resident memory before that step and its peak during it, MiB.
+    rss_mib: [Option<f64>; 2],
 }
 
 impl FullResolution {
@@ -374,6 +380,8 @@ impl FullResolution {
         serde_json::json!({
             "seconds": self.seconds,
             "detail_strength": self.strength,
+            "rss_mib_before": self.rss_mib[0],
+            "rss_mib_peak": self.rss_mib[1],
             "detail_kept": material::detail_kept(&self.input, &self.maps, working),
         })
     }

@@ -97,6 +97,7 @@ pub struct WeightsSpec {
     pub style_layers: Option<Vec<f32>>,
     pub normal_smoothness: Option<f32>,
     pub reference: Option<f32>,
+    pub chroma_scale: Option<f32>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -238,6 +239,12 @@ pub struct Weights {
     pub style_layers: Vec<f32>,
     pub normal_smoothness: f32,
     pub reference: f32,
+    /// Side, as a fraction of the map's, of the box over which a per-pixel stage's change of the
+    /// albedo's chroma is averaged (`material::chroma`); 0 = per pixel. Absent in manifests and
+    /// stored specs from before it: `DEFAULT_CHROMA_SCALE` and 0 alike would change old results,
+    /// so stored specs read 0, which is how they ran.
+    #[serde(default)]
+    pub chroma_scale: f32,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -909,6 +916,15 @@ fn resolve_weights(spec: Option<&WeightsSpec>, d: &Weights) -> Result<Weights, S
             s.normal_smoothness.unwrap_or(d.normal_smoothness),
         )?,
         reference: weight("spec.weights.reference", s.reference.unwrap_or(d.reference))?,
+        chroma_scale: match s.chroma_scale.unwrap_or(d.chroma_scale) {
+            v if (0.0..=0.5).contains(&v) => v,
+            v => {
+                return Err(SpecError::invalid(
+                    "spec.weights.chroma_scale",
+                    format!("{v} is out of range; use 0 (per pixel) to 0.5 of the map's side"),
+                ))
+            }
+        },
     })
 }
 

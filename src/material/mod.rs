@@ -2,6 +2,7 @@
 
 pub mod animation;
 pub mod appearance;
+pub mod chroma;
 pub mod convert;
 pub mod decode;
 pub mod encode;

@@ -79,7 +79,7 @@ async function loadServer() {
     state.defaults = m.defaults;
     const ready = await fetch("/ready", { headers: authHeaders() }).then((r) => r.json());
     const res = m.refine_resolution && m.defaults.refine_by_default ? m.refine_resolution : m.resolution;
-    status.textContent = `${m.name || "bundle"} · ${res} px · ${ready.ready ? "ready" : ready.reason}`;
+    status.textContent = `${m.name || "bundle"} · works at ${res} px · ${ready.ready ? "ready" : ready.reason}`;
     status.className = `status ${ready.ready ? "ok" : "warn"}`;
     showPlaceholders();
     refreshSpec();
@@ -493,7 +493,10 @@ async function finish(id) {
   const parts = [`${result.files.length} files`];
   if (frames) parts.push(`${frames} animation frames`);
   if (previews) parts.push(`${previews} previews`);
-  if (s.resolution) parts.push(`${s.resolution} px`);
+  if (s.resolution) {
+    const working = s.working_resolution && s.working_resolution !== s.resolution ? ` (worked at ${s.working_resolution} px)` : "";
+    parts.push(`maps ${s.resolution} px${working}`);
+  }
   if (s.seam_z && s.seam_z.maps != null) parts.push(`seam z ${Number(s.seam_z.maps).toFixed(2)}`);
   if (s.wall_seconds != null) parts.push(`${Number(s.wall_seconds).toFixed(1)} s`);
   $("summary").textContent = parts.join(" · ");

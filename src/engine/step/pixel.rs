@@ -31,6 +31,11 @@ pub struct PixelStep {
     specular: Vec<f32>,
     /// No normal leans further than this (`material::limit_tilt`).
     max_tilt: f32,
+    /// The reference albedo's chroma, and the radius in pixels over which the change from it is
+    /// averaged (`material::chroma`; 0 = per pixel). The reference, not the start: a resumed
+    /// stage starts from its checkpoint and must keep to the same constraint.
+    reference_chroma: Vec<f32>,
+    chroma_radius: usize,
 }
 
 /// A per-pixel iteration's style inputs and the origin of the wrapped view they are drawn in.
@@ -81,6 +86,15 @@ impl PixelStep {
         // No normal leans further than the input's steepest (within 0.7..0.95): see `limit_tilt`.
         let max_tilt = material::steepest_tilt(&targets.reference).clamp(0.7, 0.95);
         let w = &spec.weights;
+        let res = start.shape()[3];
+        let plane = res * res;
+        let reference = targets.reference.as_standard_layout();
+        let reference_chroma = material::chroma::chroma(
+            &reference.as_slice().expect("standard layout")[..3 * plane],
+            plane,
+        );
+        // The box's side is a fraction of the map's: the same scale at 64 and at 256 px.
+        let chroma_radius = ((w.chroma_scale * res as f32 - 1.0) / 2.0).round().max(0.0) as usize;
         Ok(PixelStep {
             graph,
             stage,
@@ -96,6 +110,8 @@ impl PixelStep {
             shift_multiple: bundle.info.sampling.pixel_shift_multiple,
             specular,
             max_tilt,
+            reference_chroma,
+            chroma_radius,
         })
     }
 }
@@ -137,13 +153,19 @@ impl Step for PixelStep {
         Ok(inputs)
     }
 
-    /// Maps stay in their value range, normals off the horizon, and the specular channels as
-    /// they started.
+    /// Maps stay in their value range, the albedo's chroma changes smoothly, normals stay off
+    /// the horizon, and the specular channels as they started.
     fn project(&self, x: &mut [f32]) {
         let plane = self.resolution * self.resolution;
         for v in x.iter_mut() {
             *v = v.clamp(-1.0, 1.0);
         }
+        material::chroma::limit_chroma_change(
+            &mut x[..3 * plane],
+            &self.reference_chroma,
+            self.resolution,
+            self.chroma_radius,
+        );
         let (nx, ny) = x[3 * plane..5 * plane].split_at_mut(plane);
         material::limit_tilt(nx, ny, self.max_tilt);
         x[6 * plane..9 * plane].copy_from_slice(&self.specular);
