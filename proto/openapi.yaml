@@ -740,9 +740,17 @@ components:
         resolution:
           type: integer
           description: >-
-            Side in pixels of the refined output maps: one of the bundle's `refine_resolutions`
-            (`GET /models`; the default bundle: 256, the default, or 512); another is a 400
+            Side in pixels the refinement works at: one of the bundle's `refine_resolutions`
+            (`GET /models`; the default bundle: 256, the default, or 512); another is a 422
             `invalid_spec`.
+        grain:
+          type: number
+          minimum: 0
+          maximum: 4
+          description: >-
+            Seeded grain added to the refinement's start (the albedo's luminance), as a multiple
+            of the photos' own spread in the band finer than the previous stage: a flat start
+            gives the style loss nothing to shape. 0 = none.
 
     Vec3:
       type: array
@@ -963,11 +971,12 @@ components:
             - type: "null"
             - type: object
               additionalProperties: false
-              required: [iterations, lr, resolution]
+              required: [iterations, lr, resolution, grain]
               properties:
                 iterations: {type: integer}
                 lr: {type: number}
                 resolution: {type: integer}
+                grain: {type: number}
         loss: {type: string, enum: [wasserstein, cramer]}
         prior: {type: string, enum: [gan, pixel]}
         light:

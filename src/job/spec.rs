@@ -87,6 +87,7 @@ pub struct RefineSpec {
     pub iterations: Option<u32>,
     pub lr: Option<f32>,
     pub resolution: Option<u32>,
+    pub grain: Option<f32>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -280,6 +281,11 @@ pub struct RefineParams {
     pub lr: f32,
     /// Output resolution of the refinement (the bundle's refine graphs are built for it).
     pub resolution: u32,
+    /// Grain added to the refinement's start, as a multiple of the photos' own spread in the band
+    /// the previous stage could not hold: a flat start gives the style loss nothing to shape,
+    /// and it then draws ripples. 0 = none (and in specs stored before it).
+    #[serde(default)]
+    pub grain: f32,
 }
 
 /// The manifest's refinement defaults.
@@ -287,6 +293,9 @@ pub struct RefineParams {
 pub struct RefineDefaults {
     pub iterations: u32,
     pub lr: f32,
+    /// `RefineParams::grain` (absent in older manifests: none).
+    #[serde(default)]
+    pub grain: f32,
     /// The default output resolution.
     pub resolution: u32,
     /// Every resolution the bundle refines at: the manifest's top-level `refine_resolutions`
@@ -710,6 +719,15 @@ pub fn resolve(
             )?,
             lr: lr("spec.refine.lr", r.lr, defaults.refine.lr)?,
             resolution: refine_resolution(r.resolution, &defaults.refine)?,
+            grain: match r.grain.unwrap_or(defaults.refine.grain) {
+                g if (0.0..=4.0).contains(&g) => g,
+                g => {
+                    return Err(SpecError::invalid(
+                        "spec.refine.grain",
+                        format!("{g} is out of range; use 0 (none) to 4"),
+                    ))
+                }
+            },
         }),
     };
 
