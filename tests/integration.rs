@@ -3,7 +3,8 @@
 //! `cargo test --test integration e2e_kill9::`.
 //!
 //! In process: `api_routes`, `api_ops`, `bad_input`, `contract` (the router through
-//! `tower::ServiceExt::oneshot`), `engine`, `pg_store`, `fuzz_replay`, `layering`.
+//! `tower::ServiceExt::oneshot`), `engine`, `results` (what the maps of a job are like),
+//! `pg_store`, `fuzz_replay`, `layering`.
 //! End to end (the real binary on port 0, driven with curl): `e2e_*`.
 
 mod common;
@@ -13,7 +14,7 @@ mod api_routes;
 mod bad_input;
 mod contract;
 mod engine;
-mod full_resolution;
+mod results;
 mod fuzz_replay;
 mod layering;
 mod pg_store;

@@ -1,6 +1,7 @@
-//! Maps larger than the working resolution come back at their own size, tileable, in range and
-//! with their grain, on the tiny bundle (working at 64 px), without HTTP; and the CPU renderer the
-//! full-resolution step uses agrees with the bundle's render graph.
+//! What a job's maps are like, on the tiny bundle without HTTP: maps larger than the working
+//! resolution (64 px) come back at their own size, tileable, in range and with their grain; a
+//! material without an albedo gets no colour speckle; and the CPU renderer the full-resolution
+//! step uses agrees with the bundle's render graph.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -251,4 +252,78 @@ fn the_cpu_renderer_agrees_with_the_render_graph() {
             "light {name}: the renderers differ by up to {worst}"
         );
     }
+}
+
+/// The chroma of a job's albedo: the high-frequency part of each channel minus the luminance,
+/// as the mean squared difference between neighbours.
+fn chroma_roughness(albedo: &image::RgbImage) -> f64 {
+    let (w, h) = albedo.dimensions();
+    let chroma = |x: u32, y: u32| -> [f64; 3] {
+        let p = albedo.get_pixel(x % w, y % h).0.map(|v| v as f64 / 255.0);
+        let l = 0.2126 * p[0] + 0.7152 * p[1] + 0.0722 * p[2];
+        p.map(|v| v - l)
+    };
+    let mut sum = 0.0;
+    for y in 0..h {
+        for x in 0..w {
+            let (c, r, d) = (chroma(x, y), chroma(x + 1, y), chroma(x, y + 1));
+            sum += (0..3)
+                .map(|i| (c[i] - r[i]).powi(2) + (c[i] - d[i]).powi(2))
+                .sum::<f64>();
+        }
+    }
+    sum / (w * h) as f64
+}
+
+#[test]
+fn without_an_albedo_the_result_gets_no_colour_speckle() {
+    let Some(bundle) = tiny() else { return };
+    let speckle = |chroma_scale: f32| {
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = format!(
+            r#"{{"prior": "pixel", "transfer": {{"iterations": 30, "lr": 0.05}}, "refine": {{"iterations": 10, "lr": 0.05}},
+                "seed": 5, "weights": {{"chroma_scale": {chroma_scale}}}}}"#
+        );
+        let dir = tmp.path().join("inputs");
+        let sizes = inputs(&dir, 64);
+        std::fs::remove_file(dir.join("albedo")).unwrap();
+        let defaults = Defaults::from_manifest(&bundle.manifest).unwrap();
+        let summary = InputSummary {
+            num_targets: 1,
+            map_sizes: sizes.into_iter().filter(|(k, _)| k != "albedo").collect(),
+            ..Default::default()
+        };
+        let spec = spec::resolve(
+            &spec::parse(spec.as_bytes()).unwrap(),
+            &defaults,
+            &summary,
+            || 1,
+        )
+        .unwrap();
+        let ctx = JobContext {
+            id: "speckle".into(),
+            spec,
+            input_dir: dir,
+            output_dir: tmp.path().join("outputs"),
+            checkpoint_path: tmp.path().join("checkpoint.bin"),
+        };
+        std::fs::create_dir_all(&ctx.output_dir).unwrap();
+        let factory = runner_factory(
+            bundle.clone(),
+            SessionTuning::new(1),
+            DecodeLimits::default(),
+        )
+        .unwrap();
+        factory().unwrap().run(&ctx, &Quiet).unwrap();
+        chroma_roughness(
+            &image::open(ctx.output_dir.join("albedo.png"))
+                .unwrap()
+                .to_rgb8(),
+        )
+    };
+    let (per_pixel, smooth) = (speckle(0.0), speckle(0.125));
+    assert!(
+        smooth < per_pixel * 0.2,
+        "chroma from pixel to pixel: {smooth} with a smooth chroma, {per_pixel} per pixel"
+    );
 }
