@@ -743,14 +743,6 @@ components:
             Side in pixels the refinement works at: one of the bundle's `refine_resolutions`
             (`GET /models`; the default bundle: 256, the default, or 512); another is a 422
             `invalid_spec`.
-        grain:
-          type: number
-          minimum: 0
-          maximum: 4
-          description: >-
-            Seeded grain added to the refinement's start (the albedo's luminance), as a multiple
-            of the photos' own spread in the band finer than the previous stage: a flat start
-            gives the style loss nothing to shape. 0 = none.
 
     Vec3:
       type: array
@@ -971,12 +963,11 @@ components:
             - type: "null"
             - type: object
               additionalProperties: false
-              required: [iterations, lr, resolution, grain]
+              required: [iterations, lr, resolution]
               properties:
                 iterations: {type: integer}
                 lr: {type: number}
                 resolution: {type: integer}
-                grain: {type: number}
         loss: {type: string, enum: [wasserstein, cramer]}
         prior: {type: string, enum: [gan, pixel]}
         light:

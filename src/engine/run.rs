@@ -144,9 +144,6 @@ impl<'a> JobRun<'a> {
                     self.res
                 )));
             }
-            if refine.grain > 0.0 {
-                self.add_grain(&mut start, refine.grain, self.res)?;
-            }
             let prepared = self.prepared.maps(rres);
             let reference = self.prepared.pixel_start(self.graphs, &prepared)?;
             let r = self.pixel_stage(&reference, start, Stage::Refine)?;
@@ -196,34 +193,6 @@ impl<'a> JobRun<'a> {
             files,
             summary: report,
         })
-    }
-
-    /// Seeded grain in the albedo's luminance of the refinement's `start`, `grain` times the
-    /// photos' spread in the band above `below` (what the previous stage could not hold).
-    fn add_grain(
-        &mut self,
-        start: &mut Array4<f32>,
-        grain: f32,
-        below: usize,
-    ) -> Result<(), RunError> {
-        let res = start.shape()[3];
-        let n = self.prepared.inputs.targets.len();
-        let mut spread = 0.0;
-        for t in 0..n {
-            let photo = self.prepared.target_image(self.graphs, t, res)?;
-            spread += material::upscale::band_spread(&photo, below) / n as f32;
-        }
-        // The photo is sRGB in [0, 1], the albedo in [-1, 1]: twice the spread.
-        let sigma = 2.0 * grain * spread;
-        let mut rng = super::sampling::rng(self.ctx.spec.seed, Stage::Refine.id(), u64::MAX);
-        let noise = super::sampling::normal_vec(&mut rng, res * res);
-        for c in 0..3 {
-            let mut plane = start.slice_mut(ndarray::s![0, c, .., ..]);
-            for (v, z) in plane.iter_mut().zip(&noise) {
-                *v = (*v + sigma * z).clamp(-1.0, 1.0);
-            }
-        }
-        Ok(())
     }
 
     /// The maps at the output resolution when it is not the working one: the result carried to

@@ -30,13 +30,8 @@ pub struct TransferParams {
 pub struct RefineParams {
     pub iterations: u32,
     pub lr: f32,
-    /// Output resolution of the refinement (the bundle's refine graphs are built for it).
+    /// The resolution the refinement works at (the bundle's refine graphs are built for it).
     pub resolution: u32,
-    /// Grain added to the refinement's start, as a multiple of the photos' own spread in the band
-    /// the previous stage could not hold: a flat start gives the style loss nothing to shape,
-    /// and it then draws ripples. 0 = none (and in specs stored before it).
-    #[serde(default)]
-    pub grain: f32,
 }
 
 /// The manifest's refinement defaults.
@@ -44,9 +39,6 @@ pub struct RefineParams {
 pub struct RefineDefaults {
     pub iterations: u32,
     pub lr: f32,
-    /// `RefineParams::grain` (absent in older manifests: none).
-    #[serde(default)]
-    pub grain: f32,
     /// The default output resolution.
     pub resolution: u32,
     /// Every resolution the bundle refines at: the manifest's top-level `refine_resolutions`

@@ -131,15 +131,6 @@ pub fn resolve(
             )?,
             lr: lr("spec.refine.lr", r.lr, defaults.refine.lr)?,
             resolution: refine_resolution(r.resolution, &defaults.refine)?,
-            grain: match r.grain.unwrap_or(defaults.refine.grain) {
-                g if (0.0..=4.0).contains(&g) => g,
-                g => {
-                    return Err(SpecError::invalid(
-                        "spec.refine.grain",
-                        format!("{g} is out of range; use 0 (none) to 4"),
-                    ))
-                }
-            },
         }),
     };
 

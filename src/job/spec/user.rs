@@ -80,7 +80,6 @@ pub struct RefineSpec {
     pub iterations: Option<u32>,
     pub lr: Option<f32>,
     pub resolution: Option<u32>,
-    pub grain: Option<f32>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
