@@ -34,16 +34,9 @@ fn job_dir(root: &Path, masks: bool) -> PathBuf {
     std::fs::copy(fx.join("gravel_128.png"), input.join("target0")).unwrap();
     if masks {
         let half = |w: u32, h: u32, left: u8, right: u8| {
-            let img = image::GrayImage::from_fn(w, h, |x, _| {
+            crate::common::fixtures::png_of(image::GrayImage::from_fn(w, h, |x, _| {
                 image::Luma([if x < w / 2 { left } else { right }])
-            });
-            let mut bytes = Vec::new();
-            img.write_to(
-                &mut std::io::Cursor::new(&mut bytes),
-                image::ImageFormat::Png,
-            )
-            .unwrap();
-            bytes
+            }))
         };
         std::fs::write(input.join("material_mask"), half(64, 64, 0, 255)).unwrap();
         std::fs::write(input.join("target_mask0"), half(48, 48, 255, 0)).unwrap();

@@ -14,10 +14,10 @@ mod api_routes;
 mod bad_input;
 mod contract;
 mod engine;
-mod results;
 mod fuzz_replay;
 mod layering;
 mod pg_store;
+mod results;
 
 mod e2e_animation;
 mod e2e_bad_input;

@@ -8,6 +8,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use image::{ImageBuffer, Luma, Rgb};
+
+use crate::common::fixtures::png_of;
 use material_transfer::engine::light::LightInputs;
 use material_transfer::engine::{runner_factory, Graphs};
 use material_transfer::job::spec::{self, Defaults, InputSummary};
@@ -40,19 +42,6 @@ fn pattern(n: u32, x: u32, y: u32, grain: f32, phase: f32) -> f32 {
     (layout + grain * fine).clamp(0.0, 1.0)
 }
 
-fn png<P: image::PixelWithColorType<Subpixel = u8>>(img: &ImageBuffer<P, Vec<u8>>) -> Vec<u8>
-where
-    [P::Subpixel]: image::EncodableLayout,
-{
-    let mut bytes = Vec::new();
-    img.write_to(
-        &mut std::io::Cursor::new(&mut bytes),
-        image::ImageFormat::Png,
-    )
-    .unwrap();
-    bytes
-}
-
 /// Inputs of `n` px (roughness at `n / 2`), the fixture photo as the target.
 fn inputs(dir: &Path, n: u32) -> BTreeMap<String, (u32, u32)> {
     std::fs::create_dir_all(dir).unwrap();
@@ -71,9 +60,9 @@ fn inputs(dir: &Path, n: u32) -> BTreeMap<String, (u32, u32)> {
     let rough = ImageBuffer::from_fn(half, half, |x, y| {
         Luma([q(0.3 + 0.4 * pattern(half, x, y, 0.0, 0.0))])
     });
-    std::fs::write(dir.join("albedo"), png(&albedo)).unwrap();
-    std::fs::write(dir.join("normal"), png(&normal)).unwrap();
-    std::fs::write(dir.join("roughness"), png(&rough)).unwrap();
+    std::fs::write(dir.join("albedo"), png_of(albedo)).unwrap();
+    std::fs::write(dir.join("normal"), png_of(normal)).unwrap();
+    std::fs::write(dir.join("roughness"), png_of(rough)).unwrap();
     let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/material/gravel_128.png");
     std::fs::copy(fx, dir.join("target0")).unwrap();
     BTreeMap::from([
@@ -83,13 +72,19 @@ fn inputs(dir: &Path, n: u32) -> BTreeMap<String, (u32, u32)> {
     ])
 }
 
+/// A job on the inputs of `inputs`, the maps named in `without` left out.
 fn job(
     bundle: &Arc<Bundle>,
     root: &Path,
     n: u32,
     spec_json: &str,
+    without: &[&str],
 ) -> (JobContext, serde_json::Value) {
-    let map_sizes = inputs(&root.join("inputs"), n);
+    let mut map_sizes = inputs(&root.join("inputs"), n);
+    for name in without {
+        std::fs::remove_file(root.join("inputs").join(name)).unwrap();
+        map_sizes.remove(*name);
+    }
     let defaults = Defaults::from_manifest(&bundle.manifest).unwrap();
     let summary = InputSummary {
         num_targets: 1,
@@ -151,7 +146,7 @@ fn output_maps(dir: &Path, n: usize) -> ndarray::Array4<f32> {
 fn maps_come_back_at_their_size_tileable_and_with_their_grain() {
     let Some(bundle) = tiny() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let (ctx, report) = job(&bundle, tmp.path(), 256, SPEC);
+    let (ctx, report) = job(&bundle, tmp.path(), 256, SPEC, &[]);
     assert_eq!(
         (ctx.spec.output_resolution, ctx.spec.working_resolution),
         (256, 64)
@@ -218,7 +213,7 @@ fn a_spec_may_ask_for_a_smaller_size() {
         r#""formats": ["png16", "exr"]"#,
         r#""formats": ["png8"], "resolution": 96"#,
     );
-    let (ctx, report) = job(&bundle, tmp.path(), 256, &spec);
+    let (ctx, report) = job(&bundle, tmp.path(), 256, &spec, &[]);
     assert_eq!(report["resolution"], 96);
     let img = image::open(ctx.output_dir.join("albedo.png")).unwrap();
     assert_eq!((img.width(), img.height()), (96, 96));
@@ -284,37 +279,7 @@ fn without_an_albedo_the_result_gets_no_colour_speckle() {
             r#"{{"prior": "pixel", "transfer": {{"iterations": 30, "lr": 0.05}}, "refine": {{"iterations": 10, "lr": 0.05}},
                 "seed": 5, "weights": {{"chroma_scale": {chroma_scale}}}}}"#
         );
-        let dir = tmp.path().join("inputs");
-        let sizes = inputs(&dir, 64);
-        std::fs::remove_file(dir.join("albedo")).unwrap();
-        let defaults = Defaults::from_manifest(&bundle.manifest).unwrap();
-        let summary = InputSummary {
-            num_targets: 1,
-            map_sizes: sizes.into_iter().filter(|(k, _)| k != "albedo").collect(),
-            ..Default::default()
-        };
-        let spec = spec::resolve(
-            &spec::parse(spec.as_bytes()).unwrap(),
-            &defaults,
-            &summary,
-            || 1,
-        )
-        .unwrap();
-        let ctx = JobContext {
-            id: "speckle".into(),
-            spec,
-            input_dir: dir,
-            output_dir: tmp.path().join("outputs"),
-            checkpoint_path: tmp.path().join("checkpoint.bin"),
-        };
-        std::fs::create_dir_all(&ctx.output_dir).unwrap();
-        let factory = runner_factory(
-            bundle.clone(),
-            SessionTuning::new(1),
-            DecodeLimits::default(),
-        )
-        .unwrap();
-        factory().unwrap().run(&ctx, &Quiet).unwrap();
+        let (ctx, _) = job(&bundle, tmp.path(), 64, &spec, &["albedo"]);
         chroma_roughness(
             &image::open(ctx.output_dir.join("albedo.png"))
                 .unwrap()

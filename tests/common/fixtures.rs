@@ -10,6 +10,11 @@ fn encode(img: DynamicImage, format: ImageFormat) -> Vec<u8> {
     out.into_inner()
 }
 
+/// Any image as a PNG file.
+pub fn png_of(img: impl Into<DynamicImage>) -> Vec<u8> {
+    encode(img.into(), ImageFormat::Png)
+}
+
 /// An 8-bit RGB PNG with a smooth pattern.
 pub fn png_rgb(w: u32, h: u32) -> Vec<u8> {
     let img = ImageBuffer::from_fn(w, h, |x, y| {
