@@ -195,6 +195,28 @@ impl<'a> JobRun<'a> {
         })
     }
 
+    /// How much the photos' colour varies from pixel to pixel at `res` below the spec's chroma
+    /// box (`material::chroma::fine_spread`, in the albedo's [-1, 1]), the mean over the photos.
+    fn photo_chroma(&mut self, res: usize) -> Result<f32, RunError> {
+        let radius = material::chroma::radius_for(self.ctx.spec.weights.chroma_scale, res);
+        if radius == 0 {
+            return Ok(0.0);
+        }
+        let n = self.prepared.inputs.targets.len();
+        let mut spread = 0.0;
+        for t in 0..n {
+            let photo = self
+                .prepared
+                .target_image(self.graphs, t, res)?
+                .mapv(|v| 2.0 * v - 1.0);
+            let photo = photo.as_standard_layout();
+            let planes = photo.as_slice().expect("standard layout");
+            let chroma = material::chroma::chroma(planes, res * res);
+            spread += material::chroma::fine_spread(&chroma, res, radius) / n as f32;
+        }
+        Ok(spread)
+    }
+
     /// The maps at the output resolution when it is not the working one: the result carried to
     /// the input's full-size maps (`material::upscale`).
     fn full_resolution(&self, working: &Array4<f32>) -> Result<Option<FullResolution>, RunError> {
@@ -336,10 +358,12 @@ impl<'a> JobRun<'a> {
             self.graphs.bundle.info.style_slots.clone()
         };
         let style = self.prepared.style_problem(self.graphs, res, &slots)?;
+        let chroma_allowed = self.photo_chroma(res)?;
         let targets = PixelTargets {
             reference: reference.clone(),
             content,
             style,
+            chroma_allowed,
         };
         // Resuming this stage, `start` is a placeholder (the previous stage did not run again);
         // the checkpoint holds the maps, the specular that the step keeps included.

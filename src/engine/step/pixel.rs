@@ -36,6 +36,7 @@ pub struct PixelStep {
     /// stage starts from its checkpoint and must keep to the same constraint.
     reference_chroma: Vec<f32>,
     chroma_radius: usize,
+    chroma_allowed: f32,
 }
 
 /// A per-pixel iteration's style inputs and the origin of the wrapped view they are drawn in.
@@ -49,6 +50,9 @@ pub struct PixelTargets {
     pub reference: Array4<f32>,
     pub content: ArrayD<f32>,
     pub style: StyleProblem,
+    /// How much the photos' colour varies below the chroma box (`material::chroma::fine_spread`):
+    /// as much as the albedo's chroma may change there.
+    pub chroma_allowed: f32,
 }
 
 impl PixelStep {
@@ -93,8 +97,7 @@ impl PixelStep {
             &reference.as_slice().expect("standard layout")[..3 * plane],
             plane,
         );
-        // The box's side is a fraction of the map's: the same scale at 64 and at 256 px.
-        let chroma_radius = ((w.chroma_scale * res as f32 - 1.0) / 2.0).round().max(0.0) as usize;
+        let chroma_radius = material::chroma::radius_for(w.chroma_scale, res);
         Ok(PixelStep {
             graph,
             stage,
@@ -112,6 +115,7 @@ impl PixelStep {
             max_tilt,
             reference_chroma,
             chroma_radius,
+            chroma_allowed: targets.chroma_allowed,
         })
     }
 }
@@ -165,6 +169,7 @@ impl Step for PixelStep {
             &self.reference_chroma,
             self.resolution,
             self.chroma_radius,
+            self.chroma_allowed,
         );
         let (nx, ny) = x[3 * plane..5 * plane].split_at_mut(plane);
         material::limit_tilt(nx, ny, self.max_tilt);
