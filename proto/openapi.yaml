@@ -811,9 +811,9 @@ components:
               minimum: 0
               maximum: 0.5
               description: >-
-                Per-pixel stages change the albedo's colour (its chroma) only as averages over
-                boxes of this fraction of the map's side; its luminance at every pixel. 0 = per
-                pixel.
+                Per-pixel stages change the albedo's colour (its chroma) finer than boxes of this
+                fraction of the map's side only as much as the photos' own colour varies at that
+                scale; its luminance at every pixel. 0 = no limit.
         rules:
           type: array
           items: {$ref: "#/components/schemas/Rule"}

@@ -132,10 +132,9 @@ pub struct Weights {
     pub style_layers: Vec<f32>,
     pub normal_smoothness: f32,
     pub reference: f32,
-    /// Side, as a fraction of the map's, of the box over which a per-pixel stage's change of the
-    /// albedo's chroma is averaged (`material::chroma`); 0 = per pixel. Absent in manifests and
-    /// stored specs from before it: `DEFAULT_CHROMA_SCALE` and 0 alike would change old results,
-    /// so stored specs read 0, which is how they ran.
+    /// Side, as a fraction of the map's, of the box below which a per-pixel stage changes the
+    /// albedo's chroma only as much as the photos' own varies (`material::chroma`); 0 = no limit,
+    /// which is also what manifests and stored specs from before it read: how they ran.
     #[serde(default)]
     pub chroma_scale: f32,
 }
