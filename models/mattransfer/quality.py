@@ -406,23 +406,27 @@ def run_case(binary: Path, case: Path, variant: Variant, out: Path, log=print) -
 def score_case(case: Path, out: Path, light: str = "point",
                working: int | None = None) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Scores of the output in `out` (and of the input and the colour-match baseline) against the
-    case's photos, at the output's resolution; and the images the sheet shows. With a `working`
-    resolution below the output's, also the full-resolution measures (`detail` and the bicubic
-    baseline)."""
+    case's photos, at the output's resolution (texture at the photos' own when they are smaller:
+    a photo shows nothing finer); and the images the sheet shows. With a `working` resolution
+    below the output's, also the full-resolution measures (`detail` and the bicubic baseline)."""
     res = Image.open(find(out, "albedo")).size[0]
     output = load_maps(out, res)
     inp = load_maps(case, res)
+    tex_res = min([res] + [min(Image.open(p).size) for p in targets_of(case)])
     photos = [load_photo(p, res) for p in targets_of(case)]
-    regions = regions_of(case, res)
+    tex_photos = [load_photo(p, tex_res) for p in targets_of(case)]
+    regions, tex_regions = regions_of(case, res), regions_of(case, tex_res)
     matched = colour_match(inp, photos, regions)
     images = {"input": render_maps(inp, light), "colour match": render_maps(matched, light),
               "output": render_maps(output, light)}
 
     def texture(img: np.ndarray) -> float:
-        d = [texture_distance(img, photos[r.target], r.material, r.photo, seed=i) for i, r in enumerate(regions)]
+        img = img if tex_res == res else np.moveaxis(resize(np.moveaxis(img, 0, -1), tex_res), -1, 0)
+        d = [texture_distance(img, tex_photos[r.target], r.material, r.photo, seed=i)
+             for i, r in enumerate(tex_regions)]
         return float(np.mean(d))
 
-    scores = {"resolution": res, "rules": len(regions),
+    scores = {"resolution": res, "texture_resolution": tex_res, "rules": len(regions),
               "texture": {k: texture(v) for k, v in images.items()},
               "structure": structure(inp, output), "structure_colour_match": structure(inp, matched),
               "seam_z": {"output": maps_seam_z(output), "input": maps_seam_z(inp)},
@@ -436,7 +440,8 @@ def score_case(case: Path, out: Path, light: str = "point",
             "detail": detail(inp, output, working), "detail_bicubic": detail(inp, plain, working),
             "texture_bicubic": texture(render_maps(plain, light)),
             "seam_z_bicubic": maps_seam_z(plain)}
-        crop = lambda a: a[:, :CROP, :CROP]  # noqa: E731
+        # Centred on the corner where the map wraps around: a seam would cross the crop.
+        crop = lambda a: np.roll(a, (CROP // 2, CROP // 2), axis=(-2, -1))[:, :CROP, :CROP]  # noqa: E731
         images["crops"] = [("input 1:1", crop(images["input"])), ("bicubic 1:1", crop(render_maps(plain, light))),
                            ("output 1:1", crop(images["output"])), ("input albedo 1:1", crop((inp[0:3] + 1) / 2)),
                            ("output albedo 1:1", crop((output[0:3] + 1) / 2))]
@@ -455,8 +460,9 @@ MAX_CELL = 512
 
 def sheet(images: dict[str, Any], path: Path, title: str) -> None:
     """Row 1: photo | input | colour match | output | output tiled 2x2. Row 2: the output maps.
-    With full-resolution measures, row 3: 1:1 crops of the input, the bicubic baseline and the
-    output renderings and of the input and output albedo. Cells are at most 512 px."""
+    With full-resolution measures, row 3: 1:1 crops across the wrap-around corner of the input, the
+    bicubic baseline and the output renderings and of the input and output albedo. Cells are at
+    most 512 px."""
     maps = images["maps"]
     res = maps.shape[-1]
     tiled = np.tile(images["output"], (1, 2, 2))[:, ::2, ::2] if res >= 128 else np.tile(images["output"], (1, 2, 2))

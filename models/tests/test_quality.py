@@ -137,3 +137,19 @@ def test_quality_run_through_the_service_on_the_tiny_bundle(tmp_path):
         assert -1 <= s["structure"]["mean"] <= 1 and np.isfinite(s["seam_z"]["output"])
         assert Image.open(tmp_path / "q" / f"case_{name}.png").size == (5 * 192, 2 * (192 + 16) + 16)  # cells >= 192 px
     assert "| case | pixel |" in (tmp_path / "q" / "quality.md").read_text()
+
+
+def test_detail_sees_the_inputs_band_above_the_working_resolution():
+    from mattransfer import quality_cases
+
+    res, working = 128, 32
+    base = np.clip(sample("tiles", res, np.random.default_rng(3)), -1, 1)
+    grain = quality_cases.with_grain(base, np.random.default_rng(4), working=working)
+    assert quality.detail(grain, grain, working) > 0.999
+    plain = quality.bicubic_from_working(grain, working)
+    assert abs(quality.detail(grain, plain, working)) < 0.2  # an enlargement holds none of the band
+    # The grain lives above the working band: below it the maps are the base's.
+    low = lambda a: a - quality.detail_band(a, working)  # noqa: E731
+    assert np.abs(low(grain[5]) - low(base[5])).max() < 0.02
+    # The grain is periodic: the wrap is no more unusual than the base's own (a grout line there).
+    assert quality.maps_seam_excess(grain) < quality.maps_seam_excess(base) * 1.1

@@ -98,6 +98,9 @@ impl PixelStep {
             plane,
         );
         let chroma_radius = material::chroma::radius_for(w.chroma_scale, res);
+        // Changing from the reference's fine colour to the photos' takes at most both.
+        let chroma_allowed = targets.chroma_allowed
+            + material::chroma::fine_spread(&reference_chroma, res, chroma_radius);
         Ok(PixelStep {
             graph,
             stage,
@@ -115,7 +118,7 @@ impl PixelStep {
             max_tilt,
             reference_chroma,
             chroma_radius,
-            chroma_allowed: targets.chroma_allowed,
+            chroma_allowed,
         })
     }
 }
