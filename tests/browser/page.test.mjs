@@ -180,7 +180,11 @@ test("the page runs a job, shows its progress and results, relights them and dow
     assert.deepEqual(sizes["render-input"], [res, res, true]);
     assert.deepEqual(sizes["render-tiled"], [2 * res, 2 * res, true]);
     assert.deepEqual(sizes["render-orbit"], [res, res, true]);
-    assert.equal(await page.$$eval("#maps img", (l, r) => l.filter((i) => i.naturalWidth === r).length, res), 4);
+    // The maps come back at the size they were uploaded (the example's 256 px), the renderings
+    // at the working resolution.
+    const mapSizes = await page.$$eval("#maps img", (l) => l.map((i) => i.naturalWidth));
+    assert.deepEqual(mapSizes, [256, 256, 256, 256]);
+    assert.ok(res < 256, `renderings at the working resolution: ${res}`);
 
     // The page's renderer at the job's light against the service's rendering of the same maps
     // (which it renders from float maps, the page from the 8-bit PNGs).

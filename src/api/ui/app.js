@@ -547,7 +547,9 @@ function flat(res, rgb) {
 
 async function setupRelight(job, byName) {
   const blob = async (name) => (await api(byName[name].url)).blob();
-  const albedo = await pixels(await blob("albedo.png"));
+  // Relit at the working resolution, as the service's renderings are: full-size maps (up to
+  // 4096 px) would cost the page seconds per move of the light.
+  const albedo = await pixels(await blob("albedo.png"), job.spec.working_resolution || undefined);
   const res = albedo.res;
   const out = { albedo: albedo.data };
   for (const k of ["normal", "roughness", "specular"]) out[k] = (await pixels(await blob(`${k}.png`), res)).data;
