@@ -90,11 +90,10 @@ impl<'a> Prepared<'a> {
         images.tensor(res, self.spec.normals.input)
     }
 
-    /// `maps` of other images of the same maps (the full-size ones, for the output), judged again
-    /// at `res`: a seam too fine for the working resolution to see would come back with the
-    /// input's detail.
-    pub fn maps_of(&self, images: &MapImages, res: usize) -> Array4<f32> {
-        let maps = self.input_maps_of(images, res);
+    /// `maps` for input maps read again at another size (`input_maps_of`, the full-size ones
+    /// for the output), their tiling judged again at that size: a seam too fine for the working
+    /// resolution to see would come back with the input's detail.
+    pub fn prepare_again(&self, maps: Array4<f32>) -> Array4<f32> {
         let mut periodic = self.periodic;
         if self.spec.prepare.tileable {
             for (p, fine) in periodic.iter_mut().zip(non_tiling(&maps)) {

@@ -231,14 +231,16 @@ impl<'a> JobRun<'a> {
             ..self.limits
         };
         let images = MapImages::load(&self.ctx.input_dir, &limits)?;
-        let strength = self.detail_strength(&images, working.shape()[3], side);
-        let maps =
-            material::carry_to_input(working, &self.prepared.maps_of(&images, side), strength);
+        let input = self.prepared.input_maps_of(&images, side);
+        let prepared = self.prepared.prepare_again(input.clone());
+        let strength = self.detail_strength(&images, &prepared, working.shape()[3]);
+        let maps = material::carry_to_input(working, &prepared, strength);
+        drop(prepared);
         let seconds = t0.elapsed().as_secs_f64();
         let peak = rss::peak().filter(|_| peak_known);
         Ok(Some(FullResolution {
             maps,
-            input: self.prepared.input_maps_of(&images, side),
+            input,
             strength,
             seconds,
             rss_mib: [rss_before, peak].map(|b| b.map(|b| b as f64 / (1024.0 * 1024.0))),
@@ -246,8 +248,10 @@ impl<'a> JobRun<'a> {
     }
 
     /// `material::detail_strength` at the largest side the photos and the output share, the
-    /// mean over the photos.
-    fn detail_strength(&self, images: &MapImages, working: usize, side: usize) -> f32 {
+    /// mean over the photos; `prepared` is the input prepared at the output's side, rendered
+    /// as it is when the photos are no smaller.
+    fn detail_strength(&self, images: &MapImages, prepared: &Array4<f32>, working: usize) -> f32 {
+        let side = prepared.shape()[3];
         let targets = &self.prepared.inputs.targets;
         let shared = targets
             .iter()
@@ -258,10 +262,13 @@ impl<'a> JobRun<'a> {
         if shared <= working || targets.is_empty() {
             return 1.0;
         }
-        let rendering = material::render::render(
-            &self.prepared.maps_of(images, shared),
-            &self.prepared.light.cpu(),
-        );
+        let light = self.prepared.light.cpu();
+        let rendering = if shared == side {
+            material::render::render(prepared, &light)
+        } else {
+            let smaller = self.prepared.input_maps_of(images, shared);
+            material::render::render(&self.prepared.prepare_again(smaller), &light)
+        };
         let sum: f32 = targets
             .iter()
             .map(|t| {
