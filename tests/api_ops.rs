@@ -486,6 +486,71 @@ async fn webhooks_are_signed_retried_and_recorded() {
     assert!(events.trim_end().ends_with('}'), "{events}");
 }
 
+/// The delivery records of job `id` once `done(records)` holds; panics after 30 s.
+async fn deliveries_when(
+    app: &TestApp,
+    id: &str,
+    done: impl Fn(&[serde_json::Value]) -> bool,
+) -> Vec<serde_json::Value> {
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        let v = app.get(&format!("/jobs/{id}/webhooks")).await.json();
+        let d = v["deliveries"].as_array().unwrap().clone();
+        if done(&d) {
+            return d;
+        }
+        assert!(std::time::Instant::now() < deadline, "{v}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test]
+async fn a_delivery_cut_short_by_a_stop_goes_on_after_the_restart() {
+    let receiver = common::receiver::Receiver::start(usize::MAX);
+    let options = || {
+        let mut o = with_webhooks(&["127.0.0.1"]);
+        o.webhooks.max_attempts = 40;
+        o.webhooks.backoff = Duration::from_millis(50);
+        o
+    };
+    let first = TestApp::in_dir(
+        tempfile::tempdir().unwrap(),
+        options(),
+        Arc::new(Script::default()),
+    );
+    let id = first
+        .submit_ok(&webhook_spec(&receiver.url("/hook"), r#"["end"]"#))
+        .await;
+    first.wait_state(&id, "succeeded").await;
+    let failed = deliveries_when(&first, &id, |d| d.len() >= 2).await;
+    let svc = first.service.clone();
+    assert!(
+        tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10)))
+            .await
+            .unwrap()
+    );
+    let TestApp { dir, .. } = first;
+
+    // The job is over and its end event undelivered: the next server on the folder sends it.
+    receiver.recover();
+    let second = TestApp::in_dir(dir, options(), Arc::new(Script::default()));
+    let d = deliveries_when(&second, &id, |d| d.iter().any(|x| x["delivered"] == true)).await;
+    assert!(d.len() > failed.len(), "{d:?}");
+    assert!(
+        d.iter().all(|x| x["webhook_id"] == failed[0]["webhook_id"]),
+        "{d:?}"
+    );
+    let numbers: Vec<u64> = d.iter().map(|x| x["attempt"].as_u64().unwrap()).collect();
+    assert_eq!(numbers, (1..=d.len() as u64).collect::<Vec<_>>(), "{d:?}");
+    let seen = receiver.deliveries();
+    let last = seen.last().unwrap();
+    assert_eq!(
+        (last.answered, last.body["type"].as_str()),
+        (204, Some("job.end"))
+    );
+    assert_eq!(last.id, failed[0]["webhook_id"].as_str().unwrap());
+}
+
 #[tokio::test]
 async fn a_receiver_that_keeps_failing_gets_a_bounded_number_of_attempts() {
     let receiver = common::receiver::Receiver::start(usize::MAX);

@@ -10,7 +10,7 @@ use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
 use common::fixtures::{self, Form};
 use common::inproc::{self, parse_sse, Options, Script, TestApp};
-use material_transfer::jobs::store::{Store, TransitionUpdate};
+use material_transfer::jobs::store::{JobStore, SqliteStore, TransitionUpdate};
 use material_transfer::jobs::JobState;
 use serde_json::Value;
 
@@ -594,7 +594,7 @@ async fn crash_mid_job_is_resumed_from_the_checkpoint_at_restart() {
         first.script.gate.open();
         id
     };
-    let store = Store::open(&dir.path().join("jobs.sqlite3")).unwrap();
+    let store = SqliteStore::open(&dir.path().join("jobs.sqlite3")).unwrap();
     let job = store.get(&id).unwrap().unwrap();
     assert_eq!(job.state, JobState::Running);
     drop(store);
@@ -684,7 +684,7 @@ async fn finished_jobs_expire_after_their_ttl() {
 #[tokio::test]
 async fn store_transitions_are_checked() {
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::open(&dir.path().join("db.sqlite3")).unwrap();
+    let store = SqliteStore::open(&dir.path().join("db.sqlite3")).unwrap();
     let defaults = material_transfer::job::Defaults::from_manifest(&inproc::manifest()).unwrap();
     let spec = material_transfer::job::spec::resolve(
         &Default::default(),

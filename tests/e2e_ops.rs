@@ -1,6 +1,6 @@
 //! End to end with curl against the real binary on the tiny bundle: idempotent submission, JSON
 //! logs with the job id on every line of a job, Prometheus metrics of a finished job, webhooks
-//! to a receiver on loopback.
+//! to a receiver on loopback, also across a kill -9.
 
 use crate::common;
 
@@ -197,4 +197,75 @@ fn webhooks_reach_an_allowed_receiver_and_private_hosts_are_refused() {
     server
         .curl(&["-X", "POST", "-F", local, "-F", &target], "/jobs")
         .expect_error(422, "webhook_not_allowed");
+}
+
+#[test]
+fn a_webhook_retried_when_the_server_is_killed_arrives_after_the_restart() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let receiver = common::receiver::Receiver::start(usize::MAX);
+    let data = tempfile::tempdir().unwrap();
+    let flags = [
+        "--webhook-secret",
+        common::receiver::SECRET,
+        "--webhook-allowed-hosts",
+        "127.0.0.1",
+        "--webhook-backoff-ms",
+        "100",
+        "--webhook-attempts",
+        "20",
+    ];
+    let mut server = Server::start_in(&bundle, data.path(), &flags);
+    let url = receiver.url("/hook");
+    let spec = format!(
+        r#"spec={{"projection": {{"iterations": 2}}, "transfer": {{"iterations": 3}}, "refine": null, "seed": 3, "webhook": "{url}", "webhook_events": ["state", "end"]}};type=application/json"#
+    );
+    let albedo = format!("albedo=@{}", fixture("brick_128.png").display());
+    let target = format!("target=@{}", fixture("gravel_128.png").display());
+    let r = server.curl(
+        &["-X", "POST", "-F", &spec, "-F", &albedo, "-F", &target],
+        "/jobs",
+    );
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    // The receiver is down: the first event's delivery is being retried when the server dies.
+    server.poll_json(&format!("/jobs/{id}/webhooks"), LONG, |v| {
+        v["deliveries"].as_array().is_some_and(|d| d.len() >= 2)
+    });
+    server.kill9();
+
+    receiver.recover();
+    let server = Server::start_in(&bundle, data.path(), &flags);
+    assert_eq!(wait_terminal(&server, &id)["state"], "succeeded");
+    let record = server.poll_json(&format!("/jobs/{id}/webhooks"), LONG, |v| {
+        v["deliveries"].as_array().is_some_and(|d| {
+            d.iter()
+                .any(|x| x["type"] == "job.end" && x["delivered"] == true)
+        })
+    });
+    // Every state event and the end arrived, each under one webhook-id, in order.
+    let delivered: Vec<(String, String)> = receiver
+        .deliveries()
+        .into_iter()
+        .filter(|d| d.answered == 204)
+        .map(|d| {
+            let what = d.body["data"]["state"].as_str().unwrap_or("").to_string();
+            (format!("{} {what}", d.body["type"].as_str().unwrap()), d.id)
+        })
+        .collect();
+    let kinds: Vec<&str> = delivered.iter().map(|(k, _)| k.as_str()).collect();
+    assert_eq!(kinds.first(), Some(&"job.state queued"), "{record}");
+    assert_eq!(kinds.last(), Some(&"job.end succeeded"), "{record}");
+    assert!(kinds.contains(&"job.state succeeded"), "{kinds:?}");
+    let mut ids: Vec<&String> = delivered.iter().map(|(_, id)| id).collect();
+    ids.dedup();
+    assert_eq!(
+        ids.len(),
+        delivered.len(),
+        "an event delivered twice: {delivered:?}"
+    );
+    let failed = receiver.deliveries()[0].id.clone();
+    assert_eq!(
+        delivered[0].1, failed,
+        "the retried event kept its webhook-id"
+    );
 }

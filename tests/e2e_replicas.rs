@@ -2,7 +2,8 @@
 //! tiny bundle). Jobs submitted to any replica spread over all of them and none runs twice;
 //! events stream and results download from replicas that did not run the job; a replica killed
 //! with kill -9 mid-job has its job taken over by another one once its lease expires, and the
-//! result is byte for byte the uninterrupted one. PostgreSQL comes from `common::pg`.
+//! result is byte for byte the uninterrupted one, and its webhook events all arrive though the
+//! replica that took it in died too. PostgreSQL comes from `common::pg`.
 
 use crate::common;
 
@@ -28,12 +29,16 @@ fn fixture(name: &str) -> PathBuf {
 }
 
 fn submit(server: &Server) -> String {
+    submit_spec(server, SPEC)
+}
+
+fn submit_spec(server: &Server, spec: &str) -> String {
     let r = server.curl(
         &[
             "-X",
             "POST",
             "-F",
-            &format!("spec={SPEC};type=application/json"),
+            &format!("spec={spec};type=application/json"),
             "-F",
             &format!("albedo=@{}", fixture("brick_128.png").display()),
             "-F",
@@ -99,6 +104,12 @@ fn start_replica(bundle: &Path, data: &Path, url: &str, name: &str) -> Server {
             name,
             "--lease-secs",
             LEASE_SECS,
+            "--webhook-secret",
+            common::receiver::SECRET,
+            "--webhook-allowed-hosts",
+            "127.0.0.1",
+            "--webhook-timeout-secs",
+            "2",
         ],
     )
 }
@@ -167,8 +178,15 @@ fn replicas_share_the_queue_and_take_over_a_killed_replicas_job() {
         );
     }
 
-    // kill -9 the replica that runs a job, past the first checkpoint of its transfer stage.
-    let id = submit(&replicas[0]);
+    // kill -9 the replica that runs a job, past the first checkpoint of its transfer stage, and
+    // the one it was submitted to (if another): the job's webhook events must still all arrive.
+    let receiver = common::receiver::Receiver::start(0);
+    let hooked = format!(
+        r#"{}, "webhook": "{}", "webhook_events": ["state", "end"]}}"#,
+        SPEC.trim_end().strip_suffix('}').unwrap(),
+        receiver.url("/hook")
+    );
+    let id = submit_spec(&replicas[0], &hooked);
     let deadline = Instant::now() + LONG;
     let (victim, at) = loop {
         let job = replicas[0].curl(&[], &format!("/jobs/{id}")).json();
@@ -182,7 +200,7 @@ fn replicas_share_the_queue_and_take_over_a_killed_replicas_job() {
         assert!(Instant::now() < deadline, "no progress: {job}");
         std::thread::sleep(Duration::from_millis(10));
     };
-    let survivor = (victim + 1) % 3;
+    let survivor = (1..3).find(|i| *i != victim).unwrap();
     // A stream opened on a surviving replica before the kill must follow the job through the
     // takeover to its end.
     let stream_from = replicas[survivor].base.clone();
@@ -197,6 +215,7 @@ fn replicas_share_the_queue_and_take_over_a_killed_replicas_job() {
     });
     std::thread::sleep(Duration::from_millis(200));
     replicas[victim].kill9();
+    replicas[0].kill9();
     let killed = Instant::now();
     println!(
         "killed replica {} at {} {}/{}",
@@ -240,6 +259,40 @@ fn replicas_share_the_queue_and_take_over_a_killed_replicas_job() {
         "the stream on {} did not follow the takeover:\n{text}",
         names[survivor]
     );
+    // Every event the webhook asks for arrives at least once, under its own webhook-id.
+    let events = replicas[survivor]
+        .curl(&["-N"], &format!("/jobs/{id}/events"))
+        .body;
+    let wanted: BTreeSet<String> = String::from_utf8_lossy(&events)
+        .lines()
+        .filter_map(|l| l.strip_prefix("data:"))
+        .filter_map(|d| serde_json::from_str::<serde_json::Value>(d.trim()).ok())
+        .filter(|e| e["kind"] == "state" || e["kind"] == "end")
+        .map(|e| format!("msg_{id}_{}", e["id"]))
+        .collect();
+    let deadline = Instant::now() + LONG;
+    loop {
+        let got: BTreeSet<String> = receiver
+            .deliveries()
+            .into_iter()
+            .filter(|d| d.answered == 204 && d.signed)
+            .map(|d| d.id)
+            .collect();
+        if got.is_superset(&wanted) {
+            println!(
+                "webhook: {} events, each delivered ({} deliveries in all)",
+                wanted.len(),
+                receiver.deliveries().len()
+            );
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "webhook events lost: {:?}",
+            wanted.difference(&got).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let done: u64 = STAGES.iter().map(|s| s.1).sum();
     println!(
         "resumed job: {} files byte-identical to the uninterrupted run; {done} iterations, transfer resumed at {}",

@@ -10,7 +10,8 @@ use std::time::Duration;
 
 use material_transfer::job::{Phase, Progress, ResolvedSpec};
 use material_transfer::jobs::bridge::Bridge;
-use material_transfer::jobs::pg::PgStore;
+use material_transfer::jobs::store::pg::MAX_TAKEOVERS;
+use material_transfer::jobs::store::PgStore;
 use material_transfer::jobs::store::{Inserted, StoreError, TransitionUpdate};
 use material_transfer::jobs::{EventKind, Idempotency};
 use material_transfer::jobs::{JobState, JobStore};
@@ -141,7 +142,7 @@ fn claims_leases_fencing_takeover_and_notifications() {
     b.insert("j3", &spec, None).unwrap();
     let first = b.claim().unwrap().expect("b claims j3");
     assert_eq!(first.job.id, "j3");
-    for n in 1..=material_transfer::jobs::pg::MAX_TAKEOVERS {
+    for n in 1..=MAX_TAKEOVERS {
         std::thread::sleep(Duration::from_millis(400));
         let again = b.claim().unwrap().expect("taken over again");
         assert_eq!(

@@ -220,10 +220,12 @@ pub struct ServeArgs {
     /// link-local and unspecified addresses refused).
     #[arg(long, env = "MT_WEBHOOK_ALLOWED_HOSTS", value_delimiter = ',')]
     pub webhook_allowed_hosts: Vec<String>,
-    /// Attempts per webhook event, the first included.
-    #[arg(long, env = "MT_WEBHOOK_ATTEMPTS", default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..=20))]
+    /// Attempts per webhook event, the first included. With the default backoff, 9 attempts
+    /// span about 8.5 minutes (pauses of 2, 4, ..., 256 s). Deliveries wait in the job store, so
+    /// they go on after a restart or on another replica.
+    #[arg(long, env = "MT_WEBHOOK_ATTEMPTS", default_value_t = 9, value_parser = clap::value_parser!(u32).range(1..=20))]
     pub webhook_attempts: u32,
-    /// Milliseconds before the second attempt; doubled before each further one.
+    /// Milliseconds before the second attempt; doubled before each further one, up to 10 minutes.
     #[arg(long, env = "MT_WEBHOOK_BACKOFF_MS", default_value_t = 2000)]
     pub webhook_backoff_ms: u64,
     /// Seconds one webhook attempt may take (connect and answer).

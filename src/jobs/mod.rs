@@ -7,7 +7,6 @@ pub mod intake;
 pub mod layout;
 pub mod local;
 pub mod metrics;
-pub mod pg;
 pub mod queue;
 pub mod service;
 pub mod state;

@@ -15,12 +15,13 @@ use super::files::JobFiles;
 use super::intake::ValidatedJob;
 use super::layout::{DataLayout, DataLock};
 use super::metrics::{Gauges, Metrics};
-use super::pg::PgStore;
+
 use super::queue::{JobQueue, Queue, SharedQueue};
 use super::state::JobState;
 use super::storage::StorageHealth;
 use super::store::{
-    now_ms, Idempotency, Inserted, JobRecord, JobStore, Store, StoreError, TransitionUpdate,
+    now_ms, Idempotency, Inserted, JobRecord, JobStore, PgStore, SqliteStore, StoreError,
+    TransitionUpdate,
 };
 use super::webhook::{self, WebhookConfig, Webhooks};
 use super::worker::{self, WorkerStatus};
@@ -224,7 +225,7 @@ impl Parts {
         let layout = DataLayout::create(data_dir)
             .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
         let data_lock = layout.lock()?;
-        let store = Store::open(&layout.database())?;
+        let store = SqliteStore::open(&layout.database())?;
         let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
             .context("reading the identity of the data directory")?;
         Ok(Parts {
@@ -301,10 +302,9 @@ impl JobService {
             );
         }
         for id in recovered {
-            // Deliveries resume after the last event whose delivery was recorded as done.
-            webhook::follow(&shared, &id);
             shared.queue.push_unbounded(id);
         }
+        webhook::start_dispatcher(&shared)?;
         let mut handles = Vec::new();
         if let Queue::Shared(q) = &shared.queue {
             handles.push(spawn_heartbeat(shared.clone(), q.store().clone())?);
@@ -514,9 +514,6 @@ impl JobService {
             }
         };
         self.shared.storage.write_worked();
-        if rec.spec.webhook.is_some() {
-            webhook::follow(&self.shared, &id);
-        }
         slot.push(id.clone());
         job_span(&id).in_scope(|| tracing::info!("job queued"));
         Ok(Submitted {
@@ -646,6 +643,14 @@ impl JobService {
         let all = handles.iter().all(|h| h.is_finished());
         for h in handles.drain(..).filter(|h| h.is_finished()) {
             let _ = h.join();
+        }
+        // Deliveries in flight are made again by the next server (or another replica) at once.
+        if let Err(e) = self
+            .shared
+            .store
+            .release_deliveries(&webhook::owner(&self.shared))
+        {
+            tracing::warn!("giving back the webhook deliveries: {e}");
         }
         if all {
             // Nothing of this process writes the folder any more: another server may take it.

@@ -1,6 +1,7 @@
 //! Webhooks: a job's events POSTed to the URL of its spec, signed per Standard Webhooks
 //! (`webhook-id`, `webhook-timestamp`, `webhook-signature: v1,<base64 HMAC-SHA256>`), retried
-//! with exponential backoff, each attempt recorded as a `webhook` event of the job. Targets on
+//! with exponential backoff from a durable outbox in the job store (`store::Outbox`), each
+//! attempt recorded as a `webhook` event of the job. Targets on
 //! loopback, private, link-local or unspecified addresses are refused (the host is resolved and
 //! every address checked, at submission and at each connection) unless the server allows the
 //! host by name; redirects are not followed.
@@ -16,7 +17,7 @@ use serde_json::{json, Value};
 use sha2::Sha256;
 
 use super::service::Shared;
-use super::store::{EventKind, EventRecord};
+use super::store::{now_ms, Delivery, EventKind, EventRecord};
 
 /// The signing key, from `whsec_<base64>`.
 #[derive(Clone)]
@@ -78,7 +79,7 @@ impl Default for WebhookConfig {
         WebhookConfig {
             secret: None,
             allowed_hosts: Vec::new(),
-            max_attempts: 5,
+            max_attempts: 9,
             backoff: Duration::from_secs(2),
             timeout: Duration::from_secs(10),
         }
@@ -273,19 +274,37 @@ impl Webhooks {
     }
 }
 
-/// Deliver the webhook events of job `id` from where its records stop, until its end event.
-/// Returns at once for a job without a webhook.
-pub(crate) fn follow(shared: &Arc<Shared>, id: &str) {
+/// Deliveries one server makes at once at most (of each job one at a time, in order).
+const IN_FLIGHT: usize = 16;
+
+/// How often the dispatcher reads the outbox when nothing woke it (another server's lease on a
+/// delivery ran out; a retry came due).
+const POLL: Duration = Duration::from_secs(1);
+
+/// The longest pause between two attempts at one event.
+const MAX_PAUSE: Duration = Duration::from_secs(600);
+
+/// Who holds a delivery: the replica, or the one server of a data folder.
+pub(crate) fn owner(shared: &Shared) -> String {
+    shared.replica.clone().unwrap_or_else(|| "local".into())
+}
+
+/// Start delivering from the job store's outbox until shutdown. Deliveries this server held
+/// when it last stopped are given back first, so they resume at once.
+pub(crate) fn start_dispatcher(shared: &Arc<Shared>) -> anyhow::Result<()> {
+    if shared.webhooks.config.secret.is_none() {
+        return Ok(()); // no job with a webhook is accepted
+    }
     let Some(rt) = shared.webhooks.runtime.clone() else {
-        tracing::warn!(job = %id, "no async runtime: webhooks are not delivered");
-        return;
+        tracing::warn!("no async runtime: webhooks are not delivered");
+        return Ok(());
     };
-    let shared = shared.clone();
-    let id = id.to_string();
-    rt.spawn(async move {
-        let span = super::service::job_span(&id);
-        let _ = tracing::Instrument::instrument(run(shared, id), span).await;
-    });
+    shared
+        .store
+        .release_deliveries(&owner(shared))
+        .map_err(|e| anyhow::anyhow!("giving back the webhook deliveries of the last run: {e}"))?;
+    rt.spawn(dispatch(shared.clone()));
+    Ok(())
 }
 
 /// The `webhook-id` of the delivery of event `event_id` of job `job`: the same for every attempt.
@@ -293,69 +312,62 @@ pub fn message_id(job: &str, event_id: i64) -> String {
     format!("msg_{job}_{event_id}")
 }
 
-async fn run(shared: Arc<Shared>, id: String) -> anyhow::Result<()> {
-    let store = &shared.store;
-    let Some(job) = store.get(&id)? else {
-        return Ok(());
-    };
-    let Some(target) = job.spec.webhook.clone() else {
-        return Ok(());
-    };
-    let mut rx = store.subscribe();
-    // Resume after the last event whose delivery ended (delivered or out of attempts).
-    let mut after = 0;
-    let mut cursor = 0;
+/// The pause after failed attempt `attempt` (1 = the first): `backoff`, doubled each time.
+fn pause_after(cfg: &WebhookConfig, attempt: u32) -> Duration {
+    cfg.backoff
+        .saturating_mul(2u32.saturating_pow(attempt.saturating_sub(1)))
+        .min(MAX_PAUSE)
+}
+
+async fn dispatch(shared: Arc<Shared>) {
+    let owner = owner(&shared);
+    let cfg = shared.webhooks.config.clone();
+    // Long enough for one attempt (its check, connect and answer) with room to spare.
+    let lease = cfg.timeout * 2 + Duration::from_secs(5);
+    let mut wake = shared.store.subscribe();
+    let mut in_flight = tokio::task::JoinSet::new();
     loop {
-        let batch = store.events_after(&id, cursor, 200)?;
-        let Some(last) = batch.last() else { break };
-        cursor = last.id;
-        for ev in batch.iter().filter(|e| e.kind == EventKind::Webhook) {
-            if ev.data["final"] == true {
-                after = after.max(ev.data["event_id"].as_i64().unwrap_or(0));
+        wake.borrow_and_update();
+        let mut pause = POLL;
+        let room = IN_FLIGHT - in_flight.len();
+        if room > 0 {
+            match shared.store.claim_deliveries(&owner, lease, room) {
+                Ok(claimed) => {
+                    if let Some(due) = claimed.next_due_ms {
+                        let wait = (due - now_ms()).max(0) as u64;
+                        pause = pause.min(Duration::from_millis(wait));
+                    }
+                    for d in claimed.deliveries {
+                        let span = super::service::job_span(&d.event.job_id);
+                        let task = attempt(shared.clone(), owner.clone(), d);
+                        in_flight.spawn(tracing::Instrument::instrument(task, span));
+                    }
+                }
+                Err(e) => tracing::warn!("reading the webhook outbox: {e}"),
             }
+        }
+        tokio::select! {
+            _ = shared.shutdown.cancelled() => break,
+            changed = wake.changed() => if changed.is_err() { break },
+            Some(_) = in_flight.join_next(), if !in_flight.is_empty() => {}
+            _ = tokio::time::sleep(pause) => {}
         }
     }
-    let shutdown = shared.shutdown.clone();
-    loop {
-        rx.borrow_and_update();
-        let batch = store.events_after(&id, after, 200)?;
-        if batch.is_empty() {
-            match store.get(&id)? {
-                Some(j) if !j.state.is_terminal() => {}
-                _ => return Ok(()),
-            }
-            tokio::select! {
-                changed = rx.changed() => if changed.is_err() { return Ok(()) },
-                _ = shutdown.cancelled() => return Ok(()),
-            }
-            continue;
-        }
-        for ev in batch {
-            after = ev.id;
-            if ev.kind == EventKind::Webhook || !target.events.iter().any(|k| k == ev.kind.as_str())
-            {
-                if ev.kind == EventKind::End {
-                    return Ok(());
-                }
-                continue;
-            }
-            if !deliver(&shared, &target.url, &ev).await {
-                return Ok(()); // shutting down
-            }
-            if ev.kind == EventKind::End {
-                return Ok(());
-            }
-        }
+    // Attempts cut short here are made again after the restart (at least once, same id).
+    in_flight.abort_all();
+    if let Err(e) = shared.store.release_deliveries(&owner) {
+        tracing::warn!("giving back the webhook deliveries: {e}");
     }
 }
 
-/// Every attempt at one event, recorded. False when a shutdown stopped it.
-async fn deliver(shared: &Shared, url: &str, ev: &EventRecord) -> bool {
+/// One attempt at one delivery, recorded in the job's events, then done or due again.
+async fn attempt(shared: Arc<Shared>, owner: String, d: Delivery) {
     let hooks = &shared.webhooks;
     let cfg = &hooks.config;
     let Some(secret) = &cfg.secret else {
-        return true;
+        return;
     };
+    let ev = &d.event;
     let msg_id = message_id(&ev.job_id, ev.id);
     let kind = format!("job.{}", ev.kind.as_str());
     // The body is the same for every attempt; only the timestamp header and signature change.
@@ -365,62 +377,52 @@ async fn deliver(shared: &Shared, url: &str, ev: &EventRecord) -> bool {
         "data": ev.data,
     })
     .to_string();
-    let attempts = cfg.max_attempts.max(1);
-    for attempt in 1..=attempts {
-        let now = time::OffsetDateTime::now_utc().unix_timestamp();
-        let outcome = match cfg.check(url).await {
-            Err(e) => Err(e.to_string()),
-            Ok(()) => hooks
-                .client
-                .post(url)
-                .header("content-type", "application/json")
-                .header("webhook-id", &msg_id)
-                .header("webhook-timestamp", now.to_string())
-                .header(
-                    "webhook-signature",
-                    secret.sign(&msg_id, now, body.as_bytes()),
-                )
-                .body(body.clone())
-                .send()
-                .await
-                .map(|r| r.status().as_u16())
-                .map_err(|e| describe(&e)),
-        };
-        let (status, error) = match &outcome {
-            Ok(s) if (200..300).contains(s) => (Some(*s), None),
-            Ok(s) => (Some(*s), Some(format!("the receiver answered {s}"))),
-            Err(e) => (None, Some(e.clone())),
-        };
-        let delivered = error.is_none();
-        let last = delivered || attempt == attempts;
-        let retry_in = (!last).then(|| cfg.backoff * 2u32.saturating_pow(attempt - 1));
-        let record = json!({
-            "webhook_id": msg_id,
-            "event_id": ev.id,
-            "type": kind,
-            "attempt": attempt,
-            "status": status,
-            "error": error,
-            "delivered": delivered,
-            "final": last,
-            "retry_in_seconds": retry_in.map(|d| d.as_secs_f64()),
-        });
-        if let Err(e) = shared.store.event(&ev.job_id, EventKind::Webhook, record) {
-            tracing::warn!("webhook delivery not recorded: {e}");
-        }
-        match &error {
-            None => tracing::info!(webhook_id = %msg_id, attempt, "webhook delivered"),
-            Some(e) => tracing::warn!(webhook_id = %msg_id, attempt, "webhook attempt failed: {e}"),
-        }
-        let Some(pause) = retry_in else {
-            return true;
-        };
-        tokio::select! {
-            _ = tokio::time::sleep(pause) => {}
-            _ = shared.shutdown.cancelled() => return false,
-        }
+    let attempt = d.attempts + 1;
+    let now = time::OffsetDateTime::now_utc().unix_timestamp();
+    let outcome = match cfg.check(&d.url).await {
+        Err(e) => Err(e.to_string()),
+        Ok(()) => hooks
+            .client
+            .post(&d.url)
+            .header("content-type", "application/json")
+            .header("webhook-id", &msg_id)
+            .header("webhook-timestamp", now.to_string())
+            .header(
+                "webhook-signature",
+                secret.sign(&msg_id, now, body.as_bytes()),
+            )
+            .body(body)
+            .send()
+            .await
+            .map(|r| r.status().as_u16())
+            .map_err(|e| describe(&e)),
+    };
+    let (status, error) = match &outcome {
+        Ok(s) if (200..300).contains(s) => (Some(*s), None),
+        Ok(s) => (Some(*s), Some(format!("the receiver answered {s}"))),
+        Err(e) => (None, Some(e.clone())),
+    };
+    let delivered = error.is_none();
+    let last = delivered || attempt >= cfg.max_attempts.max(1);
+    let retry_in = (!last).then(|| pause_after(cfg, attempt));
+    let record = json!({
+        "webhook_id": msg_id,
+        "event_id": ev.id,
+        "type": kind,
+        "attempt": attempt,
+        "status": status,
+        "error": error,
+        "delivered": delivered,
+        "retry_in_seconds": retry_in.map(|d| d.as_secs_f64()),
+    });
+    match &error {
+        None => tracing::info!(webhook_id = %msg_id, attempt, "webhook delivered"),
+        Some(e) => tracing::warn!(webhook_id = %msg_id, attempt, "webhook attempt failed: {e}"),
     }
-    true
+    let retry_at = retry_in.map(|p| now_ms() + p.as_millis() as i64);
+    if let Err(e) = shared.store.finish_delivery(&d, &owner, record, retry_at) {
+        tracing::warn!(webhook_id = %msg_id, "webhook attempt not recorded: {e}");
+    }
 }
 
 /// A client error as one line, with its cause (the resolver's refusal, a refused connection).
@@ -442,7 +444,7 @@ pub fn deliveries(events: &[EventRecord]) -> Vec<Value> {
         .map(|e| {
             let mut d = e.data.clone();
             if let Some(obj) = d.as_object_mut() {
-                for k in ["id", "kind", "job_id", "final"] {
+                for k in ["id", "kind", "job_id"] {
                     obj.remove(k);
                 }
             }

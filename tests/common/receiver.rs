@@ -1,8 +1,10 @@
 //! A webhook receiver on loopback for the tests: verifies each delivery's Standard Webhooks
-//! signature and answers 500 to the first `fail_first` requests, 204 to the rest.
+//! signature and answers 500 to the first `fail_first` requests (until `recover`), 204 to the
+//! rest.
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpListener};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use base64::Engine;
@@ -26,6 +28,7 @@ pub struct Delivery {
 pub struct Receiver {
     pub addr: SocketAddr,
     pub seen: Arc<Mutex<Vec<Delivery>>>,
+    fail_first: Arc<AtomicUsize>,
 }
 
 impl Receiver {
@@ -34,6 +37,8 @@ impl Receiver {
         let addr = listener.local_addr().unwrap();
         let seen = Arc::new(Mutex::new(Vec::<Delivery>::new()));
         let log = seen.clone();
+        let fail_first = Arc::new(AtomicUsize::new(fail_first));
+        let failing = fail_first.clone();
         std::thread::spawn(move || {
             for conn in listener.incoming() {
                 let Ok(mut conn) = conn else { continue };
@@ -53,7 +58,11 @@ impl Receiver {
                     .split(' ')
                     .any(|s| s == sign(&id, timestamp, &body));
                 let mut seen = log.lock().unwrap();
-                let answered = if seen.len() < fail_first { 500 } else { 204 };
+                let answered = if seen.len() < failing.load(Ordering::SeqCst) {
+                    500
+                } else {
+                    204
+                };
                 seen.push(Delivery {
                     path,
                     id,
@@ -74,7 +83,16 @@ impl Receiver {
                 );
             }
         });
-        Receiver { addr, seen }
+        Receiver {
+            addr,
+            seen,
+            fail_first,
+        }
+    }
+
+    /// Answer 204 from now on.
+    pub fn recover(&self) {
+        self.fail_first.store(0, Ordering::SeqCst);
     }
 
     pub fn url(&self, path: &str) -> String {

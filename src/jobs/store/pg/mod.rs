@@ -9,7 +9,7 @@
 
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
@@ -19,15 +19,20 @@ use tokio::sync::watch;
 use tokio_postgres::{AsyncMessage, Client, NoTls, Row, Transaction};
 use tokio_util::sync::CancellationToken;
 
-use super::bridge::Bridge;
-use super::state::JobState;
-use super::store::{
-    end_event, event_record, finite_losses, now_ms, progress_event, state_event, EventKind,
-    EventRecord, Idempotency, Inserted, JobError, JobRecord, JobStore, RawJob, StoreError,
-    TransitionUpdate,
+use super::rows::{event_record, RawJob};
+use super::{
+    end_event, finite_losses, now_ms, progress_event, state_event, webhook_kinds, EventKind,
+    EventRecord, Idempotency, Inserted, JobRecord, JobStore, StoreError, TransitionUpdate,
 };
-use crate::error_code::ErrorCode;
 use crate::job::{Phase, Progress, ResolvedSpec};
+use crate::jobs::bridge::Bridge;
+use crate::jobs::state::JobState;
+
+mod lease;
+mod outbox;
+
+pub(crate) use lease::Bell;
+pub use lease::{Claim, MAX_TAKEOVERS};
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS jobs (
@@ -71,6 +76,23 @@ CREATE TABLE IF NOT EXISTS events (
     created_ms BIGINT NOT NULL
 );
 CREATE INDEX IF NOT EXISTS events_by_job ON events(job_id, id);
+-- The webhook of a job (`events`: the kinds it gets, as ',state,end,').
+CREATE TABLE IF NOT EXISTS job_webhooks (
+    job_id TEXT PRIMARY KEY,
+    url    TEXT NOT NULL,
+    events TEXT NOT NULL
+);
+-- Deliveries not yet made (`outbox.rs`), one per event, claimed by a replica under a lease.
+CREATE TABLE IF NOT EXISTS webhook_outbox (
+    event_id       BIGINT PRIMARY KEY,
+    job_id         TEXT NOT NULL,
+    url            TEXT NOT NULL,
+    attempts       INTEGER NOT NULL DEFAULT 0,
+    due_ms         BIGINT NOT NULL,
+    lease_owner    TEXT,
+    lease_until_ms BIGINT NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS webhook_outbox_by_job ON webhook_outbox(job_id, event_id);
 ";
 
 /// Replicas starting together create the tables one at a time under this advisory lock
@@ -84,10 +106,6 @@ const COLUMNS: &str =
 /// How often event streams and idle workers look at the database when no notification came
 /// (the listening connection was lost, or a lease expired, which notifies nobody).
 const POLL: Duration = Duration::from_secs(1);
-
-/// A job whose replicas keep dying while they run it (a crash in the engine, memory
-/// exhaustion) fails after this many takeovers instead of taking replica after replica down.
-pub const MAX_TAKEOVERS: i32 = 3;
 
 type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
 
@@ -125,48 +143,6 @@ impl Conn {
         let client = g.as_mut().expect("connected above");
         f(client).await
     }
-}
-
-/// Wakes workers waiting for a job (a job was queued, or a replica gave one back).
-#[derive(Default)]
-pub(crate) struct Bell {
-    rung: Mutex<u64>,
-    cv: Condvar,
-}
-
-impl Bell {
-    pub fn ring(&self) {
-        *self.rung.lock().unwrap_or_else(|p| p.into_inner()) += 1;
-        self.cv.notify_all();
-    }
-
-    /// The current count, to wait past.
-    pub fn count(&self) -> u64 {
-        *self.rung.lock().unwrap_or_else(|p| p.into_inner())
-    }
-
-    /// Wait until rung after `seen`, or `timeout`.
-    pub fn wait(&self, seen: u64, timeout: Duration) {
-        let g = self.rung.lock().unwrap_or_else(|p| p.into_inner());
-        let _ = self
-            .cv
-            .wait_timeout_while(g, timeout, |n| *n == seen)
-            .map_err(|p| p.into_inner());
-    }
-}
-
-enum Claimed {
-    Nothing,
-    /// A job taken over too often, failed instead.
-    GaveUp(String),
-    Job(String, Option<String>),
-}
-
-/// A job this replica just claimed, now `running` under its lease.
-pub struct Claim {
-    pub job: JobRecord,
-    /// The replica whose lease expired, when the job was taken over from it.
-    pub taken_from: Option<String>,
 }
 
 pub struct PgStore {
@@ -259,160 +235,6 @@ impl PgStore {
     fn lease_ms(&self) -> f64 {
         self.lease.as_secs_f64() * 1000.0
     }
-
-    /// Claim the oldest queued job, or a running one whose lease expired, for this replica.
-    pub fn claim(&self) -> Result<Option<Claim>, StoreError> {
-        loop {
-            match self.claim_once()? {
-                Claimed::Nothing => return Ok(None),
-                Claimed::GaveUp(id) => {
-                    tracing::warn!(job = %id, "job failed: its replicas stopped {MAX_TAKEOVERS} times while running it");
-                }
-                Claimed::Job(id, taken_from) => {
-                    let job = self.get(&id)?.ok_or(StoreError::NotFound(id))?;
-                    return Ok(Some(Claim { job, taken_from }));
-                }
-            }
-        }
-    }
-
-    fn claim_once(&self) -> Result<Claimed, StoreError> {
-        let (me, lease) = (self.replica.clone(), self.lease_ms());
-        self.call(move |c| {
-            Box::pin(async move {
-                let tx = c.transaction().await.map_err(db)?;
-                let Some(row) = tx
-                    .query_opt(
-                        "SELECT id, state, phase, lease_owner, takeovers FROM jobs
-                         WHERE state = 'queued' OR (state = 'running' AND lease_until < now())
-                         ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED",
-                        &[],
-                    )
-                    .await
-                    .map_err(db)?
-                else {
-                    return Ok(Claimed::Nothing);
-                };
-                let id: String = row.get(0);
-                let state: String = row.get(1);
-                let phase: String = row.get(2);
-                let from = parse_state(&state)?;
-                let taken_from = match from {
-                    // A takeover is no state change: the job stays running, under a new lease.
-                    JobState::Running => Some(row.get::<_, Option<String>>(3).unwrap_or_default()),
-                    _ => {
-                        from.transition(JobState::Running)?;
-                        None
-                    }
-                };
-                let now = now_ms();
-                let takeovers: i32 = row.get(4);
-                if taken_from.is_some() && takeovers >= MAX_TAKEOVERS {
-                    let error = JobError::new(
-                        ErrorCode::InternalError,
-                        &format!(
-                            "the replicas running this job stopped {} times without finishing it (the last one: `{}`); it is not tried again",
-                            takeovers + 1,
-                            taken_from.as_deref().unwrap_or("")
-                        ),
-                    );
-                    JobState::Running.transition(JobState::Failed)?;
-                    tx.execute(
-                        "UPDATE jobs SET state = 'failed', updated_ms = $2, finished_ms = $2,
-                             eta_secs = NULL, error_code = $3, error_message = $4,
-                             lease_owner = NULL, lease_until = NULL
-                         WHERE id = $1",
-                        &[&id, &now, &error.code, &error.message],
-                    )
-                    .await
-                    .map_err(db)?;
-                    let phase = Phase::parse(&phase).unwrap_or(Phase::Queued);
-                    let data = state_event(JobState::Failed, phase, Some(&error.message));
-                    append(&tx, &id, EventKind::State, data, now).await?;
-                    let end = end_event(JobState::Failed, Some(&error));
-                    append(&tx, &id, EventKind::End, end, now).await?;
-                    tx.commit().await.map_err(db)?;
-                    return Ok(Claimed::GaveUp(id));
-                }
-                tx.execute(
-                    "UPDATE jobs SET state = 'running', updated_ms = $2, started_ms = $2,
-                         attempts = attempts + 1, replica = $3, lease_owner = $3,
-                         lease_until = now() + $4::float8 * interval '1 millisecond',
-                         takeovers = takeovers + CASE WHEN $5 THEN 1 ELSE 0 END
-                     WHERE id = $1",
-                    &[&id, &now, &me, &lease, &taken_from.is_some()],
-                )
-                .await
-                .map_err(db)?;
-                let phase = Phase::parse(&phase).unwrap_or(Phase::Queued);
-                let reason = taken_from.as_ref().map(|old| {
-                    format!(
-                        "replica `{old}` stopped renewing its lease; replica `{me}` took the job over and resumes it from its checkpoint"
-                    )
-                });
-                let data = state_event(JobState::Running, phase, reason.as_deref());
-                append(&tx, &id, EventKind::State, data, now).await?;
-                tx.commit().await.map_err(db)?;
-                Ok(Claimed::Job(id, taken_from))
-            })
-        })
-    }
-
-    /// Extend this replica's leases on `ids`; returns those it no longer holds (canceled, or
-    /// taken over after its lease expired).
-    pub fn renew(&self, ids: Vec<String>) -> Result<Vec<String>, StoreError> {
-        if ids.is_empty() {
-            return Ok(Vec::new());
-        }
-        let (me, lease) = (self.replica.clone(), self.lease_ms());
-        let held: Vec<String> = self.call(move |c| {
-            Box::pin(async move {
-                let rows = c
-                    .query(
-                        "UPDATE jobs SET lease_until = now() + $3::float8 * interval '1 millisecond'
-                         WHERE id = ANY($1) AND state = 'running' AND lease_owner = $2
-                         RETURNING id",
-                        &[&ids, &me, &lease],
-                    )
-                    .await
-                    .map_err(db)?;
-                let held: Vec<String> = rows.iter().map(|r| r.get(0)).collect();
-                Ok(ids.into_iter().filter(|i| !held.contains(i)).collect())
-            })
-        })?;
-        Ok(held)
-    }
-
-    /// Jobs waiting for any replica.
-    pub fn queued(&self) -> Result<usize, StoreError> {
-        self.call(|c| {
-            Box::pin(async move {
-                let row = c
-                    .query_one("SELECT count(*) FROM jobs WHERE state = 'queued'", &[])
-                    .await
-                    .map_err(db)?;
-                Ok(row.get::<_, i64>(0) as usize)
-            })
-        })
-    }
-
-    /// Place (0 = next) of a queued job among all queued jobs.
-    pub fn position(&self, id: &str) -> Result<Option<usize>, StoreError> {
-        let id = id.to_string();
-        self.call(move |c| {
-            Box::pin(async move {
-                let row = c
-                    .query_opt(
-                        "SELECT (SELECT count(*) FROM jobs q WHERE q.state = 'queued' AND q.seq < j.seq)
-                         FROM jobs j WHERE j.id = $1 AND j.state = 'queued'",
-                        &[&id],
-                    )
-                    .await
-                    .map_err(db)?;
-                Ok(row.map(|r| r.get::<_, i64>(0) as usize))
-            })
-        })
-    }
 }
 
 impl Drop for PgStore {
@@ -437,7 +259,8 @@ fn redact(url: &str) -> String {
     }
 }
 
-/// Append an event and notify every replica (delivered at commit). The job's row is locked by
+/// Append an event, queue its webhook delivery when the job's webhook asks for its kind, and
+/// notify every replica (delivered at commit). The job's row is locked by
 /// the caller's transaction, so one job's event ids grow in commit order and a stream reading
 /// past the last id it saw never skips one.
 async fn append(
@@ -455,6 +278,13 @@ async fn append(
         .await
         .map_err(db)?;
     let id: i64 = row.get(0);
+    tx.execute(
+        "INSERT INTO webhook_outbox (event_id, job_id, url, due_ms)
+         SELECT $1, job_id, url, $2 FROM job_webhooks WHERE job_id = $3 AND strpos(events, $4) > 0",
+        &[&id, &now, &job_id, &format!(",{},", kind.as_str())],
+    )
+    .await
+    .map_err(db)?;
     tx.execute("SELECT pg_notify('mt_events', $1)", &[&id.to_string()])
         .await
         .map_err(db)?;
@@ -508,6 +338,7 @@ impl PgStore {
         idem: Option<&Idempotency>,
     ) -> Result<Inserted, StoreError> {
         let spec_json = serde_json::to_string(spec).map_err(anyhow::Error::from)?;
+        let webhook = webhook_kinds(spec);
         let (id, owner) = (id.to_string(), owner.map(str::to_string));
         let (key, digest) = (
             idem.map(|i| i.key.clone()),
@@ -550,6 +381,14 @@ impl PgStore {
                 )
                 .await
                 .map_err(db)?;
+                if let Some((url, kinds)) = &webhook {
+                    tx.execute(
+                        "INSERT INTO job_webhooks (job_id, url, events) VALUES ($1, $2, $3)",
+                        &[&id, url, kinds],
+                    )
+                    .await
+                    .map_err(db)?;
+                }
                 let data = state_event(JobState::Queued, Phase::Queued, None);
                 append(&tx, &id, EventKind::State, data, now).await?;
                 tx.batch_execute("NOTIFY mt_jobs").await.map_err(db)?;
@@ -899,9 +738,11 @@ impl JobStore for PgStore {
         self.call(move |c| {
             Box::pin(async move {
                 let tx = c.transaction().await.map_err(db)?;
-                tx.execute("DELETE FROM events WHERE job_id = $1", &[&id])
-                    .await
-                    .map_err(db)?;
+                for table in ["events", "webhook_outbox", "job_webhooks"] {
+                    tx.execute(&format!("DELETE FROM {table} WHERE job_id = $1"), &[&id])
+                        .await
+                        .map_err(db)?;
+                }
                 let n = tx
                     .execute("DELETE FROM jobs WHERE id = $1", &[&id])
                     .await
