@@ -817,6 +817,60 @@ async fn a_job_whose_failure_cannot_be_stored_still_ends_once_storage_works() {
     app.wait_state(&next, "succeeded").await;
 }
 
+/// Makes a file immutable (`chattr +i`: refused even to root) until dropped.
+struct Immutable(std::path::PathBuf);
+
+impl Immutable {
+    fn set(path: &std::path::Path) -> Option<Immutable> {
+        let ok = std::process::Command::new("chattr")
+            .arg("+i")
+            .arg(path)
+            .status()
+            .is_ok_and(|s| s.success());
+        ok.then(|| Immutable(path.to_path_buf()))
+    }
+}
+
+impl Drop for Immutable {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("chattr")
+            .arg("-i")
+            .arg(&self.0)
+            .status();
+    }
+}
+
+#[tokio::test]
+async fn a_server_on_a_database_it_cannot_write_does_not_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = TestApp::in_dir(dir, Options::default(), Arc::new(Script::default()));
+    let id = first.submit_ok(FAST).await;
+    first.wait_state(&id, "succeeded").await;
+    let svc = first.service.clone();
+    assert!(
+        tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10)))
+            .await
+            .unwrap()
+    );
+    let TestApp { dir, .. } = first;
+    let db = dir.path().join("jobs.sqlite3");
+    assert!(db.is_file(), "the database is {}", db.display());
+    let Some(_guard) = Immutable::set(&db) else {
+        // chattr needs root on a file system with attributes (ext4, as in CI).
+        assert!(std::env::var_os("CI").is_none(), "chattr +i failed");
+        eprintln!("skipped: chattr +i is not possible here");
+        return;
+    };
+    let err = match material_transfer::jobs::JobService::start(
+        inproc::config(dir.path(), &Options::default()),
+        inproc::fake_factory(Arc::new(Script::default())),
+    ) {
+        Ok(_) => panic!("started on a database it cannot write"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("cannot be written"), "{err}");
+}
+
 #[tokio::test]
 async fn a_replaced_data_folder_refuses_new_jobs_and_says_why() {
     let app = TestApp::new(Options::default());

@@ -291,6 +291,12 @@ impl JobService {
             metrics: Metrics::default(),
             webhooks: Webhooks::new(cfg.webhooks.clone())?,
         });
+        // A read-only database would otherwise look ready until the first job fails to be stored.
+        shared.store.check_writable().map_err(|e| {
+            anyhow::anyhow!(
+                "the job database cannot be written ({e}); a server needs a job database it can write (check the data folder's permissions, mount and free space, or the PostgreSQL role)"
+            )
+        })?;
         let recovered = shared
             .store
             .recover()

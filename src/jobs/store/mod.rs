@@ -314,6 +314,9 @@ pub trait JobStore: Outbox + Send + Sync {
     fn delete(&self, id: &str) -> Result<bool, StoreError>;
     /// Wakes (with the id of a recent event) whenever an event may have been appended.
     fn subscribe(&self) -> watch::Receiver<i64>;
+    /// Whether the database takes writes (a statement that writes nothing, refused all the same
+    /// by a read-only database, file or transaction), so a server started on one says so at once.
+    fn check_writable(&self) -> Result<(), StoreError>;
     /// Make every write fail or work again: a storage-fault drill for tests and operators.
     #[doc(hidden)]
     fn set_query_only(&self, on: bool) -> Result<(), StoreError>;

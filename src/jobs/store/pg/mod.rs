@@ -757,6 +757,17 @@ impl JobStore for PgStore {
         self.last_event.subscribe()
     }
 
+    fn check_writable(&self) -> Result<(), StoreError> {
+        self.call(|c| {
+            Box::pin(async move {
+                c.execute("UPDATE jobs SET updated_ms = updated_ms WHERE false", &[])
+                    .await
+                    .map_err(db)?;
+                Ok(())
+            })
+        })
+    }
+
     fn set_query_only(&self, on: bool) -> Result<(), StoreError> {
         let mode = if on { "READ ONLY" } else { "READ WRITE" };
         self.call(move |c| {

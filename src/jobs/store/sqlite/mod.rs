@@ -193,6 +193,12 @@ impl SqliteStore {
 }
 
 impl JobStore for SqliteStore {
+    fn check_writable(&self) -> Result<(), StoreError> {
+        self.conn()
+            .execute("UPDATE jobs SET updated_ms = updated_ms WHERE 0 = 1", [])?;
+        Ok(())
+    }
+
     fn set_query_only(&self, on: bool) -> Result<(), StoreError> {
         self.conn().pragma_update(None, "query_only", on)?;
         Ok(())
