@@ -560,7 +560,7 @@ components:
       type: object
       additionalProperties: false
       required: [id, state, phase, progress, losses, eta_seconds, queue_position, attempts, replica,
-                 created_at, started_at, finished_at, updated_at, error, spec, links]
+                 created_at, started_at, finished_at, updated_at, error, quality, spec, links]
       properties:
         id: {type: string}
         state: {$ref: "#/components/schemas/JobState"}
@@ -593,6 +593,10 @@ components:
           oneOf:
             - type: "null"
             - $ref: "#/components/schemas/JobError"
+        quality:
+          oneOf:
+            - type: "null"
+            - $ref: "#/components/schemas/Quality"
         spec: {$ref: "#/components/schemas/ResolvedSpec"}
         links:
           type: object
@@ -604,6 +608,44 @@ components:
             cancel: {type: [string, "null"]}
             result: {type: [string, "null"]}
             result_zip: {type: [string, "null"]}
+
+    Quality:
+      type: object
+      description: >-
+        A succeeded job's result measured against its photos and input, as `python -m
+        mattransfer.quality` measures it (`report.json` has the same): texture distance to the
+        photos (lower is nearer; x100 sliced Wasserstein of Laplacian-pyramid patches) of the
+        input, of the colour-match baseline and of the output; the input's layout kept
+        (correlation, 1 = all); the seams of the output maps (|z| < 3 and excess <= 1: no seam).
+      required: [resolution, texture_resolution, rules, texture, structure, seam_z, seam_excess, seconds]
+      properties:
+        resolution: {type: integer}
+        texture_resolution: {type: integer, description: The side the texture is compared at (the photos' own when smaller).}
+        rules: {type: integer}
+        texture:
+          type: object
+          required: [input, colour_match, output]
+          properties:
+            input: {type: number}
+            colour_match: {type: number}
+            output: {type: number}
+        structure:
+          type: object
+          required: [mean, no_layout]
+          description: Per channel (albedo, normal_x, normal_y) the correlation of the low-passed input and output; `mean` over the channels with a layout (null when none has one).
+          properties:
+            mean: {type: [number, "null"]}
+            no_layout: {type: array, items: {type: string}}
+          additionalProperties: {type: [number, "null", array]}
+        seam_z:
+          type: object
+          required: [output, input]
+          properties: {output: {type: number}, input: {type: number}}
+        seam_excess:
+          type: object
+          required: [output, input]
+          properties: {output: {type: number}, input: {type: number}}
+        seconds: {type: number}
 
     JobError:
       type: object

@@ -28,6 +28,9 @@ pub struct JobResource {
     pub finished_at: Option<String>,
     pub updated_at: String,
     pub error: Option<JobError>,
+    /// How the result compares with its photos and input (`report.json`'s `quality`), once the
+    /// job succeeded: texture distances, structure kept, seams.
+    pub quality: Option<serde_json::Value>,
     pub spec: ResolvedSpec,
     pub links: JobLinks,
 }
@@ -93,6 +96,12 @@ impl JobResource {
             finished_at: rec.finished_ms.map(rfc3339),
             updated_at: rfc3339(rec.updated_ms),
             error: rec.error.clone(),
+            quality: rec
+                .summary
+                .as_ref()
+                .and_then(|s| s.get("quality"))
+                .filter(|_| succeeded)
+                .cloned(),
             spec: rec.spec.clone(),
             links: JobLinks {
                 self_: base.clone(),

@@ -11,6 +11,7 @@ pub mod light;
 mod optimise;
 pub mod outputs;
 mod prepare;
+mod quality;
 mod rss;
 mod run;
 mod runner;

@@ -10,6 +10,7 @@ use super::inputs::{JobInputs, MapImages};
 use super::light::LightInputs;
 use super::style::{RuleRegions, SlotFeatures, StyleProblem};
 use crate::job::{Fault, ResolvedSpec, RunError};
+use crate::material::quality::Region;
 use crate::material::{self, erosion_kernel, LabelMap};
 use crate::runtime::SlotInfo;
 
@@ -184,6 +185,34 @@ impl<'a> Prepared<'a> {
         for (region, to) in &matches {
             let seen = material::lab_stats(pixels(&rendered, region).into_iter());
             material::match_albedo(&mut out, region, material::correct_for_shading(*to, seen));
+        }
+        Ok(out)
+    }
+
+    /// The job's rules as regions at `res` (labels nearest-resized, not eroded; the whole
+    /// material and the first photo without rules), for the measures.
+    pub fn rule_regions(&self, res: usize) -> Result<Vec<Region>, RunError> {
+        if self.spec.rules.is_empty() {
+            let all = vec![true; res * res];
+            return Ok(vec![Region {
+                material: all.clone(),
+                target: 0,
+                photo: all,
+            }]);
+        }
+        let mat = self.material_mask()?.resize_nearest(res as u32, res as u32);
+        let mut out = Vec::new();
+        for rule in &self.spec.rules {
+            let t = rule.target as usize;
+            let photo = self
+                .target_mask(t)?
+                .resize_nearest(res as u32, res as u32)
+                .erode(rule.target_label, 1);
+            out.push(Region {
+                material: mat.erode(rule.material_label, 1),
+                target: t,
+                photo,
+            });
         }
         Ok(out)
     }

@@ -14,6 +14,7 @@ use super::latent;
 use super::optimise::{StagePlan, StageResult};
 use super::outputs::{self, Outputs as JobOutputs};
 use super::prepare::Prepared;
+use super::quality;
 use super::rss;
 use super::step::{PixelStep, PixelTargets, ProjectionStep, Stage, TransferStep};
 use super::variables::Variables;
@@ -175,6 +176,7 @@ impl<'a> JobRun<'a> {
             light: &self.prepared.light,
         };
         let (mut files, mut report) = outputs::write_all(self.graphs, &out)?;
+        report["quality"] = quality::measure(&self.prepared, out.maps, out.input_maps)?;
         if let Some(f) = &full {
             report["full_resolution"] = f.report(working);
         }

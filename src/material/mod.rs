@@ -8,6 +8,7 @@ pub mod decode;
 pub mod encode;
 pub mod error;
 pub mod labels;
+pub mod quality;
 pub mod render;
 pub mod seam;
 pub mod upscale;
