@@ -85,8 +85,8 @@ test-rust: $(PY)
 	$(CLIPPY_BUILD) $(CARGO) test $(TEST_FEATURES)
 
 bundles: $(PY)
-	cd models && ../$(PY) -m mattransfer.export --config configs/tiny.json --out bundles/tiny --time-steps
-	cd models && ../$(PY) -m mattransfer.export --config configs/default.json --out bundles/default --time-steps
+	cd models && ../$(PY) -m mattransfer.bundle.export --config configs/tiny.json --out bundles/tiny --time-steps
+	cd models && ../$(PY) -m mattransfer.bundle.export --config configs/default.json --out bundles/default --time-steps
 
 bench: build
 	bash deploy/bench.sh

@@ -33,13 +33,13 @@ WARMUP_512=${WARMUP_512:-1}
 bench_bundle() { # config dir
   if [ -f "$2/manifest.json" ]; then
     # Fresh when it was exported from the graph code of this checkout (same source hash).
-    (cd models && "$PY" -c 'import json,sys; from mattransfer.export import graph_source_sha256 as h
+    (cd models && "$PY" -c 'import json,sys; from mattransfer.bundle.export import graph_source_sha256 as h
 sys.exit(json.load(open(sys.argv[1]))["notes"].get("graph_source_sha256") != h())' "../$2/manifest.json") && return 0
     echo "bench: $2 was exported from other graph code; exporting it again"
   fi
   echo "bench: exporting the bench bundle $1 into $2 (minutes, once)"
   rm -rf "$2.tmp"
-  (cd models && "$PY" -m mattransfer.export --config "$1" --out "../$2.tmp" \
+  (cd models && "$PY" -m mattransfer.bundle.export --config "$1" --out "../$2.tmp" \
       --only transfer_wasserstein_r1 projection --skip-verify)
   rm -rf "$2"
   mv "$2.tmp" "$2"
@@ -72,18 +72,18 @@ engine() { # label bundle step [extra args...]
 }
 torchref() { # label config inputs step [extra args...]
   local label=$1 cfg=$2 inputs=$3 step=$4; shift 4
-  (cd models && "$PY" -m mattransfer.bench torch --config "$cfg" --inputs "../$inputs" --step "$step" --runs "$RUNS" --warmup "$WARMUP" \
+  (cd models && "$PY" -m mattransfer.evaluation.bench torch --config "$cfg" --inputs "../$inputs" --step "$step" --runs "$RUNS" --warmup "$WARMUP" \
      --threads "$THREADS" --label "$label" --json "../$RESULTS" "$@" | sed -n 's/^BENCH_JSON //p' \
      | "$PY" -c 'import sys,json; d=json.loads(sys.stdin.read()); g=d.get; print("  pytorch %-40s median %9.1f ms  loss %.5g (ORT %.5g)  rss %.0f MiB" % (g("label"), 1e3*g("median_s"), g("first_loss"), g("ort_loss"), g("peak_rss_kib")/1024))')
 }
 profile() { # label bundle graph inputs [runs]
-  (cd models && "$PY" -m mattransfer.bench profile --bundle "../$2" --graph "$3" --inputs "../$4" --outdir "../$OUT" --runs "${5:-3}" \
+  (cd models && "$PY" -m mattransfer.evaluation.bench profile --bundle "../$2" --graph "$3" --inputs "../$4" --outdir "../$OUT" --runs "${5:-3}" \
      --threads "$THREADS" --label "$1" --json "../$RESULTS" >/dev/null)
 }
 
 LOAD0=$(cut -d' ' -f1 /proc/loadavg)
 echo "bench: load average $LOAD0 (timings are noisy above ~1.2 on this machine)"
-(cd models && "$PY" -m mattransfer.bench peak --threads "$THREADS" --json "../$RESULTS" >/dev/null)
+(cd models && "$PY" -m mattransfer.evaluation.bench peak --threads "$THREADS" --json "../$RESULTS" >/dev/null)
 
 if [ "$ONLY" = research ]; then QUICK=0; fi
 if [ "$ONLY" != default ] && [ "${QUICK:-0}" != 1 ]; then
@@ -157,5 +157,5 @@ meta = {"kind": "meta", "cpu": cpu, "cores": os.cpu_count(), "load_start": l0, "
         "job_iterations": {"projection": m["defaults"]["projection"]["iterations"], "transfer": m["defaults"]["transfer"]["iterations"]}}
 open(res, "a").write(json.dumps(meta) + "\n")
 PYEOF
-(cd models && "$PY" -m mattransfer.bench report --results "../$RESULTS" --out ../docs/benchmark.md)
+(cd models && "$PY" -m mattransfer.evaluation.bench report --results "../$RESULTS" --out ../docs/benchmark.md)
 echo "bench: wrote docs/benchmark.md (raw results: $RESULTS)"

@@ -346,9 +346,9 @@ impl<S: Step + Send + Sync> StepBench<S> {
     }
 
     /// Write the inputs of the current iteration's graph run (raw little-endian files and an
-    /// `index.json`), so the PyTorch reference (`models/mattransfer/bench.py`) times the same
-    /// step on the same numbers; `extra` adds files that are not graph inputs. Also records the
-    /// ORT loss of that run.
+    /// `index.json`), so the PyTorch reference (`models/mattransfer/evaluation/bench.py`) times the
+    /// same step on the same numbers; `extra` adds files that are not graph inputs. Also records
+    /// the ORT loss of that run.
     pub fn dump_inputs(
         &mut self,
         dir: &Path,

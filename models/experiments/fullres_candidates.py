@@ -23,7 +23,7 @@ from PIL import Image
 from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from mattransfer import quality as q  # noqa: E402
+from mattransfer.evaluation import quality as q  # noqa: E402
 
 W = 256
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from mattransfer.export import build_modules
-from mattransfer.graphs import GraphBuilder
+from mattransfer.bundle.export import build_modules
+from mattransfer.bundle.graphs import GraphBuilder
 
 MODELS = Path(__file__).resolve().parents[1]
 TINY_CONFIG = MODELS / "configs" / "tiny.json"

@@ -7,10 +7,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mattransfer.align import align_to, d4_maps
-from mattransfer.procedural import sample
-from mattransfer.procedural.maps import augment
-from mattransfer.report import SPECTRUM_EPS, log_spectra, pair_distance
+from mattransfer.evaluation.report import SPECTRUM_EPS, log_spectra, pair_distance
+from mattransfer.training.align import align_to, d4_maps
+from mattransfer.training.procedural import sample
+from mattransfer.training.procedural.maps import augment
 
 
 def test_d4_maps_are_the_data_augmentations():

@@ -14,7 +14,7 @@ import pytest
 import torch
 from onnx import numpy_helper
 
-from mattransfer.export import (
+from mattransfer.bundle.export import (
     FORMAT_VERSION,
     build_modules,
     check_ops,
@@ -23,7 +23,7 @@ from mattransfer.export import (
     trace,
     traced_sha256,
 )
-from mattransfer.graphs import GraphBuilder
+from mattransfer.bundle.graphs import GraphBuilder
 
 from conftest import MODELS, TINY_BUNDLE
 
@@ -211,8 +211,8 @@ def test_trace_hash_sees_code_weights_and_shapes(tiny_builder, tiny_config):
 def test_generator_with_periodic_features_exports(tmp_path, tiny_modules, tiny_config):
     """A generator with periodic coordinate features (axis and diagonal) exports with standard ops
     and runs in ORT as in PyTorch (the features become constants of the graph)."""
-    from mattransfer.export import export_graph
-    from mattransfer.generator import Generator, GeneratorConfig
+    from mattransfer.bundle.export import export_graph
+    from mattransfer.bundle.generator import Generator, GeneratorConfig
 
     g, vgg, _ = tiny_modules
     torch.manual_seed(0)

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import torch
 
-from mattransfer import glo
-from mattransfer.report import load_generator
-from mattransfer.train import Run, export_generator
+from mattransfer.training import glo
+from mattransfer.training.train import Run, export_generator, load_generator
 
 from test_train import one_thread, params_equal, tiny_config  # noqa: F401 (one_thread: autouse fixture)
 
@@ -184,8 +183,8 @@ def test_nearest_code_is_zero_on_codes_and_pulls_the_mapping_onto_them(tmp_path)
 
 
 def test_codebook_export_samples_on_segments_between_codes_of_the_class(tmp_path):
-    from mattransfer.generator import GeneratorConfig
-    from mattransfer.report import generate
+    from mattransfer.bundle.generator import GeneratorConfig
+    from mattransfer.evaluation.report import generate
 
     cfg = tiny_glo(tmp_path)
     r = glo.GloRun(cfg)

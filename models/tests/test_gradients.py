@@ -14,8 +14,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mattransfer import ops
-from mattransfer.export import example_inputs
+from mattransfer.bundle import ops
+from mattransfer.bundle.export import example_inputs
 
 GRADIENT_GRAPHS = ["projection", "transfer_wasserstein_r1", "transfer_cramer_r4", "pixel_wasserstein_r4",
                    "pixel_cramer_r1", "refine_wasserstein_r1"]

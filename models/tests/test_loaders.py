@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from mattransfer.export import build_modules, export_bundle
-from mattransfer.generator import Generator, GeneratorConfig
-from mattransfer.vgg import VGG, VGGConfig, torchvision_index
+from mattransfer.bundle.export import build_modules, export_bundle
+from mattransfer.bundle.generator import Generator, GeneratorConfig
+from mattransfer.bundle.vgg import VGG, VGGConfig, torchvision_index
 
 VGG19_CFG = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M", 512, 512, 512, 512, "M"]
 
@@ -122,7 +122,7 @@ def test_checkpoints_export(tmp_path, tiny_config):
 def test_config_names_its_generator_checkpoint(tmp_path, tiny_config, monkeypatch):
     """A bundle config with `generator_checkpoint` loads it (provenance: file, sha256, training) and
     refuses a generator block that disagrees with the checkpoint."""
-    import mattransfer.export as export
+    import mattransfer.bundle.export as export
 
     cfg = GeneratorConfig(**tiny_config["generator"])
     g0 = Generator(cfg)

@@ -7,9 +7,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mattransfer import losses, ops
-from mattransfer.generator import Generator, GeneratorConfig
-from mattransfer.render import Light, render
+from mattransfer.bundle import losses, ops
+from mattransfer.bundle.generator import Generator, GeneratorConfig
+from mattransfer.bundle.render import Light, render
 
 
 def neighbour_stats(img: torch.Tensor) -> tuple[float, float]:
@@ -72,7 +72,7 @@ def test_batched_generator_equals_the_exported_batch1_path(fourier):
 def test_fourier_state_starts_as_the_generator_without_features():
     """Zero weights for the new input channels: the same function, so a trained prior continues as
     itself. Once the weights move, the features shape the output; they are periodic over the tile."""
-    from mattransfer.generator import fourier_features, fourier_state
+    from mattransfer.bundle.generator import fourier_features, fourier_state
 
     torch.manual_seed(0)
     cfg = GeneratorConfig(resolution=32, style_dim=32, n_mlp=2, channel_base=512, channel_max=32)
@@ -102,7 +102,7 @@ def test_diagonal_features_hold_the_running_bond_and_grow_a_trained_state():
     """Diagonal features: cos(kx*x) * cos(ky*y), the fundamental of a running bond (ncols across,
     every other row shifted, so a period of two rows), is half the sum of two of them; the buffers
     tile; a state with axis features only grows them with the same function."""
-    from mattransfer.generator import fourier_features, fourier_state
+    from mattransfer.bundle.generator import fourier_features, fourier_state
 
     res, n_axis, n_diag = 16, 3, 5
     f = fourier_features(res, n_axis, n_diag).double()

@@ -12,11 +12,11 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from mattransfer import losses
-from mattransfer.model import SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, StyleInputs
-from mattransfer.procedural import sample
-from mattransfer.render import LIGHT_PRESETS, Light, render
-from mattransfer.report import seam_stats
+from mattransfer.bundle import losses
+from mattransfer.bundle.model import SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, StyleInputs
+from mattransfer.bundle.render import LIGHT_PRESETS, Light, render
+from mattransfer.evaluation.report import seam_stats
+from mattransfer.training.procedural import sample
 
 from conftest import TINY_BUNDLE
 

@@ -6,9 +6,9 @@ import json
 import numpy as np
 from PIL import Image
 
-from mattransfer.export import build_modules
-from mattransfer.prior_quality import evaluate, load_case
-from mattransfer.procedural import sample
+from mattransfer.bundle.export import build_modules
+from mattransfer.evaluation.prior_quality import evaluate, load_case
+from mattransfer.training.procedural import sample
 
 
 def write_case(folder, res: int = 48) -> None:

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mattransfer.procedural import FAMILIES, ProceduralStream, sample, sample_batch
-from mattransfer.procedural.maps import augment, height_to_normal
-from mattransfer.procedural.noise import spectral_noise, voronoi
+from mattransfer.training.procedural import FAMILIES, ProceduralStream, sample, sample_batch
+from mattransfer.training.procedural.maps import augment, height_to_normal
+from mattransfer.training.procedural.noise import spectral_noise, voronoi
 
 RES = 64
 METALLIC = {"metal", "rust"}

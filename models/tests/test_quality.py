@@ -10,8 +10,8 @@ import pytest
 from PIL import Image
 from skimage import color, filters
 
-from mattransfer import quality
-from mattransfer.procedural import sample
+from mattransfer.evaluation import quality
+from mattransfer.training.procedural import sample
 
 from conftest import MODELS, TINY_BUNDLE
 
@@ -140,7 +140,7 @@ def test_quality_run_through_the_service_on_the_tiny_bundle(tmp_path):
 
 
 def test_detail_sees_the_inputs_band_above_the_working_resolution():
-    from mattransfer import quality_cases
+    from mattransfer.evaluation import quality_cases
 
     res, working = 128, 32
     base = np.clip(sample("tiles", res, np.random.default_rng(3)), -1, 1)

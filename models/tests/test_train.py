@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from mattransfer.discriminator import Discriminator, DiscriminatorConfig, widen_state
-from mattransfer.generator import Generator, GeneratorConfig, load_rosinality
-from mattransfer.train import Run, TrainConfig, Trainer, export_generator, tiled_crop
+from mattransfer.bundle.generator import Generator, GeneratorConfig, load_rosinality
+from mattransfer.training.discriminator import Discriminator, DiscriminatorConfig, widen_state
+from mattransfer.training.train import Run, TrainConfig, Trainer, export_generator, tiled_crop
 
 MODELS = Path(__file__).resolve().parents[1]
 
@@ -178,7 +178,7 @@ def test_committed_checkpoint_carries_g_and_d(tmp_path):
 
 
 def test_report_metrics_separate_distributions():
-    from mattransfer.report import procedural, seam_stats, swd_report
+    from mattransfer.evaluation.report import procedural, seam_stats, swd_report
 
     real = procedural(24, 32, seed=1)
     real2 = procedural(24, 32, seed=2)
@@ -195,7 +195,7 @@ def test_report_metrics_separate_distributions():
 def test_conditional_state_starts_as_the_unconditional_generator():
     """With embed_gain 0 the widened mapping computes the same w for every class; the zero class
     embedding of the projection D adds nothing: a trained run continues where it was."""
-    from mattransfer.generator import conditional_state
+    from mattransfer.bundle.generator import conditional_state
 
     torch.manual_seed(0)
     cfg = GeneratorConfig(resolution=16, style_dim=32, n_mlp=2, channel_base=256, channel_max=32)
@@ -294,7 +294,7 @@ def test_run_with_periodic_features_from_a_checkpoint_without_them(tmp_path):
 
 def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
     """The report's per-family section: every class against every family, and the sheet."""
-    from mattransfer import report
+    from mattransfer.evaluation import report
 
     cfg = tiny_config(tmp_path, conditional=True, generator=dict(resolution=32, style_dim=32, n_mlp=2,
                                                                   channel_base=256, channel_max=32))
@@ -316,7 +316,7 @@ def test_report_of_a_conditional_prior_scores_every_family(tmp_path):
 def test_class_offset_separates_classes_fast(tmp_path):
     """The per-class w offset learns at the full rate: after a few steps the classes' mean w differ
     by more than the slow mapping alone moves them; an offset-less conditional state loads."""
-    from mattransfer.generator import with_class_offset
+    from mattransfer.bundle.generator import with_class_offset
 
     cfg = tiny_config(tmp_path, conditional=True, lr=0.01)
     t = Trainer(cfg)
@@ -329,7 +329,7 @@ def test_class_offset_separates_classes_fast(tmp_path):
     g.load_state_dict(with_class_offset(state, t.g.cfg))
     assert torch.equal(g.class_offset, torch.zeros_like(g.class_offset))
     # The report's curve loads such snapshots (the sixth session's first 17k conditional images).
-    from mattransfer.report import load_generator
+    from mattransfer.training.train import load_generator
 
     torch.save({"g_ema": state, "config": t.g.cfg.to_dict()}, tmp_path / "old.pt")
     assert torch.equal(load_generator(tmp_path / "old.pt")[0].class_offset, g.class_offset)
@@ -339,10 +339,10 @@ def test_swd_of_one_family_needs_the_mixed_statistics():
     """A plaster set's fine specular is flat, so its own statistics make any other set
     astronomically far; normalised with the statistics of every family's maps, plaster vs metal is
     an ordinary distance and larger than plaster vs plaster."""
-    from mattransfer.report import descriptor_stats, procedural, swd_report
+    from mattransfer.evaluation.report import descriptor_stats, procedural, swd_report
 
     plaster, plaster2 = procedural(8, 32, 1, ["plaster"]), procedural(8, 32, 2, ["plaster"])
-    from mattransfer.procedural import FAMILIES
+    from mattransfer.training.procedural import FAMILIES
 
     metal = procedural(8, 32, 3, ["metal"])
     mixed = descriptor_stats(torch.cat([procedural(2, 32, 4 + k, [f]) for k, f in enumerate(FAMILIES)]))

@@ -11,8 +11,8 @@ import pytest
 import torch
 from onnx import numpy_helper
 
-from mattransfer.export import load_vgg, resolve_package_file, sha256_file, vgg_from_file
-from mattransfer.vgg import CAFFE_MEAN_BGR, VGG, VGGConfig, keras_onnx_convs, torchvision_index
+from mattransfer.bundle.export import load_vgg, resolve_package_file, sha256_file, vgg_from_file
+from mattransfer.bundle.vgg import CAFFE_MEAN_BGR, VGG, VGGConfig, keras_onnx_convs, torchvision_index
 
 from conftest import MODELS
 

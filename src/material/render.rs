@@ -1,4 +1,4 @@
-//! The bundle's renderer (`models/mattransfer/render.py`: GGX / Cook-Torrance, a point or a
+//! The bundle's renderer (`models/mattransfer/bundle/render.py`: GGX / Cook-Torrance, a point or a
 //! directional light, sRGB out) on the CPU, at any resolution: the render graphs are built for
 //! the working resolutions only, and the step that makes full resolution looks at renderings
 //! larger than those.

@@ -102,7 +102,7 @@ pub fn carry_to_input(result: &Array4<f32>, input: &Array4<f32>, strength: f32) 
 /// the frequencies a `w` x `w` grid cannot hold (more than `w / 2` cycles across the map along
 /// either axis), every other one zeroed. The measure of what detail there is above the working
 /// resolution, kept apart from the resampling `carry_to_input` uses so the method does not grade
-/// itself; `mattransfer.quality.detail_band` is the same band.
+/// itself; `mattransfer.evaluation.quality.detail_band` is the same band.
 fn band_spectrum(plane: &[f32], n: usize, w: usize) -> Vec<Complex32> {
     let mut planner = FftPlanner::<f32>::new();
     let fft = planner.plan_fft_forward(n);

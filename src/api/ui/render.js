@@ -1,9 +1,9 @@
 // The service's renderer in JavaScript, pixel for pixel the GGX / Cook-Torrance model of
-// models/mattransfer/render.py (which the bundle's render_* graphs are exported from): a plane of
-// `size` world units at z = 0 under a point light at `position` (kind "point", inverse-square
-// falloff) or a directional light from direction `position` (kind "dir"), seen from `camera`;
-// sRGB albedo with gamma 2.2, Schlick-Gaussian Fresnel, Smith-Schlick geometry. It runs on the CPU
-// into a 2D canvas, so it needs no WebGL and gives the same numbers in every browser.
+// models/mattransfer/bundle/render.py (which the bundle's render_* graphs are exported from): a
+// plane of `size` world units at z = 0 under a point light at `position` (kind "point",
+// inverse-square falloff) or a directional light from direction `position` (kind "dir"), seen from
+// `camera`; sRGB albedo with gamma 2.2, Schlick-Gaussian Fresnel, Smith-Schlick geometry. It runs
+// on the CPU into a 2D canvas, so it needs no WebGL and gives the same numbers in every browser.
 "use strict";
 
 (function (global) {

@@ -1,7 +1,7 @@
 """Pictures of maps: a small numpy GGX renderer (the formulas of REFERENCE.md) and sample sheets.
 
 This renderer is only for looking at data and samples (sheets, reports); the differentiable
-renderer of the bundle lives in `mattransfer/render.py`.
+renderer of the bundle lives in `mattransfer/bundle/render.py`.
 """
 
 from __future__ import annotations

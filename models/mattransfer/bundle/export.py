@@ -1,7 +1,7 @@
 """Exporter CLI: build modules -> load weights -> trace loss-and-gradient graphs -> export ONNX
 -> deduplicate weights into one file -> write the manifest -> verify against PyTorch.
 
-    python -m mattransfer.export --config configs/tiny.json --out bundles/tiny
+    python -m mattransfer.bundle.export --config configs/tiny.json --out bundles/tiny
         [--generator CKPT] [--vgg CKPT] [--skip-verify] [--time-steps]
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ FORMAT_VERSION = 2  # 2: per-pixel graphs take `shift`
 OPSET = 18
 WEIGHTS_FILE = "weights.bin"
 LATENT_FILE = "latent_init.bin"
-MODELS_DIR = Path(__file__).resolve().parents[1]
+MODELS_DIR = Path(__file__).resolve().parents[2]
 # Initializers smaller than this stay inside the graph files.
 EXTERNAL_THRESHOLD = 1024
 
@@ -465,7 +465,7 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
     if only:
         graphs = [s for s in graphs if s.name in only]
     out_dir.mkdir(parents=True, exist_ok=True)
-    notes: dict = {"exporter": "mattransfer.export", "torch": torch.__version__, "onnx": onnx.__version__,
+    notes: dict = {"exporter": "mattransfer.bundle.export", "torch": torch.__version__, "onnx": onnx.__version__,
                    "graph_source_sha256": graph_source_sha256()}
     examples = {spec.name: example_inputs(spec, g, config["defaults"]) for spec in graphs}
     if reuse_graphs:
@@ -527,7 +527,7 @@ def export_bundle(config: dict, out_dir: Path, generator_ckpt: str | None = None
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mattransfer.export", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.bundle.export", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True, help="bundle config JSON (configs/*.json)")
     ap.add_argument("--out", required=True, help="output bundle directory")

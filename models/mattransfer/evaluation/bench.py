@@ -1,16 +1,16 @@
 """Benchmark helpers for `make bench` (deploy/bench.sh): the PyTorch eager reference of the
 engine's step, a matmul peak, ORT profiles and the Markdown report.
 
-    python -m mattransfer.bench peak [--threads 2]
-    python -m mattransfer.bench torch --config configs/default.json --inputs DIR --step transfer
-    python -m mattransfer.bench profile --bundle DIR --graph NAME --inputs DIR
-    python -m mattransfer.bench report --results RESULTS.jsonl --out ../docs/benchmark.md
+    python -m mattransfer.evaluation.bench peak [--threads 2]
+    python -m mattransfer.evaluation.bench torch --config configs/default.json --inputs DIR --step transfer
+    python -m mattransfer.evaluation.bench profile --bundle DIR --graph NAME --inputs DIR
+    python -m mattransfer.evaluation.bench report --results RESULTS.jsonl --out ../docs/benchmark.md
 
 `torch` times the same step as the engine on the same numbers: `DIR` holds the inputs the Rust
 bench (`benches/step.rs --dump DIR`) fed to ORT for one step. The reference step is what a
 PyTorch user would run: the target projections (matmul + sort, no grad), `Method.transfer` or
 `Method.projection` forward, backward through the latent (native `F.conv2d`, so autograd's own
-conv backward; `mattransfer.ops.conv2d` is patched for this), and a `torch.optim.Adam` update.
+conv backward; `mattransfer.bundle.ops.conv2d` is patched for this), and a `torch.optim.Adam` update.
 """
 from __future__ import annotations
 
@@ -72,7 +72,7 @@ def cmd_torch(args) -> dict:
     import torch.nn.functional as F
 
     torch.set_num_threads(int(_THREADS))
-    from . import ops
+    from ..bundle import ops
 
     if not args.onnx_ops:
         # What a PyTorch user would write: native conv, circular pad and max pool, with autograd's
@@ -80,10 +80,10 @@ def cmd_torch(args) -> dict:
         ops.conv2d = lambda x, w, b=None: F.conv2d(x, w, b)
         ops.circular_pad = lambda x, p: F.pad(x, (p, p, p, p), mode="circular") if p else x
         ops.maxpool2x2 = lambda x: F.max_pool2d(x, 2)
-    from .export import build_modules
-    from .graphs import LIGHT_INPUTS, GraphBuilder
-    from .model import STYLE_SLOTS, StyleInputs
-    from .render import Light
+    from ..bundle.export import build_modules
+    from ..bundle.graphs import LIGHT_INPUTS, GraphBuilder
+    from ..bundle.model import STYLE_SLOTS, StyleInputs
+    from ..bundle.render import Light
 
     config = json.loads(Path(args.config).read_text())
     g, vgg, _ = build_modules(config, None, None)
@@ -162,7 +162,7 @@ def cmd_torch(args) -> dict:
         torch_ops = [{"op": e.key, "ms_per_step": e.self_cpu_time_total / 2 / 1000} for e in ka[:20]]
     return {"kind": "torch", "label": args.label, "step": args.step, "config": config["name"], "torch_ops": torch_ops,
             "resolution": g.cfg.resolution, "threads": int(_THREADS), "runs": args.runs, "warmup": args.warmup,
-            "conv": "mattransfer.ops (ONNX formulation)" if args.onnx_ops else "F.conv2d",
+            "conv": "mattransfer.bundle.ops (ONNX formulation)" if args.onnx_ops else "F.conv2d",
             "times_s": times, "median_s": statistics.median(times), "min_s": min(times), "max_s": max(times),
             "first_loss": first_loss, "ort_loss": index.get("ort_loss"), "flops": flops, "flops_by_op": by_op,
             "peak_rss_kib": peak_rss_kib(), "torch": torch.__version__}
@@ -323,7 +323,7 @@ def cmd_report(args) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mattransfer.bench", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.evaluation.bench", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     p = sub.add_parser("peak")

@@ -1,4 +1,4 @@
-"""python -m mattransfer.procedural sheet|bench
+"""python -m mattransfer.training.procedural sheet|bench
 
 sheet: one row per family (maps, renderings, 2x2 tiling) -> docs/procedural_sheet.png
 bench: materials per second at the given resolutions, single thread.
@@ -45,13 +45,13 @@ def cmd_bench(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(prog="python -m mattransfer.procedural")
+    p = argparse.ArgumentParser(prog="python -m mattransfer.training.procedural")
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("sheet")
     s.add_argument("--res", type=int, default=128)
     s.add_argument("--per-family", type=int, default=2)
     s.add_argument("--seed", type=int, default=1)
-    s.add_argument("--out", default=str(Path(__file__).resolve().parents[3] / "docs" / "procedural_sheet.png"))
+    s.add_argument("--out", default=str(Path(__file__).resolve().parents[4] / "docs" / "procedural_sheet.png"))
     b = sub.add_parser("bench")
     b.add_argument("--res", type=int, nargs="+", default=[64, 128])
     b.add_argument("--n", type=int, default=140)

@@ -1,8 +1,8 @@
 """GLO training of the synthesis network: free codes for a fixed procedural set, no discriminator.
 
-    python -m mattransfer.glo --config configs/glo_cpu64.json                 # start or resume
-    python -m mattransfer.glo --config configs/glo_cpu64.json --max-minutes 60
-    python -m mattransfer.glo export --run runs/glo64 --out runs/glo64/export.pt
+    python -m mattransfer.training.glo --config configs/glo_cpu64.json  # start or resume
+    python -m mattransfer.training.glo --config configs/glo_cpu64.json --max-minutes 60
+    python -m mattransfer.training.glo export --run runs/glo64 --out runs/glo64/export.pt
 
 A copy of the generator's synthesis network is fitted with one free code per tile (Bojanowski et
 al. 2018, "Optimizing the latent space of generative networks"): `per_family` procedural tiles per
@@ -39,11 +39,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..bundle.generator import Generator, GeneratorConfig
 from .align import align_to
-from .generator import Generator, GeneratorConfig
 from .procedural import DATASET_VERSION, FAMILIES, ProceduralStream
+from .train import atomic_save, load_generator
 
-MODELS = Path(__file__).resolve().parents[1]
+MODELS = Path(__file__).resolve().parents[2]
 
 
 @dataclass
@@ -253,12 +254,10 @@ def glo_set(families: list[str], per_family: int, res: int, seed: int, supersamp
 
 class GloRun:
     def __init__(self, cfg: GloConfig) -> None:
-        from .report import load_generator
-
         self.cfg = cfg
         self.dir = cfg.path()
         torch.manual_seed(cfg.seed)
-        from .export import sha256_file  # the exporter's helper; onnx is imported only here
+        from ..bundle.export import sha256_file  # the exporter's helper; onnx is imported only here
 
         init_path = MODELS / cfg.init  # an absolute init stays absolute
         ck = torch.load(init_path, map_location="cpu", weights_only=False)
@@ -324,8 +323,6 @@ class GloRun:
         return True
 
     def save(self) -> None:
-        from .train import atomic_save
-
         atomic_save(self.state_dict(), self.ckpt_path)
 
     def log(self, rec: dict[str, Any]) -> None:
@@ -398,8 +395,6 @@ class GloRun:
         the meta of both stages (`images_seen` stays the adversarial count of the init). Sampling:
         `sampler` "mapping" fits the mapping MLP to the codes for `mapping_steps` steps (not for W+
         codes: the mapping draws one w); "codebook" stores the codes in G (`GeneratorConfig.codebook`)."""
-        from .train import atomic_save
-
         if sampler not in ("mapping", "codebook"):
             raise ValueError(f"sampler must be \"mapping\" or \"codebook\", got {sampler!r}")
         f = self.fit

@@ -1,6 +1,6 @@
 """How good the service's results are, judged without the VGG that the method optimises.
 
-    python -m mattransfer.quality --cases ../examples/material ../../shared/samples/leather \\
+    python -m mattransfer.evaluation.quality --cases ../examples/material ../../shared/samples/leather \\
         --out runs/quality [--bundle bundles/default] [--binary ../target/release/material-transfer] \\
         [--variant NAME=SPEC.json[@BUNDLE] ...] [--no-run]
 
@@ -43,9 +43,9 @@ import torch
 from PIL import Image, ImageDraw
 from skimage import color, filters
 
-from .render import Light, render
+from ..bundle.render import Light, render
 
-MODELS = Path(__file__).resolve().parents[1]
+MODELS = Path(__file__).resolve().parents[2]
 REPO = MODELS.parent
 MAPS = ("albedo", "normal", "roughness", "specular")
 DEFAULTS = {"roughness": 0.5, "specular": 0.04}
@@ -516,7 +516,7 @@ def parse_variant(text: str, bundle: Path) -> Variant:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mattransfer.quality", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.evaluation.quality", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cases", nargs="+", required=True, help="case folders (research layout)")
     ap.add_argument("--out", required=True)

@@ -1,8 +1,8 @@
 """StyleGAN2 training of the tileable material generator on procedural SVBRDFs.
 
-    python -m mattransfer.train --config configs/train_cpu64.json            # start or resume
-    python -m mattransfer.train --config configs/train_cpu64.json --max-minutes 60
-    python -m mattransfer.train export --run runs/cpu64 --out checkpoints/cpu64.pt
+    python -m mattransfer.training.train --config configs/train_cpu64.json  # start or resume
+    python -m mattransfer.training.train --config configs/train_cpu64.json --max-minutes 60
+    python -m mattransfer.training.train export --run runs/cpu64 --out checkpoints/cpu64.pt
 
 Recipe (StyleGAN2, rosinality's implementation): non-saturating logistic loss, lazy R1 on reals
 (every `d_reg_every` D steps), lazy path-length regularisation (every `g_reg_every` G steps), EMA
@@ -35,12 +35,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..bundle.generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
+from ..bundle.ops import wrapped_window
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
-from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
-from .ops import wrapped_window
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 
-MODELS = Path(__file__).resolve().parents[1]
+MODELS = Path(__file__).resolve().parents[2]
 FORMAT_VERSION = 1
 
 
@@ -394,7 +394,7 @@ class Trainer:
         it carries them (`train export` writes both, so a checkout without `runs/` continues with a
         trained discriminator). The image and step counters continue from its metadata; the Adam
         moments are fresh (betas (0, 0.99): the second moments rebuild within ~100 steps)."""
-        from .export import sha256_file  # the exporter's helper; onnx is imported only here
+        from ..bundle.export import sha256_file  # the exporter's helper; onnx is imported only here
 
         ck = torch.load(path, map_location=self.device, weights_only=False)
         gcfg = self.cfg.gcfg
@@ -459,6 +459,16 @@ class Trainer:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""
         return {"g_ema": {k: v.detach().cpu() for k, v in self.g_ema.state_dict().items()},
                 "config": self.cfg.gcfg.to_dict(), "training": self.training_meta()}
+
+
+def load_generator(path: Path | dict[str, Any]) -> tuple[Generator, dict[str, Any]]:
+    """G_ema and the training metadata of a checkpoint file (or of one already loaded)."""
+    ck = path if isinstance(path, dict) else torch.load(path, map_location="cpu", weights_only=False)
+    cfg = GeneratorConfig(**ck["config"])
+    g = Generator(cfg)
+    # Snapshots of a conditional run from before the class offset existed (zero offset) load too.
+    g.load_state_dict(with_class_offset(ck["g_ema"], cfg))
+    return g.eval(), ck.get("training", {})
 
 
 def atomic_save(obj: Any, path: Path) -> None:
@@ -625,14 +635,14 @@ def export_generator(run_dir: Path, out: Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "export":
-        ap = argparse.ArgumentParser(prog="python -m mattransfer.train export")
+        ap = argparse.ArgumentParser(prog="python -m mattransfer.training.train export")
         ap.add_argument("--run", required=True, help="run directory holding checkpoint.pt")
         ap.add_argument("--out", required=True)
         a = ap.parse_args(argv[1:])
         meta = export_generator(Path(a.run), Path(a.out))
         print(f"wrote {a.out}: {json.dumps(meta)}")
         return
-    ap = argparse.ArgumentParser(prog="python -m mattransfer.train")
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.training.train")
     ap.add_argument("--config", required=True)
     ap.add_argument("--run-dir", help="override runs/<name>")
     ap.add_argument("--max-minutes", type=float)

@@ -1,7 +1,7 @@
 """Projection and transfer quality of a material prior (the generator, not the service) on real
-sample cases, in PyTorch. The service's results are judged by `mattransfer.quality`.
+sample cases, in PyTorch. The service's results are judged by `mattransfer.evaluation.quality`.
 
-    python -m mattransfer.prior_quality --checkpoint checkpoints/cpu64.pt --samples ../../shared/samples \\
+    python -m mattransfer.evaluation.prior_quality --checkpoint checkpoints/cpu64.pt --samples ../../shared/samples \\
         --out runs/cpu64/report/quality [--random-init SNAPSHOT] [--proj-steps 150] [--transfer-steps 150]
 
 For each case folder (albedo/normal/roughness[/specular] + target photo), at the generator's
@@ -27,13 +27,13 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-from .generator import Generator
-from .model import SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, Method, StyleInputs
+from ..bundle.generator import Generator
+from ..bundle.model import SHIFT_MULTIPLE, STYLE_SLOT_WEIGHTS, Method, StyleInputs
+from ..bundle.render import Light, render
+from ..bundle.vgg import VGG
 from .quality import find, read_image
-from .render import Light, render
-from .vgg import VGG
 
-MODELS = Path(__file__).resolve().parents[1]
+MODELS = Path(__file__).resolve().parents[2]
 MAP_WEIGHTS_END = [1.0, 1.0, 1.0, 1.0]  # albedo, normal, roughness, specular
 NORMAL_WEIGHT_START = 10.0
 
@@ -215,9 +215,9 @@ def markdown(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from .export import load_vgg
-    from .report import load_generator
-    ap = argparse.ArgumentParser(prog="python -m mattransfer.prior_quality", description=__doc__,
+    from ..bundle.export import load_vgg
+    from ..training.train import load_generator
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.evaluation.prior_quality", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="trained generator (train.py export or run checkpoint)")
     ap.add_argument("--random-init", help="random-init generator (default: a fresh one of the same config, seed 0)")

@@ -11,7 +11,7 @@ import math
 import torch
 from torch import Tensor
 
-from .ops import wrapped_window
+from ..bundle.ops import wrapped_window
 
 
 def d4_maps(x: Tensor) -> list[Tensor]:

@@ -1,8 +1,8 @@
 """Redistributable quality cases made from the project's own example and procedural material.
 
-    python -m mattransfer.quality_cases --out runs/cases [--example ../examples/material]
+    python -m mattransfer.evaluation.quality_cases --out runs/cases [--example ../examples/material]
 
-Writes case folders in the research layout (`python -m mattransfer.quality --cases ...`):
+Writes case folders in the research layout (`python -m mattransfer.evaluation.quality --cases ...`):
   * example_1024, example_2048: the example material upscaled (circular bicubic, so it still
     tiles) with a fine grain added above the 256 px working resolution's band: albedo speckle,
     small pits in the normal map and roughness variation, so a full-resolution result has input
@@ -25,13 +25,13 @@ import torch
 from PIL import Image
 from scipy import ndimage
 
+from ..bundle.render import Light, render
+from ..training.procedural.maps import height_to_normal
+from ..training.procedural.noise import blur, grid, spectral_noise
 from .make_example import save_maps
-from .procedural.maps import height_to_normal
-from .procedural.noise import blur, grid, spectral_noise
 from .quality import load_maps
-from .render import Light, render
 
-MODELS = Path(__file__).resolve().parents[1]
+MODELS = Path(__file__).resolve().parents[2]
 WORKING = 256  # the default working resolution: the grain lives above its band
 
 

@@ -1,7 +1,7 @@
 """Write the project's own example job: a procedural (synthetic-looking) tileable material and a
 CC0 photo from scikit-image as the target, both free to redistribute.
 
-    python -m mattransfer.make_example --out ../examples
+    python -m mattransfer.evaluation.make_example --out ../examples
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from .procedural import DATASET_VERSION, sample
+from ..training.procedural import DATASET_VERSION, sample
 
 
 def save_maps(maps: np.ndarray, out: Path) -> None:
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     Image.open(photo).convert("RGB").resize((256, 256), Image.LANCZOS).save(mat / "target.png")
     (out / "README.md").write_text(
         f"# Example job\n\n`material/` holds a procedural {args.family} material ({DATASET_VERSION}, seed {args.seed}, "
-        f"{args.res} px, made by `python -m mattransfer.make_example`) and `target.png`, "
+        f"{args.res} px, made by `python -m mattransfer.evaluation.make_example`) and `target.png`, "
         f"the scikit-image `{args.target}.png` "
         "texture photo (CC0), resized to 256 px. Both may be redistributed.\n")
     spec = {"projection": {"iterations": 100}, "transfer": {"iterations": 150}, "seed": 42, "preview_every": 25,
