@@ -4,10 +4,11 @@
     python -m mattransfer.training.train --config configs/train_cpu64.json --max-minutes 60
     python -m mattransfer.training.train export --run runs/cpu64 --out checkpoints/cpu64.pt
 
-Recipe (StyleGAN2, rosinality's implementation): non-saturating logistic loss, lazy R1 on reals
-(every `d_reg_every` D steps), lazy path-length regularisation (every `g_reg_every` G steps), EMA
-of G, style mixing. The generator's output is tiled 2x2 and randomly cropped, and so are the data
-(procedural materials drawn on the fly), so D sees seams wherever they would be.
+Recipe (StyleGAN2, rosinality's implementation; the losses are `gan_losses`): non-saturating
+logistic loss, lazy R1 on reals (every `d_reg_every` D steps), lazy path-length regularisation
+(every `g_reg_every` G steps), EMA of G, style mixing. The generator's output is tiled 2x2 and
+randomly cropped, and so are the data (procedural materials drawn on the fly), so D sees seams
+wherever they would be.
 
 A run lives in runs/<name>/: checkpoint.pt (everything needed for an exact resume: G, D, G_ema,
 both optimizers, counters, RNG states, the data stream), log.jsonl, samples/*.png and
@@ -32,12 +33,12 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..bundle.generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
 from ..bundle.ops import wrapped_window
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
+from .gan_losses import d_logistic_loss, d_r1_loss, g_nonsaturating_loss, g_path_regularize
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 
 MODELS = Path(__file__).resolve().parents[2]
@@ -257,7 +258,7 @@ class Trainer:
                 fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device, fake_c))
             fake_pred = d(tiled_crop(fake.float(), crop), fake_c)
             real_pred = d(tiled_crop(real, crop), real_c)
-            d_loss = F.softplus(fake_pred.float()).mean() + F.softplus(-real_pred.float()).mean()
+            d_loss = d_logistic_loss(real_pred.float(), fake_pred.float())
         d.zero_grad(set_to_none=True)
         d_loss.backward()
         self.d_opt.step()
@@ -268,8 +269,7 @@ class Trainer:
             real_crop = tiled_crop(real, crop).detach().requires_grad_(True)
             with self._autocast():
                 pred = d(real_crop, real_c)
-            (grad,) = torch.autograd.grad(pred.float().sum(), real_crop, create_graph=True)
-            r1 = grad.float().pow(2).reshape(b, -1).sum(1).mean()
+            r1 = d_r1_loss(pred.float(), real_crop)
             d.zero_grad(set_to_none=True)
             (cfg.gamma / 2 * r1 * cfg.d_reg_every + 0 * pred[0, 0].float()).backward()
             self.d_opt.step()
@@ -282,7 +282,7 @@ class Trainer:
             fake_c = self.fake_classes(b)
             w_plus = make_wplus(g, b, cfg.style_mixing, self.device, fake_c)
             fake = g.synthesize(w_plus)
-            g_loss = F.softplus(-d(tiled_crop(fake.float(), crop), fake_c).float()).mean()
+            g_loss = g_nonsaturating_loss(d(tiled_crop(fake.float(), crop), fake_c).float())
         loss = g_loss
         if cfg.feature_penalty > 0:
             # Through w only: the irregular classes' styles move off the features, while the
@@ -306,15 +306,11 @@ class Trainer:
                 if not w_plus.requires_grad:  # a codebook's w: the penalty is on the synthesis alone
                     w_plus = w_plus.detach().requires_grad_(True)
                 img = g.synthesize(w_plus).float()
-            noise = torch.randn_like(img) / math.sqrt(img.shape[2] * img.shape[3])
-            (grad,) = torch.autograd.grad((img * noise).sum(), w_plus, create_graph=True)
-            lengths = torch.sqrt(grad.float().pow(2).sum(2).mean(1))
-            mean_pl = self.mean_path_length + cfg.path_decay * (lengths.mean() - self.mean_path_length)
-            penalty = (lengths - mean_pl).pow(2).mean()
+            penalty, self.mean_path_length, lengths = g_path_regularize(img, w_plus, self.mean_path_length,
+                                                                        cfg.path_decay)
             g.zero_grad(set_to_none=True)
             (cfg.path_weight * cfg.g_reg_every * penalty + 0 * img[0, 0, 0, 0]).backward()
             self.g_opt.step()
-            self.mean_path_length = mean_pl.detach()
             logs.update(path_penalty=penalty.item(), path_length=lengths.mean().item())
 
         return self._finish_step(logs)
