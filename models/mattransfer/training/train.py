@@ -1,13 +1,14 @@
 """StyleGAN2 training of the tileable material generator on procedural SVBRDFs.
 
-    python -m mattransfer.train --config configs/train_cpu64.json            # start or resume
-    python -m mattransfer.train --config configs/train_cpu64.json --max-minutes 60
-    python -m mattransfer.train export --run runs/cpu64 --out checkpoints/cpu64.pt
+    python -m mattransfer.training.train --config configs/train_cpu64.json  # start or resume
+    python -m mattransfer.training.train --config configs/train_cpu64.json --max-minutes 60
+    python -m mattransfer.training.train export --run runs/cpu64 --out checkpoints/cpu64.pt
 
-Recipe (StyleGAN2, rosinality's implementation): non-saturating logistic loss, lazy R1 on reals
-(every `d_reg_every` D steps), lazy path-length regularisation (every `g_reg_every` G steps), EMA
-of G, style mixing. The generator's output is tiled 2x2 and randomly cropped, and so are the data
-(procedural materials drawn on the fly), so D sees seams wherever they would be.
+Recipe (StyleGAN2, rosinality's implementation; the losses are `gan_losses`): non-saturating
+logistic loss, lazy R1 on reals (every `d_reg_every` D steps), lazy path-length regularisation
+(every `g_reg_every` G steps), EMA of G, style mixing. The generator's output is tiled 2x2 and
+randomly cropped, and so are the data (procedural materials drawn on the fly), so D sees seams
+wherever they would be.
 
 A run lives in runs/<name>/: checkpoint.pt (everything needed for an exact resume: G, D, G_ema,
 both optimizers, counters, RNG states, the data stream), log.jsonl, samples/*.png and
@@ -32,15 +33,15 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..bundle.generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
+from ..bundle.ops import wrapped_window
 from .discriminator import Discriminator, DiscriminatorConfig, widen_state
-from .generator import Generator, GeneratorConfig, conditional_state, fourier_state, with_class_offset
-from .ops import wrapped_window
+from .gan_losses import d_logistic_loss, d_r1_loss, g_nonsaturating_loss, g_path_regularize
 from .procedural import DATASET_VERSION, FAMILIES, LAYOUT_FAMILIES, ProceduralStream
 
-MODELS = Path(__file__).resolve().parents[1]
+MODELS = Path(__file__).resolve().parents[2]
 FORMAT_VERSION = 1
 
 
@@ -257,7 +258,7 @@ class Trainer:
                 fake = g.synthesize(make_wplus(g, b, cfg.style_mixing, self.device, fake_c))
             fake_pred = d(tiled_crop(fake.float(), crop), fake_c)
             real_pred = d(tiled_crop(real, crop), real_c)
-            d_loss = F.softplus(fake_pred.float()).mean() + F.softplus(-real_pred.float()).mean()
+            d_loss = d_logistic_loss(real_pred.float(), fake_pred.float())
         d.zero_grad(set_to_none=True)
         d_loss.backward()
         self.d_opt.step()
@@ -268,8 +269,7 @@ class Trainer:
             real_crop = tiled_crop(real, crop).detach().requires_grad_(True)
             with self._autocast():
                 pred = d(real_crop, real_c)
-            (grad,) = torch.autograd.grad(pred.float().sum(), real_crop, create_graph=True)
-            r1 = grad.float().pow(2).reshape(b, -1).sum(1).mean()
+            r1 = d_r1_loss(pred.float(), real_crop)
             d.zero_grad(set_to_none=True)
             (cfg.gamma / 2 * r1 * cfg.d_reg_every + 0 * pred[0, 0].float()).backward()
             self.d_opt.step()
@@ -282,7 +282,7 @@ class Trainer:
             fake_c = self.fake_classes(b)
             w_plus = make_wplus(g, b, cfg.style_mixing, self.device, fake_c)
             fake = g.synthesize(w_plus)
-            g_loss = F.softplus(-d(tiled_crop(fake.float(), crop), fake_c).float()).mean()
+            g_loss = g_nonsaturating_loss(d(tiled_crop(fake.float(), crop), fake_c).float())
         loss = g_loss
         if cfg.feature_penalty > 0:
             # Through w only: the irregular classes' styles move off the features, while the
@@ -306,15 +306,11 @@ class Trainer:
                 if not w_plus.requires_grad:  # a codebook's w: the penalty is on the synthesis alone
                     w_plus = w_plus.detach().requires_grad_(True)
                 img = g.synthesize(w_plus).float()
-            noise = torch.randn_like(img) / math.sqrt(img.shape[2] * img.shape[3])
-            (grad,) = torch.autograd.grad((img * noise).sum(), w_plus, create_graph=True)
-            lengths = torch.sqrt(grad.float().pow(2).sum(2).mean(1))
-            mean_pl = self.mean_path_length + cfg.path_decay * (lengths.mean() - self.mean_path_length)
-            penalty = (lengths - mean_pl).pow(2).mean()
+            penalty, self.mean_path_length, lengths = g_path_regularize(img, w_plus, self.mean_path_length,
+                                                                        cfg.path_decay)
             g.zero_grad(set_to_none=True)
             (cfg.path_weight * cfg.g_reg_every * penalty + 0 * img[0, 0, 0, 0]).backward()
             self.g_opt.step()
-            self.mean_path_length = mean_pl.detach()
             logs.update(path_penalty=penalty.item(), path_length=lengths.mean().item())
 
         return self._finish_step(logs)
@@ -394,7 +390,7 @@ class Trainer:
         it carries them (`train export` writes both, so a checkout without `runs/` continues with a
         trained discriminator). The image and step counters continue from its metadata; the Adam
         moments are fresh (betas (0, 0.99): the second moments rebuild within ~100 steps)."""
-        from .export import sha256_file  # the exporter's helper; onnx is imported only here
+        from ..bundle.export import sha256_file  # the exporter's helper; onnx is imported only here
 
         ck = torch.load(path, map_location=self.device, weights_only=False)
         gcfg = self.cfg.gcfg
@@ -459,6 +455,16 @@ class Trainer:
         """The exporter's format: rosinality key `g_ema`, `config`, `training`."""
         return {"g_ema": {k: v.detach().cpu() for k, v in self.g_ema.state_dict().items()},
                 "config": self.cfg.gcfg.to_dict(), "training": self.training_meta()}
+
+
+def load_generator(path: Path | dict[str, Any]) -> tuple[Generator, dict[str, Any]]:
+    """G_ema and the training metadata of a checkpoint file (or of one already loaded)."""
+    ck = path if isinstance(path, dict) else torch.load(path, map_location="cpu", weights_only=False)
+    cfg = GeneratorConfig(**ck["config"])
+    g = Generator(cfg)
+    # Snapshots of a conditional run from before the class offset existed (zero offset) load too.
+    g.load_state_dict(with_class_offset(ck["g_ema"], cfg))
+    return g.eval(), ck.get("training", {})
 
 
 def atomic_save(obj: Any, path: Path) -> None:
@@ -625,14 +631,14 @@ def export_generator(run_dir: Path, out: Path) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "export":
-        ap = argparse.ArgumentParser(prog="python -m mattransfer.train export")
+        ap = argparse.ArgumentParser(prog="python -m mattransfer.training.train export")
         ap.add_argument("--run", required=True, help="run directory holding checkpoint.pt")
         ap.add_argument("--out", required=True)
         a = ap.parse_args(argv[1:])
         meta = export_generator(Path(a.run), Path(a.out))
         print(f"wrote {a.out}: {json.dumps(meta)}")
         return
-    ap = argparse.ArgumentParser(prog="python -m mattransfer.train")
+    ap = argparse.ArgumentParser(prog="python -m mattransfer.training.train")
     ap.add_argument("--config", required=True)
     ap.add_argument("--run-dir", help="override runs/<name>")
     ap.add_argument("--max-minutes", type=float)
