@@ -613,7 +613,7 @@ components:
       type: object
       description: >-
         A succeeded job's result measured against its photos and input, as `python -m
-        mattransfer.quality` measures it (`report.json` has the same): texture distance to the
+        mattransfer.evaluation.quality` measures it (`report.json` has the same): texture distance to the
         photos (lower is nearer; x100 sliced Wasserstein of Laplacian-pyramid patches) of the
         input, of the colour-match baseline and of the output; the input's layout kept
         (correlation, 1 = all); the seams of the output maps (|z| < 3 and excess <= 1: no seam).

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -137,6 +138,39 @@ def test_quality_run_through_the_service_on_the_tiny_bundle(tmp_path):
         assert -1 <= s["structure"]["mean"] <= 1 and np.isfinite(s["seam_z"]["output"])
         assert Image.open(tmp_path / "q" / f"case_{name}.png").size == (5 * 192, 2 * (192 + 16) + 16)  # cells >= 192 px
     assert "| case | pixel |" in (tmp_path / "q" / "quality.md").read_text()
+
+
+def test_the_shared_draws_are_pinned():
+    # The service's `material::quality` tests pin the same numbers.
+    assert int(quality.draws(0, 1)[0]) == 0xE220A8397B1DCDAF
+    np.testing.assert_allclose(quality.normals(5, 3), [-1.4718913, 0.44339889, 0.27837241], atol=1e-7)
+
+
+@pytest.mark.skipif(not (TINY_BUNDLE / "manifest.json").exists(), reason="tiny bundle not exported")
+def test_the_jobs_own_quality_section_gives_the_numbers_of_this_measure(tmp_path):
+    """report.json's `quality` (computed by the service) against `score_case` on the job's files."""
+    case = tmp_path / "case"
+    write_case(case)
+    photo = Image.open(case / "target.jpg").convert("RGB").resize((64, 64), Image.LANCZOS)
+    (case / "target.jpg").unlink()
+    photo.save(case / "target.png")  # at the maps' size: both measure the same pixels
+    spec = {"transfer": {"iterations": 4}, "refine": {"iterations": 2}, "prior": "pixel",
+            "outputs": {"formats": ["png16"]}}
+    out = tmp_path / "out"
+    env = {**os.environ, "MT_INTRA_THREADS": "1"}
+    subprocess.run([str(service_binary()), "run", "--bundle", str(TINY_BUNDLE), "--material", str(case),
+                    "--spec", json.dumps(spec), "--out", str(out)], check=True, capture_output=True, env=env)
+    rust = json.loads((out / "report.json").read_text())["quality"]
+    py, _ = quality.score_case(case, out)
+    print(json.dumps(rust), json.dumps(py, default=float))
+    assert (rust["resolution"], rust["texture_resolution"], rust["rules"]) == (64, 64, 1)
+    for k, name in (("input", "input"), ("colour_match", "colour match"), ("output", "output")):
+        assert rust["texture"][k] == pytest.approx(py["texture"][name], rel=0.02, abs=0.02), k
+    assert rust["structure"]["mean"] == pytest.approx(py["structure"]["mean"], abs=0.01)
+    assert rust["structure"]["no_layout"] == py["structure"]["no_layout"]
+    for k in ("output", "input"):
+        assert rust["seam_z"][k] == pytest.approx(py["seam_z"][k], abs=0.05), k
+        assert rust["seam_excess"][k] == pytest.approx(py["seam_excess"][k], rel=0.01), k
 
 
 def test_detail_sees_the_inputs_band_above_the_working_resolution():

@@ -1,6 +1,6 @@
 //! The `quality` section of `report.json`: the job's own result measured against its photos and
-//! its input as `python -m mattransfer.quality` measures a case (`material::quality`), so that a
-//! backend can flag a weak result without looking at it.
+//! its input as `python -m mattransfer.evaluation.quality` measures a case
+//! (`material::quality`), so that a backend can flag a weak result without looking at it.
 
 use std::time::Instant;
 

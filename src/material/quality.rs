@@ -1,5 +1,5 @@
 //! How a result compares with its photos and its input, measured as the Python evaluation
-//! (`mattransfer.quality`) measures it, so that a backend can flag a weak result without looking
+//! (`mattransfer.evaluation.quality`) measures it, so that a backend can flag a weak result without looking
 //! at it: the texture distance of a rendering to a photo (sliced Wasserstein between the patches
 //! of each level of a Laplacian pyramid), the structure kept (correlation of the input's and the
 //! output's low-passed layout), and the colour-match baseline both are compared with.
@@ -12,8 +12,6 @@
 use ndarray::{Array2, Array4};
 use rustfft::num_complex::Complex64;
 use rustfft::FftPlanner;
-
-use super::appearance::{lab_to_srgb, srgb_to_lab};
 
 /// Levels of the Laplacian pyramid (band-pass images; the low-pass residual comes after them).
 const LEVELS: usize = 4;
@@ -428,14 +426,86 @@ pub fn structure(input: &Array4<f32>, output: &Array4<f32>) -> Structure {
     }
 }
 
+/// scikit-image's sRGB to XYZ matrix (its `xyz_from_rgb`), so the baseline is the Python one.
+const XYZ_FROM_RGB: [[f64; 3]; 3] = [
+    [0.412453, 0.357580, 0.180423],
+    [0.212671, 0.715160, 0.072169],
+    [0.019334, 0.119193, 0.950227],
+];
+const WHITE_D65: [f64; 3] = [0.95047, 1.0, 1.08883];
+
+fn inverse3(m: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+    let c = |r: usize, k: usize| {
+        let (r1, r2) = ((r + 1) % 3, (r + 2) % 3);
+        let (k1, k2) = ((k + 1) % 3, (k + 2) % 3);
+        m[r1][k1] * m[r2][k2] - m[r1][k2] * m[r2][k1]
+    };
+    let mut inv = [[0.0; 3]; 3];
+    for (i, row) in inv.iter_mut().enumerate() {
+        for (j, v) in row.iter_mut().enumerate() {
+            *v = c(j, i) / det;
+        }
+    }
+    inv
+}
+
+/// sRGB [0, 1] to CIELab (D65), the sRGB transfer curve: scikit-image's `rgb2lab`.
+fn rgb2lab(rgb: [f64; 3]) -> [f64; 3] {
+    let lin = rgb.map(|v| {
+        if v > 0.04045 {
+            ((v + 0.055) / 1.055).powf(2.4)
+        } else {
+            v / 12.92
+        }
+    });
+    let f = |t: f64| {
+        if t > 0.008856 {
+            t.cbrt()
+        } else {
+            7.787 * t + 16.0 / 116.0
+        }
+    };
+    let xyz =
+        [0, 1, 2].map(|r| (0..3).map(|k| XYZ_FROM_RGB[r][k] * lin[k]).sum::<f64>() / WHITE_D65[r]);
+    let (fx, fy, fz) = (f(xyz[0]), f(xyz[1]), f(xyz[2]));
+    [116.0 * fy - 16.0, 500.0 * (fx - fy), 200.0 * (fy - fz)]
+}
+
+/// CIELab (D65) to sRGB [0, 1], clipped: scikit-image's `lab2rgb`.
+fn lab2rgb(lab: [f64; 3], rgb_from_xyz: &[[f64; 3]; 3]) -> [f64; 3] {
+    let y = (lab[0] + 16.0) / 116.0;
+    let fxyz = [lab[1] / 500.0 + y, y, (y - lab[2] / 200.0).max(0.0)];
+    let xyz = [0, 1, 2].map(|c| {
+        let t = fxyz[c];
+        let v = if t > 0.2068966 {
+            t * t * t
+        } else {
+            (t - 16.0 / 116.0) / 7.787
+        };
+        v * WHITE_D65[c]
+    });
+    [0, 1, 2].map(|r| {
+        let v: f64 = (0..3).map(|k| rgb_from_xyz[r][k] * xyz[k]).sum();
+        let v = if v > 0.0031308 {
+            1.055 * v.powf(1.0 / 2.4) - 0.055
+        } else {
+            12.92 * v
+        };
+        v.clamp(0.0, 1.0)
+    })
+}
+
 /// The baseline a result should beat: each rule's material region (`regions[i].0`) with its
 /// albedo's CIELab mean and standard deviation moved to those of its photo region (photo
 /// `regions[i].1`, pixels `regions[i].2`), all channels, from the input's own colours.
 pub fn colour_match(maps: &Array4<f32>, photos: &[Array4<f32>], regions: &[Region]) -> Array4<f32> {
     let (h, w) = (maps.dim().2, maps.dim().3);
-    let albedo = |i: usize| [0, 1, 2].map(|c| ((maps[[0, c, i / w, i % w]] + 1.0) * 0.5) as f64);
+    let rgb_from_xyz = inverse3(&XYZ_FROM_RGB);
     let lab: Vec<[f64; 3]> = (0..h * w)
-        .map(|i| srgb_to_lab(albedo(i).map(|v| v as f32)).map(|v| v as f64))
+        .map(|i| rgb2lab([0, 1, 2].map(|c| ((maps[[0, c, i / w, i % w]] + 1.0) * 0.5) as f64)))
         .collect();
     let stats = |px: &mut dyn Iterator<Item = [f64; 3]>| {
         let (mut sum, mut sq, mut n) = ([0.0f64; 3], [0.0f64; 3], 0usize);
@@ -455,9 +525,11 @@ pub fn colour_match(maps: &Array4<f32>, photos: &[Array4<f32>], regions: &[Regio
     for reg in regions {
         let photo = &photos[reg.target];
         let (pw, pix) = (photo.dim().3, &reg.photo);
-        let (nt, tmean, tstd) = stats(&mut (0..pix.len()).filter(|&i| pix[i]).map(|i| {
-            srgb_to_lab([0, 1, 2].map(|c| photo[[0, c, i / pw, i % pw]])).map(|v| v as f64)
-        }));
+        let (nt, tmean, tstd) = stats(
+            &mut (0..pix.len())
+                .filter(|&i| pix[i])
+                .map(|i| rgb2lab([0, 1, 2].map(|c| photo[[0, c, i / pw, i % pw]] as f64))),
+        );
         let (ns, smean, sstd) = stats(&mut (0..h * w).filter(|&i| reg.material[i]).map(|i| lab[i]));
         if nt == 0 || ns == 0 {
             continue;
@@ -465,15 +537,15 @@ pub fn colour_match(maps: &Array4<f32>, photos: &[Array4<f32>], regions: &[Regio
         for i in (0..h * w).filter(|&i| reg.material[i]) {
             let moved = [0, 1, 2].map(|c| {
                 let gain = if sstd[c] > 1e-3 {
-                    tstd[c] / sstd[c]
+                    tstd[c] / sstd[c].max(1e-3)
                 } else {
                     1.0
                 };
-                ((lab[i][c] - smean[c]) * gain + tmean[c]) as f32
+                (lab[i][c] - smean[c]) * gain + tmean[c]
             });
-            let rgb = lab_to_srgb(moved);
+            let rgb = lab2rgb(moved, &rgb_from_xyz);
             for c in 0..3 {
-                out[[0, c, i / w, i % w]] = rgb[c] * 2.0 - 1.0;
+                out[[0, c, i / w, i % w]] = (rgb[c] * 2.0 - 1.0) as f32;
             }
         }
     }
@@ -503,6 +575,10 @@ mod tests {
         assert!(u.iter().all(|v| (0.0..1.0).contains(v)));
         let mean = u.iter().sum::<f64>() / 1000.0;
         assert!((mean - 0.5).abs() < 0.05, "{mean}");
+        // The Python measure's tests pin the same numbers.
+        for (i, want) in [-1.4718913, 0.44339889, 0.27837241].into_iter().enumerate() {
+            assert!((normal(5, i as u64) - want).abs() < 1e-7, "{i}");
+        }
     }
 
     #[test]

@@ -82,7 +82,7 @@ def load_maps(folder: Path, res: int) -> np.ndarray:
     p = find(folder, "albedo")
     out.append(resize(read_image(p), res)[..., :3] if p else np.full((res, res, 3), 0.5, np.float32))
     p = find(folder, "normal")
-    out.append(resize(read_image(p), res)[..., :2] if p else np.full((res, res, 2), 0.5, np.float32))
+    out.append(normal_xy(read_image(p), res) if p else np.full((res, res, 2), 0.5, np.float32))
     p = find(folder, "roughness")
     out.append(resize(read_image(p), res)[..., :3].mean(-1, keepdims=True) if p
                else np.full((res, res, 1), DEFAULTS["roughness"], np.float32))
@@ -90,6 +90,27 @@ def load_maps(folder: Path, res: int) -> np.ndarray:
     spec = resize(read_image(p), res) if p else np.full((res, res, 1), DEFAULTS["specular"], np.float32)
     out.append(np.repeat(spec[..., :1], 3, -1) if spec.shape[-1] < 3 else spec[..., :3])
     return np.moveaxis(np.concatenate(out, -1), -1, 0) * 2 - 1
+
+
+def unit(n: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(n, axis=-1, keepdims=True)
+    flat = np.broadcast_to(np.array([0.0, 0.0, 1.0], np.float32), n.shape)
+    return np.where(length > 1e-6, n / np.maximum(length, 1e-6), flat)
+
+
+def normal_xy(a: np.ndarray, res: int) -> np.ndarray:
+    """A normal map's x, y at `res` in file values [0, 1], read as the service reads it: each
+    vector made unit (a missing or negative z from x and y), then again after resizing."""
+    n = np.clip(2 * a[..., :3] - 1, -1, 1) if a.shape[-1] >= 3 else np.zeros(a.shape[:2] + (3,), np.float32)
+    z_from_xy = np.sqrt(np.maximum(0.0, 1 - n[..., 0] ** 2 - n[..., 1] ** 2))
+    n[..., 2] = np.where(n[..., 2] <= 0, z_from_xy, n[..., 2])
+    n = unit(n)
+    if n.shape[0] != res or n.shape[1] != res:
+        n = np.stack([np.asarray(Image.fromarray(n[..., c].astype(np.float32)).resize((res, res), Image.LANCZOS))
+                      for c in range(3)], -1)
+        n[..., 2] = np.maximum(n[..., 2], 0)
+        n = unit(n)
+    return ((n[..., :2] + 1) / 2).astype(np.float32)
 
 
 def load_photo(path: Path, res: int) -> np.ndarray:
@@ -152,22 +173,55 @@ def pyramid(img: np.ndarray, levels: int = 4) -> list[np.ndarray]:
     return out
 
 
-def patches(band: np.ndarray, mask: np.ndarray, k: int, rng: np.random.Generator, limit: int) -> np.ndarray:
-    """Up to `limit` k x k patches [n, C*k*k] of `band` whose centre lies in `mask`."""
+# The patches and directions are drawn from a counter-based generator that the service's
+# `material::quality` implements too, so that both give the same numbers on the same images: draw
+# `index` of `stream` is splitmix64's output function of `(stream << 32) | index`.
+_U64 = np.uint64
+
+
+def draws(stream: int, n: int) -> np.ndarray:
+    """Draws 0..n of `stream` as uint64."""
+    z = (_U64(stream) << _U64(32)) | np.arange(n, dtype=np.uint64)
+    z = z + _U64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> _U64(30))) * _U64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> _U64(27))) * _U64(0x94D049BB133111EB)
+    return z ^ (z >> _U64(31))
+
+
+def uniforms(stream: int, n: int) -> np.ndarray:
+    """n uniform numbers in [0, 1) from the top 53 bits of the draws."""
+    return (draws(stream, n) >> _U64(11)).astype(np.float64) / float(1 << 53)
+
+
+def normals(stream: int, n: int) -> np.ndarray:
+    """n standard normal numbers, number i from draws 2i and 2i+1 (Box-Muller)."""
+    u = uniforms(stream, 2 * n)
+    return np.sqrt(-2.0 * np.log(1.0 - u[0::2])) * np.cos(2.0 * np.pi * u[1::2])
+
+
+def stream_of(seed: int, level: int, what: int) -> int:
+    """The stream of the patches of the image (0) or of the photo (1), or of the directions (2),
+    at pyramid level `level` of comparison `seed`."""
+    return seed * 64 + level * 4 + what
+
+
+def patches(band: np.ndarray, mask: np.ndarray, k: int, stream: int, limit: int) -> np.ndarray:
+    """Up to `limit` k x k patches [n, C*k*k] of `band` whose centre lies in `mask`: the
+    candidates (in row-major order) with the smallest draws of `stream`."""
     c, h, w = band.shape
     r = k // 2
     ys, xs = np.nonzero(mask[r:h - r, r:w - r])
     if len(ys) == 0:
         return np.zeros((0, c * k * k), np.float32)
-    pick = rng.choice(len(ys), size=min(limit, len(ys)), replace=False)
+    pick = np.sort(np.argsort(draws(stream, len(ys)), kind="stable")[:limit])
     ys, xs = ys[pick] + r, xs[pick] + r
     offs = [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
     return np.concatenate([band[:, ys + dy, xs + dx].T for dy, dx in offs], axis=1)
 
 
-def sliced_wasserstein(a: np.ndarray, b: np.ndarray, rng: np.random.Generator, directions: int = 128) -> float:
+def sliced_wasserstein(a: np.ndarray, b: np.ndarray, stream: int, directions: int = 128) -> float:
     """Mean over random unit directions of the L1 distance between the two sets' quantiles."""
-    d = rng.standard_normal((a.shape[1], directions))
+    d = normals(stream, a.shape[1] * directions).reshape(a.shape[1], directions)
     d /= np.linalg.norm(d, axis=0, keepdims=True)
     q = (np.arange(256) + 0.5) / 256
     pa, pb = np.quantile(a @ d, q, axis=0), np.quantile(b @ d, q, axis=0)
@@ -185,11 +239,11 @@ def texture_distance(img: np.ndarray, photo: np.ndarray, img_mask: np.ndarray, p
         scale = img.shape[1] // a.shape[1]
         ma, mb = img_mask[::scale, ::scale], photo_mask[::scale, ::scale]
         k = 3 if i == len(bands_a) - 1 else 5  # the low-pass residual is small: colour, not texture
-        rng = np.random.default_rng(seed + i)
-        pa, pb = patches(a, ma, k, rng, limit), patches(b, mb, k, rng, limit)
+        pa = patches(a, ma, k, stream_of(seed, i, 0), limit)
+        pb = patches(b, mb, k, stream_of(seed, i, 1), limit)
         if len(pa) < 16 or len(pb) < 16:
             continue
-        total += sliced_wasserstein(pa, pb, np.random.default_rng(seed + 100 + i))
+        total += sliced_wasserstein(pa, pb, stream_of(seed, i, 2))
         levels += 1
     return 100.0 * total / max(levels, 1)
 
