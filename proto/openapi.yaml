@@ -506,6 +506,7 @@ components:
         shutting_down (503): the server is stopping; retry after Retry-After seconds.
         storage_unavailable (503): the data folder or database was replaced or cannot be written (see /ready).
         invalid_request (400): a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors).
+        http_version_not_supported (505): a connection that opens with the HTTP/2 preface (prior knowledge): the server speaks HTTP/1.1.
         request_timeout (408): the body arrived slower than --min-body-rate.
         too_many_connections (503): the server holds --max-connections connections.
         uploads_busy (503): the server holds --max-buffered-upload-bytes of uploads; retry after Retry-After seconds.
@@ -540,6 +541,7 @@ components:
         - shutting_down
         - storage_unavailable
         - invalid_request
+        - http_version_not_supported
         - request_timeout
         - too_many_connections
         - uploads_busy

@@ -73,6 +73,7 @@ table! {
     ShuttingDown "shutting_down" 503 false "the server is stopping; retry after Retry-After seconds";
     StorageUnavailable "storage_unavailable" 503 false "the data folder or database was replaced or cannot be written (see /ready)";
     InvalidRequest "invalid_request" 400 false "a request that cannot be read safely (both Transfer-Encoding and Content-Length, framing errors)";
+    HttpVersionNotSupported "http_version_not_supported" 505 false "a connection that opens with the HTTP/2 preface (prior knowledge): the server speaks HTTP/1.1";
     RequestTimeout "request_timeout" 408 false "the body arrived slower than --min-body-rate";
     TooManyConnections "too_many_connections" 503 false "the server holds --max-connections connections";
     UploadsBusy "uploads_busy" 503 false "the server holds --max-buffered-upload-bytes of uploads; retry after Retry-After seconds";

@@ -556,6 +556,56 @@ fn connections_over_the_limit_get_a_json_503() {
     server.poll_json("/health", Duration::from_secs(30), |v| v["status"] == "ok");
 }
 
+/// A client speaking HTTP/2 with prior knowledge gets an HTTP/1.1 answer it can read, in the JSON
+/// every error has (the preface once got a closed connection); other versions get a JSON 400.
+#[test]
+fn http2_prior_knowledge_gets_a_json_505() {
+    let Some(bundle) = tiny_bundle() else { return };
+    let server = Server::start(&bundle, &[]);
+    let addr = server.addr();
+    for raw in [
+        // The whole preface, then a SETTINGS frame, as `curl --http2-prior-knowledge` sends it.
+        b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00".as_slice(),
+        b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n",
+    ] {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        s.write_all(raw).unwrap();
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf);
+        let sent = String::from_utf8_lossy(raw);
+        assert!(
+            text.starts_with("HTTP/1.1 505 HTTP Version Not Supported\r\n"),
+            "{sent:?} -> {text:?}"
+        );
+        assert!(text.contains("content-type: application/json"), "{text}");
+        assert!(text.contains("connection: close"), "{text}");
+        let body: serde_json::Value =
+            serde_json::from_str(&text[text.find("\r\n\r\n").unwrap() + 4..]).unwrap();
+        assert_eq!(body["code"], "http_version_not_supported", "{text}");
+        assert!(
+            body["message"].as_str().unwrap().contains("HTTP/1.1"),
+            "{text}"
+        );
+    }
+    for raw in [
+        "GET /health HTTP/1.2\r\nHost: 127.0.0.1\r\n\r\n",
+        "GET /health HTTP/2.0\r\nHost: 127.0.0.1\r\n\r\n",
+    ] {
+        let mut s = TcpStream::connect(&addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        s.write_all(raw.as_bytes()).unwrap();
+        let mut buf = Vec::new();
+        let _ = s.read_to_end(&mut buf);
+        let text = String::from_utf8_lossy(&buf);
+        assert!(text.starts_with("HTTP/1.1 400"), "{raw:?} -> {text:?}");
+        assert!(text.contains(r#""code":"invalid_request""#), "{text}");
+    }
+    // The server goes on serving HTTP/1.1.
+    server.poll_json("/health", Duration::from_secs(10), |v| v["status"] == "ok");
+}
+
 /// SIGHUP reads the key file again (it once ended the server without a log line): a new key works,
 /// a removed one stops, and the server goes on.
 #[test]

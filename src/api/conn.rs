@@ -533,6 +533,26 @@ async fn refuse(mut stream: TcpStream, limit: usize) {
     let _ = tokio::time::timeout(Duration::from_secs(2), write).await;
 }
 
+/// A connection that opened with the HTTP/2 preface, which hyper drops without a word: the 505
+/// every other version gets. What the client sends meanwhile is read and dropped until it closes
+/// (or a second passes), so that unread bytes do not turn the close into a reset that could
+/// discard the answer before the client reads it.
+async fn answer_http2(mut stream: TcpStream) {
+    let answer = json_answer(505);
+    let _ = tokio::time::timeout(Duration::from_secs(2), async {
+        stream.write_all(&answer).await?;
+        stream.shutdown().await
+    })
+    .await;
+    let mut sink = [0u8; 4096];
+    let drain = async {
+        while matches!(tokio::io::AsyncReadExt::read(&mut stream, &mut sink).await, Ok(n) if n > 0)
+        {
+        }
+    };
+    let _ = tokio::time::timeout(Duration::from_secs(1), drain).await;
+}
+
 async fn connection(
     stream: TcpStream,
     router: Router,
@@ -595,21 +615,25 @@ async fn connection(
     builder.timer(hyper_util::rt::TokioTimer::new());
     builder.header_read_timeout(None::<Duration>);
     builder.max_buf_size(MAX_HEAD);
-    let conn = builder.serve_connection(io, service);
-    tokio::pin!(conn);
+    // Not pinned in place: after an HTTP/2 preface the socket is taken back to answer it.
+    let mut conn = builder.serve_connection(io, service);
     let mut tick = tokio::time::interval(Duration::from_millis(250));
     let mut draining = false;
     loop {
         tokio::select! {
-            r = conn.as_mut() => {
-                if let Err(e) = r {
-                    tracing::debug!("connection ended: {e}");
+            r = &mut conn => {
+                match r {
+                    Err(e) if e.is_parse_version_h2() => {
+                        answer_http2(conn.into_parts().io.into_inner().io).await;
+                    }
+                    Err(e) => tracing::debug!("connection ended: {e}"),
+                    Ok(()) => {}
                 }
                 return;
             }
             _ = stop.cancelled(), if !draining => {
                 draining = true;
-                conn.as_mut().graceful_shutdown();
+                Pin::new(&mut conn).graceful_shutdown();
             }
             _ = tick.tick() => {
                 if let Some(why) = state.expired(&limits) {

@@ -65,6 +65,8 @@ pub enum ApiError {
     StorageUnavailable(String),
     #[error("{0}")]
     InvalidRequest(String),
+    #[error("this server speaks HTTP/1.1, not HTTP/2: send the request over HTTP/1.1 (curl: --http1.1 instead of --http2-prior-knowledge)")]
+    HttpVersionNotSupported,
     #[error("{0}")]
     RequestTimeout(String),
     #[error("the server holds its limit of {limit} connections; retry in a moment")]
@@ -140,6 +142,7 @@ impl ApiError {
             ApiError::ShuttingDown => ErrorCode::ShuttingDown,
             ApiError::StorageUnavailable(_) => ErrorCode::StorageUnavailable,
             ApiError::InvalidRequest(_) => ErrorCode::InvalidRequest,
+            ApiError::HttpVersionNotSupported => ErrorCode::HttpVersionNotSupported,
             ApiError::RequestTimeout(_) => ErrorCode::RequestTimeout,
             ApiError::TooManyConnections { .. } => ErrorCode::TooManyConnections,
             ApiError::UploadsBusy { .. } => ErrorCode::UploadsBusy,
@@ -235,6 +238,7 @@ impl ApiError {
             413 => ApiError::InvalidRequest("the request is too large".into()),
             415 => ApiError::UnsupportedMediaType("this content type is not accepted here".into()),
             431 => ApiError::InvalidRequest("the request headers are too large".into()),
+            505 => ApiError::HttpVersionNotSupported,
             s if s >= 500 => ApiError::Internal(format!("the server answered {status}")),
             _ => ApiError::InvalidRequest(format!(
                 "the request could not be read ({})",
@@ -310,6 +314,7 @@ impl ApiError {
             ApiError::ShuttingDown,
             ApiError::StorageUnavailable(f("the data folder's `jobs.sqlite3` was deleted since the server started; jobs would not survive a restart, so new ones are refused; restart the server")),
             ApiError::InvalidRequest(f("a request with both Transfer-Encoding and Content-Length is ambiguous; send one of them")),
+            ApiError::HttpVersionNotSupported,
             ApiError::RequestTimeout(f("the request body arrived slower than 1024 bytes/s (server flag --min-body-rate)")),
             ApiError::TooManyConnections { limit: 512 },
             ApiError::UploadsBusy { budget: 536870912 },
