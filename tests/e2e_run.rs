@@ -24,7 +24,7 @@ fn run_a_research_layout_folder() {
     )
     .unwrap();
     let spec = dir.path().join("spec.json");
-    std::fs::write(&spec, r#"{"projection": {"iterations": 3}, "transfer": {"iterations": 3}, "preview_every": 0, "seed": 9}"#)
+    std::fs::write(&spec, r#"{"projection": {"iterations": 3}, "transfer": {"iterations": 3}, "preview_every": 1, "seed": 9}"#)
         .unwrap();
     let out = dir.path().join("out");
     let run = Command::new(env!("CARGO_BIN_EXE_material-transfer"))
@@ -40,18 +40,33 @@ fn run_a_research_layout_folder() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&run.stderr);
     assert!(run.status.success(), "run failed: {stderr}");
-    // stdout lists the files written.
-    let listed: Vec<String> = String::from_utf8_lossy(&run.stdout)
-        .lines()
-        .map(str::to_string)
-        .collect();
+    // A short summary, not a line per file or the report itself: where the outputs are, the
+    // losses, the report's path.
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let text = format!("{stdout}{stderr}");
+    let previews = std::fs::read_dir(out.join("previews")).unwrap().count();
+    assert!(previews >= 6, "a preview per iteration: {previews}");
     assert!(
-        listed.iter().any(|l| l.ends_with("albedo.png")),
-        "{listed:?}"
+        !text.contains("previews/projection_") && !text.contains("previews/transfer_"),
+        "previews listed one by one:\n{text}"
     );
-    for l in &listed {
-        assert!(std::path::Path::new(l).is_file(), "{l} listed but missing");
-    }
+    assert!(
+        !text.contains("\"stages\"") && !text.lines().any(|l| l.trim() == "{"),
+        "the report printed whole:\n{text}"
+    );
+    let lines = text.lines().count();
+    assert!(lines <= 12, "{lines} lines of output:\n{text}");
+    let report = out.join("report.json");
+    assert!(report.is_file());
+    assert!(
+        stdout.contains(&format!("{}", out.display()))
+            && stdout.contains(&format!("{}", report.display())),
+        "names the output folder and the report:\n{text}"
+    );
+    assert!(
+        stdout.contains("transfer") && stdout.contains("loss"),
+        "{text}"
+    );
     assert!(
         !out.join(".job").exists(),
         "work files removed after success"

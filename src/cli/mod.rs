@@ -72,7 +72,7 @@ pub fn main() -> ExitCode {
 fn init_tracing(default_filter: &str, format: args::LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter));
-    // Logs go to stderr: stdout carries only the `listening on` line (serve) or the results (run).
+    // Logs go to stderr: stdout carries only the `listening on` line (serve) or the summary of the results (run).
     use std::io::IsTerminal;
     let fmt = tracing_subscriber::fmt()
         .with_env_filter(filter)
