@@ -115,8 +115,17 @@ pub struct ServeArgs {
     /// Where jobs, events and the queue are kept: `sqlite` (the embedded default, a database in
     /// the data folder, one server) or `postgres://user:password@host:port/db`, shared by any
     /// number of replicas.
-    #[arg(long, env = "MT_STORE", default_value = "sqlite")]
+    #[arg(
+        long,
+        env = "MT_STORE",
+        default_value = "sqlite",
+        hide_env_values = true
+    )]
     pub store: String,
+    /// A file holding the `--store` value (a Docker or Kubernetes secret), so that the
+    /// database password is on no command line and in no environment.
+    #[arg(long, env = "MT_STORE_FILE", conflicts_with = "store")]
+    pub store_file: Option<PathBuf>,
     /// With the PostgreSQL store: where job files go, shared by every replica: a folder
     /// (default `<data-dir>/files`; on several hosts a shared mount) or an object store URL
     /// (`s3://bucket/prefix`, `gs://...`, `az://...`, credentials from the usual environment
@@ -234,7 +243,18 @@ pub struct ServeArgs {
 impl ServeArgs {
     /// The shared store's settings, or `None` for the embedded one.
     pub fn cluster(&self) -> anyhow::Result<Option<crate::jobs::ClusterConfig>> {
-        let store = self.store.trim();
+        use anyhow::Context;
+        let (text, flag) = match &self.store_file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("reading --store-file {}", path.display()))?;
+                let flag = format!("--store-file {}", path.display());
+                anyhow::ensure!(!text.trim().is_empty(), "{flag} is empty");
+                (text, flag)
+            }
+            None => (self.store.clone(), "--store".to_string()),
+        };
+        let store = text.trim();
         if store == "sqlite" {
             // A replica name means nothing to one server (deployments set it for every pod),
             // but files sent elsewhere than the data folder would be a surprise.
@@ -243,10 +263,9 @@ impl ServeArgs {
             }
             return Ok(None);
         }
+        // The value is not quoted back: it may hold a password.
         if !(store.starts_with("postgres://") || store.starts_with("postgresql://")) {
-            anyhow::bail!(
-                "--store takes `sqlite` or a `postgres://user:password@host:port/db` URL"
-            );
+            anyhow::bail!("{flag} takes `sqlite` or a `postgres://user:password@host:port/db` URL");
         }
         let files = match &self.files {
             Some(f) => f.clone(),
@@ -394,5 +413,47 @@ mod tests {
             "f",
         ];
         assert!(Cli::try_parse_from(both).is_err(), "one or the other");
+    }
+
+    #[test]
+    fn the_store_url_can_come_from_a_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("store");
+        let url = "postgres://mt:s3cret@db:5432/mt";
+        std::fs::write(&path, format!("{url}\n")).unwrap();
+        let file = serve(&["--store-file", path.to_str().unwrap()]);
+        let cluster = file.cluster().unwrap().expect("the shared store");
+        assert_eq!(cluster.database_url, url, "read and trimmed");
+        assert!(serve(&[]).cluster().unwrap().is_none(), "sqlite by default");
+
+        std::fs::write(&path, "mysql://x\n").unwrap();
+        let err = format!("{:#}", file.cluster().unwrap_err());
+        assert!(
+            err.contains("--store-file") && !err.contains("mysql"),
+            "{err}"
+        );
+        std::fs::write(&path, " \n").unwrap();
+        let err = format!("{:#}", file.cluster().unwrap_err());
+        assert!(
+            err.contains("--store-file") && err.contains("empty"),
+            "{err}"
+        );
+        std::fs::remove_file(&path).unwrap();
+        let err = format!("{:#}", file.cluster().unwrap_err());
+        assert!(err.contains("reading --store-file"), "{err}");
+
+        let both = [
+            "material-transfer",
+            "serve",
+            "--store",
+            url,
+            "--store-file",
+            "f",
+        ];
+        let err = Cli::try_parse_from(both).unwrap_err().to_string();
+        assert!(
+            err.contains("--store-file") && err.contains("--store "),
+            "{err}"
+        );
     }
 }
