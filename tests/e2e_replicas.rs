@@ -89,12 +89,20 @@ fn strip_timings(v: &mut serde_json::Value) {
 }
 
 fn start_replica(bundle: &Path, data: &Path, url: &str, name: &str) -> Server {
+    // r2 reads the URL from a file, as the deployments give it (a secret mounted as a file).
+    let file = data.join("store_url");
+    let (flag, store) = if name == "r2" {
+        std::fs::write(&file, format!("{url}\n")).unwrap();
+        ("--store-file", file.display().to_string())
+    } else {
+        ("--store", url.to_string())
+    };
     Server::start_in(
         bundle,
         data,
         &[
-            "--store",
-            url,
+            flag,
+            &store,
             "--replica-id",
             name,
             "--lease-secs",

@@ -1,7 +1,9 @@
 """Offline checks of deploy/: the Dockerfile lints and copies files that exist and that the build
 context keeps, its ONNX Runtime library is the one the pinned wheel ships, the probe paths are
 routes the real server answers, the Kubernetes manifests build with kustomize and validate
-against the Kubernetes schemas, and the compose file wires the service to PostgreSQL.
+against the Kubernetes schemas, the compose file wires the service to PostgreSQL, and the
+secrets (database password, store URL, webhook secret, API keys) reach the server as files,
+with none on a command line and no default password.
 
 No Docker daemon and no cluster are needed (nor used): the image itself is not built here.
 """
@@ -214,8 +216,8 @@ def test_replicas_run_on_postgres_with_a_shared_volume():
     assert dep["spec"]["strategy"]["type"] == "RollingUpdate"
     (c,) = dep["spec"]["template"]["spec"]["containers"]
     env = {e["name"]: e for e in c["env"]}
-    store = env["MT_STORE"]["valueFrom"]["secretKeyRef"]
-    assert store["name"] == "material-transfer-store" and not store.get("optional", False)
+    assert "MT_STORE" not in env, "the store URL holds the database password: a file, not the environment"
+    assert secret_file(dep, "MT_STORE_FILE") == ("material-transfer-store", "url")
     assert env["MT_REPLICA_ID"]["valueFrom"]["fieldRef"]["fieldPath"] == "metadata.name"
     (pvc,) = [d for d in docs if d["kind"] == "PersistentVolumeClaim"]
     assert pvc["spec"]["accessModes"] == ["ReadWriteMany"]
@@ -234,9 +236,13 @@ def test_the_deployment_is_locked_down_and_probed():
     assert c["livenessProbe"]["httpGet"]["path"] == "/health"
     for kind in ("requests", "limits"):
         assert {"cpu", "memory"} <= set(c["resources"][kind]), kind
-    # Every path it writes is a volume: the data folder and /tmp.
-    mounts = {m["mountPath"] for m in c["volumeMounts"]}
-    assert mounts == {final_env()["MT_DATA_DIR"], "/tmp"}
+    # Every path it writes is a volume: the data folder and /tmp; the others are read-only secrets.
+    writable = {m["mountPath"] for m in c["volumeMounts"] if not m.get("readOnly")}
+    assert writable == {final_env()["MT_DATA_DIR"], "/tmp"}
+    volumes = {v["name"]: v for v in pod["volumes"]}
+    for m in c["volumeMounts"]:
+        if m.get("readOnly"):
+            assert "secret" in volumes[m["name"]], m
     # The grace period covers the server's own shutdown grace (--shutdown-grace-secs, 30 s).
     assert pod["terminationGracePeriodSeconds"] > 30
     svc = next(d for d in k8s_docs() if d["kind"] == "Service")
@@ -368,11 +374,106 @@ def test_compose_runs_the_service_on_postgres():
     svc = compose["services"]["material-transfer"]
     build = svc["build"]
     assert (DEPLOY / build["context"] / build["dockerfile"]).resolve() == DOCKERFILE
-    cmd = svc["command"]
-    assert cmd[0] == "serve"
-    store = cmd[cmd.index("--store") + 1]
-    assert store.startswith("postgres://") and "@postgres:" in store, store
+    assert svc["command"] == ["serve"]
+    env = compose_env(svc)
+    assert "MT_STORE" not in env
+    (store,) = [s for s in svc["secrets"] if env["MT_STORE_FILE"] == f"/run/secrets/{s}"]
+    assert compose["secrets"][store]["file"].startswith("./secrets/")
     assert svc["depends_on"]["postgres"]["condition"] == "service_healthy"
     assert "healthcheck" in compose["services"]["postgres"]
     assert any(v.endswith(":" + final_env()["MT_DATA_DIR"]) for v in svc["volumes"])
     assert svc["read_only"] is True
+
+
+def compose_env(service: dict) -> dict[str, str]:
+    """A compose service's environment, from either of its forms (a map or `KEY=value` lines)."""
+    env = service.get("environment", {})
+    if isinstance(env, list):
+        env = dict(e.split("=", 1) for e in env)
+    return {k: str(v) for k, v in env.items()}
+
+
+def secret_file(dep: dict, name: str) -> tuple[str, str]:
+    """(Secret, key) of the file that the Deployment's environment variable `name` points to: the
+    variable is a path in a read-only mount of a Secret volume, the file one of its keys."""
+    pod = dep["spec"]["template"]["spec"]
+    (c,) = pod["containers"]
+    env = {e["name"]: e for e in c.get("env", [])}
+    assert name in env and "value" in env[name], f"{name} is not set to a path"
+    path = env[name]["value"]
+    (mount,) = [m for m in c["volumeMounts"] if path.startswith(m["mountPath"].rstrip("/") + "/")]
+    assert mount.get("readOnly") is True, mount
+    volume = next(v for v in pod["volumes"] if v["name"] == mount["name"])
+    secret = volume["secret"]
+    assert not secret.get("optional", False), f"{name}: the Secret {secret['secretName']} must exist"
+    file = path[len(mount["mountPath"].rstrip("/")) + 1:]
+    items = {i["path"]: i["key"] for i in secret.get("items", [])}
+    return secret["secretName"], items.get(file, file) if items else file
+
+
+def server_env_vars() -> set[str]:
+    """The MT_... variables the server reads (`serve --help`)."""
+    r = subprocess.run([str(service_binary()), "serve", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return set(re.findall(r"\[env: (MT_\w+)", r.stdout))
+
+
+PASSWORD_DEFAULT = re.compile(r"\$\{\w*(PASSWORD|SECRET|KEY|STORE)\w*:?-", re.I)
+URL_WITH_PASSWORD = re.compile(r"postgres(?:ql)?://[^/\s:@]+:[^/\s@]+@")
+
+
+def test_no_password_is_on_a_command_line_or_defaulted():
+    """The database password reaches no command line (`ps`, `docker inspect`, the pod spec) and has
+    no default: compose starts only with the secret files of deploy/README.md."""
+    text = (DEPLOY / "compose.yaml").read_text()
+    assert not PASSWORD_DEFAULT.search(text), PASSWORD_DEFAULT.search(text).group(0)
+    assert not URL_WITH_PASSWORD.search(text), "a postgres:// URL with a password in compose.yaml"
+    compose = yaml.safe_load(text)
+    for name, svc in compose["services"].items():
+        env = compose_env(svc)
+        assert "POSTGRES_PASSWORD" not in env, f"{name}: POSTGRES_PASSWORD_FILE instead"
+        for k, v in env.items():
+            assert not URL_WITH_PASSWORD.search(v), f"{name}: {k}"
+    for overlay in ("embedded", "postgres"):
+        (c,) = deployment(overlay)["spec"]["template"]["spec"]["containers"]
+        for arg in c.get("command", []) + c.get("args", []):
+            assert "postgres" not in arg and "secret" not in arg.lower(), f"{overlay}: {arg}"
+        for e in c.get("env", []):
+            assert not URL_WITH_PASSWORD.search(e.get("value", "")), f"{overlay}: {e['name']}"
+            assert e["name"] not in ("MT_STORE", "MT_WEBHOOK_SECRET"), f"{overlay}: {e['name']} is a file's path instead"
+
+
+def test_compose_gives_the_secrets_as_files():
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    secrets = compose["secrets"]
+    # Each secret is a file the operator creates, outside git and outside the image's build context.
+    for name, s in secrets.items():
+        assert set(s) == {"file"} and s["file"].startswith("./secrets/"), (name, s)
+        rel = "deploy/" + s["file"].removeprefix("./")
+        assert not dockerignore_keeps(rel), f"{rel} would be sent to the build"
+        ignored = subprocess.run(["git", "check-ignore", "-q", rel], cwd=REPO)
+        assert ignored.returncode == 0, f"{rel} is not ignored by git"
+
+    def wired(service: str, var: str) -> str:
+        svc = compose["services"][service]
+        path = compose_env(svc)[var]
+        (secret,) = [s for s in svc.get("secrets", []) if path == f"/run/secrets/{s}"]
+        assert secret in secrets
+        return secret
+
+    wired("postgres", "POSTGRES_PASSWORD_FILE")
+    for var in ("MT_STORE_FILE", "MT_WEBHOOK_SECRET_FILE", "MT_API_KEYS"):
+        wired("material-transfer", var)
+    # The server reads every MT_... variable compose sets.
+    unknown = set(compose_env(compose["services"]["material-transfer"])) - server_env_vars()
+    assert not unknown, f"the server does not read {unknown}"
+
+
+@pytest.mark.parametrize("overlay", ["embedded", "postgres"])
+def test_kubernetes_mounts_the_webhook_secret_and_api_keys_from_a_secret(overlay):
+    dep = deployment(overlay)
+    assert secret_file(dep, "MT_WEBHOOK_SECRET_FILE") == ("material-transfer-secrets", "webhook-secret")
+    assert secret_file(dep, "MT_API_KEYS") == ("material-transfer-secrets", "api-keys")
+    (c,) = dep["spec"]["template"]["spec"]["containers"]
+    unknown = {e["name"] for e in c["env"]} - server_env_vars()
+    assert not unknown, f"the server does not read {unknown}"

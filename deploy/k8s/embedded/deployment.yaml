@@ -40,6 +40,12 @@ spec:
               value: "1"
             - name: MT_LOG_FORMAT
               value: json
+            # Secrets as files, not environment values (the Secret material-transfer-secrets,
+            # deploy/README.md). The API keys are read again on SIGHUP.
+            - name: MT_WEBHOOK_SECRET_FILE
+              value: /run/secrets/material-transfer/webhook-secret
+            - name: MT_API_KEYS
+              value: /run/secrets/material-transfer/api-keys
           ports:
             - name: http
               containerPort: 8080
@@ -81,6 +87,9 @@ spec:
               mountPath: /data
             - name: tmp
               mountPath: /tmp
+            - name: secrets
+              mountPath: /run/secrets/material-transfer
+              readOnly: true
       volumes:
         - name: data
           persistentVolumeClaim:
@@ -88,3 +97,8 @@ spec:
         - name: tmp
           emptyDir:
             sizeLimit: 256Mi
+        - name: secrets
+          secret:
+            secretName: material-transfer-secrets
+            # Readable by the server's group (fsGroup) only.
+            defaultMode: 0440

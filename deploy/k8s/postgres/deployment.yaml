@@ -16,13 +16,21 @@ spec:
       containers:
         - name: material-transfer
           env:
-            - name: MT_STORE
-              valueFrom:
-                secretKeyRef:
-                  name: material-transfer-store
-                  key: url
+            # The store URL holds the database password: a file from the secret
+            # material-transfer-store (key `url`), not an environment value.
+            - name: MT_STORE_FILE
+              value: /run/secrets/material-transfer-store/url
             # The store's replica name: a restarted pod takes its own jobs back.
             - name: MT_REPLICA_ID
               valueFrom:
                 fieldRef:
                   fieldPath: metadata.name
+          volumeMounts:
+            - name: store
+              mountPath: /run/secrets/material-transfer-store
+              readOnly: true
+      volumes:
+        - name: store
+          secret:
+            secretName: material-transfer-store
+            defaultMode: 0440
