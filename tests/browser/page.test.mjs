@@ -4,7 +4,8 @@
 // relit animation, waits for previews from the event stream and for the result, checks the
 // comparison, 2x2 tiling and animation images, compares the page's own rendering with the
 // service's render_output.png, moves the light and checks the canvas changes, downloads the ZIP,
-// and takes a screenshot whose size and regions it checks. Output: $MT_BROWSER_OUT (default
+// takes a screenshot whose size and regions it checks, and checks that nothing overflows sideways at
+// 420 px, before the job and with its results. Output: $MT_BROWSER_OUT (default
 // target/browser-test/): page.png, result.zip, server.log.
 //
 // Without chromium the test is skipped, except under CI=true, where it fails.
@@ -91,6 +92,23 @@ function zipNames(buf) {
   throw new Error("no end of central directory: not a ZIP");
 }
 
+// At a phone's width nothing may stick out sideways: the page's scroll width is the viewport's.
+// The elements that reach past the right edge name the culprits.
+async function assertFitsAt(page, width, when) {
+  const size = page.viewportSize();
+  await page.setViewportSize({ width, height: 900 });
+  const fit = await page.evaluate(() => {
+    const vw = window.innerWidth;
+    const over = [...document.querySelectorAll("body *")]
+      .filter((e) => !e.closest("[hidden]") && e.getBoundingClientRect().right > vw + 0.5)
+      .map((e) => `${e.tagName.toLowerCase()}${e.id ? "#" + e.id : ""}${e.className && typeof e.className === "string" ? "." + e.className.split(" ").join(".") : ""} (right ${Math.round(e.getBoundingClientRect().right)})`);
+    return { scrollWidth: document.documentElement.scrollWidth, innerWidth: vw, over: over.slice(0, 12) };
+  });
+  assert.ok(fit.scrollWidth <= fit.innerWidth,
+    `${when} at ${width} px: the page is ${fit.scrollWidth} px wide; past the edge: ${fit.over.join(", ")}`);
+  await page.setViewportSize(size);
+}
+
 test("the page runs a job, shows its progress and results, relights them and downloads the ZIP", { timeout: 600_000 }, async (t) => {
   const why = skipReason();
   if (why) { t.skip(why); return; }
@@ -139,6 +157,7 @@ test("the page runs a job, shows its progress and results, relights them and dow
     await page.fill("#api-key", KEY);
     await page.dispatchEvent("#api-key", "change");
     await page.waitForSelector("#server-status.ok");
+    await assertFitsAt(page, 420, "the empty page");
 
     for (const map of ["albedo", "normal", "roughness", "specular"]) {
       await page.setInputFiles(`#file-${map}`, path.join(EXAMPLE, `${map}.png`));
@@ -263,6 +282,8 @@ test("the page runs a job, shows its progress and results, relights them and dow
     for (const [k, v] of Object.entries(stats)) {
       if (k !== "width" && k !== "height") assert.ok(v > 3, `screenshot region ${k} is uniform (std ${v})`);
     }
+    // A job's progress, results and relighting at a phone's width (the 2x2 relight included).
+    await assertFitsAt(page, 420, "the page with a job's results");
     assert.deepEqual(problems, [], "no page errors, console errors or requests elsewhere");
   } finally {
     if (browser) await browser.close();
