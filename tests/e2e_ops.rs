@@ -170,7 +170,20 @@ fn webhooks_reach_an_allowed_receiver_and_private_hosts_are_refused() {
         r.json()["spec"]["webhook"]["events"],
         serde_json::json!(["end"])
     );
-    assert_eq!(wait_terminal(&server, &id)["state"], "succeeded");
+    let job = wait_terminal(&server, &id);
+    assert_eq!(job["state"], "succeeded");
+    // The job resource says how the result compares with its photo and input.
+    let q = &job["quality"];
+    for k in ["input", "colour_match", "output"] {
+        assert!(q["texture"][k].as_f64().is_some_and(|v| v > 0.0), "{job}");
+    }
+    assert!(
+        q["structure"]["mean"]
+            .as_f64()
+            .is_some_and(|v| v.abs() <= 1.0),
+        "{job}"
+    );
+    assert!(q["seam_z"]["output"].is_number(), "{job}");
     let record = server.poll_json(&format!("/jobs/{id}/webhooks"), LONG, |v| {
         v["deliveries"]
             .as_array()
@@ -227,7 +240,9 @@ fn a_webhook_retried_when_the_server_is_killed_arrives_after_the_restart() {
     );
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
-    // The receiver is down: the first event's delivery is being retried when the server dies.
+    // The receiver is down: the job is over and its first event's delivery is being retried
+    // when the server dies.
+    assert_eq!(wait_terminal(&server, &id)["state"], "succeeded");
     server.poll_json(&format!("/jobs/{id}/webhooks"), LONG, |v| {
         v["deliveries"].as_array().is_some_and(|d| d.len() >= 2)
     });

@@ -162,11 +162,13 @@ def test_the_jobs_own_quality_section_gives_the_numbers_of_this_measure(tmp_path
                     "--spec", json.dumps(spec), "--out", str(out)], check=True, capture_output=True, env=env)
     rust = json.loads((out / "report.json").read_text())["quality"]
     py, _ = quality.score_case(case, out)
-    print(json.dumps(rust), json.dumps(py, default=float))
     assert (rust["resolution"], rust["texture_resolution"], rust["rules"]) == (64, 64, 1)
-    for k, name in (("input", "input"), ("colour_match", "colour match"), ("output", "output")):
-        assert rust["texture"][k] == pytest.approx(py["texture"][name], rel=0.02, abs=0.02), k
-    assert rust["structure"]["mean"] == pytest.approx(py["structure"]["mean"], abs=0.01)
+    # The same pixels give the same numbers; the output differs by its encoding only (the service
+    # measures its maps before they are written as 16-bit files, this measure reads the files).
+    assert rust["texture"]["input"] == pytest.approx(py["texture"]["input"], rel=1e-4)
+    assert rust["texture"]["colour_match"] == pytest.approx(py["texture"]["colour match"], rel=1e-4)
+    assert rust["texture"]["output"] == pytest.approx(py["texture"]["output"], rel=0.01)
+    assert rust["structure"]["mean"] == pytest.approx(py["structure"]["mean"], abs=0.005)
     assert rust["structure"]["no_layout"] == py["structure"]["no_layout"]
     for k in ("output", "input"):
         assert rust["seam_z"][k] == pytest.approx(py["seam_z"][k], abs=0.05), k
