@@ -230,6 +230,10 @@ pub trait Outbox {
     fn release_deliveries(&self, owner: &str) -> Result<(), StoreError>;
 }
 
+/// Of each job, only the outbox row (`o`) with no older one waiting: a job's events go in order.
+pub(crate) const OLDEST_OF_ITS_JOB: &str = "NOT EXISTS (SELECT 1 FROM webhook_outbox e \
+     WHERE e.job_id = o.job_id AND e.event_id < o.event_id)";
+
 /// The event kinds a job's webhook gets, as the stores keep them (`,state,end,`), so that one
 /// kind is found as `,kind,` in SQL.
 pub(crate) fn webhook_kinds(spec: &ResolvedSpec) -> Option<(String, String)> {
@@ -248,7 +252,12 @@ pub trait JobStore: Outbox + Send + Sync {
         id: &str,
         spec: &ResolvedSpec,
         owner: Option<&str>,
-    ) -> Result<JobRecord, StoreError>;
+    ) -> Result<JobRecord, StoreError> {
+        match self.insert_with(id, spec, owner, None)? {
+            Inserted::New(rec) => Ok(rec),
+            Inserted::Existing { job, .. } => Ok(job),
+        }
+    }
     fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError>;
     /// Jobs newest first, optionally of one state and one owner, strictly older than
     /// `before_seq`.
@@ -285,6 +294,16 @@ pub trait JobStore: Outbox + Send + Sync {
         spec: &ResolvedSpec,
         owner: Option<&str>,
         idem: &Idempotency,
+    ) -> Result<Inserted, StoreError> {
+        self.insert_with(id, spec, owner, Some(idem))
+    }
+    /// `insert`, under `idem` when given: the one insertion both of the above make.
+    fn insert_with(
+        &self,
+        id: &str,
+        spec: &ResolvedSpec,
+        owner: Option<&str>,
+        idem: Option<&Idempotency>,
     ) -> Result<Inserted, StoreError>;
     /// The job `owner` submitted with the idempotency key `key`, and the request digest it was
     /// stored with.

@@ -329,7 +329,7 @@ async fn get_job(c: &Client, id: &str) -> Result<Option<JobRecord>, StoreError> 
 const IDEMPOTENT_LOOKUP: &str = "SELECT id, request_sha256 FROM jobs \
      WHERE COALESCE(owner, '') = COALESCE($1::text, '') AND idempotency_key = $2::text";
 
-impl PgStore {
+impl JobStore for PgStore {
     fn insert_with(
         &self,
         id: &str,
@@ -399,30 +399,6 @@ impl PgStore {
                 Ok(Inserted::New(rec))
             })
         })
-    }
-}
-
-impl JobStore for PgStore {
-    fn insert(
-        &self,
-        id: &str,
-        spec: &ResolvedSpec,
-        owner: Option<&str>,
-    ) -> Result<JobRecord, StoreError> {
-        match self.insert_with(id, spec, owner, None)? {
-            Inserted::New(rec) => Ok(rec),
-            Inserted::Existing { job, .. } => Ok(job),
-        }
-    }
-
-    fn insert_idempotent(
-        &self,
-        id: &str,
-        spec: &ResolvedSpec,
-        owner: Option<&str>,
-        idem: &Idempotency,
-    ) -> Result<Inserted, StoreError> {
-        self.insert_with(id, spec, owner, Some(idem))
     }
 
     fn find_idempotent(

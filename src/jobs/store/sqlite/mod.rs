@@ -125,7 +125,9 @@ impl SqliteStore {
             });
         }
     }
+}
 
+impl JobStore for SqliteStore {
     fn insert_with(
         &self,
         id: &str,
@@ -190,9 +192,7 @@ impl SqliteStore {
             .ok_or_else(|| StoreError::NotFound(id.into()))?;
         Ok(Inserted::New(rec))
     }
-}
 
-impl JobStore for SqliteStore {
     fn check_writable(&self) -> Result<(), StoreError> {
         self.conn()
             .execute("UPDATE jobs SET updated_ms = updated_ms WHERE 0 = 1", [])?;
@@ -206,28 +206,6 @@ impl JobStore for SqliteStore {
 
     fn subscribe(&self) -> watch::Receiver<i64> {
         self.last_event.subscribe()
-    }
-
-    fn insert(
-        &self,
-        id: &str,
-        spec: &ResolvedSpec,
-        owner: Option<&str>,
-    ) -> Result<JobRecord, StoreError> {
-        match self.insert_with(id, spec, owner, None)? {
-            Inserted::New(rec) => Ok(rec),
-            Inserted::Existing { job, .. } => Ok(job),
-        }
-    }
-
-    fn insert_idempotent(
-        &self,
-        id: &str,
-        spec: &ResolvedSpec,
-        owner: Option<&str>,
-        idem: &Idempotency,
-    ) -> Result<Inserted, StoreError> {
-        self.insert_with(id, spec, owner, Some(idem))
     }
 
     fn find_idempotent(

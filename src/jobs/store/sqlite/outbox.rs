@@ -7,11 +7,9 @@ use serde_json::Value;
 
 use super::{append, SqliteStore};
 use crate::jobs::store::rows::event_record;
-use crate::jobs::store::{now_ms, Claimed, Delivery, EventKind, Outbox, StoreError};
-
-/// Of each job, only the delivery with no older one waiting.
-const OLDEST_OF_ITS_JOB: &str = "NOT EXISTS (SELECT 1 FROM webhook_outbox e \
-     WHERE e.job_id = o.job_id AND e.event_id < o.event_id)";
+use crate::jobs::store::{
+    now_ms, Claimed, Delivery, EventKind, Outbox, StoreError, OLDEST_OF_ITS_JOB,
+};
 
 impl Outbox for SqliteStore {
     fn claim_deliveries(
