@@ -1,6 +1,7 @@
 //! The library's modules import one way: each top-level module of `src/` may use only the
 //! modules below it in `LAYERS`, so the job system never reaches into the HTTP layer, the engine
-//! never into the job system, and the runtime and map I/O into neither.
+//! never into the job system, and the runtime and map I/O into neither; and the job system's
+//! own modules import each other without a cycle.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -113,6 +114,78 @@ fn imports(module: &[String], text: &str) -> BTreeSet<String> {
     out
 }
 
+/// The modules directly under `parent` (e.g. `jobs`) that a file of `parent`'s names, through
+/// `crate::parent::x` or through exactly enough `super::` to climb to `parent`.
+fn sibling_imports(parent: &str, module: &[String], text: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    let prefix = format!("crate::{parent}::");
+    for line in text.lines() {
+        let code = code_of(line);
+        let mut rest = code.as_str();
+        while let Some(i) = rest.find(&prefix) {
+            rest = &rest[i + prefix.len()..];
+            out.insert(name_at(rest));
+        }
+        let mut rest = code.as_str();
+        while let Some(i) = rest.find("super::") {
+            rest = &rest[i..];
+            let mut ups = 0;
+            while let Some(t) = rest.strip_prefix("super::") {
+                ups += 1;
+                rest = t;
+            }
+            // A file's own test module (`mod tests`) climbs one more to reach the same place.
+            if ups + 1 == module.len() || (ups == module.len() && text.contains("mod tests")) {
+                out.insert(name_at(rest));
+            }
+        }
+    }
+    out.remove(&module[1]);
+    out
+}
+
+/// A cycle among the modules under `parent`, as `a -> b -> a`, if their imports have one.
+fn cycle_under(parent: &str, files: &[(Vec<String>, String)]) -> Option<String> {
+    let mut edges: std::collections::BTreeMap<String, BTreeSet<String>> = Default::default();
+    for (module, text) in files.iter().filter(|(m, _)| m.len() >= 2 && m[0] == parent) {
+        edges
+            .entry(module[1].clone())
+            .or_default()
+            .extend(sibling_imports(parent, module, text));
+    }
+    fn visit(
+        n: &str,
+        edges: &std::collections::BTreeMap<String, BTreeSet<String>>,
+        path: &mut Vec<String>,
+        done: &mut BTreeSet<String>,
+    ) -> Option<String> {
+        if let Some(i) = path.iter().position(|p| p == n) {
+            let mut c = path[i..].to_vec();
+            c.push(n.to_string());
+            return Some(c.join(" -> "));
+        }
+        if done.contains(n) {
+            return None;
+        }
+        path.push(n.to_string());
+        for m in edges.get(n).into_iter().flatten() {
+            if let Some(c) = visit(m, edges, path, done) {
+                return Some(c);
+            }
+        }
+        path.pop();
+        done.insert(n.to_string());
+        None
+    }
+    let mut done = BTreeSet::new();
+    for n in edges.keys() {
+        if let Some(c) = visit(n, &edges, &mut Vec::new(), &mut done) {
+            return Some(c);
+        }
+    }
+    None
+}
+
 /// Every import that goes up or sideways, as `file: module -> module`.
 fn violations(files: &[(Vec<String>, String)]) -> Vec<String> {
     let mut bad = Vec::new();
@@ -167,6 +240,37 @@ fn imports_run_one_way() {
         "imports against LAYERS:\n  {}",
         bad.join("\n  ")
     );
+}
+
+#[test]
+fn the_job_systems_modules_import_each_other_without_a_cycle() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut paths = Vec::new();
+    rust_files(&src.join("jobs"), &mut paths);
+    let files: Vec<(Vec<String>, String)> = paths
+        .iter()
+        .map(|p| (module_path(&src, p), std::fs::read_to_string(p).unwrap()))
+        .collect();
+    assert!(files.len() > 15, "found only {} files", files.len());
+    assert_eq!(cycle_under("jobs", &files), None);
+    // The check itself sees a cycle through `super::` and through `crate::`.
+    let file = |m: &str, text: &str| {
+        (
+            m.split("::").map(str::to_string).collect::<Vec<_>>(),
+            text.to_string(),
+        )
+    };
+    let circle = [
+        file("jobs::service", "use super::worker::run;"),
+        file("jobs::worker", "use crate::jobs::webhook::Hook;"),
+        file("jobs::webhook", "use super::service::Shared;"),
+        file("jobs::store::pg", "use crate::jobs::bridge::Bridge;"),
+    ];
+    assert_eq!(
+        cycle_under("jobs", &circle).as_deref(),
+        Some("service -> worker -> webhook -> service")
+    );
+    assert_eq!(cycle_under("jobs", &circle[1..]), None);
 }
 
 #[test]

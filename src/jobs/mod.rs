@@ -9,6 +9,7 @@ pub mod local;
 pub mod metrics;
 pub mod queue;
 pub mod service;
+mod shared;
 pub mod state;
 pub mod storage;
 pub mod store;
@@ -17,6 +18,12 @@ pub mod worker;
 
 pub use metrics::{Gauges, Metrics};
 pub use service::{ClusterConfig, JobService, ServiceConfig, ServiceError, Submitted};
+pub use shared::WorkerStatus;
 pub use state::JobState;
 pub use store::{EventKind, Idempotency, JobRecord, JobStore};
-pub use worker::WorkerStatus;
+
+/// The span of every log line about one job: its id is on each of them (`job{id=...}` in text
+/// logs, `span.id` in JSON logs).
+pub fn job_span(id: &str) -> tracing::Span {
+    tracing::info_span!("job", id = %id)
+}

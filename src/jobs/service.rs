@@ -1,6 +1,5 @@
 //! The job service: submit, cancel, delete, recovery at startup, retention sweeps and shutdown, over the store, queue and workers.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -16,7 +15,9 @@ use super::intake::ValidatedJob;
 use super::layout::{DataLayout, DataLock};
 use super::metrics::{Gauges, Metrics};
 
+use super::job_span;
 use super::queue::{JobQueue, Queue, SharedQueue};
+use super::shared::{Shared, WorkerStatus};
 use super::state::JobState;
 use super::storage::StorageHealth;
 use super::store::{
@@ -24,7 +25,7 @@ use super::store::{
     TransitionUpdate,
 };
 use super::webhook::{self, WebhookConfig, Webhooks};
-use super::worker::{self, WorkerStatus};
+use super::worker;
 use crate::job::RunnerFactory;
 
 #[derive(Debug, Clone)]
@@ -59,77 +60,6 @@ pub struct ClusterConfig {
     pub lease: Duration,
 }
 
-/// Everything the service shares with its worker threads.
-pub(crate) struct Shared {
-    pub store: Arc<dyn JobStore>,
-    pub queue: Queue,
-    pub files: JobFiles,
-    /// This replica's name with the shared store.
-    pub replica: Option<String>,
-    /// Cancellation of queued and running jobs, by id.
-    tokens: Mutex<HashMap<String, CancellationToken>>,
-    /// Set once at shutdown: running jobs stop at their next iteration and go back to queued.
-    pub shutdown: CancellationToken,
-    pub health: watch::Sender<Vec<WorkerStatus>>,
-    pub storage: StorageHealth,
-    pub metrics: Metrics,
-    pub webhooks: Webhooks,
-}
-
-impl Shared {
-    pub fn token(&self, id: &str) -> CancellationToken {
-        self.tokens
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .entry(id.to_string())
-            .or_default()
-            .clone()
-    }
-
-    /// Whether a worker may still be working on the job (it holds a token until it lets go).
-    pub fn is_active(&self, id: &str) -> bool {
-        self.tokens
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .contains_key(id)
-    }
-
-    /// Cancel the job's work here. With the shared store only a job running on this replica
-    /// has a token; the others' replicas notice the cancel through their lease.
-    pub fn cancel_token(&self, id: &str) {
-        match self.queue {
-            Queue::Local(_) => self.token(id).cancel(),
-            Queue::Shared(_) => {
-                if let Some(t) = self
-                    .tokens
-                    .lock()
-                    .unwrap_or_else(|p| p.into_inner())
-                    .get(id)
-                {
-                    t.cancel();
-                }
-            }
-        }
-    }
-
-    /// Ids of the jobs this process is working on.
-    pub fn active(&self) -> Vec<String> {
-        self.tokens
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .keys()
-            .cloned()
-            .collect()
-    }
-
-    pub fn forget_token(&self, id: &str) {
-        self.tokens
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .remove(id);
-    }
-}
-
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
     #[error("no job with id `{0}`")]
@@ -153,12 +83,6 @@ pub enum ServiceError {
     StorageUnavailable(String),
     #[error("the Idempotency-Key `{key}` was used for another request (job {job_id}); send a new key for a new job")]
     IdempotencyKeyReused { key: String, job_id: String },
-}
-
-/// The span of every log line about one job: its id is on each of them (`job{id=...}` in text
-/// logs, `span.id` in JSON logs).
-pub fn job_span(id: &str) -> tracing::Span {
-    tracing::info_span!("job", id = %id)
 }
 
 /// What a submission under an idempotency key gave.
@@ -279,18 +203,10 @@ impl JobService {
             storage,
             replica,
         } = parts;
-        let shared = Arc::new(Shared {
-            store,
-            queue,
-            files,
-            replica,
-            tokens: Mutex::new(HashMap::new()),
-            shutdown: CancellationToken::new(),
-            health: watch::channel(vec![WorkerStatus::Starting; workers]).0,
-            storage,
-            metrics: Metrics::default(),
-            webhooks: Webhooks::new(cfg.webhooks.clone())?,
-        });
+        let webhooks = Arc::new(Webhooks::new(cfg.webhooks.clone())?);
+        let shared = Arc::new(Shared::new(
+            store, queue, files, replica, storage, webhooks, workers,
+        ));
         // A read-only database would otherwise look ready until the first job fails to be stored.
         shared.store.check_writable().map_err(|e| {
             anyhow::anyhow!(
@@ -310,7 +226,13 @@ impl JobService {
         for id in recovered {
             shared.queue.push_unbounded(id);
         }
-        webhook::start_dispatcher(&shared)?;
+        webhook::Dispatcher {
+            store: shared.store.clone(),
+            hooks: shared.webhooks.clone(),
+            shutdown: shared.shutdown.clone(),
+            owner: webhook::owner(shared.replica.as_deref()),
+        }
+        .start()?;
         let mut handles = Vec::new();
         if let Queue::Shared(q) = &shared.queue {
             handles.push(spawn_heartbeat(shared.clone(), q.store().clone())?);
@@ -654,7 +576,7 @@ impl JobService {
         if let Err(e) = self
             .shared
             .store
-            .release_deliveries(&webhook::owner(&self.shared))
+            .release_deliveries(&webhook::owner(self.shared.replica.as_deref()))
         {
             tracing::warn!("giving back the webhook deliveries: {e}");
         }

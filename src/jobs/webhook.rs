@@ -15,9 +15,9 @@ use base64::Engine;
 use hmac::{Hmac, Mac};
 use serde_json::{json, Value};
 use sha2::Sha256;
+use tokio_util::sync::CancellationToken;
 
-use super::service::Shared;
-use super::store::{now_ms, Delivery, EventKind, EventRecord};
+use super::store::{now_ms, Delivery, EventKind, EventRecord, JobStore};
 
 /// The signing key, from `whsec_<base64>`.
 #[derive(Clone)]
@@ -284,29 +284,6 @@ const POLL: Duration = Duration::from_secs(1);
 /// The longest pause between two attempts at one event.
 const MAX_PAUSE: Duration = Duration::from_secs(600);
 
-/// Who holds a delivery: the replica, or the one server of a data folder.
-pub(crate) fn owner(shared: &Shared) -> String {
-    shared.replica.clone().unwrap_or_else(|| "local".into())
-}
-
-/// Start delivering from the job store's outbox until shutdown. Deliveries this server held
-/// when it last stopped are given back first, so they resume at once.
-pub(crate) fn start_dispatcher(shared: &Arc<Shared>) -> anyhow::Result<()> {
-    if shared.webhooks.config.secret.is_none() {
-        return Ok(()); // no job with a webhook is accepted
-    }
-    let Some(rt) = shared.webhooks.runtime.clone() else {
-        tracing::warn!("no async runtime: webhooks are not delivered");
-        return Ok(());
-    };
-    shared
-        .store
-        .release_deliveries(&owner(shared))
-        .map_err(|e| anyhow::anyhow!("giving back the webhook deliveries of the last run: {e}"))?;
-    rt.spawn(dispatch(shared.clone()));
-    Ok(())
-}
-
 /// The `webhook-id` of the delivery of event `event_id` of job `job`: the same for every attempt.
 pub fn message_id(job: &str, event_id: i64) -> String {
     format!("msg_{job}_{event_id}")
@@ -319,109 +296,145 @@ fn pause_after(cfg: &WebhookConfig, attempt: u32) -> Duration {
         .min(MAX_PAUSE)
 }
 
-async fn dispatch(shared: Arc<Shared>) {
-    let owner = owner(&shared);
-    let cfg = shared.webhooks.config.clone();
-    // Long enough for one attempt (its check, connect and answer) with room to spare.
-    let lease = cfg.timeout * 2 + Duration::from_secs(5);
-    let mut wake = shared.store.subscribe();
-    let mut in_flight = tokio::task::JoinSet::new();
-    loop {
-        wake.borrow_and_update();
-        let mut pause = POLL;
-        let room = IN_FLIGHT - in_flight.len();
-        if room > 0 {
-            match shared.store.claim_deliveries(&owner, lease, room) {
-                Ok(claimed) => {
-                    if let Some(due) = claimed.next_due_ms {
-                        let wait = (due - now_ms()).max(0) as u64;
-                        pause = pause.min(Duration::from_millis(wait));
-                    }
-                    for d in claimed.deliveries {
-                        let span = super::service::job_span(&d.event.job_id);
-                        let task = attempt(shared.clone(), owner.clone(), d);
-                        in_flight.spawn(tracing::Instrument::instrument(task, span));
-                    }
-                }
-                Err(e) => tracing::warn!("reading the webhook outbox: {e}"),
-            }
-        }
-        tokio::select! {
-            _ = shared.shutdown.cancelled() => break,
-            changed = wake.changed() => if changed.is_err() { break },
-            Some(_) = in_flight.join_next(), if !in_flight.is_empty() => {}
-            _ = tokio::time::sleep(pause) => {}
-        }
-    }
-    // Attempts cut short here are made again after the restart (at least once, same id).
-    in_flight.abort_all();
-    if let Err(e) = shared.store.release_deliveries(&owner) {
-        tracing::warn!("giving back the webhook deliveries: {e}");
-    }
+/// Who holds a delivery: the replica, or `local`, the one server of a data folder.
+pub(crate) fn owner(replica: Option<&str>) -> String {
+    replica.unwrap_or("local").to_string()
 }
 
-/// One attempt at one delivery, recorded in the job's events, then done or due again.
-async fn attempt(shared: Arc<Shared>, owner: String, d: Delivery) {
-    let hooks = &shared.webhooks;
-    let cfg = &hooks.config;
-    let Some(secret) = &cfg.secret else {
-        return;
-    };
-    let ev = &d.event;
-    let msg_id = message_id(&ev.job_id, ev.id);
-    let kind = format!("job.{}", ev.kind.as_str());
-    // The body is the same for every attempt; only the timestamp header and signature change.
-    let body = json!({
-        "type": kind,
-        "timestamp": ev.data["at"],
-        "data": ev.data,
-    })
-    .to_string();
-    let attempt = d.attempts + 1;
-    let now = time::OffsetDateTime::now_utc().unix_timestamp();
-    let outcome = match cfg.check(&d.url).await {
-        Err(e) => Err(e.to_string()),
-        Ok(()) => hooks
-            .client
-            .post(&d.url)
-            .header("content-type", "application/json")
-            .header("webhook-id", &msg_id)
-            .header("webhook-timestamp", now.to_string())
-            .header(
-                "webhook-signature",
-                secret.sign(&msg_id, now, body.as_bytes()),
-            )
-            .body(body)
-            .send()
-            .await
-            .map(|r| r.status().as_u16())
-            .map_err(|e| describe(&e)),
-    };
-    let (status, error) = match &outcome {
-        Ok(s) if (200..300).contains(s) => (Some(*s), None),
-        Ok(s) => (Some(*s), Some(format!("the receiver answered {s}"))),
-        Err(e) => (None, Some(e.clone())),
-    };
-    let delivered = error.is_none();
-    let last = delivered || attempt >= cfg.max_attempts.max(1);
-    let retry_in = (!last).then(|| pause_after(cfg, attempt));
-    let record = json!({
-        "webhook_id": msg_id,
-        "event_id": ev.id,
-        "type": kind,
-        "attempt": attempt,
-        "status": status,
-        "error": error,
-        "delivered": delivered,
-        "retry_in_seconds": retry_in.map(|d| d.as_secs_f64()),
-    });
-    match &error {
-        None => tracing::info!(webhook_id = %msg_id, attempt, "webhook delivered"),
-        Some(e) => tracing::warn!(webhook_id = %msg_id, attempt, "webhook attempt failed: {e}"),
+/// Delivers from the job store's outbox until shutdown.
+#[derive(Clone)]
+pub(crate) struct Dispatcher {
+    pub store: Arc<dyn JobStore>,
+    pub hooks: Arc<Webhooks>,
+    pub shutdown: CancellationToken,
+    /// The name this server holds its deliveries under (`owner`).
+    pub owner: String,
+}
+
+impl Dispatcher {
+    /// Start delivering. Deliveries this server held when it last stopped are given back first,
+    /// so they resume at once.
+    pub fn start(self) -> anyhow::Result<()> {
+        if self.hooks.config.secret.is_none() {
+            return Ok(()); // no job with a webhook is accepted
+        }
+        let Some(rt) = self.hooks.runtime.clone() else {
+            tracing::warn!("no async runtime: webhooks are not delivered");
+            return Ok(());
+        };
+        self.store.release_deliveries(&self.owner).map_err(|e| {
+            anyhow::anyhow!("giving back the webhook deliveries of the last run: {e}")
+        })?;
+        rt.spawn(self.run());
+        Ok(())
     }
-    let retry_at = retry_in.map(|p| now_ms() + p.as_millis() as i64);
-    if let Err(e) = shared.store.finish_delivery(&d, &owner, record, retry_at) {
-        tracing::warn!(webhook_id = %msg_id, "webhook attempt not recorded: {e}");
+
+    async fn run(self) {
+        let cfg = self.hooks.config.clone();
+        // Long enough for one attempt (its check, connect and answer) with room to spare.
+        let lease = cfg.timeout * 2 + Duration::from_secs(5);
+        let mut wake = self.store.subscribe();
+        let mut in_flight = tokio::task::JoinSet::new();
+        loop {
+            wake.borrow_and_update();
+            let mut pause = POLL;
+            let room = IN_FLIGHT - in_flight.len();
+            if room > 0 {
+                match self.store.claim_deliveries(&self.owner, lease, room) {
+                    Ok(claimed) => {
+                        if let Some(due) = claimed.next_due_ms {
+                            let wait = (due - now_ms()).max(0) as u64;
+                            pause = pause.min(Duration::from_millis(wait));
+                        }
+                        for d in claimed.deliveries {
+                            let span = super::job_span(&d.event.job_id);
+                            let task = self.clone().attempt(d);
+                            in_flight.spawn(tracing::Instrument::instrument(task, span));
+                        }
+                    }
+                    Err(e) => tracing::warn!("reading the webhook outbox: {e}"),
+                }
+            }
+            tokio::select! {
+                _ = self.shutdown.cancelled() => break,
+                changed = wake.changed() => if changed.is_err() { break },
+                Some(_) = in_flight.join_next(), if !in_flight.is_empty() => {}
+                _ = tokio::time::sleep(pause) => {}
+            }
+        }
+        // Attempts cut short here are made again after the restart (at least once, same id).
+        in_flight.abort_all();
+        if let Err(e) = self.store.release_deliveries(&self.owner) {
+            tracing::warn!("giving back the webhook deliveries: {e}");
+        }
+    }
+
+    /// One attempt at one delivery, recorded in the job's events, then done or due again.
+    async fn attempt(self, d: Delivery) {
+        let hooks = &self.hooks;
+        let cfg = &hooks.config;
+        let Some(secret) = &cfg.secret else {
+            return;
+        };
+        let ev = &d.event;
+        let msg_id = message_id(&ev.job_id, ev.id);
+        let kind = format!("job.{}", ev.kind.as_str());
+        // The body is the same for every attempt; only the timestamp header and signature change.
+        let body = json!({
+            "type": kind,
+            "timestamp": ev.data["at"],
+            "data": ev.data,
+        })
+        .to_string();
+        let attempt = d.attempts + 1;
+        let now = time::OffsetDateTime::now_utc().unix_timestamp();
+        let outcome = match cfg.check(&d.url).await {
+            Err(e) => Err(e.to_string()),
+            Ok(()) => hooks
+                .client
+                .post(&d.url)
+                .header("content-type", "application/json")
+                .header("webhook-id", &msg_id)
+                .header("webhook-timestamp", now.to_string())
+                .header(
+                    "webhook-signature",
+                    secret.sign(&msg_id, now, body.as_bytes()),
+                )
+                .body(body)
+                .send()
+                .await
+                .map(|r| r.status().as_u16())
+                .map_err(|e| describe(&e)),
+        };
+        let (status, error) = match &outcome {
+            Ok(s) if (200..300).contains(s) => (Some(*s), None),
+            Ok(s) => (Some(*s), Some(format!("the receiver answered {s}"))),
+            Err(e) => (None, Some(e.clone())),
+        };
+        let delivered = error.is_none();
+        let last = delivered || attempt >= cfg.max_attempts.max(1);
+        let retry_in = (!last).then(|| pause_after(cfg, attempt));
+        let record = json!({
+            "webhook_id": msg_id,
+            "event_id": ev.id,
+            "type": kind,
+            "attempt": attempt,
+            "status": status,
+            "error": error,
+            "delivered": delivered,
+            "retry_in_seconds": retry_in.map(|d| d.as_secs_f64()),
+        });
+        match &error {
+            None => tracing::info!(webhook_id = %msg_id, attempt, "webhook delivered"),
+            Some(e) => tracing::warn!(webhook_id = %msg_id, attempt, "webhook attempt failed: {e}"),
+        }
+        let retry_at = retry_in.map(|p| now_ms() + p.as_millis() as i64);
+        if let Err(e) = self
+            .store
+            .finish_delivery(&d, &self.owner, record, retry_at)
+        {
+            tracing::warn!(webhook_id = %msg_id, "webhook attempt not recorded: {e}");
+        }
     }
 }
 

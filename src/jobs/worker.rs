@@ -4,13 +4,12 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use serde::Serialize;
 use serde_json::json;
 use tokio_util::sync::CancellationToken;
 
 use super::files::Staged;
 use super::queue::Next;
-use super::service::Shared;
+use super::shared::{Shared, WorkerStatus};
 use super::state::JobState;
 use super::store::{EventKind, JobError, JobRecord, StoreError, TransitionUpdate};
 use crate::error_code::ErrorCode;
@@ -24,29 +23,6 @@ const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
 
 /// Longest pause between two attempts to store an outcome while storage fails.
 const RECORD_RETRY_MAX: Duration = Duration::from_secs(2);
-
-/// What a worker is doing, published on the service's health watch channel.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-#[serde(tag = "status", rename_all = "lowercase")]
-pub enum WorkerStatus {
-    /// Building its runner (loading graphs, creating sessions).
-    Starting,
-    /// Waiting for a job.
-    Idle,
-    /// Running a job.
-    Busy { job_id: String },
-    /// Its runner could not be built; the worker takes no jobs.
-    Failed { error: String },
-    /// Shut down.
-    Stopped,
-}
-
-impl WorkerStatus {
-    /// Whether the worker's runner was built and works.
-    pub fn is_ready(&self) -> bool {
-        matches!(self, WorkerStatus::Idle | WorkerStatus::Busy { .. })
-    }
-}
 
 pub(crate) fn spawn(
     index: usize,
