@@ -118,9 +118,29 @@ def tread_plate(out: Path, rng: np.random.Generator, res: int = 512) -> Path:
     return case
 
 
-def flat_tiles(out: Path, rng: np.random.Generator, res: int = 512, n: int = 4, name: str = "flat_tiles") -> Path:
+TERRAZZO_PALETTE = np.array([[0.95, 0.94, 0.92], [0.35, 0.34, 0.33], [0.12, 0.12, 0.13], [0.62, 0.38, 0.28],
+                             [0.55, 0.56, 0.52], [0.78, 0.66, 0.52]])
+
+
+def fine_terrazzo(rng: np.random.Generator, res: int) -> np.ndarray:
+    """[3, res, res] albedo of a fine terrazzo: 1-3 px chips of the palette's colours over about
+    40% of a light binder (thresholded, slightly blurred white noise), tileable."""
+    binder = np.array([0.82, 0.80, 0.76])[:, None, None] * (1 + 0.03 * spectral_noise(rng, res, beta=2.0))
+    albedo = np.broadcast_to(binder, (3, res, res)).copy()
+    chips = ndimage.gaussian_filter(rng.standard_normal((res, res)), 0.8, mode="wrap")
+    kind = ndimage.gaussian_filter(rng.standard_normal((res, res)), 1.2, mode="wrap")
+    mask = chips > np.quantile(chips, 0.6)
+    index = np.clip(((kind - kind.min()) / np.ptp(kind) * len(TERRAZZO_PALETTE)).astype(int), 0,
+                    len(TERRAZZO_PALETTE) - 1)
+    albedo[:, mask] = TERRAZZO_PALETTE[index[mask]].T
+    return albedo
+
+
+def flat_tiles(out: Path, rng: np.random.Generator, res: int = 512, n: int = 4, name: str = "flat_tiles",
+               fine: bool = False) -> Path:
     """n x n square tiles, each one flat colour (beige to grey), in grout lines; the photo:
-    speckled terrazzo under a flash."""
+    speckled terrazzo under a flash (with `fine`, of 1-3 px chips: finer than the 64 px stage
+    can show)."""
     case = out / name
     case.mkdir(parents=True, exist_ok=True)
     u, v = grid(res)
@@ -137,12 +157,17 @@ def flat_tiles(out: Path, rng: np.random.Generator, res: int = 512, n: int = 4, 
     maps[5] = (0.35 * body + 0.85 * (1 - body)) * 2 - 1
     maps[6:9] = 0.04 * 2 - 1
     save_maps(maps, case)
-    # Terrazzo: chips of marble-like colours and sizes (2 to 14 px) in a light binder.
     photo = np.zeros((9, res, res), np.float32)
+    if fine:
+        photo[0:3] = np.clip(fine_terrazzo(rng, res), 0, 1) * 2 - 1
+        photo[5] = 0.3 * 2 - 1
+        photo[6:9] = 0.04 * 2 - 1
+        save_photo(flash_photo(photo), case / "target.jpg", rng)
+        return case
+    # Terrazzo: chips of marble-like colours and sizes (2 to 14 px) in a light binder.
     binder = np.array([0.82, 0.80, 0.76])[:, None, None] * (1 + 0.03 * spectral_noise(rng, res, beta=2.0))
     albedo = np.broadcast_to(binder, (3, res, res)).copy()
-    palette = np.array([[0.95, 0.94, 0.92], [0.35, 0.34, 0.33], [0.12, 0.12, 0.13], [0.62, 0.38, 0.28],
-                        [0.55, 0.56, 0.52], [0.78, 0.66, 0.52]])
+    palette = TERRAZZO_PALETTE
     yy, xx = np.mgrid[0:res, 0:res]
     for _ in range(2600):
         r = rng.uniform(1.0, 7.0) ** 1.0
@@ -172,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         print(example_at(Path(args.example), res, out, args.seed + res))
     print(tread_plate(out, np.random.default_rng(args.seed + 1)))
     print(flat_tiles(out, np.random.default_rng(args.seed + 2)))
+    print(flat_tiles(out, np.random.default_rng(args.seed + 3), n=2, name="fine_terrazzo_tiles", fine=True))
     return 0
 
 
