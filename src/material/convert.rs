@@ -1075,7 +1075,7 @@ pub(crate) mod tests {
             ..Default::default()
         })
         .unwrap_err();
-        assert_eq!(err.code(), "unsupported_image");
+        assert_eq!(err.code().as_str(), "unsupported_image");
         assert!(err.to_string().contains("normal"));
         assert!(validate_inputs(&MapInputs {
             albedo: Some(&g),

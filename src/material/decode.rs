@@ -1020,7 +1020,7 @@ pub(crate) mod tests {
             &lim(),
         )
         .unwrap_err();
-        assert_eq!(err.code(), "unsupported_image");
+        assert_eq!(err.code().as_str(), "unsupported_image");
     }
 
     #[test]
@@ -1091,11 +1091,11 @@ pub(crate) mod tests {
             }
             other => panic!("expected TooLarge, got {other:?}"),
         }
-        assert_eq!(err.code(), "image_too_large");
+        assert_eq!(err.code().as_str(), "image_too_large");
         assert!(err.to_string().contains("albedo") && err.to_string().contains("100000x100000"));
         // Within the per-side limit but over the pixel budget.
         let err = decode(&png_claiming(16000, 16000), "albedo", &lim()).unwrap_err();
-        assert_eq!(err.code(), "image_too_large");
+        assert_eq!(err.code().as_str(), "image_too_large");
     }
 
     #[test]
@@ -1109,7 +1109,7 @@ pub(crate) mod tests {
         bmp[18..22].copy_from_slice(&60_000i32.to_le_bytes());
         bmp[22..26].copy_from_slice(&60_000i32.to_le_bytes());
         let err = decode(&bmp, "specular", &lim()).unwrap_err();
-        assert_eq!(err.code(), "image_too_large", "{err}");
+        assert_eq!(err.code().as_str(), "image_too_large", "{err}");
     }
 
     #[test]
@@ -1121,17 +1121,17 @@ pub(crate) mod tests {
         };
         let png = png8(20, 20, ExtendedColorType::L8, &vec![0; 400]);
         assert_eq!(
-            decode(&png, "a", &tight).unwrap_err().code(),
+            decode(&png, "a", &tight).unwrap_err().code().as_str(),
             "image_too_large"
         );
         let png = png8(60, 1, ExtendedColorType::L8, &[0; 60]);
         assert_eq!(
-            decode(&png, "a", &tight).unwrap_err().code(),
+            decode(&png, "a", &tight).unwrap_err().code().as_str(),
             "image_too_large"
         );
         let exr = exr_file(20, 20, &[("Y", vec![0.0; 400])], false);
         assert_eq!(
-            decode(&exr, "a", &tight).unwrap_err().code(),
+            decode(&exr, "a", &tight).unwrap_err().code().as_str(),
             "image_too_large"
         );
         let mut jpg = Vec::new();
@@ -1139,7 +1139,7 @@ pub(crate) mod tests {
             .write_image(&vec![0; 400], 20, 20, ExtendedColorType::L8)
             .unwrap();
         assert_eq!(
-            decode(&jpg, "a", &tight).unwrap_err().code(),
+            decode(&jpg, "a", &tight).unwrap_err().code().as_str(),
             "image_too_large"
         );
         // Exactly at the limit passes.
@@ -1232,7 +1232,7 @@ pub(crate) mod tests {
         assert!(decode(&jpg, "target0", &lim()).is_ok());
         let cut = &jpg[..jpg.len() * 2 / 3];
         let err = decode(cut, "target0", &lim()).unwrap_err();
-        assert_eq!(err.code(), "invalid_image", "{err}");
+        assert_eq!(err.code().as_str(), "invalid_image", "{err}");
         assert!(err.to_string().contains("truncated"), "{err}");
         let mut padded = jpg.clone();
         padded.extend_from_slice(&[0, 0, 0]);
@@ -1253,7 +1253,7 @@ pub(crate) mod tests {
         jpg[sof + 5..sof + 9].copy_from_slice(&[0x10, 0x00, 0x10, 0x00]); // 4096x4096
         assert!(jpg.len() < 1000 && jpeg_is_complete(&jpg));
         let err = decode(&jpg, "target0", &lim()).unwrap_err();
-        assert_eq!(err.code(), "invalid_image", "{err}");
+        assert_eq!(err.code().as_str(), "invalid_image", "{err}");
         assert!(err.to_string().contains("too little image data"), "{err}");
         // A real JPEG of a flat colour, the least data per block an encoder writes, passes.
         let mut flat = Vec::new();
@@ -1272,17 +1272,17 @@ pub(crate) mod tests {
     #[test]
     fn unknown_empty_and_unsupported_formats() {
         let err = decode(b"hello world, not an image", "albedo", &lim()).unwrap_err();
-        assert_eq!(err.code(), "unknown_format");
+        assert_eq!(err.code().as_str(), "unknown_format");
         assert!(err.to_string().contains("`albedo`"));
         assert_eq!(
-            decode(b"", "albedo", &lim()).unwrap_err().code(),
+            decode(b"", "albedo", &lim()).unwrap_err().code().as_str(),
             "invalid_image"
         );
         let err = decode(b"GIF89a\x01\x00\x01\x00", "target0", &lim()).unwrap_err();
-        assert_eq!(err.code(), "unsupported_image");
+        assert_eq!(err.code().as_str(), "unsupported_image");
         assert!(err.to_string().contains("GIF") && err.to_string().contains("target0"));
         assert_eq!(
-            decode(b"II*\0rest", "x", &lim()).unwrap_err().code(),
+            decode(b"II*\0rest", "x", &lim()).unwrap_err().code().as_str(),
             "unsupported_image"
         );
     }
@@ -1354,7 +1354,10 @@ pub(crate) mod tests {
             let r = decode(half, "albedo", &lim());
             if name != "jpeg" {
                 let err = r.unwrap_err();
-                assert!(matches!(err.code(), "invalid_image"), "{name}: {err}");
+                assert!(
+                    matches!(err.code().as_str(), "invalid_image"),
+                    "{name}: {err}"
+                );
                 assert!(err.to_string().contains("albedo"));
             }
         }

@@ -472,7 +472,7 @@ mod tests {
             encode_maps(&bad, NormalConvention::OpenGl, MapFormat::Png8)
                 .unwrap_err()
                 .code(),
-            "encode_failed"
+            crate::error_code::ErrorCode::InternalError
         );
         assert!(try_encode_rgb_png8(&Array4::<f32>::zeros((1, 9, 4, 4))).is_err());
         assert!(try_encode_rgb_png8(&Array4::<f32>::zeros((1, 3, 0, 4))).is_err());

@@ -1,6 +1,8 @@
-//! The error type of the material layer, with stable machine codes for the HTTP error body.
+//! The error type of the material layer, with its codes from the one table (`ErrorCode`).
 
 use thiserror::Error;
+
+use crate::error_code::ErrorCode;
 
 /// Everything that can go wrong while reading or writing material maps and photos.
 ///
@@ -36,14 +38,14 @@ pub enum MaterialError {
 }
 
 impl MaterialError {
-    /// Stable machine-readable code, used as `code` in the API's error body. Never change these.
-    pub fn code(&self) -> &'static str {
+    /// The code of the API's error body (an encoding failure is the server's fault).
+    pub fn code(&self) -> ErrorCode {
         match self {
-            MaterialError::UnknownFormat { .. } => "unknown_format",
-            MaterialError::Corrupt { .. } => "invalid_image",
-            MaterialError::TooLarge { .. } => "image_too_large",
-            MaterialError::Unsupported { .. } => "unsupported_image",
-            MaterialError::Encode { .. } => "encode_failed",
+            MaterialError::UnknownFormat { .. } => ErrorCode::UnknownFormat,
+            MaterialError::Corrupt { .. } => ErrorCode::InvalidImage,
+            MaterialError::TooLarge { .. } => ErrorCode::ImageTooLarge,
+            MaterialError::Unsupported { .. } => ErrorCode::UnsupportedImage,
+            MaterialError::Encode { .. } => ErrorCode::InternalError,
         }
     }
 
