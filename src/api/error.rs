@@ -7,6 +7,7 @@ use serde::Serialize;
 use crate::error_code::ErrorCode;
 use crate::job::spec::SpecErrorKind;
 use crate::jobs::intake::IntakeError;
+use crate::jobs::submission::SubmitError;
 use crate::jobs::{JobState, ServiceError};
 use crate::material::MaterialError;
 
@@ -423,6 +424,17 @@ impl From<ServiceError> for ApiError {
             ServiceError::StorageUnavailable(why) => ApiError::StorageUnavailable(why),
             // The database refused a write or read: a storage condition, retried by the client.
             ServiceError::Storage(e) => ApiError::StorageUnavailable(format!("{e:#}")),
+            ServiceError::Internal(m) => ApiError::Internal(m),
+        }
+    }
+}
+
+impl From<SubmitError> for ApiError {
+    fn from(e: SubmitError) -> Self {
+        match e {
+            SubmitError::Intake(e) => e.into(),
+            SubmitError::WebhookNotAllowed(m) => ApiError::WebhookNotAllowed(m),
+            SubmitError::Service(e) => e.into(),
         }
     }
 }

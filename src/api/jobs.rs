@@ -13,6 +13,7 @@ use super::access::Caller;
 use super::resource::{JobList, JobResource};
 use super::{ApiError, ApiPath, AppState};
 use crate::jobs::intake::{self, Upload};
+use crate::jobs::submission::Submission;
 use crate::jobs::{Idempotency, JobRecord, JobState, ServiceError, Submitted};
 
 /// The job, if `caller` may see it: another key's job is "not found", like a job that does
@@ -79,42 +80,17 @@ pub(super) async fn submit(
         request_sha256: request_digest(spec.as_deref(), &uploads),
         key,
     });
-    // A retry is answered before its images are decoded again.
-    if let Some(idem) = &idem {
-        if let Some(done) = app.service().find_submitted(caller.name.as_deref(), idem)? {
-            return Ok(submitted(&app, &done));
-        }
-    }
-    let _permit = app
-        .inner
-        .decoding
-        .acquire()
-        .await
-        .map_err(|_| ApiError::ShuttingDown)?;
-    let worker_app = app.clone();
-    let job = blocking(move || {
-        let inner = &worker_app.inner;
-        Ok(intake::validate_within(
-            spec.as_deref(),
-            uploads,
-            &inner.defaults,
-            &inner.limits.decode,
-            inner.limits.max_decoded_bytes,
-        )?)
-    })
-    .await?;
-    // Resolving the host is network I/O: done here, before the job exists.
-    if let Some(target) = &job.spec.webhook {
-        app.service()
-            .webhooks()
-            .check(&target.url)
-            .await
-            .map_err(|e| ApiError::WebhookNotAllowed(e.to_string()))?;
-    }
-    let svc = app.service().clone();
-    let rec =
-        blocking(move || Ok(svc.submit_with(job, caller.name.as_deref(), idem.as_ref())?)).await?;
-    Ok(submitted(&app, &rec))
+    let submission = Submission {
+        spec: spec.map(|b| b.to_vec()),
+        uploads,
+        owner: caller.name.clone(),
+        idempotency: idem,
+    };
+    let done = app
+        .service()
+        .submit_request(submission, app.inner.intake.clone(), &app.inner.decoding)
+        .await?;
+    Ok(submitted(&app, &done))
 }
 
 /// 202 for a new job; 200 with `Idempotent-Replayed: true` for the job an earlier request with

@@ -28,6 +28,7 @@ pub use error::{ApiError, ErrorBody};
 pub use system::OPENAPI_JSON;
 
 use crate::job::Defaults;
+use crate::jobs::submission::IntakeRules;
 use crate::jobs::JobService;
 use crate::material::DecodeLimits;
 
@@ -74,6 +75,8 @@ struct Inner {
     limits: Limits,
     keep_alive: Duration,
     access: Access,
+    /// How submissions are checked (the defaults and decoding limits above).
+    intake: Arc<IntakeRules>,
     /// Submissions decoded at the same time: each decode holds a whole image's samples, so a
     /// burst of large uploads must not multiply that.
     decoding: Arc<tokio::sync::Semaphore>,
@@ -90,6 +93,11 @@ impl AppState {
         defaults: Defaults,
         limits: Limits,
     ) -> AppState {
+        let intake = Arc::new(IntakeRules {
+            defaults: defaults.clone(),
+            decode: limits.decode,
+            max_decoded_bytes: limits.max_decoded_bytes,
+        });
         AppState {
             inner: Arc::new(Inner {
                 service,
@@ -97,6 +105,7 @@ impl AppState {
                 manifest,
                 keep_alive: Duration::from_secs(15),
                 access: Access::default(),
+                intake,
                 decoding: Arc::new(tokio::sync::Semaphore::new(DECODE_CONCURRENCY)),
                 uploads: Arc::new(tokio::sync::Semaphore::new(upload_budget(&limits))),
                 limits,

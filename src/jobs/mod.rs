@@ -13,6 +13,7 @@ mod shared;
 pub mod state;
 pub mod storage;
 pub mod store;
+pub mod submission;
 pub mod webhook;
 pub mod worker;
 

@@ -83,6 +83,8 @@ pub enum ServiceError {
     StorageUnavailable(String),
     #[error("the Idempotency-Key `{key}` was used for another request (job {job_id}); send a new key for a new job")]
     IdempotencyKeyReused { key: String, job_id: String },
+    #[error("{0}")]
+    Internal(String),
 }
 
 /// What a submission under an idempotency key gave.
@@ -364,17 +366,14 @@ impl JobService {
 
     /// `submit_as`, optionally under an idempotency key: a key `owner` used before gives its
     /// job back (same request) or `IdempotencyKeyReused` (another request), and queues nothing.
+    /// The check is the insert's own transaction; `submit_request` asks `find_submitted` first
+    /// so that a retry is answered before its images are decoded again.
     pub fn submit_with(
         &self,
         job: ValidatedJob,
         owner: Option<&str>,
         idem: Option<&Idempotency>,
     ) -> Result<Submitted, ServiceError> {
-        if let Some(idem) = idem {
-            if let Some(done) = self.find_submitted(owner, idem)? {
-                return Ok(done);
-            }
-        }
         if self.is_shutting_down() {
             return Err(ServiceError::ShuttingDown);
         }

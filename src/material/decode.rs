@@ -1282,7 +1282,10 @@ pub(crate) mod tests {
         assert_eq!(err.code().as_str(), "unsupported_image");
         assert!(err.to_string().contains("GIF") && err.to_string().contains("target0"));
         assert_eq!(
-            decode(b"II*\0rest", "x", &lim()).unwrap_err().code().as_str(),
+            decode(b"II*\0rest", "x", &lim())
+                .unwrap_err()
+                .code()
+                .as_str(),
             "unsupported_image"
         );
     }
