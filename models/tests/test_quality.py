@@ -154,7 +154,7 @@ def test_the_jobs_own_quality_section_gives_the_numbers_of_this_measure(tmp_path
     photo = Image.open(case / "target.jpg").convert("RGB").resize((64, 64), Image.LANCZOS)
     (case / "target.jpg").unlink()
     photo.save(case / "target.png")  # at the maps' size: both measure the same pixels
-    spec = {"transfer": {"iterations": 4}, "refine": {"iterations": 2}, "prior": "pixel",
+    spec = {"transfer": {"iterations": 4}, "refine": {"iterations": 2}, "prior": "pixel", "seed": 3,
             "outputs": {"formats": ["png16"]}}
     out = tmp_path / "out"
     env = {**os.environ, "MT_INTRA_THREADS": "1"}
@@ -170,9 +170,11 @@ def test_the_jobs_own_quality_section_gives_the_numbers_of_this_measure(tmp_path
     assert rust["texture"]["output"] == pytest.approx(py["texture"]["output"], rel=0.01)
     assert rust["structure"]["mean"] == pytest.approx(py["structure"]["mean"], abs=0.005)
     assert rust["structure"]["no_layout"] == py["structure"]["no_layout"]
-    for k in ("output", "input"):
-        assert rust["seam_z"][k] == pytest.approx(py["seam_z"][k], abs=0.05), k
-        assert rust["seam_excess"][k] == pytest.approx(py["seam_excess"][k], rel=0.01), k
+    assert rust["seam_z"]["input"] == pytest.approx(py["seam_z"]["input"], abs=1e-3)
+    assert rust["seam_excess"]["input"] == pytest.approx(py["seam_excess"]["input"], rel=1e-4)
+    # A z-score of small boundary steps: the 16-bit encoding moves it most.
+    assert rust["seam_z"]["output"] == pytest.approx(py["seam_z"]["output"], abs=0.15)
+    assert rust["seam_excess"]["output"] == pytest.approx(py["seam_excess"]["output"], rel=0.01)
 
 
 def test_detail_sees_the_inputs_band_above_the_working_resolution():
