@@ -861,10 +861,14 @@ async fn a_server_on_a_database_it_cannot_write_does_not_start() {
         eprintln!("skipped: chattr +i is not possible here");
         return;
     };
-    let err = match material_transfer::jobs::JobService::start(
-        inproc::config(dir.path(), &Options::default()),
-        inproc::fake_factory(Arc::new(Script::default())),
-    ) {
+    let started = material_transfer::jobs::Backend::embedded(dir.path(), 8).and_then(|backend| {
+        material_transfer::jobs::JobService::start(
+            inproc::config(dir.path(), &Options::default()),
+            backend,
+            inproc::fake_factory(Arc::new(Script::default())),
+        )
+    });
+    let err = match started {
         Ok(_) => panic!("started on a database it cannot write"),
         Err(e) => format!("{e:#}"),
     };

@@ -10,7 +10,7 @@ use anyhow::Context;
 use super::args::ServeArgs;
 use crate::api::{router, Access, ApiKeys, AppState, Limits};
 use crate::job::RunnerFactory;
-use crate::jobs::{JobService, ServiceConfig};
+use crate::jobs::{Backend, JobService, ServiceConfig};
 
 /// A factory whose every call fails with `why`: the server still starts, answers validation
 /// errors and explains the problem in `/ready` instead of exiting.
@@ -50,6 +50,11 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
         }
     };
     let cluster = args.cluster()?;
+    // The one choice of where the jobs live.
+    let backend = match &cluster {
+        None => Backend::embedded(&args.data_dir, args.queue_capacity)?,
+        Some(c) => Backend::shared(&args.data_dir, c, args.queue_capacity)?,
+    };
     let service = JobService::start(
         ServiceConfig {
             data_dir: args.data_dir.clone(),
@@ -58,9 +63,9 @@ pub async fn serve(args: ServeArgs) -> anyhow::Result<()> {
             job_ttl: args.job_ttl(),
             retry_after_secs: args.retry_after_secs,
             stop_wait: Duration::from_secs(10),
-            cluster: cluster.clone(),
             webhooks: args.webhooks()?,
         },
+        backend,
         factory,
     )?;
     let limits = Limits {

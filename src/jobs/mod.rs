@@ -1,6 +1,7 @@
 //! The job system: life cycle, intake, persistence (embedded SQLite or shared PostgreSQL), job
 //! files, queue, worker threads, cancellation, leases and recovery.
 
+pub mod backend;
 pub mod bridge;
 pub mod files;
 pub mod intake;
@@ -17,8 +18,9 @@ pub mod submission;
 pub mod webhook;
 pub mod worker;
 
+pub use backend::{Backend, ClusterConfig};
 pub use metrics::{Gauges, Metrics};
-pub use service::{ClusterConfig, JobService, ServiceConfig, ServiceError, Submitted};
+pub use service::{JobService, ServiceConfig, ServiceError, Submitted};
 pub use shared::WorkerStatus;
 pub use state::JobState;
 pub use store::{EventKind, Idempotency, JobRecord, JobStore};

@@ -1,6 +1,6 @@
 //! The job service: submit, cancel, delete, recovery at startup, retention sweeps and shutdown, over the store, queue and workers.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -9,20 +9,18 @@ use anyhow::Context;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
-use super::bridge::Bridge;
 use super::files::JobFiles;
 use super::intake::ValidatedJob;
 use super::layout::{DataLayout, DataLock};
 use super::metrics::{Gauges, Metrics};
 
+use super::backend::Backend;
 use super::job_span;
-use super::queue::{JobQueue, Queue, SharedQueue};
+use super::queue::Queue;
 use super::shared::{Shared, WorkerStatus};
 use super::state::JobState;
-use super::storage::StorageHealth;
 use super::store::{
-    now_ms, Idempotency, Inserted, JobRecord, JobStore, PgStore, SqliteStore, StoreError,
-    TransitionUpdate,
+    now_ms, Idempotency, Inserted, JobRecord, JobStore, PgStore, StoreError, TransitionUpdate,
 };
 use super::webhook::{self, WebhookConfig, Webhooks};
 use super::worker;
@@ -41,23 +39,6 @@ pub struct ServiceConfig {
     /// iteration) before answering "still stopping".
     pub stop_wait: Duration,
     pub webhooks: WebhookConfig,
-    /// `None`: the embedded store (SQLite and the files in `data_dir`). `Some`: the store
-    /// shared by replicas.
-    pub cluster: Option<ClusterConfig>,
-}
-
-/// The shared store: jobs, events and the queue in PostgreSQL, files in an object store.
-#[derive(Debug, Clone)]
-pub struct ClusterConfig {
-    /// `postgres://user:password@host:port/database`
-    pub database_url: String,
-    /// Where job files go: an object store URL or a folder that every replica sees.
-    pub files: String,
-    /// This replica's name, unique among the replicas; it holds the leases of the jobs it runs.
-    pub replica: String,
-    /// How long a running job stays this replica's without a heartbeat; after that any
-    /// replica takes it over.
-    pub lease: Duration,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -135,76 +116,24 @@ pub struct JobService {
     data_lock: Mutex<Option<DataLock>>,
 }
 
-/// What differs between the embedded store and the shared one.
-struct Parts {
-    data_lock: Option<DataLock>,
-    store: Arc<dyn JobStore>,
-    queue: Queue,
-    files: JobFiles,
-    storage: StorageHealth,
-    replica: Option<String>,
-}
-
-impl Parts {
-    /// SQLite and the files in the data folder, the queue in the process.
-    fn embedded(data_dir: &Path, capacity: usize) -> anyhow::Result<Parts> {
-        let layout = DataLayout::create(data_dir)
-            .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
-        let data_lock = layout.lock()?;
-        let store = SqliteStore::open(&layout.database())?;
-        let storage = StorageHealth::new(&[layout.root().to_path_buf(), layout.database()])
-            .context("reading the identity of the data directory")?;
-        Ok(Parts {
-            data_lock: Some(data_lock),
-            store: Arc::new(store),
-            queue: Queue::Local(JobQueue::new(capacity)),
-            files: JobFiles::Folder(layout),
-            storage,
-            replica: None,
-        })
-    }
-
-    /// PostgreSQL and an object store; the data folder holds only this replica's cache.
-    fn shared(data_dir: &Path, c: &ClusterConfig, capacity: usize) -> anyhow::Result<Parts> {
-        let cache_dir = data_dir.join("cache").join(&c.replica);
-        // What an earlier life of this replica staged is stale: jobs are staged afresh.
-        let _ = std::fs::remove_dir_all(cache_dir.join("jobs"));
-        let cache = DataLayout::create(&cache_dir)
-            .with_context(|| format!("creating the cache directory {}", cache_dir.display()))?;
-        let bridge = Arc::new(Bridge::new("mt-store")?);
-        let pg = PgStore::open(&c.database_url, &c.replica, c.lease, bridge.clone())?;
-        let objects = super::files::open_object_store(&c.files)?;
-        let storage = StorageHealth::new(&[cache.root().to_path_buf()])
-            .context("reading the identity of the cache directory")?;
-        Ok(Parts {
-            data_lock: None,
-            store: pg.clone(),
-            queue: Queue::Shared(SharedQueue::new(pg, capacity)),
-            files: JobFiles::objects(objects, cache, bridge),
-            storage,
-            replica: Some(c.replica.clone()),
-        })
-    }
-}
-
 impl JobService {
-    /// Open the store (the data directory's, or the shared one), re-queue what was queued or
-    /// running at the last stop, and start the workers (each builds its runner with `factory`).
-    pub fn start(cfg: ServiceConfig, factory: RunnerFactory) -> anyhow::Result<Arc<JobService>> {
+    /// On `backend` (opened by the program: `Backend::embedded` or `Backend::shared`),
+    /// re-queue what was queued or running at the last stop and start the workers (each builds
+    /// its runner with `factory`).
+    pub fn start(
+        cfg: ServiceConfig,
+        backend: Backend,
+        factory: RunnerFactory,
+    ) -> anyhow::Result<Arc<JobService>> {
         let workers = cfg.workers.max(1);
-        let capacity = cfg.queue_capacity.max(1);
-        let parts = match &cfg.cluster {
-            None => Parts::embedded(&cfg.data_dir, capacity)?,
-            Some(c) => Parts::shared(&cfg.data_dir, c, capacity)?,
-        };
-        let Parts {
+        let Backend {
             data_lock,
             store,
             queue,
             files,
             storage,
             replica,
-        } = parts;
+        } = backend;
         let webhooks = Arc::new(Webhooks::new(cfg.webhooks.clone())?);
         let shared = Arc::new(Shared::new(
             store, queue, files, replica, storage, webhooks, workers,

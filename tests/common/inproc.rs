@@ -15,7 +15,7 @@ use material_transfer::job::{
     Defaults, JobContext, JobControl, JobRunner, Phase, Progress, ResultFile, RunError, RunOutcome,
     RunnerFactory,
 };
-use material_transfer::jobs::{JobService, ServiceConfig};
+use material_transfer::jobs::{Backend, JobService, ServiceConfig};
 use material_transfer::material::DecodeLimits;
 use serde_json::{json, Value};
 use tower::ServiceExt;
@@ -280,8 +280,12 @@ impl TestApp {
 
     /// Start (again) on an existing data dir: the restart of a server.
     pub fn in_dir(dir: tempfile::TempDir, opts: Options, script: Arc<Script>) -> TestApp {
-        let service =
-            JobService::start(config(dir.path(), &opts), fake_factory(script.clone())).unwrap();
+        let service = JobService::start(
+            config(dir.path(), &opts),
+            Backend::embedded(dir.path(), opts.queue_capacity).unwrap(),
+            fake_factory(script.clone()),
+        )
+        .unwrap();
         let defaults = Defaults::from_manifest(&manifest()).unwrap();
         let limits = Limits {
             max_upload_bytes: opts.max_upload_bytes,
@@ -384,7 +388,6 @@ pub fn config(dir: &Path, opts: &Options) -> ServiceConfig {
         job_ttl: opts.job_ttl,
         retry_after_secs: 7,
         stop_wait: Duration::from_millis(200),
-        cluster: None,
         webhooks: opts.webhooks.clone(),
     }
 }
