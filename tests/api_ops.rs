@@ -306,7 +306,7 @@ async fn probes_metrics_and_the_contract_need_no_key() {
 }
 
 fn with_webhooks(allowed: &[&str]) -> Options {
-    use material_transfer::jobs::webhook::{Secret, WebhookConfig};
+    use material_transfer::service::webhook::{Secret, WebhookConfig};
     Options {
         webhooks: WebhookConfig {
             secret: Some(Secret::parse(common::receiver::SECRET).unwrap()),

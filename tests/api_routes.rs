@@ -10,8 +10,8 @@ use axum::body::Body;
 use axum::http::{Method, Request, StatusCode};
 use common::fixtures::{self, Form};
 use common::inproc::{self, parse_sse, Options, Script, TestApp};
-use material_transfer::jobs::store::{JobStore, SqliteStore, TransitionUpdate};
-use material_transfer::jobs::JobState;
+use material_transfer::service::store::{JobStore, SqliteStore, TransitionUpdate};
+use material_transfer::service::JobState;
 use serde_json::Value;
 
 const FAST: &str = r#"{"projection": {"iterations": 2}, "transfer": {"iterations": 4}, "preview_every": 2, "seed": 5}"#;
@@ -861,13 +861,14 @@ async fn a_server_on_a_database_it_cannot_write_does_not_start() {
         eprintln!("skipped: chattr +i is not possible here");
         return;
     };
-    let started = material_transfer::jobs::Backend::embedded(dir.path(), 8).and_then(|backend| {
-        material_transfer::jobs::JobService::start(
-            inproc::config(dir.path(), &Options::default()),
-            backend,
-            inproc::fake_factory(Arc::new(Script::default())),
-        )
-    });
+    let started =
+        material_transfer::service::Backend::embedded(dir.path(), 8).and_then(|backend| {
+            material_transfer::service::JobService::start(
+                inproc::config(dir.path(), &Options::default()),
+                backend,
+                inproc::fake_factory(Arc::new(Script::default())),
+            )
+        });
     let err = match started {
         Ok(_) => panic!("started on a database it cannot write"),
         Err(e) => format!("{e:#}"),

@@ -559,7 +559,7 @@ fn the_validator_catches_drift() {
 
 #[tokio::test]
 async fn webhook_jobs_and_their_deliveries_match_the_document() {
-    use material_transfer::jobs::webhook::{Secret, WebhookConfig};
+    use material_transfer::service::webhook::{Secret, WebhookConfig};
     let doc = openapi();
     let schema = |name: &str| json!({"$ref": format!("#/components/schemas/{name}")});
     let receiver = common::receiver::Receiver::start(1);

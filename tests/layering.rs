@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 const LAYERS: &[&[&str]] = &[
     &["cli"],
     &["api"],
-    &["jobs"],
+    &["service"],
     &["engine"],
     &["job"],
     &["runtime", "material"],
@@ -114,7 +114,7 @@ fn imports(module: &[String], text: &str) -> BTreeSet<String> {
     out
 }
 
-/// The modules directly under `parent` (e.g. `jobs`) that a file of `parent`'s names, through
+/// The modules directly under `parent` (e.g. `service`) that a file of `parent`'s names, through
 /// `crate::parent::x` or through exactly enough `super::` to climb to `parent`.
 fn sibling_imports(parent: &str, module: &[String], text: &str) -> BTreeSet<String> {
     let mut out = BTreeSet::new();
@@ -243,16 +243,16 @@ fn imports_run_one_way() {
 }
 
 #[test]
-fn the_job_systems_modules_import_each_other_without_a_cycle() {
+fn the_job_services_modules_import_each_other_without_a_cycle() {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let mut paths = Vec::new();
-    rust_files(&src.join("jobs"), &mut paths);
+    rust_files(&src.join("service"), &mut paths);
     let files: Vec<(Vec<String>, String)> = paths
         .iter()
         .map(|p| (module_path(&src, p), std::fs::read_to_string(p).unwrap()))
         .collect();
     assert!(files.len() > 15, "found only {} files", files.len());
-    assert_eq!(cycle_under("jobs", &files), None);
+    assert_eq!(cycle_under("service", &files), None);
     // The check itself sees a cycle through `super::` and through `crate::`.
     let file = |m: &str, text: &str| {
         (
@@ -261,16 +261,16 @@ fn the_job_systems_modules_import_each_other_without_a_cycle() {
         )
     };
     let circle = [
-        file("jobs::service", "use super::worker::run;"),
-        file("jobs::worker", "use crate::jobs::webhook::Hook;"),
-        file("jobs::webhook", "use super::service::Shared;"),
-        file("jobs::store::pg", "use crate::jobs::bridge::Bridge;"),
+        file("service::job_service", "use super::worker::run;"),
+        file("service::worker", "use crate::service::webhook::Hook;"),
+        file("service::webhook", "use super::job_service::Shared;"),
+        file("service::store::pg", "use crate::service::bridge::Bridge;"),
     ];
     assert_eq!(
-        cycle_under("jobs", &circle).as_deref(),
-        Some("service -> worker -> webhook -> service")
+        cycle_under("service", &circle).as_deref(),
+        Some("job_service -> worker -> webhook -> job_service")
     );
-    assert_eq!(cycle_under("jobs", &circle[1..]), None);
+    assert_eq!(cycle_under("service", &circle[1..]), None);
 }
 
 #[test]
@@ -282,9 +282,9 @@ fn the_check_sees_upward_and_sideways_imports() {
         )
     };
     let files = [
-        file("engine::run", "use crate::jobs::store::Store;"),
+        file("engine::job_run", "use crate::service::store::SqliteStore;"),
         file(
-            "jobs::worker",
+            "service::worker",
             "let a = crate::api::ApiError::ShuttingDown;",
         ),
         file("runtime::session", "use crate::engine::Graphs;"),
@@ -296,11 +296,11 @@ fn the_check_sees_upward_and_sideways_imports() {
         // Allowed: downward, within the module, and in comments.
         file(
             "api::jobs",
-            "use crate::jobs::JobService; use crate::error_code::ErrorCode;",
+            "use crate::service::JobService; use crate::error_code::ErrorCode;",
         ),
         file("engine::step::pixel", "use super::super::graphs::view4;"),
-        file("job::spec", "// unlike crate::jobs::intake"),
-        file("job::spec", "let s = \"crate::jobs\";"),
+        file("job::spec", "// unlike crate::service::intake"),
+        file("job::spec", "let s = \"crate::service\";"),
         file("error_code", "mod tests {\n    use super::*;\n}"),
         // From a top-level file, one `super` is the crate root.
         file("error_code", "use super::api::ApiError;"),
@@ -308,8 +308,8 @@ fn the_check_sees_upward_and_sideways_imports() {
     assert_eq!(
         violations(&files),
         [
-            "engine::run: engine -> jobs",
-            "jobs::worker: jobs -> api",
+            "engine::job_run: engine -> service",
+            "service::worker: service -> api",
             "runtime::session: runtime -> engine",
             "material: material -> runtime",
             "engine::step::pixel: engine -> api",

@@ -9,12 +9,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use material_transfer::job::{Phase, Progress, ResolvedSpec};
-use material_transfer::jobs::bridge::Bridge;
-use material_transfer::jobs::store::pg::MAX_TAKEOVERS;
-use material_transfer::jobs::store::PgStore;
-use material_transfer::jobs::store::{Inserted, StoreError, TransitionUpdate};
-use material_transfer::jobs::{EventKind, Idempotency};
-use material_transfer::jobs::{JobState, JobStore};
+use material_transfer::service::bridge::Bridge;
+use material_transfer::service::store::pg::MAX_TAKEOVERS;
+use material_transfer::service::store::PgStore;
+use material_transfer::service::store::{Inserted, StoreError, TransitionUpdate};
+use material_transfer::service::{EventKind, Idempotency};
+use material_transfer::service::{JobState, JobStore};
 
 fn spec() -> ResolvedSpec {
     let defaults =

@@ -10,11 +10,11 @@ use material_transfer::api::ApiError;
 use material_transfer::error_code::ErrorCode;
 use material_transfer::job::spec::{self, Defaults, InputSummary, SpecError, MAX_SEED};
 use material_transfer::job::ResolvedSpec;
-use material_transfer::jobs::intake::IntakeError;
 use material_transfer::material::{
     self, erosion_kernel, DecodeLimits, LabelMap, MapInputs, MaterialError, NormalConvention,
     RawImage, Sampling,
 };
+use material_transfer::service::intake::IntakeError;
 
 const MANIFEST: &str = include_str!("../../models/bundles/tiny/manifest.json");
 

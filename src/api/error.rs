@@ -6,10 +6,10 @@ use serde::Serialize;
 
 use crate::error_code::ErrorCode;
 use crate::job::spec::SpecErrorKind;
-use crate::jobs::intake::IntakeError;
-use crate::jobs::submission::SubmitError;
-use crate::jobs::{JobState, ServiceError};
 use crate::material::MaterialError;
+use crate::service::intake::IntakeError;
+use crate::service::submission::SubmitError;
+use crate::service::{JobState, ServiceError};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ApiError {
@@ -223,8 +223,8 @@ impl ApiError {
             },
             OriginNotAllowed(o) => OriginNotAllowed(echo(&o)),
             HostNotAllowed(h) => HostNotAllowed(echo(&h)),
-            Internal(m) => Internal(crate::jobs::store::without_paths(&m)),
-            StorageUnavailable(m) => StorageUnavailable(crate::jobs::store::without_paths(&m)),
+            Internal(m) => Internal(crate::service::store::without_paths(&m)),
+            StorageUnavailable(m) => StorageUnavailable(crate::service::store::without_paths(&m)),
             WebhookNotAllowed(m) => WebhookNotAllowed(echo_long(&m)),
             other => other,
         }

@@ -11,8 +11,8 @@ use futures::Stream;
 use serde::Deserialize;
 
 use super::{ApiError, ApiPath, AppState};
-use crate::jobs::store::EventRecord;
-use crate::jobs::EventKind;
+use crate::service::store::EventRecord;
+use crate::service::EventKind;
 
 /// Events read from the database per query.
 const BATCH: u32 = 200;

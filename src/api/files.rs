@@ -13,8 +13,8 @@ use super::access::Caller;
 use super::jobs::load;
 use super::resource::{ResultFileView, ResultResource};
 use super::{ApiError, ApiPath, AppState};
-use crate::jobs::files::OutputBody;
-use crate::jobs::{JobRecord, JobState};
+use crate::service::files::OutputBody;
+use crate::service::{JobRecord, JobState};
 
 /// Results exist only for succeeded jobs; say why otherwise.
 fn require_succeeded(job: &JobRecord) -> Result<(), ApiError> {

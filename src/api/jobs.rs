@@ -12,9 +12,9 @@ use serde::Deserialize;
 use super::access::Caller;
 use super::resource::{JobList, JobResource};
 use super::{ApiError, ApiPath, AppState};
-use crate::jobs::intake::{self, Upload};
-use crate::jobs::submission::Submission;
-use crate::jobs::{Idempotency, JobRecord, JobState, ServiceError, Submitted};
+use crate::service::intake::{self, Upload};
+use crate::service::submission::Submission;
+use crate::service::{Idempotency, JobRecord, JobState, ServiceError, Submitted};
 
 /// The job, if `caller` may see it: another key's job is "not found", like a job that does
 /// not exist, so ids of others' jobs cannot even be confirmed.
@@ -355,7 +355,7 @@ pub(super) async fn webhooks(
     }
     Ok(Json(serde_json::json!({
         "webhook": rec.spec.webhook,
-        "deliveries": crate::jobs::webhook::deliveries(&events),
+        "deliveries": crate::service::webhook::deliveries(&events),
     })))
 }
 

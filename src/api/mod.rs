@@ -28,9 +28,9 @@ pub use error::{ApiError, ErrorBody};
 pub use system::OPENAPI_JSON;
 
 use crate::job::Defaults;
-use crate::jobs::submission::IntakeRules;
-use crate::jobs::JobService;
 use crate::material::DecodeLimits;
+use crate::service::submission::IntakeRules;
+use crate::service::JobService;
 
 /// Limits applied to submissions.
 #[derive(Debug, Clone, Copy)]

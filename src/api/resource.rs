@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 use crate::job::{Phase, ResolvedSpec};
-use crate::jobs::store::{now_ms, rfc3339, JobError, JobRecord};
-use crate::jobs::JobState;
+use crate::service::store::{now_ms, rfc3339, JobError, JobRecord};
+use crate::service::JobState;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct JobResource {

@@ -7,7 +7,7 @@ use axum::Json;
 use serde_json::{json, Value};
 
 use super::AppState;
-use crate::jobs::WorkerStatus;
+use crate::service::WorkerStatus;
 
 /// `proto/openapi.yaml` as JSON, converted when the binary was built (build.rs).
 pub const OPENAPI_JSON: &str = include_str!(concat!(env!("OUT_DIR"), "/openapi.json"));
@@ -54,7 +54,7 @@ pub(super) async fn ready(State(app): State<AppState>) -> (StatusCode, Json<Valu
     let storage = app
         .service()
         .storage_problem()
-        .map(|why| crate::jobs::store::without_paths(&why));
+        .map(|why| crate::service::store::without_paths(&why));
     let ready = problems.is_empty() && !shutting_down && storage.is_none();
     let reason = if shutting_down {
         Some("the server is shutting down".to_string())

@@ -244,7 +244,7 @@ pub struct ServeArgs {
 
 impl ServeArgs {
     /// The shared store's settings, or `None` for the embedded one.
-    pub fn cluster(&self) -> anyhow::Result<Option<crate::jobs::ClusterConfig>> {
+    pub fn cluster(&self) -> anyhow::Result<Option<crate::service::ClusterConfig>> {
         use anyhow::Context;
         let (text, flag) = match &self.store_file {
             Some(path) => {
@@ -278,7 +278,7 @@ impl ServeArgs {
             Some(_) => anyhow::bail!("--replica-id must not be empty"),
             None => default_replica_id(),
         };
-        Ok(Some(crate::jobs::ClusterConfig {
+        Ok(Some(crate::service::ClusterConfig {
             database_url: store.to_string(),
             files,
             replica,
@@ -286,23 +286,23 @@ impl ServeArgs {
         }))
     }
 
-    pub fn webhooks(&self) -> anyhow::Result<crate::jobs::webhook::WebhookConfig> {
+    pub fn webhooks(&self) -> anyhow::Result<crate::service::webhook::WebhookConfig> {
         use anyhow::Context;
         let secret = match (&self.webhook_secret, &self.webhook_secret_file) {
             (Some(s), _) => {
-                Some(crate::jobs::webhook::Secret::parse(s).context("--webhook-secret")?)
+                Some(crate::service::webhook::Secret::parse(s).context("--webhook-secret")?)
             }
             (None, Some(path)) => {
                 let text = std::fs::read_to_string(path)
                     .with_context(|| format!("reading --webhook-secret-file {}", path.display()))?;
                 Some(
-                    crate::jobs::webhook::Secret::parse(&text)
+                    crate::service::webhook::Secret::parse(&text)
                         .with_context(|| format!("in --webhook-secret-file {}", path.display()))?,
                 )
             }
             (None, None) => None,
         };
-        Ok(crate::jobs::webhook::WebhookConfig {
+        Ok(crate::service::webhook::WebhookConfig {
             secret,
             allowed_hosts: self
                 .webhook_allowed_hosts

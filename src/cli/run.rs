@@ -13,7 +13,7 @@ use serde_json::Value;
 
 use super::args::RunArgs;
 use crate::job::{JobControl, Phase, Progress, ResultFile, RunOutcome};
-use crate::jobs::local::{Folder, LocalJob};
+use crate::service::local::{Folder, LocalJob};
 
 pub fn run(args: RunArgs) -> ExitCode {
     match run_inner(&args) {

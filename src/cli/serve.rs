@@ -10,7 +10,7 @@ use anyhow::Context;
 use super::args::ServeArgs;
 use crate::api::{router, Access, ApiKeys, AppState, Limits};
 use crate::job::RunnerFactory;
-use crate::jobs::{Backend, JobService, ServiceConfig};
+use crate::service::{Backend, JobService, ServiceConfig};
 
 /// A factory whose every call fails with `why`: the server still starts, answers validation
 /// errors and explains the problem in `/ready` instead of exiting.

@@ -8,7 +8,7 @@ use anyhow::anyhow;
 
 use super::adam::Adam;
 use super::checkpoint::StageState;
-use super::run::JobRun;
+use super::job_run::JobRun;
 use super::step::{Stage, Step};
 use super::variables::Variables;
 use crate::job::{Fault, Progress, RunError};

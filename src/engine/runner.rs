@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use super::graphs::Graphs;
-use super::run::JobRun;
+use super::job_run::JobRun;
 use crate::job::{JobContext, JobControl, JobRunner, RunError, RunOutcome, RunnerFactory};
 use crate::material::DecodeLimits;
 use crate::runtime::{Bundle, SessionTuning};

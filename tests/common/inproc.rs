@@ -15,8 +15,8 @@ use material_transfer::job::{
     Defaults, JobContext, JobControl, JobRunner, Phase, Progress, ResultFile, RunError, RunOutcome,
     RunnerFactory,
 };
-use material_transfer::jobs::{Backend, JobService, ServiceConfig};
 use material_transfer::material::DecodeLimits;
+use material_transfer::service::{Backend, JobService, ServiceConfig};
 use serde_json::{json, Value};
 use tower::ServiceExt;
 
@@ -240,7 +240,7 @@ pub struct Options {
     pub upload_wait: Duration,
     pub job_ttl: Option<Duration>,
     pub access: Access,
-    pub webhooks: material_transfer::jobs::webhook::WebhookConfig,
+    pub webhooks: material_transfer::service::webhook::WebhookConfig,
 }
 
 impl Default for Options {

@@ -7,8 +7,8 @@ use std::time::Duration;
 use serde_json::Value;
 
 use super::{append, db, PgStore};
-use crate::jobs::store::rows::event_record;
-use crate::jobs::store::{
+use crate::service::store::rows::event_record;
+use crate::service::store::{
     now_ms, Claimed, Delivery, EventKind, Outbox, StoreError, OLDEST_OF_ITS_JOB,
 };
 

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use tokio::sync::Semaphore;
 
 use super::intake::{self, IntakeError, Upload};
-use super::service::{JobService, ServiceError, Submitted};
+use super::job_service::{JobService, ServiceError, Submitted};
 use super::store::Idempotency;
 use crate::job::Defaults;
 use crate::material::DecodeLimits;

@@ -12,7 +12,7 @@ use super::bridge::Bridge;
 use super::files::JobFiles;
 use super::layout::{DataLayout, DataLock};
 use super::queue::{JobQueue, Queue, SharedQueue};
-use super::storage::StorageHealth;
+use super::storage_health::StorageHealth;
 use super::store::{JobStore, PgStore, SqliteStore};
 
 /// The shared store: jobs, events and the queue in PostgreSQL, files in an object store.

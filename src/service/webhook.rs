@@ -446,7 +446,7 @@ fn describe(e: &reqwest::Error) -> String {
         text = format!("{text}: {c}");
         cause = c.source();
     }
-    crate::jobs::store::without_paths(&text)
+    crate::service::store::without_paths(&text)
 }
 
 /// The delivery records of a job, oldest first, as `GET /jobs/{id}/webhooks` shows them.

@@ -5,7 +5,7 @@ use serde_json::{json, Value};
 
 use super::{rfc3339, EventKind, EventRecord, JobError, JobRecord};
 use crate::job::Phase;
-use crate::jobs::state::JobState;
+use crate::service::state::JobState;
 
 /// A stored event as clients see it: `id`, `job_id`, `kind`, `at` and the stored fields.
 pub(crate) fn event_record(

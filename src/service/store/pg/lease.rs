@@ -8,8 +8,8 @@ use std::time::Duration;
 use super::{append, db, parse_state, PgStore};
 use crate::error_code::ErrorCode;
 use crate::job::Phase;
-use crate::jobs::state::JobState;
-use crate::jobs::store::{
+use crate::service::state::JobState;
+use crate::service::store::{
     end_event, now_ms, state_event, EventKind, JobError, JobRecord, JobStore, StoreError,
 };
 

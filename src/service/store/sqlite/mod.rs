@@ -17,7 +17,7 @@ use super::{
 use crate::job::{Phase, Progress, ResolvedSpec};
 
 mod outbox;
-use crate::jobs::state::JobState;
+use crate::service::state::JobState;
 
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS jobs (

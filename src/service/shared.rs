@@ -12,7 +12,7 @@ use tokio_util::sync::CancellationToken;
 use super::files::JobFiles;
 use super::metrics::Metrics;
 use super::queue::Queue;
-use super::storage::StorageHealth;
+use super::storage_health::StorageHealth;
 use super::store::JobStore;
 use super::webhook::Webhooks;
 

@@ -1,13 +1,13 @@
 //! The queue of jobs waiting for a worker; workers block on it from their own threads. With the
 //! embedded store it is a bounded queue of ids in the process; with the shared store it is the
-//! database's queued jobs, claimed under a lease (`jobs/store/pg/`).
+//! database's queued jobs, claimed under a lease (`service/store/pg/`).
 
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::Duration;
 
-use super::storage::StorageHealth;
+use super::storage_health::StorageHealth;
 use super::store::pg::Claim;
 use super::store::PgStore;
 

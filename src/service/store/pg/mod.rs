@@ -25,8 +25,8 @@ use super::{
     EventRecord, Idempotency, Inserted, JobRecord, JobStore, StoreError, TransitionUpdate,
 };
 use crate::job::{Phase, Progress, ResolvedSpec};
-use crate::jobs::bridge::Bridge;
-use crate::jobs::state::JobState;
+use crate::service::bridge::Bridge;
+use crate::service::state::JobState;
 
 mod lease;
 mod outbox;

@@ -6,8 +6,8 @@ use rusqlite::{params, OptionalExtension};
 use serde_json::Value;
 
 use super::{append, SqliteStore};
-use crate::jobs::store::rows::event_record;
-use crate::jobs::store::{
+use crate::service::store::rows::event_record;
+use crate::service::store::{
     now_ms, Claimed, Delivery, EventKind, Outbox, StoreError, OLDEST_OF_ITS_JOB,
 };
 
