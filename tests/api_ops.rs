@@ -173,13 +173,7 @@ async fn a_key_survives_a_restart() {
     assert_eq!(r.status, StatusCode::ACCEPTED);
     let id = r.json()["id"].as_str().unwrap().to_string();
     first.wait_state(&id, "succeeded").await;
-    let svc = first.service.clone();
-    assert!(
-        tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10)))
-            .await
-            .unwrap()
-    );
-    let TestApp { dir, .. } = first;
+    let dir = first.stop().await;
     assert_eq!(dir.path(), path);
 
     let second = TestApp::in_dir(dir, Options::default(), Arc::new(Script::default()));
@@ -523,13 +517,7 @@ async fn a_delivery_cut_short_by_a_stop_goes_on_after_the_restart() {
         .await;
     first.wait_state(&id, "succeeded").await;
     let failed = deliveries_when(&first, &id, |d| d.len() >= 2).await;
-    let svc = first.service.clone();
-    assert!(
-        tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10)))
-            .await
-            .unwrap()
-    );
-    let TestApp { dir, .. } = first;
+    let dir = first.stop().await;
 
     // The job is over and its end event undelivered: the next server on the folder sends it.
     receiver.recover();

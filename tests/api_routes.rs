@@ -846,13 +846,7 @@ async fn a_server_on_a_database_it_cannot_write_does_not_start() {
     let first = TestApp::in_dir(dir, Options::default(), Arc::new(Script::default()));
     let id = first.submit_ok(FAST).await;
     first.wait_state(&id, "succeeded").await;
-    let svc = first.service.clone();
-    assert!(
-        tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10)))
-            .await
-            .unwrap()
-    );
-    let TestApp { dir, .. } = first;
+    let dir = first.stop().await;
     let db = dir.path().join("jobs.sqlite3");
     assert!(db.is_file(), "the database is {}", db.display());
     let Some(_guard) = Immutable::set(&db) else {

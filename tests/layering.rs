@@ -65,6 +65,22 @@ fn name_at(tail: &str) -> String {
         .collect()
 }
 
+/// Each `super::super::...::name` in `code`: how many `super`s, and the name after them.
+fn super_paths(code: &str) -> Vec<(usize, String)> {
+    let mut out = Vec::new();
+    let mut rest = code;
+    while let Some(i) = rest.find("super::") {
+        rest = &rest[i..];
+        let mut ups = 0;
+        while let Some(t) = rest.strip_prefix("super::") {
+            ups += 1;
+            rest = t;
+        }
+        out.push((ups, name_at(rest)));
+    }
+    out
+}
+
 /// The top-level modules a file's code names, through `crate::x` or through enough `super::`
 /// to climb to the crate root (counting the inline modules it is written in).
 fn imports(module: &[String], text: &str) -> BTreeSet<String> {
@@ -80,16 +96,9 @@ fn imports(module: &[String], text: &str) -> BTreeSet<String> {
             rest = &rest[i + "crate::".len()..];
             out.insert(name_at(rest));
         }
-        let mut rest = code.as_str();
-        while let Some(i) = rest.find("super::") {
-            rest = &rest[i..];
-            let mut ups = 0;
-            while let Some(t) = rest.strip_prefix("super::") {
-                ups += 1;
-                rest = t;
-            }
+        for (ups, name) in super_paths(&code) {
             if ups >= depth {
-                out.insert(name_at(rest));
+                out.insert(name);
             }
         }
         let trimmed = code.trim_start();
@@ -126,17 +135,10 @@ fn sibling_imports(parent: &str, module: &[String], text: &str) -> BTreeSet<Stri
             rest = &rest[i + prefix.len()..];
             out.insert(name_at(rest));
         }
-        let mut rest = code.as_str();
-        while let Some(i) = rest.find("super::") {
-            rest = &rest[i..];
-            let mut ups = 0;
-            while let Some(t) = rest.strip_prefix("super::") {
-                ups += 1;
-                rest = t;
-            }
+        for (ups, name) in super_paths(&code) {
             // A file's own test module (`mod tests`) climbs one more to reach the same place.
             if ups + 1 == module.len() || (ups == module.len() && text.contains("mod tests")) {
-                out.insert(name_at(rest));
+                out.insert(name);
             }
         }
     }

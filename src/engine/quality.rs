@@ -36,11 +36,16 @@ pub(super) fn measure(
         .collect();
     let regions = prepared.rule_regions(res)?;
     let matched = quality::colour_match(input, &photos, &regions);
-    let tex_photos: Vec<Array4<f32>> = targets
-        .iter()
-        .map(|t| material::image_tensor(t, tex_res))
-        .collect();
-    let tex_regions = prepared.rule_regions(tex_res)?;
+    // At the output's side already unless a photo is smaller: read and resize them once then.
+    let (tex_photos, tex_regions) = if tex_res == res {
+        (photos, regions.clone())
+    } else {
+        let p: Vec<Array4<f32>> = targets
+            .iter()
+            .map(|t| material::image_tensor(t, tex_res))
+            .collect();
+        (p, prepared.rule_regions(tex_res)?)
+    };
     let texture = |m: &Array4<f32>| {
         let img = material::render::render(m, &light);
         let img = if tex_res == res {

@@ -305,6 +305,18 @@ impl TestApp {
         }
     }
 
+    /// Shut the service down gracefully (asserting that it stopped in time) and hand back its
+    /// data folder, for a restart on it.
+    pub async fn stop(self) -> tempfile::TempDir {
+        let svc = self.service.clone();
+        assert!(
+            tokio::task::spawn_blocking(move || svc.shutdown(Duration::from_secs(10)))
+                .await
+                .unwrap()
+        );
+        self.dir
+    }
+
     pub async fn send(&self, req: Request<Body>) -> Reply {
         let resp = self.router.clone().oneshot(req).await.unwrap();
         let status = resp.status();
